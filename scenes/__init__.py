@@ -1,0 +1,1 @@
+"""satpose scenes: scenario files and their loader, the target model, materials, lighting."""

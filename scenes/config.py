@@ -1,0 +1,355 @@
+"""Scenario files: TOML read into frozen, typed models that reject anything doubtful.
+
+``load_scenario(path)`` returns a :class:`Scenario`; every problem is reported as one
+:class:`ScenarioError` naming the file, the key's dotted path and the reason.  Unknown keys,
+wrong types, missing values and physically impossible values are all rejected: a typo in a
+scenario must never be silently ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator,
+                      model_validator)
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+PAPER_SCENARIO = PACKAGE_DIR / "paper2014.toml"
+
+
+class ScenarioError(ValueError):
+    """A scenario file could not be used; the message names the file, the key and the fix."""
+
+
+PosFloat = Annotated[float, Field(gt=0.0)]
+NonNegFloat = Annotated[float, Field(ge=0.0)]
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True,
+                              validate_default=True)
+
+
+class RunConfig(_Model):
+    seed: int = 0
+    duration_s: PosFloat
+    camera_rate_hz: PosFloat
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.camera_rate_hz
+
+    @property
+    def n_steps(self) -> int:
+        """Number of camera frames, t = 0, dt, ..., <= duration."""
+        return int(np.floor(self.duration_s * self.camera_rate_hz + 1e-9)) + 1
+
+
+class EnvironmentConfig(_Model):
+    mu_m3_s2: PosFloat = 3.986004418e14
+    earth_radius_m: PosFloat = 6378137.0
+    sun_dir_eci: Vec3
+    earth_albedo: Annotated[float, Field(ge=0.0, le=1.0)] = 0.3
+    earthshine: bool = True
+
+    @field_validator("sun_dir_eci")
+    @classmethod
+    def _unit(cls, v: Vec3) -> Vec3:
+        n = float(np.linalg.norm(v))
+        if n < 1e-9:
+            raise ValueError("sun direction must not be the zero vector")
+        return tuple(float(x) / n for x in v)
+
+
+class OrbitElements(_Model):
+    a_km: PosFloat
+    e: Annotated[float, Field(ge=0.0, lt=1.0)]
+    i_deg: float
+    raan_deg: float
+    argp_deg: float
+    mean_anomaly_deg: float
+
+
+class OrbitConfig(_Model):
+    target: OrbitElements
+    chaser: OrbitElements
+
+
+class ChaserConfig(_Model):
+    attitude: Literal["lvlh"] = "lvlh"
+
+
+class Feature(_Model):
+    id: Annotated[int, Field(ge=0)]
+    position_m: Vec3
+
+
+class TargetModelConfig(_Model):
+    """Parameters of the trimesh target model (rendered mode)."""
+    bus_size_m: Vec3 = (2.0, 2.0, 2.0)          # bus extent along body x, y, z
+    frame_width_m: PosFloat = 0.06              # width of the panel-frame bars
+    frame_height_m: PosFloat = 0.03             # how far the frame stands off the face
+    wing_span_m: PosFloat = 3.0                 # each solar wing, along body x
+    wing_chord_m: PosFloat = 1.2
+    wing_cells: tuple[int, int] = (6, 3)        # cell grid per wing (span, chord)
+    solar_wings: bool = True
+    antenna: bool = True
+    antenna_diameter_m: PosFloat = 0.8
+
+
+class TargetConfig(_Model):
+    inertia_kg_m2: tuple[Vec3, Vec3, Vec3]
+    omega0_deg_s: Vec3
+    attitude0: Literal["lvlh"] = "lvlh"
+    com_offset_b_mm: Vec3
+    features: tuple[Feature, ...]
+    model: TargetModelConfig = TargetModelConfig()
+
+    @field_validator("inertia_kg_m2")
+    @classmethod
+    def _inertia(cls, v):
+        J = np.asarray(v, dtype=float)
+        if not np.allclose(J, J.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(J).max())):
+            raise ValueError("inertia matrix must be symmetric")
+        eig = np.linalg.eigvalsh(J)
+        if eig.min() <= 0.0:
+            raise ValueError(f"inertia matrix must be positive definite (eigenvalues {eig})")
+        # Principal moments of a rigid body satisfy the triangle inequality.
+        if eig[2] > eig[0] + eig[1] + 1e-9:
+            raise ValueError(f"principal moments {eig} violate the triangle inequality")
+        return v
+
+    @field_validator("features")
+    @classmethod
+    def _features(cls, v):
+        ids = [f.id for f in v]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"feature ids must be unique, got {ids}")
+        if len(v) < 3:
+            raise ValueError("at least three features are needed to build a frame")
+        P = np.array([f.position_m for f in v])
+        c = P - P.mean(axis=0)
+        sv = np.linalg.svd(c, compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-12):
+            raise ValueError("features are collinear: they cannot define a frame")
+        return v
+
+    @property
+    def inertia(self) -> np.ndarray:
+        return np.asarray(self.inertia_kg_m2, dtype=float)
+
+    def feature_positions(self) -> dict[int, np.ndarray]:
+        """Feature id -> position in the body frame [m]."""
+        return {f.id: np.asarray(f.position_m, dtype=float) for f in self.features}
+
+
+class CameraConfig(_Model):
+    focal_length_mm: PosFloat
+    pixel_size_um: PosFloat
+    resolution_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    left_position_chs_m: Vec3
+    right_position_chs_m: Vec3
+    R_cam_from_chs: tuple[Vec3, Vec3, Vec3]
+    pixel_noise_px: NonNegFloat = 0.5
+
+    @field_validator("R_cam_from_chs")
+    @classmethod
+    def _rotation(cls, v):
+        R = np.asarray(v, dtype=float)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+            raise ValueError("must be a proper rotation matrix (orthonormal, det +1)")
+        return v
+
+    @model_validator(mode="after")
+    def _baseline(self):
+        d = np.subtract(self.right_position_chs_m, self.left_position_chs_m)
+        if np.linalg.norm(d) < 1e-6:
+            raise ValueError("left and right camera positions coincide: baseline is zero")
+        return self
+
+    @property
+    def focal_px(self) -> float:
+        return self.focal_length_mm * 1e-3 / (self.pixel_size_um * 1e-6)
+
+
+class FeatureLoss(_Model):
+    id: int
+    t_s: NonNegFloat
+
+
+class SyntheticConfig(_Model):
+    visibility_culling: bool = False
+    feature_loss: tuple[FeatureLoss, ...] = ()
+
+
+class KFConfig(_Model):
+    P0_diag: PosFloat
+    Q_diag: NonNegFloat
+    R_diag_m2: PosFloat
+    position_err0_mm: Vec3
+    velocity_err0_mm_s: Vec3
+    b0_mm: Vec3 = (0.0, 0.0, 0.0)
+
+
+class RotationConfig(_Model):
+    P0_attitude_omega_diag: PosFloat
+    P0_inertia_diag: PosFloat
+    Q_diag: NonNegFloat
+    R_diag: PosFloat
+    attitude_err0_deg: Vec3
+    omega_err0_deg_s: Vec3
+    inertia_ratios0: tuple[float, float, float, float, float] = (1.0, 1.0, 0.0, 0.0, 0.0)
+    ukf_kappa: float = 0.0
+    ukf_alpha: Annotated[float, Field(gt=0.0, le=1.0)] = 0.005
+    ukf_beta: NonNegFloat = 3.0
+
+
+class EstimationConfig(_Model):
+    attitude_method: Literal["triad", "quest"] = "triad"
+    measurement_noise: Literal["paper", "propagated"] = "paper"
+    initial_frame_ids: tuple[int, int, int] | None = None
+    reframe_ids: tuple[int, int, int] | None = None
+    kf: KFConfig
+    rotation: RotationConfig
+
+
+class SensorConfig(_Model):
+    """Physical camera sensor turning radiance into digital numbers (rendered mode)."""
+    aperture_diameter_mm: PosFloat = 12.5       # f/2 at 25 mm
+    exposure_s: PosFloat = 2.0e-3
+    auto_exposure: bool = False
+    auto_exposure_target: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5
+    wavelength_nm: PosFloat = 550.0             # for the radiance -> photon conversion
+    quantum_efficiency: Annotated[float, Field(gt=0.0, le=1.0)] = 0.6
+    full_well_e: PosFloat = 20000.0
+    read_noise_e: NonNegFloat = 5.0
+    bit_depth: Literal[8, 10, 12, 14, 16] = 12
+    psf_sigma_px: NonNegFloat = 0.0
+
+
+class RenderConfig(_Model):
+    resolution_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = None
+    spp: Annotated[int, Field(gt=0)] = 16
+    integrator: Literal["path", "direct"] = "path"
+    max_depth: Annotated[int, Field(ge=1)] = 4
+    roi_px: tuple[int, int, int, int] | None = None   # x0, y0, width, height
+    variant: str = "llvm_ad_rgb"
+    threads: Annotated[int, Field(ge=0)] = 0           # 0: drjit's default (all cores)
+    sensor: SensorConfig = SensorConfig()
+
+
+class EvaluationConfig(_Model):
+    convergence_s: PosFloat = 20.0
+    rotation_window_s: tuple[NonNegFloat, NonNegFloat] = (50.0, 300.0)
+    inertia_window_s: tuple[NonNegFloat, NonNegFloat] = (200.0, 250.0)
+
+    @model_validator(mode="after")
+    def _windows(self):
+        for name in ("rotation_window_s", "inertia_window_s"):
+            lo, hi = getattr(self, name)
+            if hi <= lo:
+                raise ValueError(f"{name}: end {hi} must be after start {lo}")
+        return self
+
+
+class Scenario(_Model):
+    run: RunConfig
+    environment: EnvironmentConfig
+    orbit: OrbitConfig
+    chaser: ChaserConfig = ChaserConfig()
+    target: TargetConfig
+    camera: CameraConfig
+    synthetic: SyntheticConfig = SyntheticConfig()
+    estimation: EstimationConfig
+    render: RenderConfig = RenderConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+
+    @model_validator(mode="after")
+    def _cross(self):
+        ids = {f.id for f in self.target.features}
+        for name in ("initial_frame_ids", "reframe_ids"):
+            sel = getattr(self.estimation, name)
+            if sel is None:
+                continue
+            missing = [i for i in sel if i not in ids]
+            if missing:
+                raise ValueError(f"estimation.{name}: feature ids {missing} are not in "
+                                 f"target.features")
+            pos = self.target.feature_positions()
+            a, b, c = (pos[i] for i in sel)
+            if np.linalg.norm(np.cross(b - a, c - a)) < 1e-9:
+                raise ValueError(f"estimation.{name}: features {list(sel)} are collinear")
+        for loss in self.synthetic.feature_loss:
+            if loss.id not in ids:
+                raise ValueError(f"synthetic.feature_loss: id {loss.id} is not in target.features")
+        return self
+
+    def with_overrides(self, **dotted) -> "Scenario":
+        """Return a copy with dotted keys replaced, e.g. ``{"run.seed": 3}``; re-validated."""
+        data = self.model_dump()
+        for key, value in dotted.items():
+            node = data
+            *head, last = key.split(".")
+            for part in head:
+                node = node[part]
+            if last not in node:
+                raise ScenarioError(f"override {key!r}: no such key")
+            node[last] = value
+        return scenario_from_dict(data, source="<overrides>")
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<top level>"
+        kind = e["type"]
+        if kind == "extra_forbidden":
+            msg = "unknown key (check the spelling against scenes/paper2014.toml)"
+        elif kind == "missing":
+            msg = "missing value (required)"
+        else:
+            msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"{source}: key '{loc}': {msg}")
+    return "\n".join(lines)
+
+
+def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
+    """Validate a plain dict (as read from TOML) into a :class:`Scenario`."""
+    try:
+        # JSON mode: strict types (no "1" -> 1), arrays become tuples, ints are floats.
+        return Scenario.model_validate_json(json.dumps(data))
+    except ValidationError as err:
+        raise ScenarioError(_format_errors(err, source)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file.  Raises ScenarioError naming file and key."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: scenario file not found (pass --config PATH to an "
+                            f"existing .toml, e.g. {PAPER_SCENARIO})") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario file: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    return scenario_from_dict(data, source=str(path))
+
+
+def scenario_to_dict(scn: Scenario) -> dict:
+    """Plain dict for TOML output (tuples as lists, None dropped)."""
+    def clean(x):
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items() if v is not None}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+    return clean(scn.model_dump())
