@@ -257,7 +257,15 @@ class EvaluationConfig(_Model):
         return self
 
 
+class MetaConfig(_Model):
+    """Written by satpose into a run's resolved scenario.toml; ignored on input."""
+    satpose_version: str = ""
+    mode: str = ""
+    source: str = ""
+
+
 class Scenario(_Model):
+    meta: MetaConfig = MetaConfig()
     run: RunConfig
     environment: EnvironmentConfig
     orbit: OrbitConfig
