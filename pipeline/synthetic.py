@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from estimators.stereo_frame import ChaserPose, StereoFrame
 from estimators.rotations import dcm_from_quat
@@ -104,9 +105,10 @@ def chaser_poses(truth: Truth) -> list[ChaserPose]:
             for t, q, R in zip(truth.t, truth.q_chs_from_eci, truth.R_lvlh_from_chs)]
 
 
-def measure_sequence(scn: Scenario, truth: Truth, rig: StereoRig,
-                     rng: np.random.Generator) -> list[FrameRecord]:
+def measure_sequence(scn: Scenario, truth: Truth, rig: StereoRig, rng: np.random.Generator,
+                     progress: bool = False) -> list[FrameRecord]:
     """Synthetic measurements for every frame of the truth."""
     m = SyntheticMeasurer(scn, rig, rng)
-    return [m.measure(t, R, p) for t, R, p in zip(truth.t, truth.R_cam_from_body,
-                                                  truth.p_com_cam)]
+    steps = tqdm(range(len(truth)), desc="measure", unit="frame", disable=not progress,
+                 leave=False)
+    return [m.measure(truth.t[k], truth.R_cam_from_body[k], truth.p_com_cam[k]) for k in steps]

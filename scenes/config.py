@@ -90,16 +90,37 @@ class Feature(_Model):
 
 
 class TargetModelConfig(_Model):
-    """Parameters of the trimesh target model (rendered mode)."""
-    bus_size_m: Vec3 = (2.0, 2.0, 2.0)          # bus extent along body x, y, z
+    """Parameters of the trimesh target model (rendered mode), body frame, metres.
+
+    The bus walls span ``bus_size_m``; every face carries a raised panel frame standing
+    ``frame_height_m`` proud of its wall, so the frame tops of the ±y faces sit at
+    y = ±(bus_size_m[1]/2 + frame_height_m) — the -y one must be the plane of Table 2.
+    """
+    bus_size_m: Vec3 = (1.6, 1.94, 1.6)         # bus wall extent along body x, y, z
     frame_width_m: PosFloat = 0.06              # width of the panel-frame bars
     frame_height_m: PosFloat = 0.03             # how far the frame stands off the face
+    frame_margin_m: NonNegFloat = 0.15          # inset of the frames on the faces without
+                                                # Table 2 points (from the wall's edge)
+    mli_crinkle_m: NonNegFloat = 0.004          # amplitude of the MLI blanket's wrinkles
+    mli_grid: Annotated[int, Field(ge=1, le=6)] = 4   # midpoint subdivisions of the blanket
     wing_span_m: PosFloat = 3.0                 # each solar wing, along body x
-    wing_chord_m: PosFloat = 1.2
-    wing_cells: tuple[int, int] = (6, 3)        # cell grid per wing (span, chord)
+    wing_chord_m: PosFloat = 1.2                # along body z
+    wing_gap_m: PosFloat = 0.3                  # yoke length between bus wall and wing
+    wing_thickness_m: PosFloat = 0.03
+    wing_cells: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]] = (6, 3)
     solar_wings: bool = True
     antenna: bool = True
-    antenna_diameter_m: PosFloat = 0.8
+    antenna_diameter_m: PosFloat = 0.8          # dish on the +z face, facing +z
+    antenna_mast_m: PosFloat = 0.35
+
+    @model_validator(mode="after")
+    def _fits(self):
+        half = min(self.bus_size_m[0], self.bus_size_m[2]) / 2.0
+        if self.antenna and self.antenna_diameter_m / 2.0 > 1.5 * half:
+            raise ValueError("antenna_diameter_m is too large for the bus")
+        if 2.0 * (self.frame_margin_m + self.frame_width_m) >= 2.0 * half:
+            raise ValueError("frame_margin_m + frame_width_m leave no panel on the faces")
+        return self
 
 
 class TargetConfig(_Model):
@@ -219,28 +240,55 @@ class EstimationConfig(_Model):
 
 
 class SensorConfig(_Model):
-    """Physical camera sensor turning radiance into digital numbers (rendered mode)."""
-    aperture_diameter_mm: PosFloat = 12.5       # f/2 at 25 mm
-    exposure_s: PosFloat = 2.0e-3
+    """Physical camera sensor turning radiance into digital numbers (rendered mode).
+
+    Radiometric chain in ``pipeline/sensor.py``: E = L π / (4 N²) with N = f / D,
+    photons = E A_pix t λ / (h c), electrons = QE · photons (+ shot and read noise).
+    """
+    aperture_diameter_mm: PosFloat = 3.125      # f/8 at 25 mm: a sunlit white panel then
+                                                # fills ~half the well in 0.2 ms
+    exposure_s: PosFloat = 2.0e-4               # fixed exposure, or the first one with AE
     auto_exposure: bool = False
-    auto_exposure_target: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5
+    auto_exposure_target: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5  # of full scale
+    auto_exposure_percentile: Annotated[float, Field(gt=0.0, le=100.0)] = 99.0
+    exposure_min_s: PosFloat = 1.0e-6
+    exposure_max_s: PosFloat = 0.1
     wavelength_nm: PosFloat = 550.0             # for the radiance -> photon conversion
     quantum_efficiency: Annotated[float, Field(gt=0.0, le=1.0)] = 0.6
     full_well_e: PosFloat = 20000.0
     read_noise_e: NonNegFloat = 5.0
     bit_depth: Literal[8, 10, 12, 14, 16] = 12
-    psf_sigma_px: NonNegFloat = 0.0
+    psf_sigma_px: NonNegFloat = 0.0             # Gaussian optics blur, 1 sigma [px]
+
+    @model_validator(mode="after")
+    def _exposure_range(self):
+        if not self.exposure_min_s <= self.exposure_s <= self.exposure_max_s:
+            raise ValueError(f"exposure_s {self.exposure_s} must lie in [exposure_min_s, "
+                             f"exposure_max_s] = [{self.exposure_min_s}, {self.exposure_max_s}]")
+        return self
 
 
 class RenderConfig(_Model):
+    """Mitsuba settings of the rendered mode; ``sensor`` digitises the radiance."""
     resolution_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = None
     spp: Annotated[int, Field(gt=0)] = 16
     integrator: Literal["path", "direct"] = "path"
     max_depth: Annotated[int, Field(ge=1)] = 4
     roi_px: tuple[int, int, int, int] | None = None   # x0, y0, width, height
-    variant: str = "llvm_ad_rgb"
+    variant: Literal["llvm_ad_rgb", "llvm_ad_mono", "scalar_rgb", "cuda_ad_rgb",
+                     "cuda_ad_mono"] = "llvm_ad_rgb"
     threads: Annotated[int, Field(ge=0)] = 0           # 0: drjit's default (all cores)
+    write_exr: bool = True                             # images/*/NNNNNN.exr (radiance)
+    earthshine_map_px: tuple[Annotated[int, Field(ge=8)], Annotated[int, Field(ge=4)]] = (256, 128)
     sensor: SensorConfig = SensorConfig()
+
+    @field_validator("roi_px")
+    @classmethod
+    def _roi(cls, v):
+        if v is not None and (v[0] < 0 or v[1] < 0 or v[2] <= 0 or v[3] <= 0):
+            raise ValueError("roi_px = [x0, y0, width, height] needs x0, y0 >= 0 and a "
+                             "positive size")
+        return v
 
 
 class EvaluationConfig(_Model):
@@ -314,7 +362,10 @@ class Scenario(_Model):
 def _format_errors(err: ValidationError, source: str) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "<top level>"
+        loc = ""
+        for part in e["loc"]:
+            loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
+        loc = loc or "<top level>"
         kind = e["type"]
         if kind == "extra_forbidden":
             msg = "unknown key (check the spelling against scenes/paper2014.toml)"

@@ -1,0 +1,145 @@
+"""The ``satpose`` command line.
+
+Exit codes: 0 success, 1 a failure of the program or the machine (e.g. no usable LLVM),
+2 bad input (scenario file, key, option) with one message naming it.  A user error never
+prints a traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import click
+
+from pipeline import __version__
+from scenes.config import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
+
+EXIT_BAD_INPUT = 2
+
+
+class InputError(Exception):
+    """A user error that is not a scenario-file error (bad run directory, option...)."""
+
+
+def _user_errors(fn):
+    """Turn ScenarioError / InputError into one message and exit code 2."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ScenarioError, InputError) as exc:
+            click.echo(f"satpose: {exc}", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except RuntimeError as exc:
+            if "LLVM" in str(exc):
+                click.echo(f"satpose: {exc}", err=True)
+                sys.exit(1)
+            raise
+    return wrapper
+
+
+def _load(config: Path, duration: float | None, seed: int | None) -> Scenario:
+    scn = load_scenario(config)
+    over = {}
+    if duration is not None:
+        over["run.duration_s"] = duration
+    if seed is not None:
+        over["run.seed"] = seed
+    return scn.with_overrides(**over) if over else scn
+
+
+def _log(msg: str) -> None:
+    click.echo(f"satpose: {msg}", err=True)
+
+
+config_opt = click.option("--config", "config", type=click.Path(path_type=Path),
+                          default=PAPER_SCENARIO, show_default=True,
+                          help="scenario TOML file")
+duration_opt = click.option("--duration", type=click.FloatRange(min=0, min_open=True),
+                            default=None, metavar="S", help="override run.duration_s [s]")
+seed_opt = click.option("--seed", type=int, default=None, metavar="N",
+                        help="override run.seed")
+out_opt = click.option("--out", type=click.Path(path_type=Path, file_okay=False),
+                       default=None, metavar="DIR", help="run directory (default under outputs/)")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="satpose")
+def main():
+    """satpose: stereo relative pose, mass-centre and inertia estimation of a tumbling
+    non-cooperative satellite (Yu et al. 2014), with rendered images in the loop."""
+
+
+@main.command()
+@config_opt
+@click.option("--mode", type=click.Choice(["synthetic", "rendered"]), default="synthetic",
+              show_default=True, help="measurement source")
+@duration_opt
+@seed_opt
+@out_opt
+@click.option("--no-report", is_flag=True, help="skip metrics, figures and report.md")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bars or log lines")
+@_user_errors
+def run(config, mode, duration, seed, out, no_report, quiet):
+    """Run a scenario end to end and write a run directory."""
+    scn = _load(config, duration, seed)
+    out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
+    if mode == "rendered":
+        from pipeline.llvm_check import require_llvm
+        require_llvm()
+    from pipeline.run import run_scenario
+    log = (lambda s: None) if quiet else _log
+    timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
+                          source=str(config), log=log)
+    log(f"done in {timing['wall_s']:.1f} s")
+    click.echo(str(out / "report.md") if not no_report else str(out))
+
+
+@main.command()
+@config_opt
+@duration_opt
+@seed_opt
+@out_opt
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+@_user_errors
+def render(config, duration, seed, out, quiet):
+    """Render the stereo image sequence with labels (no estimation)."""
+    scn = _load(config, duration, seed)
+    out = out or Path("outputs") / f"{Path(config).stem}_render_seed{scn.run.seed}"
+    from pipeline.llvm_check import require_llvm
+    require_llvm()
+    from pipeline.render_run import render_sequence
+    from pipeline.run import resolve, write_scenario, write_truth
+    from pipeline.truth import simulate_truth
+    scn = resolve(scn, "render", str(config))
+    out.mkdir(parents=True, exist_ok=True)
+    write_scenario(scn, out)
+    truth = simulate_truth(scn)
+    write_truth(truth, out)
+    timing = render_sequence(scn, truth, out, seed=scn.run.seed, progress=not quiet)
+    if not quiet:
+        _log(f"rendered {len(truth)} stereo pairs; {timing}")
+    click.echo(str(out))
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--compare-to", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="a sibling run (e.g. synthetic) to set beside this one")
+@_user_errors
+def report(run_dir, compare_to):
+    """(Re)build metrics.json, figures and report.md from a run's files."""
+    for d in [run_dir] + ([compare_to] if compare_to else []):
+        for name in ("scenario.toml", "truth.csv", "estimates.csv"):
+            if not (d / name).is_file():
+                raise InputError(f"{d}: missing {name} — is this a satpose run directory? "
+                                 f"(create one with 'satpose run --out {d}')")
+    load_scenario(run_dir / "scenario.toml")
+    from pipeline.report import build_report
+    click.echo(str(build_report(run_dir, compare_to=compare_to)))
+
+
+if __name__ == "__main__":
+    main()

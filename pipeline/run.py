@@ -1,0 +1,92 @@
+"""One run: truth -> measurements (synthetic or rendered) -> back end -> files -> report.
+
+A run directory holds (DESIGN.md contracts): scenario.toml (resolved, with seed and
+version), truth.csv, measurements.csv, estimates.csv, metrics.json, figures/*.png,
+report.md; rendered mode adds images/, camera.json and labels.json.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import tomli_w
+
+from pipeline import __version__
+from pipeline.io import write_csv, write_json, write_text
+from pipeline.rig import StereoRig
+from pipeline.synthetic import MEASUREMENT_COLUMNS, FrameRecord, chaser_poses, measure_sequence
+from pipeline.truth import Truth, simulate_truth
+from scenes.config import Scenario, scenario_to_dict
+
+Mode = Literal["synthetic", "rendered"]
+
+
+def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
+    """The scenario as this run uses it, with version, mode and source recorded."""
+    return scn.with_overrides(**{"meta.satpose_version": __version__, "meta.mode": mode,
+                                 "meta.source": source})
+
+
+def write_scenario(scn: Scenario, run_dir: Path) -> None:
+    write_text(run_dir / "scenario.toml", tomli_w.dumps(scenario_to_dict(scn)))
+
+
+def write_truth(truth: Truth, run_dir: Path) -> None:
+    write_csv(run_dir / "truth.csv", Truth.COLUMNS, truth.table())
+
+
+def write_measurements(records: list[FrameRecord], run_dir: Path) -> None:
+    rows = [r.rows(k) for k, r in enumerate(records)]
+    table = np.vstack(rows) if rows else np.zeros((0, len(MEASUREMENT_COLUMNS)))
+    write_csv(run_dir / "measurements.csv", MEASUREMENT_COLUMNS, table)
+
+
+def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bool = True,
+                 report: bool = True, source: str = "",
+                 log: Callable[[str], None] = lambda s: None) -> dict:
+    """Run one scenario end to end; returns the timing block written to timing.json."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    scn = resolve(scn, mode, source)
+    write_scenario(scn, run_dir)
+    rng = np.random.default_rng(scn.run.seed)
+
+    log(f"truth: {scn.run.n_steps} frames over {scn.run.duration_s:g} s")
+    truth = simulate_truth(scn)
+    write_truth(truth, run_dir)
+    poses = chaser_poses(truth)
+    timing = {"render_s": 0.0, "front_end_s": 0.0}
+
+    if mode == "synthetic":
+        rig = StereoRig.from_config(scn.camera)
+        t0 = time.perf_counter()
+        records = measure_sequence(scn, truth, rig, rng, progress=progress)
+        timing["measure_s"] = time.perf_counter() - t0
+    elif mode == "rendered":
+        from pipeline.rendered import rendered_measurements
+        records, t_render, t_front = rendered_measurements(scn, truth, run_dir, rng,
+                                                           progress=progress, log=log)
+        timing["render_s"], timing["front_end_s"] = t_render, t_front
+    else:
+        raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
+    write_measurements(records, run_dir)
+
+    from pipeline.estimation import run_estimation
+    t0 = time.perf_counter()
+    log("estimation: KF, EKF, UKF")
+    run_estimation(scn, truth, [r.frame for r in records], poses, run_dir, mode)
+    timing["estimation_s"] = time.perf_counter() - t0
+    timing["wall_s"] = time.perf_counter() - t_start
+    write_json(run_dir / "timing.json", timing)
+
+    if report:
+        from pipeline.report import build_report
+        log("report: metrics, figures")
+        build_report(run_dir)
+    timing["wall_s"] = time.perf_counter() - t_start
+    write_json(run_dir / "timing.json", timing)
+    return timing

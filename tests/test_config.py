@@ -1,0 +1,128 @@
+"""Scenario loading: the paper file is accepted, every kind of bad input is rejected with
+the key's path, and the CLI turns that into exit code 2 without a traceback."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+
+import numpy as np
+import pytest
+import tomli_w
+from click.testing import CliRunner
+
+from pipeline.cli import main
+from scenes.config import PAPER_SCENARIO, ScenarioError, load_scenario, scenario_from_dict
+
+
+@pytest.fixture
+def raw():
+    with open(PAPER_SCENARIO, "rb") as fh:
+        return tomllib.load(fh)
+
+
+def test_paper_values(paper):
+    # Table 1, Table 2, eq. (51), section 6
+    assert paper.orbit.chaser.mean_anomaly_deg == -8.5e-5
+    assert paper.target.inertia[0, 1] == 3.0 and paper.target.inertia[2, 2] == 12.0
+    assert paper.target.feature_positions()[6].tolist() == [0.0, -1.0, -0.5]
+    assert abs(paper.camera.focal_px - 7812.5) < 1e-9
+    assert paper.estimation.kf.R_diag_m2 == 4e-4 and paper.estimation.rotation.R_diag == 2e-5
+    assert paper.evaluation.inertia_window_s == (200.0, 250.0)
+    assert paper.run.n_steps == 3001
+
+
+def _mutate(d, path, value):
+    node = d
+    *head, last = path
+    for p in head:
+        node = node[p]
+    if value is _DELETE:
+        del node[last]
+    else:
+        node[last] = value
+
+
+_DELETE = object()
+R = ["target", "inertia_kg_m2"]
+
+BAD = [
+    # (description, path, value, key named in the message)
+    ("unknown key", ["camera", "focal_lenght_mm"], 25.0, "camera.focal_lenght_mm"),
+    ("unknown section", ["rendr"], {}, "rendr"),
+    ("wrong type", ["run", "seed"], "7", "run.seed"),
+    ("wrong type in vector", ["target", "omega0_deg_s"], [1.0, "x", 2.0], "target.omega0_deg_s[1]"),
+    ("missing value", ["camera", "focal_length_mm"], _DELETE, "camera.focal_length_mm"),
+    ("non-symmetric inertia", R, [[10, 3, 2.5], [2.9, 13, 1.5], [2.5, 1.5, 12]], "target.inertia_kg_m2"),
+    ("non-positive-definite inertia", R, [[1, 3, 0], [3, 1, 0], [0, 0, 1]], "target.inertia_kg_m2"),
+    ("zero focal length", ["camera", "focal_length_mm"], 0.0, "camera.focal_length_mm"),
+    ("negative pixel size", ["camera", "pixel_size_um"], -3.2, "camera.pixel_size_um"),
+    ("zero camera rate", ["run", "camera_rate_hz"], 0.0, "run.camera_rate_hz"),
+    ("negative duration", ["run", "duration_s"], -1.0, "run.duration_s"),
+    ("rotation not orthonormal", ["camera", "R_cam_from_chs"], [[1, 0, 0], [0, 1, 0], [0, 0, 2]],
+     "camera.R_cam_from_chs"),
+]
+
+
+@pytest.mark.parametrize("desc,path,value,key", BAD, ids=[b[0] for b in BAD])
+def test_bad_config_names_key(raw, desc, path, value, key):
+    d = copy.deepcopy(raw)
+    _mutate(d, path, value)
+    with pytest.raises(ScenarioError) as exc:
+        scenario_from_dict(d, source="bad.toml")
+    assert f"key '{key}'" in str(exc.value), str(exc.value)
+    assert "bad.toml" in str(exc.value)
+
+
+def test_collinear_features_rejected(raw):
+    d = copy.deepcopy(raw)
+    d["target"]["features"] = [{"id": i, "position_m": [0.1 * i, -1.0, 0.2 * i]} for i in (1, 2, 3, 4)]
+    d["estimation"].pop("initial_frame_ids"); d["estimation"].pop("reframe_ids")
+    d["synthetic"]["feature_loss"] = []
+    with pytest.raises(ScenarioError, match=r"key 'target.features'.*collinear"):
+        scenario_from_dict(d, source="bad.toml")
+
+
+def test_frame_ids_must_exist(raw):
+    d = copy.deepcopy(raw)
+    d["estimation"]["initial_frame_ids"] = [1, 2, 99]
+    with pytest.raises(ScenarioError, match="99"):
+        scenario_from_dict(d)
+
+
+@pytest.mark.parametrize("desc,path,value,key", BAD[:6] + BAD[7:11], ids=[b[0] for b in BAD[:6] + BAD[7:11]])
+def test_cli_exit_code_2(tmp_path, raw, desc, path, value, key):
+    d = copy.deepcopy(raw)
+    _mutate(d, path, value)
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(tomli_w.dumps(d))
+    res = CliRunner().invoke(main, ["run", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    assert key in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "o").exists()          # nothing written for a rejected scenario
+
+
+def test_cli_missing_file_and_bad_toml(tmp_path):
+    res = CliRunner().invoke(main, ["run", "--config", str(tmp_path / "none.toml")])
+    assert res.exit_code == 2 and "not found" in res.output
+    bad = tmp_path / "broken.toml"
+    bad.write_text("[run\nseed = 1\n")
+    res = CliRunner().invoke(main, ["run", "--config", str(bad)])
+    assert res.exit_code == 2 and "not valid TOML" in res.output and "broken.toml" in res.output
+
+
+def test_overrides_are_validated(paper):
+    assert paper.with_overrides(**{"run.seed": 9}).run.seed == 9
+    with pytest.raises(ScenarioError, match="run.duration_s"):
+        paper.with_overrides(**{"run.duration_s": -5.0})
+    with pytest.raises(ScenarioError, match="no such key"):
+        paper.with_overrides(**{"run.sed": 1})
+
+
+def test_resolved_scenario_round_trips(paper, tmp_path):
+    from pipeline.run import resolve, write_scenario
+    scn = resolve(paper, "synthetic", "x")
+    write_scenario(scn, tmp_path)
+    back = load_scenario(tmp_path / "scenario.toml")
+    assert back == scn and back.meta.mode == "synthetic" and back.meta.satpose_version
+    assert np.allclose(back.target.inertia, paper.target.inertia)
