@@ -40,9 +40,25 @@ def _user_errors(fn):
     return wrapper
 
 
-def _load(config: Path, duration: float | None, seed: int | None) -> Scenario:
-    scn = load_scenario(config)
+def _parse_sets(pairs: tuple[str, ...]) -> dict:
+    """--set KEY=VALUE pairs, VALUE in TOML syntax (e.g. render.resolution_px=[512,512])."""
+    import tomllib
     over = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--set {pair!r}: expected KEY=VALUE, e.g. run.seed=3")
+        try:
+            over[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            over[key.strip()] = value          # a bare string, e.g. estimation.attitude_method=quest
+    return over
+
+
+def _load(config: Path, duration: float | None, seed: int | None,
+          sets: tuple[str, ...] = ()) -> Scenario:
+    scn = load_scenario(config)
+    over = _parse_sets(sets)
     if duration is not None:
         over["run.duration_s"] = duration
     if seed is not None:
@@ -61,6 +77,8 @@ duration_opt = click.option("--duration", type=click.FloatRange(min=0, min_open=
                             default=None, metavar="S", help="override run.duration_s [s]")
 seed_opt = click.option("--seed", type=int, default=None, metavar="N",
                         help="override run.seed")
+set_opt = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+                       help="override any scenario key (TOML value), repeatable")
 out_opt = click.option("--out", type=click.Path(path_type=Path, file_okay=False),
                        default=None, metavar="DIR", help="run directory (default under outputs/)")
 
@@ -78,13 +96,14 @@ def main():
               show_default=True, help="measurement source")
 @duration_opt
 @seed_opt
+@set_opt
 @out_opt
 @click.option("--no-report", is_flag=True, help="skip metrics, figures and report.md")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars or log lines")
 @_user_errors
-def run(config, mode, duration, seed, out, no_report, quiet):
+def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
-    scn = _load(config, duration, seed)
+    scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
@@ -101,12 +120,13 @@ def run(config, mode, duration, seed, out, no_report, quiet):
 @config_opt
 @duration_opt
 @seed_opt
+@set_opt
 @out_opt
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_user_errors
-def render(config, duration, seed, out, quiet):
+def render(config, duration, seed, sets, out, quiet):
     """Render the stereo image sequence with labels (no estimation)."""
-    scn = _load(config, duration, seed)
+    scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_render_seed{scn.run.seed}"
     from pipeline.llvm_check import require_llvm
     require_llvm()

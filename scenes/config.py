@@ -352,8 +352,10 @@ class Scenario(_Model):
             node = data
             *head, last = key.split(".")
             for part in head:
+                if not isinstance(node, dict) or part not in node:
+                    raise ScenarioError(f"override {key!r}: no such key")
                 node = node[part]
-            if last not in node:
+            if not isinstance(node, dict) or last not in node:
                 raise ScenarioError(f"override {key!r}: no such key")
             node[last] = value
         return scenario_from_dict(data, source="<overrides>")
