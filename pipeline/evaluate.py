@@ -1,0 +1,692 @@
+"""Evaluation of a run against its truth: error series, metrics.json, front-end metrics.
+
+Truth is used here and only here (and in the plots and report built on it).  The filters
+estimate in their own frames, so the truth is first brought into them:
+
+* Σf,0 (``feat0``) is rebuilt with TRIAD (paper eq. 2) from the true body positions of the
+  three ``frame_ids`` of ``feature_map.json``; ``R_feat0_from_body`` follows.
+* ``R_tgt_from_eci = R_feat0_from_body R_body_from_eci`` (Σt axes ∥ Σf,0),
+  ``ω_tgt = R_feat0_from_body ω_body``.
+* the inertia ratios in tgt axes are ``J_f / J_f[0,0]`` with ``J_f = R J Rᵀ`` (eq. 51, 52);
+  for the paper's Table 3 the estimated ratio matrix is rotated back into body axes.
+* ``b`` (tgt axes) = assumed centre of mass in feat0 − true centre of mass in feat0, the true
+  centre of mass in feat0 being ``R_feat0_from_body (0 − p_origin_body)`` (paper Fig. 1,
+  b = o_t → o_r).
+
+Windows (``scn.evaluation``): translation figures from ``convergence_s`` to the end; EKF/UKF
+attitude and rate over ``rotation_window_s``; inertia ratios over ``inertia_window_s``.
+
+``converged_s`` (translation) is defined as the earliest frame time after which, up to the
+end of the run, every axis of the position error stays within ``CONVERGED_POS_MM``, every
+axis of the velocity error within ``CONVERGED_VEL_MM_S`` and every axis of the mass-centre
+error within ``CONVERGED_COM_MM``.  The fraction of those samples inside the filter's own
+±3σ bound is reported beside it (``inside_3sigma_frac``) — a 3σ test alone cannot define
+convergence, because a consistent filter leaves its 3σ band 0.3 % of the time.
+
+Attitude errors are rotation vectors of ``q_est ⊗ q_true⁻¹`` (``estimators.rotations.
+attitude_error``), i.e. small-angle errors resolved in tgt axes, the same error state as
+the EKF/UKF covariances; every other error is "estimate minus truth".
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
+
+from pipeline.io import read_csv, write_json
+from scenes.config import Scenario, load_scenario
+
+CONVERGED_POS_MM = 10.0      # |position error| per axis after convergence [mm]
+CONVERGED_VEL_MM_S = 1.0     # |velocity error| per axis after convergence [mm/s]
+CONVERGED_COM_MM = 10.0      # |mass-centre error| per axis after convergence [mm]
+ASSOCIATION_TOL_PX = 3.0     # detection ↔ labelled corner association radius [px]
+
+RATIO_NAMES = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+FILTERS = ("ekf", "ukf")
+AXES = "xyz"
+
+# Every figure the paper reports (Yu et al. 2014, section 6 and Table 3).
+PAPER = {
+    "attitude_determination": {"triad": {"std_deg": [0.27, 0.11, 0.26]},
+                               "quest": {"std_deg": [0.19, 0.04, 0.18]}},
+    "translation": {"position_err_max_mm": [2.5, 5.5, 3.0],
+                    "velocity_err_max_mm_s": [0.2, 0.2, 0.2],
+                    "com_err_mm": [2.0, 6.0, 1.1],
+                    "converged_s": 20.0},
+    "rotation": {
+        "ekf": {"attitude_err_max_deg": [0.38, 0.52, 0.34],
+                "omega_err_max_deg_s": [0.038, 0.11, 0.038]},
+        "ukf": {"attitude_err_max_deg": [0.08, 0.12, 0.08],
+                "omega_err_max_deg_s": [0.01, 0.025, 0.01],
+                # Table 3: UKF over 200-250 s, in the body axes of eq. (51)
+                "inertia_ratios": dict(zip(RATIO_NAMES, [1.29, 1.19, 0.30, 0.25, 0.15])),
+                "inertia_ratios_true": dict(zip(RATIO_NAMES, [1.3, 1.2, 0.30, 0.25, 0.15]))},
+    },
+}
+
+
+# --------------------------------------------------------------------------- geometry
+
+def triad_R_frame_from_x(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> np.ndarray:
+    """R_feat_from_x (3, 3): maps x-frame vectors into the feature frame of p1, p2, p3.
+
+    Paper eq. (2): c1 = p1p2/|p1p2|, c3 = p1p2 × p1p3 / |…|, c2 = c3 × c1, the c's being
+    the feature-frame axes written in the x frame (the frame of p1, p2, p3 (3,) [m]).
+    """
+    a = np.asarray(p2, float) - np.asarray(p1, float)
+    c = np.asarray(p3, float) - np.asarray(p1, float)
+    c1 = a / np.linalg.norm(a)
+    n = np.cross(a, c)
+    norm = np.linalg.norm(n)
+    if norm < 1e-9:
+        raise ValueError("TRIAD: the three frame points are collinear")
+    c3 = n / norm
+    c2 = np.cross(c3, c1)
+    return np.vstack([c1, c2, c3])
+
+
+def ratios_to_matrix(r: np.ndarray) -> np.ndarray:
+    """(…, 3, 3) inertia-ratio matrix (I_xx = 1) from (…, 5) [Iyy, Izz, Ixy, Ixz, Iyz]."""
+    r = np.asarray(r, float)
+    M = np.empty(r.shape[:-1] + (3, 3))
+    M[..., 0, 0] = 1.0
+    M[..., 1, 1], M[..., 2, 2] = r[..., 0], r[..., 1]
+    M[..., 0, 1] = M[..., 1, 0] = r[..., 2]
+    M[..., 0, 2] = M[..., 2, 0] = r[..., 3]
+    M[..., 1, 2] = M[..., 2, 1] = r[..., 4]
+    return M
+
+
+def matrix_to_ratios(J: np.ndarray) -> np.ndarray:
+    """(…, 5) ratios [Iyy, Izz, Ixy, Ixz, Iyz] / Ixx of an inertia matrix (…, 3, 3)."""
+    J = np.asarray(J, float)
+    return np.stack([J[..., 1, 1], J[..., 2, 2], J[..., 0, 1], J[..., 0, 2], J[..., 1, 2]],
+                    axis=-1) / J[..., 0, 0, None]
+
+
+def rotate_ratios(r: np.ndarray, R_a_from_b: np.ndarray) -> np.ndarray:
+    """(…, 5) ratios in frame a from ratios (…, 5) in frame b: J_a = R J_b Rᵀ, / J_a[0,0]."""
+    return matrix_to_ratios(R_a_from_b @ ratios_to_matrix(r) @ R_a_from_b.T)
+
+
+def attitude_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """(N, 3) [rad] rotation vectors of q_est ⊗ q_true⁻¹ (axes of the 'a' frame of q_a_from_b).
+
+    q_est, q_true : (N, 4) scalar-first; rows of q_est with a NaN give NaN.
+    """
+    q_est = np.atleast_2d(q_est)
+    q_true = np.atleast_2d(q_true)
+    out = np.full((len(q_est), 3), np.nan)
+    ok = np.all(np.isfinite(q_est), axis=1) & (np.linalg.norm(np.nan_to_num(q_est), axis=1) > 0)
+    if ok.any():
+        Re = Rotation.from_quat(q_est[ok], scalar_first=True)
+        Rt = Rotation.from_quat(q_true[ok], scalar_first=True)
+        out[ok] = (Re * Rt.inv()).as_rotvec()
+    return out
+
+
+def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(N,) normalised estimation error squared eᵀ P⁻¹ e; NaN where e or P is not finite.
+
+    e : (N, d) estimation error, P : (N, d, d) its stated covariance (same units).
+    """
+    out = np.full(len(e), np.nan)
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+    if ok.any():
+        x = np.linalg.solve(P[ok], e[ok][..., None])[..., 0]
+        out[ok] = np.einsum("ni,ni->n", e[ok], x)
+    return out
+
+
+def chi2_band(dof: int, n_runs: int = 1, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided χ² bounds of the average of n_runs NEES/NIS values of ``dof`` dof."""
+    a = (1.0 - level) / 2.0
+    lo, hi = chi2.ppf([a, 1.0 - a], n_runs * dof) / n_runs
+    return float(lo), float(hi)
+
+
+# --------------------------------------------------------------------------- loading
+
+@dataclass
+class RunData:
+    """The files of one run directory (see DESIGN.md contracts)."""
+
+    run_dir: Path
+    scn: Scenario
+    mode: str
+    truth: dict[str, np.ndarray]
+    est: dict[str, np.ndarray]
+    cov: dict[str, np.ndarray] | None
+    fmap: dict
+    meas: dict[str, np.ndarray] | None
+    labels: "Labels | None"
+    timing: dict | None
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Labels:
+    """labels.json flattened: one row per (frame, model corner).
+
+    frame : (M,) int; corner : (M,) int model-corner id; p_body : (M, 3) [m] body frame;
+    uv_left, uv_right : (M, 2) [px] true pixel positions; vis_left, vis_right : (M,) bool.
+    """
+
+    frame: np.ndarray
+    corner: np.ndarray
+    p_body: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    vis_left: np.ndarray
+    vis_right: np.ndarray
+
+    def body_positions(self) -> dict[int, np.ndarray]:
+        """Model-corner id -> body position (3,) [m]."""
+        uniq, first = np.unique(self.corner, return_index=True)
+        return {int(c): self.p_body[i] for c, i in zip(uniq, first)}
+
+
+def _pick(d: dict, *names, default=None):
+    for n in names:
+        if n in d:
+            return d[n]
+    return default
+
+
+def load_labels(path: str | Path) -> Labels:
+    """Read labels.json: ``{"frames": [{"frame": k, "corners": [{"id", "p_body_m",
+    "uv_left", "uv_right", "visible_left", "visible_right"}, …]}, …]}`` (a bare list of
+    frames, and a few spellings of each key, are accepted)."""
+    data = json.loads(Path(path).read_text())
+    frames = data["frames"] if isinstance(data, dict) else data
+    rows = []
+    for k, fr in enumerate(frames):
+        kf = int(_pick(fr, "frame", "index", "k", default=k))
+        for c in _pick(fr, "corners", "points", "features"):
+            vis = _pick(c, "visible", default=None)
+            if isinstance(vis, dict):
+                vl, vr = bool(vis.get("left")), bool(vis.get("right"))
+            else:
+                vl = bool(_pick(c, "visible_left", "vis_left", default=vis if vis is not None else True))
+                vr = bool(_pick(c, "visible_right", "vis_right", default=vis if vis is not None else True))
+            uvl = _pick(c, "uv_left", "px_left", "left_px", "pixel_left")
+            uvr = _pick(c, "uv_right", "px_right", "right_px", "pixel_right")
+            if isinstance(_pick(c, "uv", "pixel"), dict):
+                uvl, uvr = c.get("uv", c.get("pixel"))["left"], c.get("uv", c.get("pixel"))["right"]
+            rows.append((kf, int(c["id"]), _pick(c, "p_body_m", "position_body_m", "body_m",
+                                                 "p_body"), uvl, uvr, vl, vr))
+    if not rows:
+        z = np.zeros((0,))
+        return Labels(z.astype(int), z.astype(int), np.zeros((0, 3)), np.zeros((0, 2)),
+                      np.zeros((0, 2)), z.astype(bool), z.astype(bool))
+    f, c, p, ul, ur, vl, vr = zip(*rows)
+    nan2 = [np.nan, np.nan]
+    return Labels(np.array(f), np.array(c), np.array(p, float),
+                  np.array([u if u is not None else nan2 for u in ul], float),
+                  np.array([u if u is not None else nan2 for u in ur], float),
+                  np.array(vl), np.array(vr))
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Read every file of a run directory that the evaluation uses."""
+    run_dir = Path(run_dir)
+    for name in ("scenario.toml", "truth.csv", "estimates.csv", "feature_map.json"):
+        if not (run_dir / name).exists():
+            raise FileNotFoundError(f"{run_dir}: missing {name} (is this a satpose run "
+                                    f"directory? `satpose run --out DIR` writes one)")
+    scn = load_scenario(run_dir / "scenario.toml")
+    labels_path = run_dir / "labels.json"
+    meta = getattr(scn, "meta", None)
+    mode = "rendered" if labels_path.exists() else (getattr(meta, "mode", None) or "synthetic")
+    cov = None
+    if (run_dir / "covariances.npz").exists():
+        with np.load(run_dir / "covariances.npz") as z:
+            cov = {k: z[k] for k in z.files}
+    meas = read_csv(run_dir / "measurements.csv") if (run_dir / "measurements.csv").exists() else None
+    timing = (json.loads((run_dir / "timing.json").read_text())
+              if (run_dir / "timing.json").exists() else None)
+    labels = load_labels(labels_path) if labels_path.exists() else None
+    return RunData(run_dir, scn, mode, read_csv(run_dir / "truth.csv"),
+                   read_csv(run_dir / "estimates.csv"),
+                   cov, json.loads((run_dir / "feature_map.json").read_text()), meas,
+                   labels, timing)
+
+
+def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:
+    """(N, len(names)) stack of columns; a missing column is NaN (and noted in ``warn``)."""
+    n = len(next(iter(d.values()))) if d else 0
+    out = []
+    for name in names:
+        if name in d:
+            out.append(d[name])
+        else:
+            out.append(np.full(n, np.nan))
+            warn.append(f"{src}: column {name} missing")
+    return np.column_stack(out) if out else np.zeros((n, 0))
+
+
+# --------------------------------------------------------------------------- association
+
+def associate_detections(meas: dict[str, np.ndarray], labels: Labels,
+                         tol_px: float = ASSOCIATION_TOL_PX) -> dict[str, np.ndarray]:
+    """Associate each measurement row with the nearest labelled model corner (truth only).
+
+    For every row of measurements.csv the nearest corner visible in the left image of the
+    same frame is taken if it lies within ``tol_px``; the same is done in the right image.
+    Each track id is then given the corner most of its rows were associated with.
+
+    Returns a dict of (R,) arrays over the rows: ``corner_left``, ``corner_right`` (−1: none
+    within tol), ``dist_left``, ``dist_right`` [px], ``track_corner`` (the track's majority
+    corner, −1: none), ``label_row`` (row of ``labels`` for the left association, −1), and
+    ``track_map``: dict track id -> corner id.
+    """
+    R = len(meas["t"])
+    out = {k: np.full(R, -1, int) for k in ("corner_left", "corner_right", "track_corner",
+                                           "label_row")}
+    out["dist_left"] = np.full(R, np.inf)
+    out["dist_right"] = np.full(R, np.inf)
+    frames = meas["frame"].astype(int)
+    for k in np.unique(frames):
+        rows = np.flatnonzero(frames == k)
+        lab = np.flatnonzero(labels.frame == k)
+        for side, vis in (("left", labels.vis_left), ("right", labels.vis_right)):
+            cand = lab[vis[lab]]
+            if len(cand) == 0:
+                continue
+            uv = np.column_stack([meas[f"u_{side}"][rows], meas[f"v_{side}"][rows]])
+            ref = getattr(labels, f"uv_{side}")[cand]
+            d = np.linalg.norm(uv[:, None, :] - ref[None, :, :], axis=2)
+            j = np.argmin(d, axis=1)
+            dmin = d[np.arange(len(rows)), j]
+            ok = dmin <= tol_px
+            out[f"dist_{side}"][rows] = dmin
+            out[f"corner_{side}"][rows[ok]] = labels.corner[cand[j[ok]]]
+            if side == "left":
+                out["label_row"][rows[ok]] = cand[j[ok]]
+    track_map: dict[int, int] = {}
+    ids = meas["id"].astype(int)
+    for tid in np.unique(ids):
+        c = out["corner_left"][ids == tid]
+        c = c[c >= 0]
+        track_map[int(tid)] = int(np.bincount(c).argmax()) if len(c) else -1
+    out["track_corner"] = np.array([track_map[int(i)] for i in ids], int)
+    out["track_map"] = track_map
+    return out
+
+
+def _true_points_cam(truth_row: dict, scn: Scenario, p_body: np.ndarray) -> np.ndarray:
+    """(M, 3) [m] true body points p_body (M, 3) in cam at one truth row (dict of scalars)."""
+    q_b = [truth_row[f"q_body_from_eci_{a}"] for a in "wxyz"]
+    q_c = [truth_row[f"q_chs_from_eci_{a}"] for a in "wxyz"]
+    R_cam_from_body = (np.asarray(scn.camera.R_cam_from_chs, float)
+                       @ Rotation.from_quat(q_c, scalar_first=True).as_matrix()
+                       @ Rotation.from_quat(q_b, scalar_first=True).as_matrix().T)
+    p_com = np.array([truth_row[f"p_com_cam_{a}_m"] for a in AXES])
+    return p_body @ R_cam_from_body.T + p_com
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    best = cur = 0
+    for m in mask:
+        cur = cur + 1 if m else 0
+        best = max(best, cur)
+    return best
+
+
+def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
+    """The DESIGN ``front_end`` block of a rendered run (truth used, evaluation only).
+
+    pixel_err_rms_px: RMS of |uv_detected − uv_label| over every correctly associated
+      detection, left and right images together;
+    match_rate: correct stereo matches / corners visible in both images, over all frames;
+    false_match_rate: rows handed to the estimators that are wrong (left pixel near no
+      corner, right pixel on another corner than the left, or a corner other than the one
+      its track id stands for) / all rows;
+    triangulation_err_rms_mm: RMS of |p_cam − p_true_cam| over the correct rows
+      (``triangulation_nees_mean`` ≈ 3 when the stated covariance is right);
+    frames_with_fewer_than_3_features and the longest such gap, track lengths in frames.
+    """
+    meas, labels, scn = run.meas, run.labels, run.scn
+    if assoc is None:
+        assoc = associate_detections(meas, labels)
+    cl, cr, tc = assoc["corner_left"], assoc["corner_right"], assoc["track_corner"]
+    good = (cl >= 0) & (cr == cl) & (tc == cl)
+    false = ~good
+    e2 = np.concatenate([assoc["dist_left"][good] ** 2, assoc["dist_right"][good] ** 2])
+    both = labels.vis_left & labels.vis_right
+    n_visible = int(both.sum())
+    matched = {(int(f), int(c)) for f, c in zip(meas["frame"][good], cl[good])}
+    vis_pairs = {(int(f), int(c)) for f, c in zip(labels.frame[both], labels.corner[both])}
+    # triangulation error of the correct rows
+    tri_err, tri_nees = [], []
+    frames = meas["frame"].astype(int)
+    p_meas = np.column_stack([meas[f"{a}_cam"] for a in AXES])
+    cov = _cov_from_meas(meas)
+    for k in np.unique(frames[good]):
+        rows = np.flatnonzero(good & (frames == k))
+        trow = {c: v[k] for c, v in run.truth.items()}
+        p_true = _true_points_cam(trow, scn, labels.p_body[assoc["label_row"][rows]])
+        e = p_meas[rows] - p_true
+        tri_err.append(e)
+        tri_nees.append(nees(e, cov[rows]))
+    tri_err = np.vstack(tri_err) if tri_err else np.zeros((0, 3))
+    tri_nees = np.concatenate(tri_nees) if tri_nees else np.zeros(0)
+    # features per frame handed to the estimators
+    n_frames = len(run.truth["t"])
+    if "n_features" in run.est:
+        n_feat = run.est["n_features"]
+    else:
+        n_feat = np.bincount(frames, minlength=n_frames)
+    few = np.asarray(n_feat) < 3
+    ids = meas["id"].astype(int)
+    lengths = np.array([len(np.unique(frames[ids == i])) for i in np.unique(ids)])
+    return {
+        "pixel_err_rms_px": float(np.sqrt(e2.mean())) if len(e2) else None,
+        "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
+        "false_match_rate": float(false.mean()) if len(false) else None,
+        "n_false_matches": int(false.sum()),
+        "n_points": int(len(false)),
+        "triangulation_err_rms_mm": (float(1e3 * np.sqrt((tri_err ** 2).sum(1).mean()))
+                                     if len(tri_err) else None),
+        "triangulation_err_rms_axis_mm": (1e3 * np.sqrt((tri_err ** 2).mean(0))).tolist()
+        if len(tri_err) else None,
+        "triangulation_nees_mean": float(np.mean(tri_nees)) if len(tri_nees) else None,
+        "frames_with_fewer_than_3_features": int(few.sum()),
+        "longest_gap_fewer_than_3_frames": _longest_run(few),
+        "track_lengths": {"n_tracks": int(len(lengths)),
+                          "mean": float(lengths.mean()) if len(lengths) else 0.0,
+                          "median": float(np.median(lengths)) if len(lengths) else 0.0,
+                          "max": int(lengths.max()) if len(lengths) else 0},
+        "association_tol_px": ASSOCIATION_TOL_PX,
+    }
+
+
+def _cov_from_meas(meas: dict) -> np.ndarray:
+    """(R, 3, 3) [m²] per-row covariances from the cov_* columns of measurements.csv."""
+    c = {k: meas[f"cov_{k}"] for k in ("xx", "xy", "xz", "yy", "yz", "zz")}
+    return np.stack([np.stack([c["xx"], c["xy"], c["xz"]], -1),
+                     np.stack([c["xy"], c["yy"], c["yz"]], -1),
+                     np.stack([c["xz"], c["yz"], c["zz"]], -1)], -2)
+
+
+# --------------------------------------------------------------------------- truth in tgt
+
+@dataclass(frozen=True)
+class TargetTruth:
+    """The truth expressed in the filters' frames, at the estimates' times.
+
+    R_feat0_from_body : (3, 3); q_tgt_from_eci : (N, 4); omega_tgt : (N, 3) [rad/s];
+    rho, rhodot : (N, 3) [m], [m/s] target LVLH; b_tgt : (3,) [m]; ratios_tgt : (5,);
+    ratios_body : (5,); p_origin_body : (3,) [m] the feat0 origin feature in body.
+    """
+
+    R_feat0_from_body: np.ndarray
+    q_tgt_from_eci: np.ndarray
+    omega_tgt: np.ndarray
+    rho: np.ndarray
+    rhodot: np.ndarray
+    b_tgt: np.ndarray
+    ratios_tgt: np.ndarray
+    ratios_body: np.ndarray
+    p_origin_body: np.ndarray
+
+
+def frame_body_positions(run: RunData, assoc: dict | None = None) -> dict[int, np.ndarray]:
+    """Feature id (as the back end names it) -> true body position [m].
+
+    Synthetic mode: the ids are the Table 2 ids.  Rendered mode: each track id is mapped to
+    a model corner by :func:`associate_detections`, then to the corner's body position.
+    """
+    if run.mode != "rendered" or run.labels is None:
+        return run.scn.target.feature_positions()
+    if assoc is None:
+        assoc = associate_detections(run.meas, run.labels)
+    corners = run.labels.body_positions()
+    return {tid: corners[c] for tid, c in assoc["track_map"].items() if c in corners}
+
+
+def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray]) -> TargetTruth:
+    """Bring the truth into the filters' frames (see the module docstring)."""
+    ids = [int(i) for i in run.fmap["frame_ids"]]
+    missing = [i for i in ids if i not in body_pos]
+    if missing:
+        raise ValueError(f"{run.run_dir}: frame feature ids {missing} have no true body "
+                         f"position (not associated with a model corner)")
+    p1, p2, p3 = (body_pos[i] for i in ids)
+    R_fb = triad_R_frame_from_x(p1, p2, p3)                           # eq. (2), in body
+    idx = _truth_index(run.truth["t"], run.est["t"])
+    T = {k: v[idx] for k, v in run.truth.items()}
+    q_be = np.column_stack([T[f"q_body_from_eci_{a}"] for a in "wxyz"])
+    R_te = Rotation.from_matrix(R_fb) * Rotation.from_quat(q_be, scalar_first=True)
+    q_te = R_te.as_quat(scalar_first=True)
+    w_b = np.column_stack([T[f"omega_body_{a}_rad_s"] for a in AXES])
+    J = run.scn.target.inertia
+    com_feat0 = R_fb @ (np.zeros(3) - p1)                             # true CoM in feat0
+    b = np.asarray(run.fmap["assumed_com_feat0_m"], float) - com_feat0
+    return TargetTruth(R_feat0_from_body=R_fb, q_tgt_from_eci=q_te, omega_tgt=w_b @ R_fb.T,
+                       rho=np.column_stack([T[f"rho_{a}_m"] for a in AXES]),
+                       rhodot=np.column_stack([T[f"rhodot_{a}_m_s"] for a in AXES]),
+                       b_tgt=b, ratios_tgt=matrix_to_ratios(R_fb @ J @ R_fb.T),
+                       ratios_body=matrix_to_ratios(J), p_origin_body=np.asarray(p1, float))
+
+
+def _truth_index(t_truth: np.ndarray, t_est: np.ndarray, tol_s: float = 1e-6) -> np.ndarray:
+    """(N,) index of the truth sample at each estimate time (must agree within tol_s)."""
+    j = np.clip(np.searchsorted(t_truth, t_est - tol_s), 0, len(t_truth) - 1)
+    if np.any(np.abs(t_truth[j] - t_est) > tol_s):
+        bad = float(t_est[np.argmax(np.abs(t_truth[j] - t_est))])
+        raise ValueError(f"estimates.csv time {bad} s has no truth sample in truth.csv")
+    return j
+
+
+# --------------------------------------------------------------------------- error series
+
+@dataclass
+class Series:
+    """Error time series of a run (for metrics and figures); angles in rad, SI units.
+
+    t : (N,) [s]; triad_err, quest_err : (N, 3) [rad]; pos_err, vel_err, b_err : (N, 3)
+    [m], [m/s], [m]; b_est : (N, 3) [m]; *_sig : (N, 3) 1σ from the filter; kf_nees : (N,);
+    rot[f] for f in ekf, ukf: dict att_err, att_sig, omega_err, omega_sig (N, 3), ratios,
+    ratios_sig (N, 5) in tgt axes, nees (N,), nis (N,).
+    """
+
+    t: np.ndarray
+    truth: TargetTruth
+    triad_err: np.ndarray
+    quest_err: np.ndarray
+    pos_err: np.ndarray
+    vel_err: np.ndarray
+    b_est: np.ndarray
+    b_err: np.ndarray
+    pos_sig: np.ndarray
+    vel_sig: np.ndarray
+    b_sig: np.ndarray
+    kf_nees: np.ndarray
+    kf_nis: np.ndarray
+    rot: dict[str, dict[str, np.ndarray]]
+    n_features: np.ndarray
+
+
+def error_series(run: RunData, tt: TargetTruth) -> Series:
+    """Every estimate of estimates.csv minus the truth in the same frame."""
+    E, w = run.est, run.warnings
+    c3 = lambda p, s="": _cols(E, [f"{p}_{a}{s}" for a in AXES], w, "estimates.csv")
+    quat = lambda p: _cols(E, [f"{p}_q_{a}" for a in "wxyz"], w, "estimates.csv")
+    n = len(E["t"])
+    rho, rhodot, b = c3("kf_rho"), c3("kf_rhodot"), c3("kf_b")
+    pos_err, vel_err, b_err = rho - tt.rho, rhodot - tt.rhodot, b - tt.b_tgt
+    cov = run.cov or {}
+    kf_nees = np.full(n, np.nan)
+    if "P_kf" in cov and len(cov["P_kf"]) == n:
+        kf_nees = nees(np.hstack([pos_err, vel_err, b_err]), cov["P_kf"])
+    rot = {}
+    for f in FILTERS:
+        att_err = attitude_errors(quat(f), tt.q_tgt_from_eci)
+        om_err = c3(f"{f}_omega") - tt.omega_tgt
+        ratios = _cols(E, [f"{f}_{r}" for r in RATIO_NAMES], w, "estimates.csv")
+        nees_f = np.full(n, np.nan)
+        key = f"P_{f}"
+        if key in cov and len(cov[key]) == n:
+            nees_f = nees(np.hstack([att_err, om_err, ratios - tt.ratios_tgt]), cov[key])
+        rot[f] = {"att_err": att_err, "att_sig": c3(f"{f}_sig_att"), "omega_err": om_err,
+                  "omega_sig": c3(f"{f}_sig_omega"), "ratios": ratios,
+                  "ratios_sig": _cols(E, [f"{f}_sig_{r}" for r in RATIO_NAMES], w,
+                                      "estimates.csv"),
+                  "nees": nees_f, "nis": E.get(f"{f}_nis", np.full(n, np.nan))}
+    return Series(t=E["t"], truth=tt, triad_err=attitude_errors(quat("triad"), tt.q_tgt_from_eci),
+                  quest_err=attitude_errors(quat("quest"), tt.q_tgt_from_eci),
+                  pos_err=pos_err, vel_err=vel_err, b_est=b, b_err=b_err,
+                  pos_sig=c3("kf_sig_rho"), vel_sig=c3("kf_sig_rhodot"), b_sig=c3("kf_sig_b"),
+                  kf_nees=kf_nees, kf_nis=E.get("kf_nis", np.full(n, np.nan)), rot=rot,
+                  n_features=E.get("n_features", np.full(n, np.nan)))
+
+
+def run_series(run_dir: str | Path) -> tuple[RunData, Series, dict | None]:
+    """Load a run and compute its error series; returns (run, series, association)."""
+    run = load_run(run_dir)
+    assoc = None
+    if run.mode == "rendered" and run.labels is not None and run.meas is not None:
+        assoc = associate_detections(run.meas, run.labels)
+    tt = truth_in_target_axes(run, frame_body_positions(run, assoc))
+    return run, error_series(run, tt), assoc
+
+
+# --------------------------------------------------------------------------- metrics
+
+def _nanmax_abs(x: np.ndarray) -> list[float] | None:
+    x = np.abs(x[np.all(np.isfinite(x), axis=1)])
+    return x.max(axis=0).tolist() if len(x) else None
+
+
+def _nanmean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else None
+
+
+def _std_deg(err: np.ndarray) -> dict:
+    ok = np.all(np.isfinite(err), axis=1)
+    d = np.rad2deg(err[ok])
+    if len(d) < 2:
+        return {"std_deg": None, "mean_deg": None, "n_frames": int(len(d))}
+    return {"std_deg": d.std(axis=0, ddof=1).tolist(), "mean_deg": d.mean(axis=0).tolist(),
+            "max_abs_deg": np.abs(d).max(axis=0).tolist(), "n_frames": int(len(d))}
+
+
+def converged_time(t: np.ndarray, err: list[np.ndarray], tol: list[float]) -> float | None:
+    """Earliest t after which every axis of every err[i] (N, 3) stays within tol[i].
+
+    None if the last sample is already outside (never converged); non-finite samples count
+    as outside.
+    """
+    inside = np.ones(len(t), bool)
+    for e, tl in zip(err, tol):
+        inside &= np.all(np.abs(np.nan_to_num(e, nan=np.inf)) <= tl, axis=1)
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
+
+
+def _translation_metrics(s: Series, scn: Scenario) -> dict:
+    conv_s = scn.evaluation.convergence_s
+    win = s.t >= conv_s
+    conv = converged_time(s.t, [s.pos_err, s.vel_err, s.b_err],
+                          [CONVERGED_POS_MM * 1e-3, CONVERGED_VEL_MM_S * 1e-3,
+                           CONVERGED_COM_MM * 1e-3])
+    e = np.hstack([s.pos_err, s.vel_err, s.b_err])[win]
+    sig = np.hstack([s.pos_sig, s.vel_sig, s.b_sig])[win]
+    ok = np.isfinite(e) & np.isfinite(sig)
+    scale = lambda x, k: None if x is None else (np.asarray(x) * k).tolist()
+    return {
+        "position_err_max_mm": scale(_nanmax_abs(s.pos_err[win]), 1e3),
+        "velocity_err_max_mm_s": scale(_nanmax_abs(s.vel_err[win]), 1e3),
+        "com_err_mm": scale(_nanmax_abs(s.b_err[win]), 1e3),
+        "com_err_final_mm": scale(s.b_err[-1], 1e3),
+        "com_est_final_mm": scale(s.b_est[-1], 1e3),
+        "com_true_mm": scale(s.truth.b_tgt, 1e3),
+        "converged_s": conv,
+        "converged_tolerances": {"position_mm": CONVERGED_POS_MM,
+                                 "velocity_mm_s": CONVERGED_VEL_MM_S, "com_mm": CONVERGED_COM_MM},
+        "inside_3sigma_frac": float(np.mean(np.abs(e[ok]) <= 3 * sig[ok])) if ok.any() else None,
+        "window_s": [conv_s, float(s.t[-1])],
+        "nees_mean": _nanmean(s.kf_nees[win]),
+        "nees_dof": 9,
+        "nis_mean": _nanmean(np.asarray(s.kf_nis)[win]),
+        "nis_dof": 3,
+    }
+
+
+def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
+    r = s.rot[f]
+    lo, hi = scn.evaluation.rotation_window_s
+    win = (s.t >= lo) & (s.t <= hi)
+    ilo, ihi = scn.evaluation.inertia_window_s
+    iwin = (s.t >= ilo) & (s.t <= ihi)
+    ratios = r["ratios"][iwin]
+    ratios = ratios[np.all(np.isfinite(ratios), axis=1)]
+    deg = lambda x: None if x is None else np.rad2deg(x).tolist()
+    out = {"attitude_err_max_deg": deg(_nanmax_abs(r["att_err"][win])),
+           "omega_err_max_deg_s": deg(_nanmax_abs(r["omega_err"][win])),
+           "inertia_ratios": None, "inertia_ratios_true": dict(zip(RATIO_NAMES,
+                                                                     s.truth.ratios_tgt.tolist())),
+           "nees_mean": _nanmean(r["nees"][win]), "nees_dof": 11,
+           "nis_mean": _nanmean(np.asarray(r["nis"])[win]), "nis_dof": 3,
+           "window_s": [lo, hi], "inertia_window_s": [ilo, ihi]}
+    if len(ratios):
+        mean = ratios.mean(axis=0)
+        # Table 3 in body axes: rotate the estimated matrix back, J_b = Rᵀ J_f R
+        body = rotate_ratios(mean, s.truth.R_feat0_from_body.T)
+        out.update({
+            "inertia_ratios": dict(zip(RATIO_NAMES, mean.tolist())),
+            "inertia_ratio_err_max": dict(zip(RATIO_NAMES, np.abs(
+                ratios - s.truth.ratios_tgt).max(axis=0).tolist())),
+            "inertia_ratios_body": dict(zip(RATIO_NAMES, body.tolist())),
+            "inertia_ratios_body_true": dict(zip(RATIO_NAMES, s.truth.ratios_body.tolist())),
+        })
+    return out
+
+
+def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
+    """The metrics.json dict (DESIGN schema) of a loaded run and its error series."""
+    m = {
+        "mode": run.mode,
+        "attitude_determination": {"triad": _std_deg(s.triad_err),
+                                   "quest": _std_deg(s.quest_err)},
+        "translation": _translation_metrics(s, run.scn),
+        "rotation": {f: _rotation_metrics(s, run.scn, f) for f in FILTERS},
+        "timing": {k: (run.timing or {}).get(k) for k in
+                   ("wall_s", "render_s", "front_end_s", "estimation_s")},
+        "paper": PAPER,
+        "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
+                  "R_feat0_from_body": s.truth.R_feat0_from_body.tolist()},
+    }
+    if run.timing:
+        m["timing"].update({k: v for k, v in run.timing.items() if k not in m["timing"]})
+    pts = run.fmap.get("points_feat0_m") or {}
+    body_pos = (frame_body_positions(run, assoc) if run.mode == "rendered"
+                else run.scn.target.feature_positions())
+    errs = [np.asarray(p, float) - s.truth.R_feat0_from_body @ (body_pos[int(i)]
+                                                                  - s.truth.p_origin_body)
+            for i, p in pts.items() if int(i) in body_pos]
+    if errs:
+        m["feature_map"] = {"n_points": len(errs),
+                            "point_err_max_mm": float(1e3 * np.max(np.linalg.norm(errs, axis=1)))}
+    if run.mode == "rendered" and run.labels is not None and run.meas is not None:
+        m["front_end"] = front_end_metrics(run, assoc)
+    if run.warnings:
+        m["warnings"] = sorted(set(run.warnings))
+    return m
+
+
+def evaluate_run(run_dir: str | Path) -> dict:
+    """Evaluate a run directory against its truth and write ``metrics.json``; returns it."""
+    run, s, assoc = run_series(run_dir)
+    m = compute_metrics(run, s, assoc)
+    write_json(Path(run_dir) / "metrics.json", m)
+    return m

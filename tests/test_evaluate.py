@@ -1,0 +1,284 @@
+"""Evaluation: metrics recover errors injected into a fake run, NEES of a consistent fake
+lies in its χ² band, rendered-mode association and front-end metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+from scipy.spatial.transform import Rotation
+
+from pipeline.evaluate import (FILTERS, RATIO_NAMES, associate_detections, chi2_band,
+                               converged_time, evaluate_run, matrix_to_ratios, rotate_ratios,
+                               triad_R_frame_from_x)
+from pipeline.io import write_csv, write_json, write_text
+from pipeline.rig import StereoRig
+from pipeline.truth import Truth, simulate_truth
+from scenes.config import PAPER_SCENARIO, load_scenario, scenario_to_dict
+
+# Σf,0 of Table 2 points 1, 2, 3 worked by hand from eq. (2): c1 = p1p2/|p1p2| = −z_body,
+# c3 ∥ p1p2 × p1p3 = (0,0,−1) × (−1,0,0) = +y_body, c2 = c3 × c1 = −x_body.
+R_FEAT0_FROM_BODY_123 = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+ASSUMED_COM_FEAT0_M = np.array([0.3, -0.2, 0.7])
+
+EST_COLUMNS = (["t", "n_features", "frame_k"] + [f"triad_q_{a}" for a in "wxyz"]
+               + [f"quest_q_{a}" for a in "wxyz"]
+               + [f"kf_{v}_{a}" for v in ("rho", "rhodot", "b") for a in "xyz"]
+               + [f"kf_sig_{v}_{a}" for v in ("rho", "rhodot", "b") for a in "xyz"] + ["kf_nis"]
+               + [c for f in FILTERS for c in
+                  [f"{f}_q_{a}" for a in "wxyz"] + [f"{f}_omega_{a}" for a in "xyz"]
+                  + [f"{f}_{r}" for r in RATIO_NAMES] + [f"{f}_sig_att_{a}" for a in "xyz"]
+                  + [f"{f}_sig_omega_{a}" for a in "xyz"]
+                  + [f"{f}_sig_{r}" for r in RATIO_NAMES] + [f"{f}_nis"]])
+
+
+def small_scenario(seed: int = 0):
+    """The paper scenario shortened to 60 s at 2 Hz with windows inside it."""
+    return load_scenario(PAPER_SCENARIO).with_overrides(**{
+        "run.duration_s": 60.0, "run.camera_rate_hz": 2.0, "run.seed": seed,
+        "evaluation.convergence_s": 5.0, "evaluation.rotation_window_s": [10.0, 60.0],
+        "evaluation.inertia_window_s": [30.0, 50.0]})
+
+
+def target_truth(scn, truth: Truth) -> dict[str, np.ndarray]:
+    """Truth in the filters' frames, built by hand (independent of pipeline.evaluate)."""
+    R = R_FEAT0_FROM_BODY_123
+    R_be = Rotation.from_quat(truth.q_body_from_eci, scalar_first=True).as_matrix()
+    q_te = Rotation.from_matrix(R @ R_be).as_quat(scalar_first=True)
+    p1 = scn.target.feature_positions()[1]
+    J = R @ scn.target.inertia @ R.T
+    return {"q": q_te, "omega": truth.omega_body @ R.T, "rho": truth.rho_lvlh,
+            "rhodot": truth.rhodot_lvlh, "b": ASSUMED_COM_FEAT0_M - R @ (-p1),
+            "ratios": matrix_to_ratios(J)}
+
+
+def make_fake_run(run_dir: Path, scn, truth: Truth, rng: np.random.Generator | None = None,
+                  scale: float = 1.0, frame_ids=(1, 2, 3)) -> dict[str, np.ndarray]:
+    """Write a run directory whose estimates = truth + known errors; returns the errors.
+
+    rng None: deterministic injected errors (patterns below).  rng given: errors drawn from
+    the covariances written to covariances.npz (a consistent filter), times ``scale``.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / "scenario.toml", tomli_w.dumps(scenario_to_dict(scn)))
+    write_csv(run_dir / "truth.csv", Truth.COLUMNS, truth.table())
+    write_json(run_dir / "feature_map.json", {
+        "frame_ids": list(frame_ids), "assumed_com_feat0_m": ASSUMED_COM_FEAT0_M.tolist(),
+        "points_feat0_m": {}, "reframes": []})
+    tt = target_truth(scn, truth)
+    t = truth.t
+    n = len(t)
+    alt = (-1.0) ** np.arange(n)
+    sig_kf = np.array([3e-3, 6e-3, 3e-3, 2e-4, 3e-4, 2e-4, 2e-3, 6e-3, 2e-3])
+    sig_rot = np.concatenate([np.deg2rad([0.1, 0.2, 0.1]), np.deg2rad([0.01, 0.03, 0.01]),
+                              [0.01, 0.02, 0.005, 0.004, 0.003]])
+    A = np.random.default_rng(99).normal(size=(11, 11)) * 0.3
+    C = np.diag(sig_rot) @ (np.eye(11) + A @ A.T / 11) @ np.diag(sig_rot)  # correlated SPD
+    P_kf = np.broadcast_to(np.diag(sig_kf ** 2), (n, 9, 9)).copy()
+    P_rot = np.broadcast_to(C, (n, 11, 11)).copy()
+    if rng is None:
+        err = {
+            "triad": np.outer(alt, np.deg2rad([0.9, 0.3, 1.1])),
+            "quest": np.outer(alt, np.deg2rad([0.5, 0.1, 0.6])),
+            "pos": np.column_stack([2e-3 * np.sin(0.3 * t), 5e-3 * np.cos(0.2 * t),
+                                    -3e-3 * np.sin(0.1 * t + 1)]),
+            "vel": np.column_stack([1e-4 * alt, -2e-4 * alt, 1.5e-4 * np.sin(t)]),
+            "b": np.where(t[:, None] < 5.0, 0.2, 1.0) * np.array([1e-3, -4e-3, 2e-3]),
+        }
+        for k, f in enumerate(FILTERS):
+            err[f] = np.column_stack([
+                np.outer(np.sin(0.05 * t), np.deg2rad([0.2, -0.3, 0.1]) * (k + 1)),
+                np.outer(np.cos(0.07 * t), np.deg2rad([0.01, 0.02, -0.03]) * (k + 1)),
+                np.outer(np.ones(n), [0.01, -0.02, 0.003, 0.0, -0.004]) * (k + 1)])
+    else:
+        Lk, Lr = np.linalg.cholesky(P_kf[0]), np.linalg.cholesky(C)
+        e_kf = scale * rng.standard_normal((n, 9)) @ Lk.T
+        err = {"triad": np.full((n, 3), np.nan), "quest": np.full((n, 3), np.nan),
+               "pos": e_kf[:, :3], "vel": e_kf[:, 3:6], "b": e_kf[:, 6:]}
+        for f in FILTERS:
+            err[f] = scale * rng.standard_normal((n, 11)) @ Lr.T
+
+    def perturb(q, d):
+        out = np.full((n, 4), np.nan)
+        ok = np.all(np.isfinite(d), axis=1)
+        out[ok] = (Rotation.from_rotvec(d[ok]) * Rotation.from_quat(q[ok], scalar_first=True)
+                   ).as_quat(scalar_first=True)
+        return out
+
+    cols = {"t": t, "n_features": np.full(n, 6.0), "frame_k": np.zeros(n)}
+    for name in ("triad", "quest"):
+        q = perturb(tt["q"], err[name])
+        cols.update({f"{name}_q_{a}": q[:, i] for i, a in enumerate("wxyz")})
+    for v, key in (("rho", "pos"), ("rhodot", "vel"), ("b", "b")):
+        base = tt[v] if v != "b" else np.broadcast_to(tt["b"], (n, 3))
+        for i, a in enumerate("xyz"):
+            cols[f"kf_{v}_{a}"] = base[:, i] + err[key][:, i]
+    for i, c in enumerate(f"kf_sig_{v}_{a}" for v in ("rho", "rhodot", "b") for a in "xyz"):
+        cols[c] = np.full(n, sig_kf[i])
+    cols["kf_nis"] = np.full(n, 3.0)
+    for f in FILTERS:
+        e = err[f]
+        q = perturb(tt["q"], e[:, :3])
+        cols.update({f"{f}_q_{a}": q[:, i] for i, a in enumerate("wxyz")})
+        cols.update({f"{f}_omega_{a}": tt["omega"][:, i] + e[:, 3 + i] for i, a in enumerate("xyz")})
+        cols.update({f"{f}_{r}": tt["ratios"][i] + e[:, 6 + i] for i, r in enumerate(RATIO_NAMES)})
+        sd = np.sqrt(np.diag(C))
+        cols.update({f"{f}_sig_att_{a}": np.full(n, sd[i]) for i, a in enumerate("xyz")})
+        cols.update({f"{f}_sig_omega_{a}": np.full(n, sd[3 + i]) for i, a in enumerate("xyz")})
+        cols.update({f"{f}_sig_{r}": np.full(n, sd[6 + i]) for i, r in enumerate(RATIO_NAMES)})
+        cols[f"{f}_nis"] = np.full(n, 3.0)
+    write_csv(run_dir / "estimates.csv", EST_COLUMNS, np.column_stack([cols[c] for c in EST_COLUMNS]))
+    np.savez(run_dir / "covariances.npz", t=t, P_kf=P_kf, P_ekf=P_rot, P_ukf=P_rot)
+    write_json(run_dir / "timing.json", {"wall_s": 1.5, "render_s": 0.0, "front_end_s": 0.0,
+                                         "estimation_s": 0.7})
+    return {**err, "tt": tt}
+
+
+@pytest.fixture(scope="module")
+def small():
+    scn = small_scenario()
+    return scn, simulate_truth(scn)
+
+
+def test_triad_frame_matches_hand_derivation(paper):
+    pos = paper.target.feature_positions()
+    R = triad_R_frame_from_x(pos[1], pos[2], pos[3])
+    np.testing.assert_allclose(R, R_FEAT0_FROM_BODY_123, atol=1e-15)
+
+
+def test_ratios_round_trip_to_body_axes(paper):
+    # eq. (52): the paper's ratio matrix of eq. (51), Ixy/Ixx = 0.30 etc.
+    body = matrix_to_ratios(paper.target.inertia)
+    np.testing.assert_allclose(body, [1.3, 1.2, 0.30, 0.25, 0.15], atol=1e-12)
+    tgt = rotate_ratios(body, R_FEAT0_FROM_BODY_123)
+    np.testing.assert_allclose(rotate_ratios(tgt, R_FEAT0_FROM_BODY_123.T), body, atol=1e-12)
+
+
+def test_metrics_recover_injected_errors(tmp_path, small):
+    scn, truth = small
+    err = make_fake_run(tmp_path, scn, truth)
+    m = evaluate_run(tmp_path)
+    assert json.loads((tmp_path / "metrics.json").read_text())["translation"] == m["translation"]
+    t = truth.t
+    atol_deg, atol_mm = 1e-9, 1e-6
+    for name in ("triad", "quest"):
+        np.testing.assert_allclose(m["attitude_determination"][name]["std_deg"],
+                                   np.rad2deg(err[name]).std(axis=0, ddof=1), atol=atol_deg)
+    win = t >= 5.0
+    tr = m["translation"]
+    np.testing.assert_allclose(tr["position_err_max_mm"],
+                               1e3 * np.abs(err["pos"][win]).max(0), atol=atol_mm)
+    np.testing.assert_allclose(tr["velocity_err_max_mm_s"],
+                               1e3 * np.abs(err["vel"][win]).max(0), atol=atol_mm)
+    np.testing.assert_allclose(tr["com_err_mm"], [1.0, 4.0, 2.0], atol=atol_mm)
+    np.testing.assert_allclose(tr["com_true_mm"], 1e3 * err["tt"]["b"], atol=atol_mm)
+    assert tr["converged_s"] == pytest.approx(0.0, abs=1e-9)   # all errors < tolerances
+    rw = (t >= 10.0) & (t <= 60.0)
+    iw = (t >= 30.0) & (t <= 50.0)
+    for k, f in enumerate(FILTERS):
+        r = m["rotation"][f]
+        np.testing.assert_allclose(r["attitude_err_max_deg"],
+                                   np.rad2deg(np.abs(err[f][rw, :3]).max(0)), atol=1e-7)
+        np.testing.assert_allclose(r["omega_err_max_deg_s"],
+                                   np.rad2deg(np.abs(err[f][rw, 3:6]).max(0)), atol=1e-9)
+        est = np.array([r["inertia_ratios"][n] for n in RATIO_NAMES])
+        true = np.array([r["inertia_ratios_true"][n] for n in RATIO_NAMES])
+        np.testing.assert_allclose(true, err["tt"]["ratios"], atol=1e-12)
+        np.testing.assert_allclose(est - true, np.array([0.01, -0.02, 0.003, 0.0, -0.004]) * (k + 1),
+                                   atol=1e-9)
+        body_true = [r["inertia_ratios_body_true"][n] for n in RATIO_NAMES]
+        np.testing.assert_allclose(body_true, [1.3, 1.2, 0.30, 0.25, 0.15], atol=1e-12)
+    assert m["timing"]["estimation_s"] == pytest.approx(0.7)
+    assert m["paper"]["rotation"]["ukf"]["inertia_ratios"]["Iyy"] == pytest.approx(1.29)
+
+
+def test_converged_time_definition():
+    t = np.arange(10.0)
+    e = np.zeros((10, 3))
+    e[3, 1] = 0.02          # last excursion at t = 3 s
+    assert converged_time(t, [e], [0.01]) == pytest.approx(4.0)
+    e[9, 0] = 0.02          # outside at the end: never converged
+    assert converged_time(t, [e], [0.01]) is None
+
+
+def test_nees_of_consistent_fake_inside_chi2_band(tmp_path, small):
+    scn, truth = small
+    make_fake_run(tmp_path / "ok", scn, truth, rng=np.random.default_rng(7))
+    m = evaluate_run(tmp_path / "ok")
+    n_kf = int(np.sum(truth.t >= 5.0))
+    n_rot = int(np.sum((truth.t >= 10.0) & (truth.t <= 60.0)))
+    lo, hi = chi2_band(9, n_kf)
+    assert lo <= m["translation"]["nees_mean"] <= hi
+    lo, hi = chi2_band(11, n_rot)
+    for f in FILTERS:
+        assert lo <= m["rotation"][f]["nees_mean"] <= hi
+    # errors twice as large as stated: NEES ≈ 4 × dof, far outside the band
+    make_fake_run(tmp_path / "bad", scn, truth, rng=np.random.default_rng(7), scale=2.0)
+    m = evaluate_run(tmp_path / "bad")
+    assert m["rotation"]["ukf"]["nees_mean"] > 2.0 * hi
+
+
+def _fake_rendered(tmp_path: Path, scn, truth: Truth):
+    """A synthetic fake turned into a 'rendered' one: labels.json + measurements.csv with
+    known pixel offset (0.2 px), known 3-D error [1, 2, 3] mm and one false stereo match."""
+    make_fake_run(tmp_path, scn, truth, frame_ids=(101, 102, 103))
+    rig = StereoRig.from_config(scn.camera)
+    feats = scn.target.feature_positions()
+    ids = sorted(feats)
+    P = np.array([feats[i] for i in ids])
+    frames, rows = [], []
+    for k in range(len(truth)):
+        p_cam = P @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
+        uvl, _ = rig.project(p_cam, "left")
+        uvr, _ = rig.project(p_cam, "right")
+        frames.append({"frame": k, "t": float(truth.t[k]), "corners": [
+            {"id": i, "p_body_m": feats[i].tolist(), "uv_left": uvl[j].tolist(),
+             "uv_right": uvr[j].tolist(), "visible_left": True, "visible_right": True}
+            for j, i in enumerate(ids)]})
+        for j, i in enumerate(ids):
+            ur = uvr[j] + [0.2, 0.0]
+            if k == 3 and i == 5:
+                ur = uvr[ids.index(6)]           # the false match: right pixel on corner 6
+            p = p_cam[j] + [1e-3, 2e-3, 3e-3]
+            rows.append([truth.t[k], k, 100 + i, *(uvl[j] + [0.2, 0.0]), *ur, *p,
+                         1e-6, 0, 0, 4e-6, 0, 9e-6])
+    write_json(tmp_path / "labels.json", {"frames": frames})
+    cols = ["t", "frame", "id", "u_left", "v_left", "u_right", "v_right", "x_cam", "y_cam",
+            "z_cam", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz"]
+    write_csv(tmp_path / "measurements.csv", cols, np.array(rows))
+    return len(rows)
+
+
+def test_front_end_metrics_and_association(tmp_path, small):
+    scn, truth = small
+    n_rows = _fake_rendered(tmp_path, scn, truth)
+    m = evaluate_run(tmp_path)
+    assert m["mode"] == "rendered"
+    fe = m["front_end"]
+    assert fe["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    assert fe["false_match_rate"] == pytest.approx(1.0 / n_rows, abs=1e-12)
+    assert fe["match_rate"] == pytest.approx(1.0 - 1.0 / n_rows, abs=1e-12)
+    assert fe["triangulation_err_rms_mm"] == pytest.approx(np.sqrt(14.0), abs=1e-6)
+    # per-point NEES: (1² + 2² + 3²)/σ² with σ² = 1, 4, 9 mm² -> 3 exactly
+    assert fe["triangulation_nees_mean"] == pytest.approx(3.0, abs=1e-6)
+    assert fe["frames_with_fewer_than_3_features"] == 0
+    assert fe["track_lengths"]["max"] == len(truth)
+    # the track ids of feature_map.json were mapped to corners 1, 2, 3: same Σf,0 as synthetic
+    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-15)
+    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
+
+
+def test_association_rejects_far_detections(tmp_path, small):
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    from pipeline.evaluate import load_run
+    run = load_run(tmp_path)
+    meas = dict(run.meas)
+    meas["u_left"] = meas["u_left"] + 5.0          # 5 px off: beyond the 3 px radius
+    a = associate_detections(meas, run.labels)
+    assert np.all(a["corner_left"] == -1)
+    a = associate_detections(run.meas, run.labels)
+    assert a["track_map"] == {100 + i: i for i in range(1, 7)}
