@@ -1,0 +1,198 @@
+"""Mitsuba 3 stereo rendering of the target, scene loaded once, updated per frame.
+
+World frame = ``cam`` (left camera, OpenCV axes: x right, y down, z optical axis).
+Mitsuba's camera looks along its local +z with x left and y up, so a camera whose
+OpenCV axes equal ``cam`` has to_world = R_cam_from_mitsuba = diag(-1, -1, 1); the right
+camera adds the translation of its centre in cam.  Mitsuba takes a field of view, not K:
+with fov_axis='x', tan(fov/2) = (W/2)/f_px; its film's continuous pixel coordinates put
+pixel centres at i + 1/2, so the film centre W/2 is OpenCV's (W-1)/2.
+
+Per frame only the target's vertex positions, the sun's direction and irradiance and the
+Earthshine map's orientation and scale change (``mi.traverse`` + ``update()``); film sizes
+stay fixed, so the JIT kernels compile once (see :func:`jit_misses` and the test).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.rig import StereoRig
+from scenes import materials
+from scenes.config import RenderConfig, Scenario
+from scenes.target import TargetModel, build_target
+
+R_CAM_FROM_MITSUBA = np.diag([-1.0, -1.0, 1.0])
+
+_mi = None
+_dr = None
+
+
+def mitsuba(variant: str = "llvm_ad_rgb", threads: int = 0):
+    """Import Mitsuba with ``variant`` set (once per process); returns (mi, dr).
+
+    A missing or unusable libLLVM is reported as a RuntimeError naming the fix.
+    """
+    global _mi, _dr
+    if _mi is None:
+        if variant.startswith("llvm"):
+            from pipeline.llvm_check import require_llvm
+            require_llvm()
+        import drjit as dr
+        import mitsuba as mi
+        mi.set_variant(variant)
+        if threads > 0:
+            dr.set_thread_count(threads)
+        _mi, _dr = mi, dr
+    elif _mi.variant() != variant:
+        _mi.set_variant(variant)
+    return _mi, _dr
+
+
+def camera_fov_deg(rig: StereoRig) -> float:
+    """Horizontal field of view [deg]: tan(fov/2) = (W/2)/f_px."""
+    return float(np.rad2deg(2.0 * np.arctan((rig.width / 2.0) / rig.focal_px)))
+
+
+def camera_to_world(rig: StereoRig, camera: str) -> np.ndarray:
+    """(4, 4) to_world of Mitsuba's sensor for ``camera``: [R_cam_from_mitsuba | c_cam]."""
+    R, t = rig.extrinsics(camera)          # x_camera = R x_cam + t
+    c_cam = -R.T @ t                       # camera centre in cam [m]
+    return materials.homogeneous(R.T @ R_CAM_FROM_MITSUBA, c_cam)
+
+
+def sensor_dict(rig: StereoRig, camera: str, spp: int) -> dict:
+    """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area)."""
+    cx, cy = rig.K[0, 2], rig.K[1, 2]
+    if abs(cx - (rig.width - 1) / 2.0) > 1e-9 or abs(cy - (rig.height - 1) / 2.0) > 1e-9:
+        raise ValueError("the renderer supports a centred principal point only")
+    if abs(rig.K[0, 0] - rig.K[1, 1]) > 1e-9 * rig.K[0, 0]:
+        raise ValueError("the renderer supports square pixels only (fx == fy)")
+    return {"type": "perspective", "fov": camera_fov_deg(rig), "fov_axis": "x",
+            "near_clip": 0.05, "far_clip": 1000.0,
+            "to_world": camera_to_world(rig, camera),
+            "film": {"type": "hdrfilm", "width": rig.width, "height": rig.height,
+                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+            "sampler": {"type": "independent", "sample_count": spp}}
+
+
+def _to_mitsuba(mi, node):
+    """Convert numpy transforms/bitmaps of a scenes/ dict into Mitsuba objects."""
+    if isinstance(node, dict):
+        out = {}
+        for k, v in node.items():
+            if k == "to_world" and isinstance(v, np.ndarray):
+                out[k] = mi.ScalarTransform4f(v.astype(np.float64))
+            elif k == "bitmap" and isinstance(v, np.ndarray):
+                out[k] = mi.Bitmap(np.ascontiguousarray(v, dtype=np.float32))
+            else:
+                out[k] = _to_mitsuba(mi, v)
+        return out
+    return node
+
+
+def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig):
+    """mi.Scene of ``content`` (shapes, emitters from scenes/) seen by both cameras.
+
+    Sensors are ``left`` (index 0) and ``right`` (index 1).
+    """
+    mi, _ = mitsuba(cfg.variant, cfg.threads)
+    if cfg.roi_px is not None:
+        raise ValueError("render.roi_px: regions of interest are not implemented yet; "
+                         "remove the key to render the full frame")
+    scene = {"type": "scene",
+             "integrator": ({"type": "path", "max_depth": cfg.max_depth}
+                            if cfg.integrator == "path" else {"type": "direct"}),
+             "left": sensor_dict(rig, "left", cfg.spp),
+             "right": sensor_dict(rig, "right", cfg.spp)}
+    scene.update(content)
+    return mi.load_dict(_to_mitsuba(mi, scene))
+
+
+def render_pair(scene, seed: int, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right radiance images, (H, W, C) float32 [W/(m² sr)]."""
+    mi, _ = mitsuba(_mi.variant() if _mi is not None else "llvm_ad_rgb")
+    out = []
+    for k in range(2):
+        img = mi.render(scene, sensor=k, seed=(2 * seed + k) % 2**32, spp=spp or 0)
+        out.append(np.array(img, dtype=np.float32))
+    return out[0], out[1]
+
+
+def jit_misses(dr) -> int:
+    """Number of JIT kernels compiled (cache misses) since the last call; clears history."""
+    return sum(1 for e in dr.kernel_history()
+               if e.get("cache_hit") is not None and not e["cache_hit"])
+
+
+@dataclass(frozen=True)
+class FrameLight:
+    """Lighting of one frame: unit vectors in cam, eclipse flag, Earthshine radiance."""
+    sun_cam: np.ndarray
+    earth_cam: np.ndarray
+    eclipse: bool
+    earthshine_w_m2_sr: float
+
+
+class TargetRenderer:
+    """The paper target in a stereo scene: load once, then :meth:`set_frame` + render.
+
+    Truth flows in here (the renderer is the world): target pose and lighting.
+    """
+
+    def __init__(self, scn: Scenario, model: TargetModel | None = None,
+                 work_dir: str | Path | None = None):
+        self.scn = scn
+        self.cfg = scn.render
+        self.rig = StereoRig.from_config(scn.camera, self.cfg.resolution_px)
+        self.model = model or build_target(scn.target.model, scn.target.features)
+        self._tmp = None
+        if work_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="satpose_model_")
+            work_dir = self._tmp.name
+        files = self.model.export_materials(work_dir)
+        self._V_body = {m: np.asarray(mesh.vertices, float)
+                        for m, mesh in self.model.by_material().items()}
+        content = materials.target_shapes(files)
+        self.earthshine = scn.environment.earthshine
+        earth_map = None
+        if self.earthshine:
+            w, h = self.cfg.earthshine_map_px
+            earth_map = materials.earth_disc_map(w, h, self._earth_half_angle())
+        content.update(materials.lights(earth_map))
+        self.scene = load_scene(content, self.rig, self.cfg)
+        self.mi, self.dr = mitsuba(self.cfg.variant, self.cfg.threads)
+        self.params = self.mi.traverse(self.scene)
+
+    def _earth_half_angle(self) -> float:
+        a = self.scn.orbit.target.a_km * 1e3 * (1.0 - self.scn.orbit.target.e)
+        return materials.earth_half_angle_rad(a, self.scn.environment.earth_radius_m)
+
+    def light_for(self, sun_cam, earth_cam, eclipse: bool) -> FrameLight:
+        L = (materials.earthshine_radiance(self.scn.environment.earth_albedo, sun_cam,
+                                           earth_cam) if self.earthshine else 0.0)
+        return FrameLight(np.asarray(sun_cam, float), np.asarray(earth_cam, float),
+                          bool(eclipse), float(L))
+
+    def set_frame(self, R_cam_from_body: np.ndarray, p_com_cam: np.ndarray,
+                  light: FrameLight) -> None:
+        """Move the target to [R_cam_from_body | p_com_cam] and set the lights."""
+        mi, p = self.mi, self.params
+        for name, V in self._V_body.items():
+            V_cam = (V @ np.asarray(R_cam_from_body).T + p_com_cam).astype(np.float32)
+            p[f"target_{name}.vertex_positions"] = mi.Float(V_cam.ravel())
+        p["sun.to_world"] = mi.AffineTransform4f(materials.sun_to_world(light.sun_cam))
+        E = 0.0 if light.eclipse else materials.SOLAR_IRRADIANCE_W_M2
+        p["sun.irradiance.value"] = self.dr.opaque(mi.Color3f if "rgb" in mi.variant() else mi.Float, E)
+        if self.earthshine:
+            p["earthshine.to_world"] = mi.AffineTransform4f(
+                materials.earth_to_world(light.earth_cam))
+            p["earthshine.scale"] = self.dr.opaque(mi.Float, light.earthshine_w_m2_sr)
+        p.update()
+
+    def render(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(left, right) radiance, (H, W, C) float32 [W/(m² sr)]."""
+        return render_pair(self.scene, seed)

@@ -1,0 +1,153 @@
+"""Render a truth trajectory into the stereo image sequence of the DESIGN contracts.
+
+``out_dir`` receives ``images/{left,right}/NNNNNN.png`` (digitised), ``NNNNNN.exr``
+(linear radiance, if ``render.write_exr``), ``images/meta/NNNNNN.json`` (exposure and
+timing of the frame), ``camera.json`` (the rig plus the sensor block) and ``labels.json``.
+Every file is written atomically.  Re-running skips the frames whose two PNGs exist
+(resumable); each frame's noise comes from its own generator seeded (seed, frame), so a
+resumed sequence equals an uninterrupted one.
+
+:func:`iter_render` yields frame by frame (the rendered-mode run consumes PNGs as they
+appear); :func:`render_sequence` drives it with a progress bar and returns the timing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from pipeline import sensor as snr
+from pipeline.io import write_json
+from pipeline.labels import CornerLabeller, frame_to_json, model_json
+from pipeline.render import TargetRenderer, jit_misses
+from pipeline.truth import Truth
+from scenes.config import Scenario
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One stereo frame on disk.  png : {'left', 'right'} -> path; render_s : wall time of
+    the Mitsuba pair [s] (0 when skipped); jit_misses : kernels compiled for this frame."""
+    index: int
+    t: float
+    png: dict[str, Path]
+    exposure_s: float
+    render_s: float
+    skipped: bool
+    jit_misses: int
+
+
+def frame_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+def image_paths(out_dir: Path, index: int) -> dict[str, Path]:
+    n = frame_name(index)
+    return {cam: out_dir / "images" / cam / f"{n}.png" for cam in ("left", "right")}
+
+
+def camera_json(renderer: TargetRenderer, scn: Scenario) -> dict:
+    """camera.json: ``StereoRig.to_json()`` plus how to read the PNGs (sensor block)."""
+    data = renderer.rig.to_json()
+    s = scn.render.sensor
+    data["sensor"] = {"bit_depth": s.bit_depth, "png_shift_bits": snr.png_shift(s.bit_depth),
+                      "gain_e_per_dn": snr.gain_e_per_dn(s), "full_well_e": s.full_well_e,
+                      "read_noise_e": s.read_noise_e, "pixel_size_um": scn.camera.pixel_size_um,
+                      "render_resolution_px": [renderer.rig.width, renderer.rig.height]}
+    return data
+
+
+def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
+                renderer: TargetRenderer | None = None) -> Iterator[RenderedFrame]:
+    """Render (or skip, if done) every truth frame; yields each frame once it is on disk.
+
+    labels.json is (re)written when the generator finishes or is closed, for the frames
+    reached so far.
+    """
+    out_dir = Path(out_dir)
+    renderer = renderer or TargetRenderer(scn)
+    rig, cam_cfg, s_cfg = renderer.rig, scn.camera, scn.render.sensor
+    write_json(out_dir / "camera.json", camera_json(renderer, scn))
+    labeller = CornerLabeller(renderer.model, rig)
+    ae = snr.AutoExposure(s_cfg)
+    dr = renderer.dr
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    jit_misses(dr)
+    exposure = s_cfg.exposure_s
+    frames = []
+    try:
+        for k in range(len(truth)):
+            paths = image_paths(out_dir, k)
+            meta_path = out_dir / "images" / "meta" / f"{frame_name(k)}.json"
+            lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
+                                 truth.sun_cam[k], bool(truth.eclipse[k]))
+            if all(p.exists() for p in paths.values()) and meta_path.exists():
+                meta = json.loads(meta_path.read_text())
+                exposure = meta["exposure_s"]
+                dn_left = snr.read_png(paths["left"], s_cfg.bit_depth)
+                frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids,
+                                            exposure_s=exposure))
+                yield RenderedFrame(k, float(truth.t[k]), paths, exposure, 0.0, True, 0)
+                exposure = ae.next(dn_left, exposure)
+                continue
+            renderer.set_frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
+                               renderer.light_for(truth.sun_cam[k], truth.earth_cam[k],
+                                                  bool(truth.eclipse[k])))
+            t0 = time.perf_counter()
+            radiance = renderer.render(seed=int(seed) * 1_000_003 + k)
+            render_s = time.perf_counter() - t0
+            misses = jit_misses(dr)
+            rng = np.random.default_rng([int(seed), k])
+            dn = {}
+            for cam, rad in zip(("left", "right"), radiance):
+                dn[cam] = snr.digitise(rad, s_cfg, cam_cfg.focal_length_mm,
+                                       cam_cfg.pixel_size_um, exposure, rng)
+                if scn.render.write_exr:
+                    snr.write_exr(paths[cam].with_suffix(".exr"), rad)
+                snr.write_png(paths[cam], dn[cam], s_cfg.bit_depth)
+            write_json(meta_path, {"frame": k, "t_s": float(truth.t[k]), "exposure_s": exposure,
+                                   "render_s": render_s, "jit_misses": misses})
+            frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids, exposure_s=exposure))
+            yield RenderedFrame(k, float(truth.t[k]), paths, exposure, render_s, False, misses)
+            exposure = ae.next(dn["left"], exposure)
+    finally:
+        write_json(out_dir / "labels.json", {"model": model_json(renderer.model),
+                                             "frames": frames})
+
+
+def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
+                    progress: bool = True) -> dict:
+    """Write the whole sequence; returns the timing block for metrics.json.
+
+    s_per_stereo_pair is the mean Mitsuba time of a pair after the first (compiling)
+    frame; jit_misses_after_first_frame must be 0 (kernels compiled once).
+    """
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    t0 = time.perf_counter()
+    renderer = TargetRenderer(scn)
+    load_s = time.perf_counter() - t0
+    rendered = []
+    bar = tqdm(total=len(truth), desc="render", unit="pair", disable=not progress)
+    try:
+        for f in iter_render(scn, truth, out_dir, seed, renderer=renderer):
+            if not f.skipped:
+                rendered.append(f)
+            bar.update(1)
+    finally:
+        bar.close()
+    steady = [f.render_s for f in rendered[1:]] or [f.render_s for f in rendered]
+    return {"wall_s": time.perf_counter() - t_start, "scene_load_s": load_s,
+            "render_s": float(sum(f.render_s for f in rendered)),
+            "frames_rendered": len(rendered), "frames_skipped": len(truth) - len(rendered),
+            "first_pair_s": rendered[0].render_s if rendered else None,
+            "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
+            "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),
+            "resolution_px": [renderer.rig.width, renderer.rig.height],
+            "spp": scn.render.spp}
