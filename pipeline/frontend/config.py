@@ -1,0 +1,66 @@
+"""Tuning of the vision front end: one plain dataclass with documented defaults.
+
+Pixel sizes are given for a 512 px wide image and scaled with the image width by
+:meth:`FrontEndConfig.px` (the scene's angular sizes do not change with resolution:
+a 6 cm panel-frame bar at 10 m is ~12 px at 512 px and ~47 px at 2048 px).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+REFERENCE_WIDTH_PX = 512
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """Front-end parameters.  ``*_px`` values are at 512 px width (see :meth:`px`)."""
+
+    # --- detection (Shi-Tomasi + cornerSubPix) ------------------------------------------
+    max_corners: int = 600               # per image
+    quality_level: float = 0.02          # Shi-Tomasi: fraction of the strongest response
+    min_distance_px: float = 4.0         # between two corners
+    block_size_px: float = 5.0           # Shi-Tomasi structure-tensor window (odd after scaling)
+    subpix_half_window_px: float = 3.0   # cornerSubPix half window
+    subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
+    roi_threshold: float = 0.02          # the target is where the image is brighter than this
+                                         # (fraction of full scale) -> detect in its bounding box
+    saturation: float = 0.98             # corners with > 25 % saturated pixels are glints
+    # Per-corner noise: sigma_px^2 = (k * sigma_foerstner)^2 + floor^2 (detect.py)
+    sigma_gain: float = 1.5              # k: measured on synthetic images (tests)
+    sigma_floor_px: float = 0.2          # model error of cornerSubPix: it pulls exactly
+                                         # anti-aliased L-corners 0.06-0.35 px toward their
+                                         # inside (measured, tests/test_frontend_detect.py)
+
+    # --- stereo matching -----------------------------------------------------------------
+    range_min_m: float = 5.0             # expected range -> disparity window
+    range_max_m: float = 15.0
+    epipolar_tol_px: float = 1.0         # |v_left - v_right| after rectification
+    ncc_half_window_px: float = 4.0      # NCC patch half size
+    ncc_min: float = 0.8                 # similarity threshold
+    ncc_ratio: float = 0.97              # best NCC must beat the second best / ratio
+
+    # --- tracking (pyramidal KLT, forward-backward) ------------------------------------
+    klt_half_window_px: float = 7.0
+    klt_levels: int = 3
+    fb_max_px: float = 0.5               # forward-backward disagreement allowed
+    snap_radius_px: float = 1.5          # KLT prediction -> nearest fresh detection
+    max_missed: int = 2                  # frames a track may coast without a detection
+
+    # --- rigid-body map ----------------------------------------------------------------
+    ransac_iterations: int = 60
+    chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
+    map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
+    n_confirm: int = 3                   # frames a new point must be an inlier before emission
+    max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped
+    reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
+    reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
+    seed: int = 0                        # RANSAC generator seed when no rng is passed
+
+    def px(self, value_px: float, width_px: int) -> float:
+        """A ``*_px`` value at this image width."""
+        return value_px * width_px / REFERENCE_WIDTH_PX
+
+    def win(self, half_px: float, width_px: int) -> int:
+        """Integer half window (>= 1) at this image width."""
+        return max(1, int(round(self.px(half_px, width_px))))

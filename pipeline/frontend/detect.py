@@ -1,0 +1,157 @@
+"""Sub-pixel corner detection with a per-corner noise estimate.
+
+Shi-Tomasi corners (``cv2.goodFeaturesToTrack``) refined by ``cv2.cornerSubPix`` inside the
+bounding box of the lit target (space is dark), in OpenCV pixel coordinates: pixel centres
+at integers.  Each corner carries a 1-sigma position noise from the Förstner covariance
+σ_n² (Σ_w ∇I ∇Iᵀ)⁻¹ of its window, with σ_n the sensor noise measured in the image itself
+(signal-dependent: σ_n² = a + b·I, fitted per image), times a gain and plus a floor
+(:class:`~pipeline.frontend.config.FrontEndConfig`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.frontend.config import FrontEndConfig
+
+# Immerkær (1996) kernel: annihilates planes, sum of squares 36 -> |I*N| ~ 6 σ_n for noise.
+_IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class Corners:
+    """Corners of one image.
+
+    uv : (N, 2) float — sub-pixel positions [px], OpenCV convention
+    sigma_px : (N,) float — 1-sigma isotropic position noise [px]
+    """
+
+    uv: np.ndarray
+    sigma_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """(H, W) float32 image in [0, 1] from an 8/16-bit or float, grey or RGB(A) image."""
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = a[..., :3].astype(np.float32)
+        a = a @ np.array([0.299, 0.587, 0.114], dtype=np.float32)   # ITU-R BT.601 luma
+        scale = 1.0
+        if np.issubdtype(np.asarray(img).dtype, np.integer):
+            scale = 1.0 / np.iinfo(np.asarray(img).dtype).max
+        return np.ascontiguousarray(a * scale, dtype=np.float32)
+    if np.issubdtype(a.dtype, np.integer):
+        return a.astype(np.float32) * np.float32(1.0 / np.iinfo(a.dtype).max)
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def target_roi(gray: np.ndarray, threshold: float, margin: int) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) bounding box (exclusive end) of pixels above ``threshold``, grown by
+    ``margin`` px and clipped to the image; None when nothing is lit."""
+    small = gray[::4, ::4] > threshold
+    rows = np.flatnonzero(small.any(axis=1))
+    cols = np.flatnonzero(small.any(axis=0))
+    if len(rows) == 0:
+        return None
+    H, W = gray.shape
+    y0, y1 = max(0, rows[0] * 4 - margin), min(H, rows[-1] * 4 + 4 + margin)
+    x0, x1 = max(0, cols[0] * 4 - margin), min(W, cols[-1] * 4 + 4 + margin)
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def noise_model(gray: np.ndarray, n_bins: int = 12) -> tuple[float, float]:
+    """(a, b) of the sensor noise σ_n² = a + b·I [full scale², full scale] of an image.
+
+    Immerkær's residual |I*N| / 6 scaled by 1.4826 as a robust (median) σ per bin of local
+    mean intensity; the median keeps edges (a minority in every bin) out.  Includes a
+    quantisation floor so that a noiseless image still gives σ_n > 0.
+    """
+    res = np.abs(cv2.filter2D(gray, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REFLECT))
+    mean = cv2.blur(gray, (3, 3))
+    r = res[1:-1:2, 1:-1:2].ravel()
+    m = mean[1:-1:2, 1:-1:2].ravel()
+    edges = np.quantile(m, np.linspace(0.0, 1.0, n_bins + 1))
+    I, var = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (m >= lo) & (m <= hi)
+        if sel.sum() < 50:
+            continue
+        I.append(float(np.median(m[sel])))
+        var.append((1.4826 * float(np.median(r[sel])) / 6.0) ** 2)
+    q_floor = (1.0 / 4095.0) ** 2 / 12.0
+    if len(I) < 2:
+        return q_floor, 0.0
+    A = np.column_stack([np.ones(len(I)), I])
+    (a, b), *_ = np.linalg.lstsq(A, np.asarray(var), rcond=None)
+    return max(float(a), 0.0) + q_floor, max(float(b), 0.0)
+
+
+def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[float, float],
+                    cfg: FrontEndConfig) -> np.ndarray:
+    """(N,) 1-sigma position noise [px] of corners at ``uv`` (Förstner, see module doc)."""
+    n = len(uv)
+    if n == 0:
+        return np.zeros(0)
+    size = 2 * half + 3
+    sig = np.empty(n)
+    a, b = noise
+    for k in range(n):
+        patch = cv2.getRectSubPix(gray, (size, size), (float(uv[k, 0]), float(uv[k, 1])))
+        gx = (patch[1:-1, 2:] - patch[1:-1, :-2]) * 0.5
+        gy = (patch[2:, 1:-1] - patch[:-2, 1:-1]) * 0.5
+        M = np.array([[np.sum(gx * gx), np.sum(gx * gy)],
+                      [np.sum(gx * gy), np.sum(gy * gy)]], dtype=float)
+        lam_min = np.linalg.eigvalsh(M)[0]
+        var_n = a + b * float(patch.mean())
+        var_f = var_n / lam_min if lam_min > 1e-12 else 1e6
+        sig[k] = np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor_px**2)
+    return sig
+
+
+def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
+                   noise: tuple[float, float] | None = None) -> Corners:
+    """Sub-pixel corners of one (H, W) float32 image in [0, 1] (see module doc)."""
+    H, W = gray.shape
+    half = cfg.win(cfg.subpix_half_window_px, W)
+    block = 2 * cfg.win(cfg.block_size_px / 2.0, W) + 1
+    roi = target_roi(gray, cfg.roi_threshold, margin=4 * half)
+    if roi is None:
+        return Corners(np.zeros((0, 2)), np.zeros(0))
+    x0, y0, x1, y1 = roi
+    crop = gray[y0:y1, x0:x1]
+    pts = cv2.goodFeaturesToTrack(crop, maxCorners=cfg.max_corners,
+                                  qualityLevel=cfg.quality_level,
+                                  minDistance=cfg.px(cfg.min_distance_px, W),
+                                  blockSize=block, useHarrisDetector=False)
+    if pts is None:
+        return Corners(np.zeros((0, 2)), np.zeros(0))
+    pts = pts.reshape(-1, 2).astype(np.float32)
+    inside = ((pts[:, 0] >= half + 1) & (pts[:, 0] <= crop.shape[1] - half - 2)
+              & (pts[:, 1] >= half + 1) & (pts[:, 1] <= crop.shape[0] - half - 2))
+    pts = pts[inside]
+    if len(pts) == 0:
+        return Corners(np.zeros((0, 2)), np.zeros(0))
+    start = pts.copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    refined = cv2.cornerSubPix(crop, pts.reshape(-1, 1, 2), (half, half), (-1, -1), crit)
+    refined = refined.reshape(-1, 2).astype(np.float64)
+    keep = np.linalg.norm(refined - start, axis=1) <= cfg.px(cfg.subpix_max_shift_px, W)
+    refined = refined[keep]
+    refined[:, 0] += x0
+    refined[:, 1] += y0
+    # Glints: corners of saturated blobs are not model corners.
+    if len(refined):
+        iu = np.clip(np.rint(refined).astype(int), [half, half], [W - half - 1, H - half - 1])
+        sat = np.array([np.mean(gray[v - half:v + half + 1, u - half:u + half + 1]
+                                >= cfg.saturation) for u, v in iu])
+        refined = refined[sat <= 0.25]
+    if noise is None:
+        noise = noise_model(crop)
+    sigma = corner_sigma_px(gray, refined, half, noise, cfg)
+    return Corners(refined, sigma)

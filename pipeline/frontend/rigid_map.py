@@ -1,0 +1,113 @@
+"""The target is rigid: a map of every tracked point in one target-fixed frame.
+
+The map frame is the camera frame at the epoch the map was (re-)anchored; each point keeps
+the information-weighted mean of its observations brought into that frame (the front
+end's analogue of the paper's eqs. (4)-(5), which the back end repeats in Σf,0).  Each
+frame the pose of the map in the camera is fitted by RANSAC over 3-point Kabsch
+solutions; a point is an inlier when its residual passes a χ²(3) gate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising Σ w |B - (R A + t)|²: rotation and translation mapping points A
+    (N, 3) in the map frame to B (N, 3) in cam [m] (Kabsch/Umeyama, no scale)."""
+    w = np.ones(len(A)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    ca, cb = w @ A, w @ B
+    H = (A - ca).T @ ((B - cb) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ S @ U.T
+    return R, cb - R @ ca
+
+
+class RigidMap:
+    """Feature id -> fixed coordinates in the map frame [m] with their information."""
+
+    def __init__(self) -> None:
+        self.p_map: dict[int, np.ndarray] = {}
+        self.info: dict[int, np.ndarray] = {}
+
+    def __contains__(self, fid: int) -> bool:
+        return fid in self.p_map
+
+    def __len__(self) -> int:
+        return len(self.p_map)
+
+    def clear(self) -> None:
+        self.p_map.clear()
+        self.info.clear()
+
+    def remove(self, fid: int) -> None:
+        self.p_map.pop(fid, None)
+        self.info.pop(fid, None)
+
+    def add_or_update(self, fid: int, p_cam: np.ndarray, cov_cam: np.ndarray,
+                      R_cam_from_map: np.ndarray, t_cam: np.ndarray) -> None:
+        """Fuse one observation p_cam (3,) [m] with covariance (3, 3) [m²] of ``fid``."""
+        p = R_cam_from_map.T @ (p_cam - t_cam)
+        C = R_cam_from_map.T @ cov_cam @ R_cam_from_map
+        I_new = np.linalg.inv(C)
+        if fid not in self.p_map:
+            self.p_map[fid], self.info[fid] = p, I_new
+            return
+        I_old = self.info[fid]
+        I_sum = I_old + I_new
+        self.p_map[fid] = np.linalg.solve(I_sum, I_old @ self.p_map[fid] + I_new @ p)
+        self.info[fid] = I_sum
+
+    def points(self, ids) -> np.ndarray:
+        return np.array([self.p_map[int(i)] for i in ids]).reshape(-1, 3)
+
+    def covariances(self, ids) -> np.ndarray:
+        return np.array([np.linalg.inv(self.info[int(i)]) for i in ids]).reshape(-1, 3, 3)
+
+    def fit(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
+            rng: np.random.Generator, iterations: int, chi2_gate: float, floor_m: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """RANSAC pose of the map in cam from observed mapped points.
+
+        ids (N,), p_cam (N, 3) [m], cov_cam (N, 3, 3) [m²]; returns R_cam_from_map (3, 3),
+        t_cam (3,) [m] and inlier (N,) bool, or None with fewer than 3 consistent points.
+        """
+        n = len(ids)
+        if n < 3:
+            return None
+        A = self.points(ids)
+        S = cov_cam + self.covariances(ids) + floor_m**2 * np.eye(3)
+        S_inv = np.linalg.inv(S)
+
+        def score(R, t):
+            r = p_cam - (A @ R.T + t)
+            m2 = np.einsum("ni,nij,nj->n", r, S_inv, r)
+            return m2 <= chi2_gate, m2
+
+        best, best_cost = None, np.inf
+        for _ in range(iterations if n > 3 else 1):
+            idx = rng.choice(n, 3, replace=False)
+            a = A[idx]
+            if np.linalg.norm(np.cross(a[1] - a[0], a[2] - a[0])) < 1e-4:
+                continue
+            R, t = kabsch(a, p_cam[idx])
+            inl, m2 = score(R, t)
+            cost = np.sum(np.minimum(m2, chi2_gate))        # MSAC
+            if cost < best_cost:
+                best, best_cost = inl, cost
+        if best is None or best.sum() < 3:
+            return None
+        inl = best
+        for _ in range(3):                                   # refit on the inliers
+            w = 1.0 / np.trace(S[inl], axis1=1, axis2=2)
+            R, t = kabsch(A[inl], p_cam[inl], w)
+            inl_new, _ = score(R, t)
+            if inl_new.sum() < 3:
+                break
+            if np.array_equal(inl_new, inl):
+                break
+            inl = inl_new
+        return R, t, inl
