@@ -1,0 +1,120 @@
+"""Monte Carlo consistency of the filters: average NEES and NIS over N seeded runs.
+
+For N runs and a statistic of d degrees of freedom, the run-average at each time step,
+ε̄_k = (1/N) Σ_i ε_k^i, is χ²(N d)/N distributed when the filter is consistent, so its
+95 % two-sided band is ``chi2.ppf([0.025, 0.975], N d) / N`` (Bar-Shalom, Li & Kirubarajan,
+"Estimation with Applications to Tracking and Navigation", §5.4.2).  We report, per filter,
+the fraction of time steps whose ε̄_k lies in that band (≈ 0.95 when consistent) and the
+window mean of ε̄_k against the same band ("inside").  Windows are the scenario's: the KF
+from ``evaluation.convergence_s``, the EKF/UKF over ``evaluation.rotation_window_s``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pipeline.evaluate import FILTERS, chi2_band, run_series  # noqa: E402
+from pipeline.io import atomic_path, write_json  # noqa: E402
+from scenes.config import Scenario  # noqa: E402
+
+RunFn = Callable[[Scenario, Path], object]
+NIS_DOF = 3
+
+
+def _stats(values: np.ndarray, t: np.ndarray, window: np.ndarray, dof: int) -> dict:
+    """Consistency block of an (N_runs, K) array of per-step NEES or NIS values."""
+    n_runs = values.shape[0]
+    lo, hi = chi2_band(dof, n_runs)
+    avg = np.nanmean(values, axis=0)                     # ε̄_k over the runs
+    w = window & np.isfinite(avg)
+    inside = (avg >= lo) & (avg <= hi)
+    mean = float(np.mean(avg[w])) if w.any() else None
+    return {"dof": dof, "band": [lo, hi], "average": mean,
+            "inside": bool(mean is not None and lo <= mean <= hi),
+            "frac_steps_inside_band": float(np.mean(inside[w])) if w.any() else None,
+            "n_steps": int(w.sum()), "per_step": avg.tolist()}
+
+
+def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
+                first_seed: int | None = None, resume: bool = True) -> dict:
+    """Run ``n_seeds`` seeds of ``scn`` through ``run_fn`` and test NEES/NIS consistency.
+
+    run_fn(scn_with_seed, run_dir) must leave truth.csv, estimates.csv, covariances.npz,
+    feature_map.json and scenario.toml in run_dir.  Seeds are first_seed … first_seed+N−1
+    (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
+    holds estimates.csv and covariances.npz is not run again.
+    Writes ``out_dir/consistency.json`` and ``out_dir/consistency.png``; returns the dict.
+    """
+    if n_seeds < 1:
+        raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
+    out_dir = Path(out_dir)
+    seed0 = scn.run.seed if first_seed is None else first_seed
+    nees = {"kf": [], **{f: [] for f in FILTERS}}
+    nis = {"kf": [], **{f: [] for f in FILTERS}}
+    t = None
+    run_dirs = []
+    for seed in range(seed0, seed0 + n_seeds):
+        run_dir = out_dir / f"seed_{seed:06d}"
+        done = (run_dir / "estimates.csv").exists() and (run_dir / "covariances.npz").exists()
+        if not (resume and done):
+            run_fn(scn.with_overrides(**{"run.seed": seed}), run_dir)
+        run, s, _ = run_series(run_dir)
+        if t is None:
+            t = s.t
+        elif len(s.t) != len(t) or np.max(np.abs(s.t - t)) > 1e-6:
+            raise ValueError(f"{run_dir}: its frame times differ from the first run's")
+        nees["kf"].append(s.kf_nees)
+        nis["kf"].append(np.asarray(s.kf_nis, float))
+        for f in FILTERS:
+            nees[f].append(s.rot[f]["nees"])
+            nis[f].append(np.asarray(s.rot[f]["nis"], float))
+        run_dirs.append(run_dir.name)
+    ev = scn.evaluation
+    kf_win = t >= ev.convergence_s
+    rot_win = (t >= ev.rotation_window_s[0]) & (t <= ev.rotation_window_s[1])
+    result = {"n_runs": n_seeds, "seeds": list(range(seed0, seed0 + n_seeds)),
+              "measurement_noise": scn.estimation.measurement_noise,
+              "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
+    for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:
+        result["filters"][name] = {
+            "nees": _stats(np.array(nees[name]), t, win, dof),
+            "nis": _stats(np.array(nis[name]), t, win, NIS_DOF),
+            "window_s": [float(t[win][0]), float(t[win][-1])] if win.any() else None}
+    write_json(out_dir / "consistency.json", result)
+    consistency_figure(result, out_dir / "consistency.png")
+    return result
+
+
+def consistency_figure(result: dict, path: Path) -> Path:
+    """ANEES and ANIS of each filter against their N-run 95 % χ² bands."""
+    t = np.asarray(result["t"])
+    names = list(result["filters"])
+    with plt.rc_context({"font.size": 9, "axes.grid": True, "grid.alpha": 0.3}):
+        fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.2 * len(names)), sharex=True,
+                                 squeeze=False)
+        for i, name in enumerate(names):
+            for j, q in enumerate(("nees", "nis")):
+                b = result["filters"][name][q]
+                ax = axes[i, j]
+                ax.semilogy(t, b["per_step"], lw=0.7, color="C0")
+                ax.axhspan(*b["band"], color="g", alpha=0.15,
+                           label=f"95 % band, N = {result['n_runs']}")
+                ax.axhline(b["dof"], color="k", lw=0.6)
+                ax.set_ylabel(f"{name.upper()} A{q.upper()} [-]")
+                if i == 0:
+                    ax.legend(loc="upper right")
+        for ax in axes[-1]:
+            ax.set_xlabel("time [s]")
+        fig.suptitle(f"Monte Carlo consistency, {result['n_runs']} runs "
+                     f"(noise: {result['measurement_noise']})")
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
+        plt.close(fig)
+    return path

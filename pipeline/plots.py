@@ -1,0 +1,251 @@
+"""Figures equivalent to the paper's Figures 3-11, plus NEES and detections, as PNG.
+
+Every figure is drawn from :class:`pipeline.evaluate.Series` (errors against the truth in
+the filters' frames) with the filters' own ±3σ bounds.  Figures 5-9 show the whole run on
+the left and the evaluation window on the right, so that both the initial transient and
+the steady-state accuracy the paper quotes can be read.  matplotlib's Agg backend, 150 dpi.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
+                               run_series)
+from pipeline.io import atomic_path  # noqa: E402
+
+DPI = 150
+AXIS_COLORS = ("#1f77b4", "#d62728", "#2ca02c")
+FILTER_COLORS = {"ekf": "#ff7f0e", "ukf": "#1f77b4"}
+STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10,
+         "legend.fontsize": 8, "lines.linewidth": 1.0, "figure.dpi": DPI,
+         "savefig.dpi": DPI, "savefig.bbox": "tight"}
+FIGURES = ("fig03_triad_attitude_error.png", "fig04_quest_attitude_error.png",
+           "fig05_position_error.png", "fig06_velocity_error.png", "fig07_mass_centre.png",
+           "fig08_attitude_error_ekf_ukf.png", "fig09_rate_error_ekf_ukf.png",
+           "fig10_inertia_ratios_ekf.png", "fig11_inertia_ratios_ukf.png", "nees.png")
+
+
+@contextmanager
+def _style():
+    with plt.rc_context(STYLE):
+        yield
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def _window_limits(y: list[np.ndarray], win: np.ndarray) -> tuple[float, float]:
+    vals = np.concatenate([np.abs(v[win]).ravel() for v in y])
+    vals = vals[np.isfinite(vals)]
+    top = 1.15 * vals.max() if len(vals) and vals.max() > 0 else 1.0
+    return -top, top
+
+
+def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray | None, str]],
+                  unit: str, quantity: str, title: str, window: tuple[float, float]) -> Path:
+    """3 rows (x, y, z) × 2 columns (whole run, window) of errors with dashed ±3σ bounds.
+
+    curves: (label, err (N, 3), sig (N, 3) or None, colour), already in display units.
+    """
+    win = (t >= window[0]) & (t <= window[1])
+    with _style():
+        fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex="col")
+        for i, a in enumerate("xyz"):
+            for col in range(2):
+                ax = axes[i, col]
+                for label, err, sig, color in curves:
+                    ax.plot(t, err[:, i], color=color, label=f"{label} error")
+                    if sig is not None:
+                        ax.plot(t, 3 * sig[:, i], color=color, ls="--", lw=0.7,
+                                label=f"{label} ±3σ")
+                        ax.plot(t, -3 * sig[:, i], color=color, ls="--", lw=0.7)
+                ax.set_ylabel(f"{quantity} {a} [{unit}]")
+                if col == 1:
+                    ax.set_xlim(*window)
+                    ys = [c[1][:, i] for c in curves] + [3 * c[2][:, i] for c in curves
+                                                         if c[2] is not None]
+                    ax.set_ylim(*_window_limits(ys, win))
+        axes[0, 0].set_title("whole run")
+        axes[0, 1].set_title(f"window {window[0]:g}-{window[1]:g} s")
+        axes[0, 0].legend(loc="upper right", ncol=2)
+        for ax in axes[-1]:
+            ax.set_xlabel("time [s]")
+        fig.suptitle(title)
+        return _save(fig, path)
+
+
+def _attitude_determination(path: Path, s: Series, name: str, fig_no: int) -> Path:
+    err = np.rad2deg(getattr(s, f"{name}_err"))
+    ok = np.all(np.isfinite(err), axis=1)
+    with _style():
+        fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+        for i, a in enumerate("xyz"):
+            ax = axes[i]
+            ax.plot(s.t, err[:, i], color=AXIS_COLORS[i], lw=0.7)
+            if ok.sum() > 1:
+                sd = err[ok, i].std(ddof=1)
+                ax.axhline(3 * sd, color="k", ls=":", lw=0.7)
+                ax.axhline(-3 * sd, color="k", ls=":", lw=0.7)
+                ax.text(0.01, 0.9, f"σ = {sd:.3f}°", transform=ax.transAxes, va="top")
+            ax.set_ylabel(f"δθ {a} [deg]")
+        axes[-1].set_xlabel("time [s]")
+        fig.suptitle(f"Fig. {fig_no}: attitude determination error, {name.upper()} "
+                     "(q_tgt_from_eci, tgt axes; dotted ±3 sample σ)")
+        return _save(fig, path)
+
+
+def _mass_centre(path: Path, s: Series) -> Path:
+    b = 1e3 * s.b_est
+    sig = 1e3 * s.b_sig
+    with _style():
+        fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+        for i, a in enumerate("xyz"):
+            ax = axes[i]
+            ax.plot(s.t, b[:, i], color=AXIS_COLORS[i], label="estimate")
+            ax.plot(s.t, b[:, i] + 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7,
+                    label="±3σ")
+            ax.plot(s.t, b[:, i] - 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7)
+            ax.axhline(1e3 * s.truth.b_tgt[i], color="k", lw=0.8, label="true")
+            lo, hi = 1e3 * s.truth.b_tgt[i] - 60, 1e3 * s.truth.b_tgt[i] + 60
+            ax.set_ylim(min(lo, np.nanmin(b[:, i])) - 5, max(hi, np.nanmax(b[:, i])) + 5)
+            ax.set_ylabel(f"b {a} [mm]")
+        axes[0].legend(loc="upper right", ncol=3)
+        axes[-1].set_xlabel("time [s]")
+        fig.suptitle("Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)")
+        return _save(fig, path)
+
+
+def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, float]) -> Path:
+    r = s.rot[f]
+    est, sig = r["ratios"], r["ratios_sig"]
+    true = s.truth.ratios_tgt
+    with _style():
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for i, n in enumerate(RATIO_NAMES):
+            c = f"C{i}"
+            ax.plot(s.t, est[:, i], color=c, label=f"{n}/Ixx")
+            ax.fill_between(s.t, est[:, i] - 3 * sig[:, i], est[:, i] + 3 * sig[:, i],
+                            color=c, alpha=0.12, lw=0)
+            ax.axhline(true[i], color=c, ls="--", lw=0.8)
+        ax.axvspan(*window, color="0.85", alpha=0.5, lw=0, label="Table 3 window")
+        lo, hi = true.min() - 0.6, true.max() + 0.6
+        ax.set_ylim(lo, hi)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("inertia ratio [-]")
+        ax.legend(loc="upper right", ncol=3)
+        ax.set_title(f"Fig. {fig_no}: inertia ratios, {f.upper()} (Σf,0 axes; dashed: truth, "
+                     "band ±3σ)")
+        return _save(fig, path)
+
+
+def _nees(path: Path, s: Series) -> Path:
+    series = [("KF", s.kf_nees, 9, "k")] + [(f.upper(), s.rot[f]["nees"], 11, FILTER_COLORS[f])
+                                            for f in FILTERS]
+    with _style():
+        fig, axes = plt.subplots(len(series), 1, figsize=(8, 6.5), sharex=True)
+        for ax, (name, v, dof, c) in zip(axes, series):
+            lo, hi = chi2_band(dof)
+            ax.semilogy(s.t, v, color=c, lw=0.7, label=f"{name} NEES")
+            ax.axhline(dof, color="k", ls="-", lw=0.6, label=f"dof = {dof}")
+            ax.axhspan(lo, hi, color="g", alpha=0.12, label="95 % χ² band, 1 run")
+            ax.set_ylabel(f"{name} NEES [-]")
+            ax.legend(loc="upper right", ncol=3)
+        axes[-1].set_xlabel("time [s]")
+        fig.suptitle("Normalised estimation error squared (single run)")
+        return _save(fig, path)
+
+
+def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
+                      frame: int | None = None) -> Path | None:
+    """Detections (+) and labelled corners (○) over one left image; None without images."""
+    images = sorted((run.run_dir / "images" / "left").glob("*.png"))
+    if not images or run.meas is None:
+        return None
+    import cv2
+    frames = run.meas["frame"].astype(int)
+    if frame is None:
+        counts = np.bincount(frames)
+        frame = int(np.argmax(counts)) if len(counts) else 0
+    img_path = run.run_dir / "images" / "left" / f"{frame:06d}.png"
+    if not img_path.exists():
+        img_path = images[min(frame, len(images) - 1)]
+    img = cv2.imread(str(img_path), cv2.IMREAD_UNCHANGED).astype(float)
+    if img.ndim == 3:
+        img = img[..., ::-1].mean(axis=2)
+    img /= max(img.max(), 1.0)
+    rows = frames == frame
+    with _style():
+        fig, ax = plt.subplots(figsize=(7, 7))
+        ax.imshow(img, cmap="gray", vmin=0, vmax=np.quantile(img, 0.999) or 1.0)
+        if run.labels is not None:
+            lab = (run.labels.frame == frame) & run.labels.vis_left
+            ax.scatter(*run.labels.uv_left[lab].T, s=40, facecolors="none", edgecolors="lime",
+                       lw=0.8, label="labelled corner (truth)")
+        good = np.ones(rows.sum(), bool)
+        if assoc is not None:
+            good = ((assoc["corner_left"] >= 0) & (assoc["corner_right"] == assoc["corner_left"])
+                    & (assoc["track_corner"] == assoc["corner_left"]))[rows]
+        u, v, ids = run.meas["u_left"][rows], run.meas["v_left"][rows], run.meas["id"][rows]
+        ax.scatter(u[good], v[good], marker="+", s=50, c="cyan", lw=0.8, label="detection")
+        ax.scatter(u[~good], v[~good], marker="x", s=50, c="red", lw=0.8, label="false match")
+        for x, y, i in zip(u, v, ids):
+            ax.annotate(str(int(i)), (x, y), xytext=(4, 4), textcoords="offset points",
+                        color="yellow", fontsize=6)
+        if len(u):
+            pad = 80
+            ax.set_xlim(u.min() - pad, u.max() + pad)
+            ax.set_ylim(v.max() + pad, v.min() - pad)
+        ax.set_xlabel("u [px]")
+        ax.set_ylabel("v [px]")
+        ax.legend(loc="lower right")
+        ax.set_title(f"Detections over left image, frame {frame} (t = "
+                     f"{run.meas['t'][rows][0] if rows.any() else float('nan'):.1f} s)")
+        return _save(fig, path)
+
+
+def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | None = None,
+                 assoc: dict | None = None) -> list[Path]:
+    """Write every figure of a run into ``run_dir/figures``; returns their paths."""
+    run_dir = Path(run_dir)
+    if run is None or s is None:
+        run, s, assoc = run_series(run_dir)
+    out = run_dir / "figures"
+    ev = run.scn.evaluation
+    t = s.t
+    tr_win = (ev.convergence_s, float(t[-1]))
+    rot_win = tuple(ev.rotation_window_s)
+    paths = [_attitude_determination(out / FIGURES[0], s, "triad", 3),
+             _attitude_determination(out / FIGURES[1], s, "quest", 4),
+             _error_figure(out / FIGURES[2], t, [("KF", 1e3 * s.pos_err, 1e3 * s.pos_sig, "C0")],
+                           "mm", "δρ", "Fig. 5: relative position error (target LVLH)", tr_win),
+             _error_figure(out / FIGURES[3], t, [("KF", 1e3 * s.vel_err, 1e3 * s.vel_sig, "C0")],
+                           "mm/s", "δρ̇", "Fig. 6: relative velocity error (target LVLH)", tr_win),
+             _mass_centre(out / FIGURES[4], s)]
+    deg = np.rad2deg
+    paths.append(_error_figure(
+        out / FIGURES[5], t, [(f.upper(), deg(s.rot[f]["att_err"]), deg(s.rot[f]["att_sig"]),
+                               FILTER_COLORS[f]) for f in FILTERS],
+        "deg", "δθ", "Fig. 8: attitude error, EKF vs UKF (tgt axes)", rot_win))
+    paths.append(_error_figure(
+        out / FIGURES[6], t, [(f.upper(), deg(s.rot[f]["omega_err"]), deg(s.rot[f]["omega_sig"]),
+                               FILTER_COLORS[f]) for f in FILTERS],
+        "deg/s", "δω", "Fig. 9: angular-velocity error, EKF vs UKF (tgt axes)", rot_win))
+    paths.append(_inertia(out / FIGURES[7], s, "ekf", 10, tuple(ev.inertia_window_s)))
+    paths.append(_inertia(out / FIGURES[8], s, "ukf", 11, tuple(ev.inertia_window_s)))
+    paths.append(_nees(out / FIGURES[9], s))
+    det = detections_figure(run, out / "detections.png", assoc)
+    if det is not None:
+        paths.append(det)
+    return paths

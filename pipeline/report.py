@@ -1,0 +1,424 @@
+"""report.md: every figure the paper reports beside ours, with the reasons they differ.
+
+``build_report(run_dir, compare_to=None)`` evaluates the run (``metrics.json``), draws the
+figures (``figures/*.png``) and writes ``report.md``; ``satpose report RUN_DIR`` calls it.
+``compare_to`` adds other runs' metrics side by side (a rendered run against its synthetic
+sibling, or the paper's fixed noise against the propagated one).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
+                               run_series)
+from pipeline.io import read_csv, write_json, write_text
+from pipeline.plots import FIGURES, make_figures
+from scenes.config import Scenario, load_scenario
+
+CAPTIONS = {
+    FIGURES[0]: "Fig. 3 — TRIAD attitude-determination error (single frame, tgt axes)",
+    FIGURES[1]: "Fig. 4 — QUEST attitude-determination error (single frame, tgt axes)",
+    FIGURES[2]: "Fig. 5 — KF relative-position error with ±3σ",
+    FIGURES[3]: "Fig. 6 — KF relative-velocity error with ±3σ",
+    FIGURES[4]: "Fig. 7 — mass-centre offset estimate with ±3σ and truth",
+    FIGURES[5]: "Fig. 8 — EKF vs UKF attitude error with ±3σ",
+    FIGURES[6]: "Fig. 9 — EKF vs UKF angular-velocity error with ±3σ",
+    FIGURES[7]: "Fig. 10 — EKF inertia-ratio estimates (Σf,0 axes) with ±3σ",
+    FIGURES[8]: "Fig. 11 — UKF inertia-ratio estimates (Σf,0 axes) with ±3σ",
+    FIGURES[9]: "NEES of KF, EKF and UKF against the single-run 95 % χ² band",
+    "detections.png": "Detections and labelled corners over one left image",
+}
+
+
+def _fmt(x, digits: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return " / ".join(_fmt(v, digits) for v in x)
+    if isinstance(x, dict):
+        return " / ".join(_fmt(x[k], digits) for k in RATIO_NAMES if k in x)
+    if isinstance(x, (bool, np.bool_)):
+        return str(bool(x))
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    x = float(x)
+    if not np.isfinite(x):
+        return "—"
+    return f"{x:.{digits}g}" if abs(x) >= 1e-3 or x == 0 else f"{x:.2e}"
+
+
+def _get(m: Mapping | None, path: str):
+    node = m
+    for part in path.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def stated_setup_noise(scn: Scenario, range_m: float) -> dict:
+    """First-order measurement noise the stated camera set-up gives at ``range_m`` [m].
+
+    Stereo depth z = f B / d with d = u_l − u_r: σ_z = z² σ_d / (f B), σ_d = √2 σ_px;
+    lateral σ = z σ_px / f.  The tilt of the TRIAD axis p1→p2 of length L by two
+    independent depth errors is ≈ √2 σ_z / L [rad] (paper eq. 3 with α ≈ that tilt).
+    """
+    f = scn.camera.focal_px
+    B = float(np.linalg.norm(np.subtract(scn.camera.right_position_chs_m,
+                                         scn.camera.left_position_chs_m)))
+    s = scn.camera.pixel_noise_px
+    sig_z = range_m ** 2 * np.sqrt(2.0) * s / (f * B)
+    sig_xy = range_m * s / f
+    feats = scn.target.feature_positions()
+    ids = list(scn.estimation.initial_frame_ids or sorted(feats)[:3])
+    L = float(np.linalg.norm(feats[ids[1]] - feats[ids[0]]))
+    tilt = np.sqrt(2.0) * sig_z / L
+    # eq. (3): φ² = ½(α1² + α2²)(1 + csc²θ), θ the angle at p1 between p1p2 and p1p3
+    a, c = feats[ids[1]] - feats[ids[0]], feats[ids[2]] - feats[ids[0]]
+    theta = np.arccos(a @ c / np.linalg.norm(a) / np.linalg.norm(c))
+    L3 = float(np.linalg.norm(c))
+    a1, a2 = np.sqrt(2.0) * sig_z / L, np.sqrt(2.0) * sig_z / L3
+    phi = np.sqrt(0.5 * (a1 ** 2 + a2 ** 2) * (1 + 1 / np.sin(theta) ** 2))
+    return {"range_m": range_m, "focal_px": f, "baseline_m": B, "sigma_px": s,
+            "sigma_depth_mm": 1e3 * sig_z, "sigma_lateral_mm": 1e3 * sig_xy,
+            "triad_axis_tilt_deg": float(np.rad2deg(tilt)),
+            "triad_eq3_phi_deg": float(np.rad2deg(phi)),
+            "paper_R1_sigma_mm": 1e3 * np.sqrt(scn.estimation.kf.R_diag_m2)}
+
+
+def mean_feature_depth(run_dir: Path, scn: Scenario) -> float:
+    """Mean depth z_cam [m] of the Table 2 features over the run (from truth.csv)."""
+    from pipeline.evaluate import _true_points_cam
+    truth = read_csv(run_dir / "truth.csv")
+    P = np.array(list(scn.target.feature_positions().values()))
+    step = max(1, len(truth["t"]) // 200)
+    z = [_true_points_cam({c: v[k] for c, v in truth.items()}, scn, P)[:, 2]
+         for k in range(0, len(truth["t"]), step)]
+    return float(np.mean(z))
+
+
+def _acceptance(m: Mapping) -> str:
+    """The issues' must-show thresholds with this run's figures (pass/fail)."""
+    def worst(path):
+        v = _get(m, path)
+        if v is None:
+            return None
+        if isinstance(v, Mapping):
+            v = list(v.values())
+        return float(np.max(np.abs(v)))
+    checks = [("translation converged by 20 s [s]", _get(m, "translation.converged_s"), 20.0),
+              ("mass-centre error per axis [mm]", worst("translation.com_err_mm"), 10.0)]
+    for f in FILTERS:
+        checks += [(f"{f.upper()} attitude error, rotation window [deg]",
+                    worst(f"rotation.{f}.attitude_err_max_deg"), 0.5),
+                   (f"{f.upper()} rate error, rotation window [deg/s]",
+                    worst(f"rotation.{f}.omega_err_max_deg_s"), 0.1)]
+    rendered = m.get("mode") == "rendered"
+    checks.append(("UKF inertia ratios vs truth, inertia window [-]",
+                   worst("rotation.ukf.inertia_ratio_err_max"), 0.03 if rendered else 0.02))
+    if rendered:
+        checks += [("corner pixel error RMS [px]", _get(m, "front_end.pixel_err_rms_px"), 0.3),
+                   ("false-match rate [-]", _get(m, "front_end.false_match_rate"), 0.01),
+                   ("longest gap with < 3 features [frames]",
+                    _get(m, "front_end.longest_gap_fewer_than_3_frames"), 2)]
+    conv_missing = _get(m, "translation") is not None and _get(m, "translation.converged_s") is None
+    rows = []
+    for name, v, lim in checks:
+        if v is None and name.startswith("translation converged") and conv_missing:
+            rows.append([name, f"≤ {_fmt(lim)}", "never", "FAIL"])
+            continue
+        rows.append([name, f"≤ {_fmt(lim)}", _fmt(v),
+                     "—" if v is None else ("pass" if v <= lim else "FAIL")])
+    return _table(["requirement (issue 3" + (", 5" if rendered else "") + ")", "limit",
+                   "this run", "result"], rows)
+
+
+def _ratio(ours, paper) -> str:
+    try:
+        r = np.asarray(ours, float) / np.asarray(paper, float)
+        return _fmt(r, 2)
+    except (TypeError, ValueError):
+        return "—"
+
+
+def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
+    """Every figure the paper reports, ours beside it (and other runs')."""
+    rows = []
+    spec = [
+        ("TRIAD σ [deg]", "attitude_determination.triad.std_deg"),
+        ("QUEST σ [deg]", "attitude_determination.quest.std_deg"),
+        ("position error max [mm]", "translation.position_err_max_mm"),
+        ("velocity error max [mm/s]", "translation.velocity_err_max_mm_s"),
+        ("mass-centre error max [mm]", "translation.com_err_mm"),
+        ("translation converged [s]", "translation.converged_s"),
+        ("UKF attitude error max [deg]", "rotation.ukf.attitude_err_max_deg"),
+        ("EKF attitude error max [deg]", "rotation.ekf.attitude_err_max_deg"),
+        ("UKF rate error max [deg/s]", "rotation.ukf.omega_err_max_deg_s"),
+        ("EKF rate error max [deg/s]", "rotation.ekf.omega_err_max_deg_s"),
+    ]
+    for name, path in spec:
+        ours = _get(m, path)
+        row = [name, _fmt(_get(PAPER, path)), _fmt(ours)]
+        row += [_fmt(_get(o, path)) for o in others.values()]
+        row.append(_ratio(ours, _get(PAPER, path)) if "converged" not in path else "—")
+        rows.append(row)
+    header = ["quantity (x / y / z)", "paper", f"this run ({m.get('mode', '?')})"]
+    header += [f"{k} ({o.get('mode', '?')})" for k, o in others.items()] + ["this / paper"]
+    return _table(header, rows)
+
+
+def _table3(m: Mapping, others: Mapping[str, Mapping]) -> str:
+    P = PAPER["rotation"]["ukf"]
+    rows = [["true (eq. 52, body)"] + [_fmt(P["inertia_ratios_true"][k]) for k in RATIO_NAMES],
+            ["paper UKF 200-250 s"] + [_fmt(P["inertia_ratios"][k]) for k in RATIO_NAMES]]
+    for label, mm in [("this run", m)] + list(others.items()):
+        for f in FILTERS:
+            b = _get(mm, f"rotation.{f}.inertia_ratios_body")
+            if b:
+                rows.append([f"{label} {f.upper()}"] + [f"{b[k]:.3f}" for k in RATIO_NAMES])
+    return _table(["body axes"] + [f"{k}/Ixx" for k in RATIO_NAMES], rows)
+
+
+def _table_tgt(m: Mapping) -> str:
+    rows = []
+    tr = _get(m, "rotation.ukf.inertia_ratios_true")
+    if tr:
+        rows.append(["truth in Σf,0 axes"] + [f"{tr[k]:.4f}" for k in RATIO_NAMES])
+    for f in FILTERS:
+        est = _get(m, f"rotation.{f}.inertia_ratios")
+        err = _get(m, f"rotation.{f}.inertia_ratio_err_max")
+        if est:
+            rows.append([f"{f.upper()} mean"] + [f"{est[k]:.4f}" for k in RATIO_NAMES])
+        if err:
+            rows.append([f"{f.upper()} max abs error"] + [f"{err[k]:.4f}" for k in RATIO_NAMES])
+    return _table(["Σf,0 (filter) axes"] + [f"{k}/Ixx" for k in RATIO_NAMES], rows)
+
+
+def _nees_table(m: Mapping, n_frames: dict[str, int]) -> str:
+    rows = []
+    for name, path, key in [("KF (ρ, ρ̇, b)", "translation", "kf"),
+                            ("EKF (δθ, δω, δI)", "rotation.ekf", "rot"),
+                            ("UKF (δθ, δω, δI)", "rotation.ukf", "rot")]:
+        blk = _get(m, path) or {}
+        for q in ("nees", "nis"):
+            mean, dof = blk.get(f"{q}_mean"), blk.get(f"{q}_dof")
+            if dof is None:
+                continue
+            n = n_frames[key]
+            lo, hi = chi2_band(dof, n) if n else (np.nan, np.nan)
+            verdict = "—" if mean is None else ("inside" if lo <= mean <= hi else
+                                                ("below (conservative)" if mean < lo
+                                                 else "above (overconfident)"))
+            rows.append([name, q.upper(), str(dof), _fmt(mean), f"{lo:.2f} – {hi:.2f}", verdict])
+    return _table(["filter", "statistic", "dof", "time-average", "95 % band (white errors)",
+                   "verdict"], rows)
+
+
+def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
+    lines = []
+    tri = _get(m, "attitude_determination.triad.std_deg")
+    que = _get(m, "attitude_determination.quest.std_deg")
+    paper_tri = np.mean(PAPER["attitude_determination"]["triad"]["std_deg"])
+    factor = (np.mean(tri) if tri else noise["triad_eq3_phi_deg"]) / paper_tri
+    lines.append(
+        f"- **TRIAD/QUEST σ.** With the paper's stated camera (f = {noise['focal_px']:.1f} px, "
+        f"B = {noise['baseline_m']:.2f} m, σ = {noise['sigma_px']:g} px) at the feature "
+        f"range {noise['range_m']:.2f} m, one point's depth σ is "
+        f"{noise['sigma_depth_mm']:.1f} mm (lateral {noise['sigma_lateral_mm']:.2f} mm). Two "
+        f"such errors tilt the TRIAD axis p1→p2 by ≈ {noise['triad_axis_tilt_deg']:.2f}° and "
+        f"eq. (3) gives φ ≈ {noise['triad_eq3_phi_deg']:.2f}° — several times the 0.27°/0.11°/"
+        f"0.26° the paper reports. We reproduce what the stated set-up gives "
+        f"(TRIAD σ {_fmt(tri)}°, QUEST σ {_fmt(que)}°) and do not tune the truth to match; "
+        f"the paper's values would need ≈ {factor:.1f}× less depth noise than its stated "
+        f"camera gives (e.g. σ ≈ {noise['sigma_px'] / factor:.2f} px, or a "
+        f"{noise['baseline_m'] * factor:.1f} m baseline). Rotation about the line of sight is "
+        f"disturbed only by the lateral errors, ≈ "
+        f"{noise['sigma_depth_mm'] / max(noise['sigma_lateral_mm'], 1e-12):.0f}× smaller than "
+        f"the depth errors, so one axis is much better than the other two while that axis "
+        f"stays near the line of sight; the tumble mixes the axes over the run.")
+    lines.append(
+        f"- **R1 of the KF.** The paper's R1 = {scn.estimation.kf.R_diag_m2:g} m² is "
+        f"σ = {noise['paper_R1_sigma_mm']:.0f} mm per axis: about one point's depth σ, but "
+        f"applied to the average of all tracked points (eq. 17) and to all three axes, so it "
+        f"overstates the lateral noise by ~{noise['sigma_depth_mm'] / max(noise['sigma_lateral_mm'], 1e-12):.0f}× "
+        f"and ignores the attitude error that eq. (17) multiplies by |r_i| ≈ 1 m. The NEES "
+        f"table says which way that tuning errs in this run.")
+    pos = _get(m, "translation.position_err_max_mm")
+    if pos:
+        ratio = np.asarray(pos) / np.asarray(PAPER["translation"]["position_err_max_mm"])
+        lines.append(
+            f"- **Position/velocity/mass centre.** Our maxima after convergence are "
+            f"{_fmt(ratio, 2)}× the paper's bounds for position. The measurement of eq. (17) "
+            f"carries the attitude error (TRIAD tilt × |r_i + b|), so the larger single-frame "
+            f"attitude noise of the stated set-up (above) propagates into ρ and b; the y axis "
+            f"(along the optical axis, the depth direction) is the worst, as the paper also "
+            f"finds.")
+    e, u = _get(m, "rotation.ekf.attitude_err_max_deg"), _get(m, "rotation.ukf.attitude_err_max_deg")
+    if e and u:
+        r = np.asarray(e) / np.asarray(u)
+        lines.append(
+            f"- **EKF vs UKF.** The paper finds the UKF 4-5× better in attitude "
+            f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°). Here the EKF/UKF max-error ratio is "
+            f"{_fmt(r, 2)}. Both filters share one model, one multiplicative error state and "
+            f"the same noise; at {scn.run.camera_rate_hz:g} Hz the target turns "
+            f"{np.rad2deg(np.linalg.norm(np.deg2rad(scn.target.omega0_deg_s))) / scn.run.camera_rate_hz:.2f}° "
+            f"per step and the filters' errors are a fraction of a degree, so the model is "
+            f"nearly linear over a step and a carefully linearised EKF should not be much worse "
+            f"than the UKF. A large gap like the paper's more plausibly comes from how that EKF "
+            f"was discretised (Φ = I + A T, eq. 38) or tuned than from the filter type; we did "
+            f"not weaken either filter to reproduce it.")
+    lines.append(
+        "- **Table 3.** The filters estimate the ratios in Σf,0 axes (the only axes they can "
+        "know); the evaluator rotates the window mean back into body axes with the true "
+        "R_feat0_from_body for the paper's comparison. The paper prints two decimals, so "
+        "differences below 0.005 are not resolvable against it.")
+    lines.append(
+        "- **Convergence.** `converged_s` is the earliest time after which every axis of the "
+        "position, velocity and mass-centre errors stays below 10 mm, 1 mm/s and 10 mm to the "
+        "end of the run (the paper does not define its '< 20 s'). The fraction of samples "
+        "inside the filter's own ±3σ is reported separately.")
+    return "\n".join(lines) + "\n"
+
+
+def _load_others(compare_to) -> dict[str, dict]:
+    if compare_to is None:
+        return {}
+    if isinstance(compare_to, (str, Path)):
+        compare_to = {Path(compare_to).name: compare_to}
+    out = {}
+    for label, p in compare_to.items():
+        p = Path(p)
+        mp = p / "metrics.json" if p.is_dir() else p
+        if not mp.exists():
+            raise FileNotFoundError(f"{mp}: no metrics.json to compare with (run `satpose "
+                                    f"report {p}` first)")
+        out[str(label)] = json.loads(mp.read_text())
+    return out
+
+
+def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
+    fe = m.get("front_end")
+    if not fe:
+        return ""
+    keys = [("corner pixel error RMS [px]", "pixel_err_rms_px", "≤ 0.3"),
+            ("stereo match rate", "match_rate", "—"),
+            ("false-match rate (of points to estimators)", "false_match_rate", "≤ 0.01"),
+            ("triangulation error RMS [mm]", "triangulation_err_rms_mm", "—"),
+            ("triangulation NEES mean (3 if consistent)", "triangulation_nees_mean", "3"),
+            ("frames with < 3 features", "frames_with_fewer_than_3_features", "—"),
+            ("longest gap with < 3 features [frames]", "longest_gap_fewer_than_3_frames", "≤ 2"),
+            ("tracks / mean / max length [frames]", None, "—")]
+    rows = []
+    for name, k, req in keys:
+        if k is None:
+            tl = fe.get("track_lengths", {})
+            v = f"{tl.get('n_tracks', '—')} / {_fmt(tl.get('mean'))} / {tl.get('max', '—')}"
+        else:
+            v = _fmt(fe.get(k))
+        rows.append([name, req, v] + [_fmt(_get(o, f"front_end.{k}")) if k else "—"
+                                      for o in others.values()])
+    return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
+            f"Detections are associated with labelled model corners within "
+            f"{fe.get('association_tol_px')} px.\n\n"
+            + _table(["metric", "required (issue 5)", "this run"] + list(others), rows) + "\n")
+
+
+def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,
+                 consistency: str | Path | None = None) -> Path:
+    """Write ``run_dir/report.md`` from its metrics.json (and figures); returns its path.
+
+    compare_to: a run directory / metrics.json, or {label: path}, shown side by side.
+    consistency: a Monte Carlo ``consistency.json`` to include.
+    """
+    run_dir = Path(run_dir)
+    m = metrics if metrics is not None else json.loads((run_dir / "metrics.json").read_text())
+    others = _load_others(compare_to)
+    scn = load_scenario(run_dir / "scenario.toml")
+    noise = stated_setup_noise(scn, mean_feature_depth(run_dir, scn))
+    est_t = read_csv(run_dir / "estimates.csv")["t"]
+    ev = scn.evaluation
+    n_frames = {"kf": int(np.sum(est_t >= ev.convergence_s)),
+                "rot": int(np.sum((est_t >= ev.rotation_window_s[0])
+                                  & (est_t <= ev.rotation_window_s[1])))}
+    parts = [f"# satpose report — `{run_dir.name}`\n",
+             f"Mode **{m.get('mode')}**, seed {scn.run.seed}, {scn.run.duration_s:g} s at "
+             f"{scn.run.camera_rate_hz:g} Hz; attitude measurement "
+             f"{scn.estimation.attitude_method.upper()}, measurement noise "
+             f"'{scn.estimation.measurement_noise}'. Windows: translation from "
+             f"{ev.convergence_s:g} s, rotation {ev.rotation_window_s[0]:g}-"
+             f"{ev.rotation_window_s[1]:g} s, inertia {ev.inertia_window_s[0]:g}-"
+             f"{ev.inertia_window_s[1]:g} s. Paper: Yu et al. 2014, section 6.\n",
+             "## The paper's figures beside ours\n",
+             "Maxima are of |error| per axis over the window; σ are sample standard "
+             "deviations over all frames with a measurement.\n",
+             _paper_table(m, others),
+             "\n### Acceptance\n", _acceptance(m),
+             "\n### Table 3 — inertia ratios (UKF, window mean)\n",
+             _table3(m, others), "\n", _table_tgt(m),
+             "\n## Why the numbers differ from the paper\n", _explanations(m, noise, scn),
+             "\n## Consistency (this run)\n",
+             "Time-averaged NEES/NIS over the windows against the 95 % χ² band of the average "
+             "of that many independent samples (errors are correlated in time, so a single "
+             "run's band is only indicative; the Monte Carlo result below is the test).\n\n",
+             _nees_table(m, n_frames), "\n"]
+    cons = Path(consistency) if consistency else run_dir / "consistency.json"
+    if cons.exists():
+        parts.append(consistency_section(json.loads(cons.read_text())))
+    parts.append(_front_end_section(m, others))
+    fm = m.get("feature_map")
+    if fm:
+        parts.append(f"Feature map: {fm['n_points']} points, largest error of a mapped "
+                     f"point in Σf,0 {fm['point_err_max_mm']:.2f} mm.\n\n")
+    tm = m.get("timing") or {}
+    if any(v is not None for v in tm.values()):
+        parts.append("## Timing\n\n" + _table(
+            ["stage", "seconds"], [[k, _fmt(v)] for k, v in tm.items() if v is not None]) + "\n")
+    if m.get("warnings"):
+        parts.append("## Warnings\n\n" + "\n".join(f"- {w}" for w in m["warnings"]) + "\n\n")
+    parts.append("## Figures\n\n")
+    for name, cap in CAPTIONS.items():
+        if (run_dir / "figures" / name).exists():
+            parts.append(f"![{cap}](figures/{name})\n\n*{cap}*\n\n")
+    path = run_dir / "report.md"
+    write_text(path, "\n".join(parts))
+    return path
+
+
+def consistency_section(c: Mapping) -> str:
+    """Markdown table of a Monte Carlo consistency.json."""
+    rows = []
+    for name, blk in c.get("filters", {}).items():
+        for q in ("nees", "nis"):
+            b = blk.get(q)
+            if not b:
+                continue
+            rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(b["average"]),
+                         f"{b['band'][0]:.2f} – {b['band'][1]:.2f}",
+                         _fmt(b["frac_steps_inside_band"]), "yes" if b["inside"] else "no"])
+    return (f"## Monte Carlo consistency ({c.get('n_runs')} runs)\n\n"
+            f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "
+            f"compared with chi2.ppf([0.025, 0.975], N·dof)/N; 'average' is its mean over "
+            f"the window, 'inside' whether that mean lies in the band.\n\n"
+            + _table(["filter", "statistic", "dof", "average", "95 % band (N runs)",
+                      "fraction of steps inside", "inside"], rows) + "\n")
+
+
+def build_report(run_dir: str | Path, compare_to=None) -> Path:
+    """Evaluate ``run_dir``, write metrics.json, figures/*.png and report.md; returns it."""
+    run_dir = Path(run_dir)
+    run, s, assoc = run_series(run_dir)
+    m = compute_metrics(run, s, assoc)
+    write_json(run_dir / "metrics.json", m)
+    make_figures(run_dir, run, s, assoc)
+    return write_report(run_dir, compare_to, metrics=m)

@@ -1,0 +1,75 @@
+"""Report and Monte Carlo: the report builds with every paper figure beside ours, and the
+Monte Carlo consistency test accepts a consistent fake and rejects an overconfident one."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from pipeline.evaluate import chi2_band
+from pipeline.montecarlo import monte_carlo
+from pipeline.plots import FIGURES
+from pipeline.report import build_report, stated_setup_noise
+from pipeline.truth import simulate_truth
+from test_evaluate import _fake_rendered, make_fake_run, small_scenario
+
+
+@pytest.fixture(scope="module")
+def small():
+    scn = small_scenario()
+    return scn, simulate_truth(scn)
+
+
+def test_report_builds_with_paper_figures_and_ours(tmp_path, small):
+    scn, truth = small
+    make_fake_run(tmp_path / "syn", scn, truth)
+    _fake_rendered(tmp_path / "ren", scn, truth)
+    build_report(tmp_path / "syn")
+    path = build_report(tmp_path / "ren", compare_to={"synthetic": tmp_path / "syn"})
+    text = path.read_text()
+    m = json.loads((tmp_path / "ren" / "metrics.json").read_text())
+    # the paper's figures and ours, side by side
+    for paper_value in ("0.27 / 0.11 / 0.26", "2.5 / 5.5 / 3", "0.08 / 0.12 / 0.08", "1.29"):
+        assert paper_value in text
+    ours = m["translation"]["com_err_mm"]
+    assert " / ".join(f"{v:.3g}" for v in ours) in text
+    assert "synthetic (synthetic)" in text and "Front end" in text
+    # every embedded figure exists
+    embedded = re.findall(r"\]\((figures/[^)]+)\)", text)
+    assert len(embedded) >= len(FIGURES)
+    for rel in embedded:
+        assert (tmp_path / "ren" / rel).stat().st_size > 10_000
+
+
+def test_stated_setup_depth_noise(paper):
+    # σ_z = z² √2 σ / (f B) = 8.94² · √2 · 0.5 / (7812.5 · 0.5) m ≈ 14.5 mm at the Table 2 face
+    n = stated_setup_noise(paper, 8.94)
+    assert n["sigma_depth_mm"] == pytest.approx(8.94 ** 2 * np.sqrt(2) * 0.5 / 3906.25 * 1e3,
+                                                abs=1e-9)
+    assert n["focal_px"] == pytest.approx(7812.5, abs=1e-9)
+    assert 0.5 < n["triad_eq3_phi_deg"] < 3.0       # ~1 degree, not the paper's 0.27
+
+
+def test_monte_carlo_consistency(tmp_path, small):
+    scn, truth = small
+
+    def run_fn(scn_seed, run_dir, scale=1.0):
+        make_fake_run(run_dir, scn_seed, truth, rng=np.random.default_rng(scn_seed.run.seed),
+                      scale=scale)
+
+    n = 20
+    c = monte_carlo(scn, n, tmp_path / "ok", run_fn)
+    assert (tmp_path / "ok" / "consistency.json").exists()
+    assert (tmp_path / "ok" / "consistency.png").stat().st_size > 10_000
+    for f, dof in (("kf", 9), ("ekf", 11), ("ukf", 11)):
+        b = c["filters"][f]["nees"]
+        assert b["band"] == pytest.approx(list(chi2_band(dof, n)), abs=1e-12)
+        assert b["inside"], (f, b["average"], b["band"])
+        assert b["frac_steps_inside_band"] >= 0.85
+    # errors 1.5x the stated σ: NEES ≈ 2.25 dof, outside the band
+    bad = monte_carlo(scn, n, tmp_path / "bad", lambda s, d: run_fn(s, d, 1.5))
+    assert not bad["filters"]["ukf"]["nees"]["inside"]
+    assert bad["filters"]["kf"]["nees"]["frac_steps_inside_band"] < 0.2
