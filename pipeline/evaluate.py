@@ -174,7 +174,8 @@ class Labels:
     """labels.json flattened: one row per (frame, model corner).
 
     frame : (M,) int; corner : (M,) int model-corner id; p_body : (M, 3) [m] body frame;
-    uv_left, uv_right : (M, 2) [px] true pixel positions; vis_left, vis_right : (M,) bool.
+    uv_left, uv_right : (M, 2) [px] true pixel positions; vis_left, vis_right : (M,) bool;
+    lit : (M,) bool — lit by the sun (not in eclipse, a face toward the sun, unblocked).
     """
 
     frame: np.ndarray
@@ -184,6 +185,7 @@ class Labels:
     uv_right: np.ndarray
     vis_left: np.ndarray
     vis_right: np.ndarray
+    lit: np.ndarray
 
     def body_positions(self) -> dict[int, np.ndarray]:
         """Model-corner id -> body position (3,) [m]."""
@@ -199,37 +201,49 @@ def _pick(d: dict, *names, default=None):
 
 
 def load_labels(path: str | Path) -> Labels:
-    """Read labels.json: ``{"frames": [{"frame": k, "corners": [{"id", "p_body_m",
-    "uv_left", "uv_right", "visible_left", "visible_right"}, …]}, …]}`` (a bare list of
-    frames, and a few spellings of each key, are accepted)."""
+    """Read labels.json as written by ``pipeline.render_run`` (truth, evaluation only).
+
+    Layout: ``{"model": {"corners": [{"id", "position_body_m"}, …]}, "frames": [{"frame": k,
+    "lit": {id: bool}, "cameras": {"left"|"right": {"corners": [{"id", "uv_px",
+    "visible"}, …]}}}, …]}``.  A flat layout (``"frames": [{"frame", "corners": [{"id",
+    "p_body_m", "uv_left", "uv_right", "visible_left", "visible_right"}]}]``) is also read.
+    """
     data = json.loads(Path(path).read_text())
     frames = data["frames"] if isinstance(data, dict) else data
+    model = {int(c["id"]): c["position_body_m"]
+             for c in (data.get("model", {}).get("corners", []) if isinstance(data, dict) else [])}
     rows = []
     for k, fr in enumerate(frames):
-        kf = int(_pick(fr, "frame", "index", "k", default=k))
+        kf = int(_pick(fr, "frame", "index", default=k))
+        lit = {int(i): bool(v) for i, v in (fr.get("lit") or {}).items()}
+        if "cameras" in fr:
+            per = {}
+            for side in ("left", "right"):
+                for c in fr["cameras"][side]["corners"]:
+                    per.setdefault(int(c["id"]), {})[side] = c
+            for cid, sides in per.items():
+                L, R = sides.get("left", {}), sides.get("right", {})
+                rows.append((kf, cid, model.get(cid, [np.nan] * 3),
+                             L.get("uv_px"), R.get("uv_px"), bool(L.get("visible", False)),
+                             bool(R.get("visible", False)), lit.get(cid, True)))
+            continue
         for c in _pick(fr, "corners", "points", "features"):
-            vis = _pick(c, "visible", default=None)
-            if isinstance(vis, dict):
-                vl, vr = bool(vis.get("left")), bool(vis.get("right"))
-            else:
-                vl = bool(_pick(c, "visible_left", "vis_left", default=vis if vis is not None else True))
-                vr = bool(_pick(c, "visible_right", "vis_right", default=vis if vis is not None else True))
-            uvl = _pick(c, "uv_left", "px_left", "left_px", "pixel_left")
-            uvr = _pick(c, "uv_right", "px_right", "right_px", "pixel_right")
-            if isinstance(_pick(c, "uv", "pixel"), dict):
-                uvl, uvr = c.get("uv", c.get("pixel"))["left"], c.get("uv", c.get("pixel"))["right"]
-            rows.append((kf, int(c["id"]), _pick(c, "p_body_m", "position_body_m", "body_m",
-                                                 "p_body"), uvl, uvr, vl, vr))
+            cid = int(c["id"])
+            rows.append((kf, cid, _pick(c, "p_body_m", "position_body_m",
+                                        default=model.get(cid, [np.nan] * 3)),
+                         _pick(c, "uv_left", "px_left"), _pick(c, "uv_right", "px_right"),
+                         bool(c.get("visible_left", True)), bool(c.get("visible_right", True)),
+                         lit.get(cid, True)))
     if not rows:
         z = np.zeros((0,))
         return Labels(z.astype(int), z.astype(int), np.zeros((0, 3)), np.zeros((0, 2)),
-                      np.zeros((0, 2)), z.astype(bool), z.astype(bool))
-    f, c, p, ul, ur, vl, vr = zip(*rows)
+                      np.zeros((0, 2)), z.astype(bool), z.astype(bool), z.astype(bool))
+    f, c, p, ul, ur, vl, vr, li = zip(*rows)
     nan2 = [np.nan, np.nan]
     return Labels(np.array(f), np.array(c), np.array(p, float),
                   np.array([u if u is not None else nan2 for u in ul], float),
                   np.array([u if u is not None else nan2 for u in ur], float),
-                  np.array(vl), np.array(vr))
+                  np.array(vl), np.array(vr), np.array(li))
 
 
 def load_run(run_dir: str | Path) -> RunData:
@@ -385,7 +399,25 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     few = np.asarray(n_feat) < 3
     ids = meas["id"].astype(int)
     lengths = np.array([len(np.unique(frames[ids == i])) for i in np.unique(ids)])
+    # lighting: the same figures for lit / unlit corners and for frames in eclipse
+    eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
+    lit_row = np.zeros(len(good), bool)
+    lit_row[assoc["label_row"] >= 0] = labels.lit[assoc["label_row"][assoc["label_row"] >= 0]]
+    lighting = {}
+    for name, row_sel, lab_sel in [
+            ("lit", lit_row, labels.lit),
+            ("unlit", ~lit_row, ~labels.lit),
+            ("eclipse_frames", eclipse[np.clip(frames, 0, n_frames - 1)],
+             eclipse[np.clip(labels.frame, 0, n_frames - 1)])]:
+        g = good & row_sel
+        d2 = np.concatenate([assoc["dist_left"][g] ** 2, assoc["dist_right"][g] ** 2])
+        vp = {(int(f), int(c)) for f, c in zip(labels.frame[both & lab_sel],
+                                               labels.corner[both & lab_sel])}
+        lighting[name] = {"n_correct_points": int(g.sum()),
+                          "pixel_err_rms_px": float(np.sqrt(d2.mean())) if len(d2) else None,
+                          "match_rate": len(matched & vp) / len(vp) if vp else None}
     return {
+        "lighting": lighting,
         "pixel_err_rms_px": float(np.sqrt(e2.mean())) if len(e2) else None,
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
         "false_match_rate": float(false.mean()) if len(false) else None,

@@ -328,10 +328,18 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             v = _fmt(fe.get(k))
         rows.append([name, req, v] + [_fmt(_get(o, f"front_end.{k}")) if k else "—"
                                       for o in others.values()])
+    light = fe.get("lighting") or {}
+    lrows = [[name.replace("_", " "), str(b.get("n_correct_points")), _fmt(b.get("pixel_err_rms_px")),
+              _fmt(b.get("match_rate"))] for name, b in light.items()]
+    ltab = ("\nLighting: the same figures for corners lit by the sun, corners in shadow "
+            "(self-shadow or eclipse; lit only by Earthshine) and frames in eclipse.\n\n"
+            + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
+            if lrows else "")
     return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
             f"Detections are associated with labelled model corners within "
             f"{fe.get('association_tol_px')} px.\n\n"
-            + _table(["metric", "required (issue 5)", "this run"] + list(others), rows) + "\n")
+            + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
+            + ltab + "\n")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,

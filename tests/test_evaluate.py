@@ -234,10 +234,14 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
         p_cam = P @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
         uvl, _ = rig.project(p_cam, "left")
         uvr, _ = rig.project(p_cam, "right")
-        frames.append({"frame": k, "t": float(truth.t[k]), "corners": [
-            {"id": i, "p_body_m": feats[i].tolist(), "uv_left": uvl[j].tolist(),
-             "uv_right": uvr[j].tolist(), "visible_left": True, "visible_right": True}
-            for j, i in enumerate(ids)]})
+        # the layout pipeline.render_run writes; corner 6 is never lit
+        frames.append({"frame": k, "t_s": float(truth.t[k]),
+                       "lit": {str(i): i != 6 for i in ids},
+                       "cameras": {side: {"corners": [
+                           {"id": i, "uv_px": uv[j].tolist(), "visible": True,
+                            "in_image": True, "facing": True, "unoccluded": True}
+                           for j, i in enumerate(ids)]} for side, uv in (("left", uvl),
+                                                                         ("right", uvr))}})
         for j, i in enumerate(ids):
             ur = uvr[j] + [0.2, 0.0]
             if k == 3 and i == 5:
@@ -245,7 +249,9 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
             p = p_cam[j] + [1e-3, 2e-3, 3e-3]
             rows.append([truth.t[k], k, 100 + i, *(uvl[j] + [0.2, 0.0]), *ur, *p,
                          1e-6, 0, 0, 4e-6, 0, 9e-6])
-    write_json(tmp_path / "labels.json", {"frames": frames})
+    write_json(tmp_path / "labels.json", {"model": {"corners": [
+        {"id": i, "kind": "corner", "position_body_m": feats[i].tolist()} for i in ids]},
+        "frames": frames})
     cols = ["t", "frame", "id", "u_left", "v_left", "u_right", "v_right", "x_cam", "y_cam",
             "z_cam", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz"]
     write_csv(tmp_path / "measurements.csv", cols, np.array(rows))
@@ -266,6 +272,9 @@ def test_front_end_metrics_and_association(tmp_path, small):
     assert fe["triangulation_nees_mean"] == pytest.approx(3.0, abs=1e-6)
     assert fe["frames_with_fewer_than_3_features"] == 0
     assert fe["track_lengths"]["max"] == len(truth)
+    assert fe["lighting"]["unlit"]["n_correct_points"] == len(truth)          # corner 6
+    assert fe["lighting"]["lit"]["n_correct_points"] == n_rows - len(truth) - 1
+    assert fe["lighting"]["unlit"]["match_rate"] == pytest.approx(1.0, abs=1e-12)
     # the track ids of feature_map.json were mapped to corners 1, 2, 3: same Σf,0 as synthetic
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-15)
     np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
