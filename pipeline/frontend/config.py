@@ -28,7 +28,7 @@ class FrontEndConfig:
     saturation: float = 0.98             # corners with > 25 % saturated pixels are glints
     # Per-corner noise: sigma_px^2 = (k * sigma_foerstner)^2 + floor^2 (detect.py)
     sigma_gain: float = 1.5              # k: measured on synthetic images (tests)
-    sigma_floor_px: float = 0.2          # model error of cornerSubPix: it pulls exactly
+    sigma_floor_px: float = 0.3          # model error of cornerSubPix: it pulls exactly
                                          # anti-aliased L-corners 0.06-0.35 px toward their
                                          # inside (measured, tests/test_frontend_detect.py)
 

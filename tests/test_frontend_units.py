@@ -1,0 +1,121 @@
+"""Front end building blocks: detection accuracy and pixel convention, noise model,
+rectification, stereo matching, Kabsch/RANSAC."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.frontend.config import FrontEndConfig
+from pipeline.frontend.detect import detect_corners, noise_model, to_gray
+from pipeline.frontend.rigid_map import RigidMap, kabsch
+from pipeline.frontend.stereo import Rectifier, match_stereo
+from pipeline.frontend.synthetic_images import (BoxModel, digitise, render_view,
+                                                true_corner_pixels)
+from pipeline.rig import StereoRig
+from scenes.config import PAPER_SCENARIO, load_scenario
+
+MODEL = BoxModel(half_m=0.5, frame_half_m=0.38, bar_m=0.08, height_m=0.08)
+R_VIEW = Rotation.from_rotvec([0.5, 0.3, 0.1]).as_matrix() @ np.array(
+    [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+P_VIEW = np.array([0.25, 0.0, 9.9])
+SUN = np.array([-0.5, -0.4, -0.8])
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return StereoRig.from_config(load_scenario(PAPER_SCENARIO).camera, resolution_px=(512, 512))
+
+
+@pytest.fixture(scope="module")
+def pair(rig):
+    rng = np.random.default_rng(7)
+    L = digitise(render_view(MODEL, rig, R_VIEW, P_VIEW, SUN, "left"), rng)
+    R = digitise(render_view(MODEL, rig, R_VIEW, P_VIEW, SUN, "right"), rng)
+    return to_gray(L), to_gray(R), true_corner_pixels(MODEL, rig, R_VIEW, P_VIEW)
+
+
+def _nearest(uv, ref):
+    d = np.linalg.norm(uv[:, None, :] - ref[None, :, :], axis=2)
+    return d.argmin(axis=1), d.min(axis=1)
+
+
+def test_detection_hits_model_corners_with_pixel_centres_at_integers(pair):
+    gl, _, T = pair
+    c = detect_corners(gl, FrontEndConfig())
+    vis = np.flatnonzero(T["visible"])
+    j, d = _nearest(c.uv, T["uv_left"][vis])
+    hit = d < 1.5
+    assert hit.sum() >= 12
+    err = c.uv[hit] - T["uv_left"][vis[j[hit]]]
+    # A half-pixel convention slip would show as a common 0.5 px offset.
+    assert np.all(np.abs(err.mean(axis=0)) < 0.15)
+    assert np.median(np.linalg.norm(err, axis=1)) < 0.4
+    # The stated sigma covers the error (2-D: E|e|²/σ² = 2 when calibrated).
+    z2 = np.sum(err**2, axis=1) / c.sigma_px[hit] ** 2
+    assert 0.3 < z2.mean() < 4.0
+
+
+def test_noise_model_recovers_injected_noise():
+    rng = np.random.default_rng(3)
+    img = np.full((256, 256), 0.5, np.float32)
+    img[:, 128:] = 0.2
+    sigma = 0.01
+    noisy = (img + rng.normal(0, sigma, img.shape)).astype(np.float32)
+    a, b = noise_model(noisy)
+    for level in (0.2, 0.5):
+        assert np.sqrt(a + b * level) == pytest.approx(sigma, rel=0.15)
+
+
+def test_rectifier_of_parallel_rig_and_disparity_window(rig):
+    rect = Rectifier.from_camera_json(rig.to_json())
+    uv = np.array([[10.0, 20.0], [300.5, 400.25]])
+    np.testing.assert_allclose(rect.rectify(uv, "left"), uv, atol=1e-6)
+    np.testing.assert_allclose(rect.rectify(uv, "right"), uv, atol=1e-6)
+    lo, hi = rect.disparity_range_px(5.0, 15.0)
+    f = rig.focal_px
+    assert lo == pytest.approx(f * 0.5 / 15.0, rel=1e-9)
+    assert hi == pytest.approx(f * 0.5 / 5.0, rel=1e-9)
+
+
+def test_stereo_matches_pair_the_same_model_corner(pair, rig):
+    gl, gr, T = pair
+    cfg = FrontEndConfig()
+    cl, cr = detect_corners(gl, cfg), detect_corners(gr, cfg)
+    pairs = match_stereo(Rectifier.from_camera_json(rig.to_json()), gl, gr, cl.uv, cr.uv, cfg)
+    vis = np.flatnonzero(T["visible"])
+    jl, dl = _nearest(cl.uv[pairs[:, 0]], T["uv_left"][vis])
+    jr, dr = _nearest(cr.uv[pairs[:, 1]], T["uv_right"][vis])
+    labelled = (dl < 1.5) & (dr < 1.5)
+    assert labelled.sum() >= 8
+    assert np.all(jl[labelled] == jr[labelled])          # no wrong left/right association
+
+
+def test_kabsch_matches_scipy_align_vectors():
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(8, 3))
+    R_true = Rotation.random(random_state=5).as_matrix()
+    t_true = np.array([0.3, -0.2, 9.0])
+    B = A @ R_true.T + t_true
+    R, t = kabsch(A, B)
+    Rs, _ = Rotation.align_vectors(B - B.mean(0), A - A.mean(0))  # maps A-vectors onto B
+    np.testing.assert_allclose(R, Rs.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(t, t_true, atol=1e-9)
+
+
+def test_ransac_rejects_non_rigid_points():
+    rng = np.random.default_rng(2)
+    m = RigidMap()
+    P = rng.uniform(-1, 1, size=(12, 3))
+    C = np.tile(np.eye(3) * 1e-6, (12, 1, 1))                  # 1 mm sigma
+    for i in range(12):
+        m.add_or_update(i, P[i], C[i], np.eye(3), np.zeros(3))
+    R = Rotation.from_rotvec([0.1, -0.05, 0.2]).as_matrix()
+    t = np.array([0.0, 0.1, 10.0])
+    obs = P @ R.T + t + rng.normal(0, 1e-3, P.shape)
+    obs[[3, 7]] += [0.05, -0.04, 0.06]                         # two points 9 cm off
+    R_f, t_f, inl = m.fit(np.arange(12), obs, C, rng, 60, 16.27, 0.0)
+    assert not inl[3] and not inl[7] and inl.sum() == 10
+    assert np.rad2deg(Rotation.from_matrix(R_f @ R.T).magnitude()) < 0.2
+    np.testing.assert_allclose(t_f, t, atol=3e-3)
