@@ -1,0 +1,130 @@
+"""Mitsuba stereo rendering: projection pinned to OpenCV, light, files, seeds, recompiles."""
+
+import numpy as np
+import pytest
+
+from scenes.config import PAPER_SCENARIO, load_scenario
+
+pytestmark = pytest.mark.render
+
+SCN = load_scenario(PAPER_SCENARIO)
+
+
+def small(res=64, spp=8, **more):
+    return SCN.with_overrides(**{"render.resolution_px": [res, res], "render.spp": spp, **more})
+
+
+@pytest.fixture(scope="module")
+def truth3():
+    from pipeline.truth import simulate_truth
+    return simulate_truth(SCN, t=np.array([0.0, 0.1, 0.2]))
+
+
+def test_mitsuba_to_opencv_flip_and_fov():
+    from pipeline.render import R_CAM_FROM_MITSUBA, camera_fov_deg, camera_to_world
+    from pipeline.rig import StereoRig
+    rig = StereoRig.from_config(SCN.camera)
+    np.testing.assert_array_equal(R_CAM_FROM_MITSUBA, np.diag([-1.0, -1.0, 1.0]))
+    # tan(fov/2) = (W/2)/f: 2048 px, f = 7812.5 px -> 14.9345 deg
+    assert abs(camera_fov_deg(rig) - 2 * np.rad2deg(np.arctan(1024 / 7812.5))) < 1e-9
+    T = camera_to_world(rig, "right")
+    np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.0], atol=1e-12)   # baseline along +x_cam
+
+
+def test_bright_spheres_land_where_cv2_projects_them():
+    """Pins the axis flip and the half-pixel convention: <= 0.1 px in both cameras."""
+    import cv2
+    from pipeline.render import load_scene, render_pair
+    from pipeline.rig import StereoRig
+    scn = small(256, 64)
+    rig = StereoRig.from_config(scn.camera, scn.render.resolution_px)
+    centres = np.array([[0.0, 0.0, 10.0], [0.62, -0.45, 9.0], [-0.35, 0.5, 11.0],
+                        [0.25, 0.3, 8.5], [-0.4, -0.4, 9.5]])
+    radius = 0.05
+    content = {f"ball{i}": {"type": "sphere", "center": c.tolist(), "radius": radius,
+                            "emitter": {"type": "area",
+                                        "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}}
+               for i, c in enumerate(centres)}
+    scene = load_scene(content, rig, scn.render)
+    images = render_pair(scene, seed=5)
+    for cam, img in zip(("left", "right"), images):
+        R, t = rig.extrinsics(cam)
+        uv_cv, _ = cv2.projectPoints(centres, cv2.Rodrigues(R)[0], t, rig.K, np.zeros(5))
+        gray = img.mean(axis=2)
+        for uv in uv_cv.reshape(-1, 2):
+            u0, v0 = np.rint(uv).astype(int)
+            win = gray[v0 - 10:v0 + 11, u0 - 10:u0 + 11]
+            assert win.sum() > 50.0, (cam, uv)        # the ball is there at all
+            y, x = np.mgrid[v0 - 10:v0 + 11, u0 - 10:u0 + 11]
+            c = np.array([(win * x).sum(), (win * y).sum()]) / win.sum()
+            assert np.abs(c - uv).max() <= 0.1, (cam, uv, c)
+
+
+def _renderer(scn):
+    from pipeline.render import TargetRenderer
+    return TargetRenderer(scn)
+
+
+def test_eclipse_without_earthshine_is_dark_and_sun_lights_it(truth3):
+    r = _renderer(small(64, 4, **{"environment.earthshine": False}))
+    k = 0
+    r.set_frame(truth3.R_cam_from_body[k], truth3.p_com_cam[k],
+                r.light_for(truth3.sun_cam[k], truth3.earth_cam[k], eclipse=True))
+    dark = r.render(seed=1)
+    assert max(float(im.max()) for im in dark) == 0.0
+    r.set_frame(truth3.R_cam_from_body[k], truth3.p_com_cam[k],
+                r.light_for(truth3.sun_cam[k], truth3.earth_cam[k], eclipse=False))
+    lit = r.render(seed=1)
+    for im in lit:
+        # a sunlit 0.62-albedo frame at ~37 deg incidence: L ~ 0.62 * 1361 cos / pi > 100
+        assert (im.mean(axis=2) > 20.0).mean() > 0.2
+
+
+def test_earthshine_alone_lights_the_target_faintly(truth3):
+    r = _renderer(small(64, 8))
+    k = 0
+    light = r.light_for(truth3.sun_cam[k], -truth3.sun_cam[k], eclipse=True)  # full Earth
+    r.set_frame(truth3.R_cam_from_body[k], truth3.p_com_cam[k], light)
+    left, _ = r.render(seed=2)
+    # 0.3 * 1361 / pi = 130 W/(m^2 sr) of Earth radiance: some light, far below the sun's
+    assert 0.0 < left.max() and np.percentile(left, 99) < 200.0
+
+
+def test_sequence_files_seeds_resume_and_no_recompiles(tmp_path, truth3):
+    import json
+    from pipeline import sensor as snr
+    from pipeline.render import TargetRenderer
+    from pipeline.render_run import render_sequence
+    scn = small(72, 3)          # a size no other test uses: its kernels are not cached yet
+    a = render_sequence(scn, truth3, tmp_path / "a", seed=3, progress=False)
+    # kernels compile on the first frame only (KernelHistory: every JIT entry a cache hit)
+    assert a["frames_rendered"] == 3 and a["jit_misses_after_first_frame"] == 0
+    meta0 = json.loads((tmp_path / "a/images/meta/000000.json").read_text())
+    assert meta0["jit_misses"] > 0          # the check can see a compile
+    # same seed -> identical PNGs and EXRs; another seed -> other noise
+    render_sequence(scn, truth3, tmp_path / "b", seed=3, progress=False)
+    render_sequence(scn, truth3, tmp_path / "c", seed=4, progress=False)
+    for cam in ("left", "right"):
+        for k in range(3):
+            pa, pb, pc = (tmp_path / d / "images" / cam / f"{k:06d}.png" for d in "abc")
+            assert pa.read_bytes() == pb.read_bytes()
+            assert pa.read_bytes() != pc.read_bytes()
+    # EXR read back equals the rendered radiance (re-rendered by a fresh scene, same seed)
+    r = TargetRenderer(scn)
+    r.set_frame(truth3.R_cam_from_body[1], truth3.p_com_cam[1],
+                r.light_for(truth3.sun_cam[1], truth3.earth_cam[1], bool(truth3.eclipse[1])))
+    left, right = r.render(seed=3 * 1_000_003 + 1)
+    assert np.array_equal(snr.read_exr(tmp_path / "a/images/left/000001.exr"), left)
+    assert np.array_equal(snr.read_exr(tmp_path / "a/images/right/000001.exr"), right)
+    # resumable: a second run skips everything; a lost frame is redone identically
+    again = render_sequence(scn, truth3, tmp_path / "a", seed=3, progress=False)
+    assert again["frames_skipped"] == 3 and again["frames_rendered"] == 0
+    lost = tmp_path / "a/images/right/000002.png"
+    before = lost.read_bytes()
+    lost.unlink()
+    redo = render_sequence(scn, truth3, tmp_path / "a", seed=3, progress=False)
+    assert redo["frames_rendered"] == 1 and lost.read_bytes() == before
+    labels = json.loads((tmp_path / "a/labels.json").read_text())
+    assert len(labels["frames"]) == 3
+    cam = json.loads((tmp_path / "a/camera.json").read_text())
+    assert cam["width"] == 72 and cam["sensor"]["bit_depth"] == scn.render.sensor.bit_depth
