@@ -23,6 +23,10 @@ class FrontEndConfig:
     block_size_px: float = 5.0           # Shi-Tomasi structure-tensor window (odd after scaling)
     subpix_half_window_px: float = 3.0   # cornerSubPix half window
     subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
+    noisy_sigma: float = 0.03            # sensor noise [full scale] at the median lit level
+                                         # above which the image is smoothed for detection
+    noisy_blur_sigma_px: float = 1.5     # Gaussian pre-smoothing then [px, not scaled]
+    noisy_quality_level: float = 0.1     # and the Shi-Tomasi quality level then
     roi_threshold: float = 0.02          # the target is where the image is brighter than this
                                          # (fraction of full scale) -> detect in its bounding box
     saturation: float = 0.98             # corners with > 25 % saturated pixels are glints

@@ -125,8 +125,20 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
         return Corners(np.zeros((0, 2)), np.zeros(0))
     x0, y0, x1, y1 = roi
     crop = gray[y0:y1, x0:x1]
+    if noise is None:
+        noise = noise_model(crop)
+    quality = cfg.quality_level
+    lit = crop[crop > cfg.roi_threshold]
+    level = float(np.median(lit)) if lit.size else 0.0
+    if np.sqrt(noise[0] + noise[1] * level) > cfg.noisy_sigma:
+        # Very noisy (few samples per pixel): smooth so that noise does not make corners.
+        gray = cv2.GaussianBlur(gray, (0, 0), cfg.noisy_blur_sigma_px)
+        crop = gray[y0:y1, x0:x1]
+        quality = cfg.noisy_quality_level
+        s2 = 1.0 / (4.0 * np.pi * cfg.noisy_blur_sigma_px**2)   # white-noise variance ratio
+        noise = (noise[0] * s2, noise[1] * s2)
     pts = cv2.goodFeaturesToTrack(crop, maxCorners=cfg.max_corners,
-                                  qualityLevel=cfg.quality_level,
+                                  qualityLevel=quality,
                                   minDistance=cfg.px(cfg.min_distance_px, W),
                                   blockSize=block, useHarrisDetector=False)
     if pts is None:
@@ -151,7 +163,5 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
         sat = np.array([np.mean(gray[v - half:v + half + 1, u - half:u + half + 1]
                                 >= cfg.saturation) for u, v in iu])
         refined = refined[sat <= 0.25]
-    if noise is None:
-        noise = noise_model(crop)
     sigma = corner_sigma_px(gray, refined, half, noise, cfg)
     return Corners(refined, sigma)
