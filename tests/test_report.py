@@ -73,3 +73,16 @@ def test_monte_carlo_consistency(tmp_path, small):
     bad = monte_carlo(scn, n, tmp_path / "bad", lambda s, d: run_fn(s, d, 1.5))
     assert not bad["filters"]["ukf"]["nees"]["inside"]
     assert bad["filters"]["kf"]["nees"]["frac_steps_inside_band"] < 0.2
+
+
+def test_detections_figure_over_image(tmp_path, small):
+    import cv2
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    img = np.zeros((scn.camera.resolution_px[1], scn.camera.resolution_px[0]), np.uint16)
+    (tmp_path / "images" / "left").mkdir(parents=True)
+    for k in (0, 1):
+        assert cv2.imwrite(str(tmp_path / "images" / "left" / f"{k:06d}.png"), img + 1000 * k)
+    build_report(tmp_path)
+    assert (tmp_path / "figures" / "detections.png").stat().st_size > 10_000
+    assert "figures/detections.png" in (tmp_path / "report.md").read_text()
