@@ -1,0 +1,272 @@
+"""The back end: one StereoFrame + ChaserPose in, that step's estimates out.
+
+Per step: feature-frame bookkeeping and TRIAD/QUEST (section 3) -> translational KF on
+eq. (17) (section 4) -> rotational EKF and UKF on eq. (26)/(41) (section 5), both fed the
+same measured attitude (TRIAD or QUEST, ``attitude_method``).
+
+Measurement noise, ``noise_mode``:
+  "paper"      — the fixed R1 (KF) and R2 (rotation) of section 6.
+  "propagated" — per frame, first order, from the point covariances cov_cam:
+      attitude: δθ = G δp with G = ∂δθ/∂p of the chosen attitude method (finite
+      differences through TRIAD/QUEST and the frame chain), R_rot = G Σ_p Gᵀ [rad²];
+      KF (eq. 17): z = (1/n) Σ_i (C r_i − ρ_i).  A point error δp_j enters twice: directly
+      through ρ_j (−(1/n) C_o^c δp_j) and through the attitude, C(I + [δθ×]) r_i, whose
+      mean over the points is the lever arm of the attitude error about the assumed mass
+      centre: −C [r̄×] G δp with r̄ = (1/n) Σ r_i.  So J = −(1/n) C_o^c S − C [r̄×] G and
+      R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
+      coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
+      Not modelled: the frozen error of a re-established frame (eq. 10) — a constant
+      attitude bias after each reframe — and CoM-model errors.
+
+The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
+run on δθ, so their attitude blocks of P0, Q and R are multiplied by 4 (equivalent).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
+from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF, qconj, qlog,
+                                   qmul)
+from estimators.rotational import quat_from_matrix as quat_from_dcm
+from estimators.rotations import skew
+from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
+from estimators.translational import KFState, TranslationalKF
+
+
+@dataclass(frozen=True)
+class KFTuning:
+    """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 per step, R1 = R_diag_m2 I3 [m²]."""
+
+    P0_diag: float = 1e-2
+    Q_diag: float = 1e-8
+    R_diag_m2: float = 4e-4
+
+
+@dataclass(frozen=True)
+class RotationTuning:
+    """Section 6 values (attitude entries on δq13, as the paper states them).
+
+    P0 = diag(P0_attitude_omega_diag I6, P0_inertia_diag I5), Q2 = Q_diag I11 per step,
+    R2 = R_diag I3; UKF κ, α, β (eqs. 47, 49); RK4 substeps per frame interval.
+    """
+
+    P0_attitude_omega_diag: float = 8e-5
+    P0_inertia_diag: float = 4e-2
+    Q_diag: float = 1e-12
+    R_diag: float = 2e-5
+    inertia_ratios0: tuple[float, float, float, float, float] = (1.0, 1.0, 0.0, 0.0, 0.0)
+    ukf_kappa: float = 0.0
+    ukf_alpha: float = 0.005
+    ukf_beta: float = 3.0
+    substeps: int = 2
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """P0 (11, 11), Q (11, 11), R (3, 3) on the δθ error state."""
+        att = np.array([4.0] * 3 + [1.0] * 8)           # δθ = 2 δq13
+        P0 = np.diag(np.r_[[self.P0_attitude_omega_diag] * 6, [self.P0_inertia_diag] * 5]
+                     * att)
+        Q = np.diag(self.Q_diag * att)
+        return P0, Q, 4.0 * self.R_diag * np.eye(3)
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Explicit initial estimate (synthetic/paper mode), at the first frame's time.
+
+    rho_lvlh (3,) [m], rhodot_lvlh (3,) [m/s], b_tgt (3,) [m]; q_tgt_from_eci (4,);
+    omega_tgt (3,) [rad/s]; inertia_ratios (5,) or None for the tuning's initial ratios
+    """
+
+    rho_lvlh: np.ndarray
+    rhodot_lvlh: np.ndarray
+    b_tgt: np.ndarray
+    q_tgt_from_eci: np.ndarray
+    omega_tgt: np.ndarray
+    inertia_ratios: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class BackEndConfig:
+    """Everything the back end knows.  No scenario types: plain values only.
+
+    n_rad_s : target orbit mean motion [rad/s]; dt_s : nominal frame interval [s]
+    assumed_com_feat0_m : (3,) assumed mass centre in feat0 coordinates [m], or None for
+        the centroid of the points mapped when Σf,0 is built (rendered mode)
+    initial_state : explicit, or None = from the first measurements (rendered mode):
+        ρ from eq. (17) with b = 0, ρ̇ = 0, q from the ``omega_init_frames``-th attitude,
+        ω from the mean rotation between the first ``omega_init_frames`` attitudes.
+    """
+
+    n_rad_s: float
+    dt_s: float
+    rig: RigGeometry
+    attitude_method: Literal["triad", "quest"] = "triad"
+    noise_mode: Literal["paper", "propagated"] = "paper"
+    kf: KFTuning = field(default_factory=KFTuning)
+    rotation: RotationTuning = field(default_factory=RotationTuning)
+    initial_frame_ids: tuple[int, int, int] | None = None
+    reframe_ids: tuple[int, int, int] | None = None
+    assumed_com_feat0_m: np.ndarray | None = None
+    initial_state: InitialState | None = None
+    omega_init_frames: int = 5
+
+
+@dataclass(frozen=True)
+class StepEstimate:
+    """One step's output.  Filters not yet initialised are None; NIS NaN without update.
+
+    q_triad, q_quest : (4,) measured q_tgt_from_eci or None
+    """
+
+    t: float
+    n_features: int
+    frame_k: int
+    q_triad: np.ndarray | None
+    q_quest: np.ndarray | None
+    kf: KFState | None
+    kf_nis: float
+    ekf: RotState | None
+    ekf_nis: float
+    ukf: RotState | None
+    ukf_nis: float
+
+
+class BackEnd:
+    """Stateful driver of the stateless filters (section 3-5 pipeline of one target)."""
+
+    def __init__(self, cfg: BackEndConfig):
+        if cfg.attitude_method not in ("triad", "quest"):
+            raise ValueError(f"attitude_method must be 'triad' or 'quest', "
+                             f"got {cfg.attitude_method!r}")
+        if cfg.noise_mode not in ("paper", "propagated"):
+            raise ValueError(f"noise_mode must be 'paper' or 'propagated', got {cfg.noise_mode!r}")
+        self.cfg = cfg
+        self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids)
+        k = cfg.kf
+        self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
+        r = cfg.rotation
+        self.P0_rot, Q_rot, self.R_rot = r.matrices()
+        self.ekf_filter = RotationalEKF(Q_rot, self.R_rot, substeps=r.substeps)
+        self.ukf_filter = RotationalUKF(Q_rot, self.R_rot, alpha=r.ukf_alpha, beta=r.ukf_beta,
+                                        kappa=r.ukf_kappa, substeps=r.substeps)
+        self.kf: KFState | None = None
+        self.ekf: RotState | None = None
+        self.ukf: RotState | None = None
+        self.assumed_com = (None if cfg.assumed_com_feat0_m is None
+                            else np.asarray(cfg.assumed_com_feat0_m, float))
+        self._att_buffer: list[tuple[float, np.ndarray]] = []
+
+    # --- measurement construction -----------------------------------------------------------
+    def _noise(self, frame: StereoFrame, m: AttitudeMeasurement, C: np.ndarray,
+               R_lvlh_from_cam: np.ndarray, r_bar: np.ndarray, used: list[int]):
+        """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²]) propagated from cov_cam (module doc)."""
+        obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
+        cov = {int(i): c for i, c in zip(frame.ids, frame.cov_cam)}
+        ids = sorted(obs)
+        method = self.cfg.attitude_method
+        G = self.tracker.sensitivity(obs, list(m.used_ids), method, ids)
+        Sig = np.zeros((3 * len(ids), 3 * len(ids)))
+        for j, i in enumerate(ids):
+            Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
+        R_rot = G @ Sig @ G.T
+        J = -C @ skew(r_bar) @ G
+        n = len(used)
+        for j, i in enumerate(ids):
+            if i in used:
+                J[:, 3 * j:3 * j + 3] -= R_lvlh_from_cam / n
+        _, Cx = self.tracker.coords(used)
+        Cx = np.nan_to_num(Cx, nan=0.0).sum(axis=0) / n**2
+        R_kf = J @ Sig @ J.T + C @ Cx @ C.T
+        return 0.5 * (R_kf + R_kf.T), 0.5 * (R_rot + R_rot.T)
+
+    # --- the step ---------------------------------------------------------------------------
+    def step(self, frame: StereoFrame, chaser: ChaserPose) -> StepEstimate:
+        cfg = self.cfg
+        t = float(frame.t)
+        m = self.tracker.process(frame)
+        if m is not None and self.assumed_com is None:
+            self.assumed_com = self.tracker.centroid0_feat0.copy()
+        # time update
+        if self.kf is not None:
+            self.kf = self.kf_filter.predict(self.kf, t - self.kf.t)
+        if self.ekf is not None:
+            self.ekf = self.ekf_filter.predict(self.ekf, t - self.ekf.t)
+            self.ukf = self.ukf_filter.predict(self.ukf, t - self.ukf.t)
+        kf_nis = ekf_nis = ukf_nis = np.nan
+        q_triad = q_quest = None
+        R_cam_from_chs = cfg.rig.R_cam_from_chs
+        if m is not None:
+            R_cam_from_eci = R_cam_from_chs @ chaser.R_chs_from_eci
+            q_triad = quat_from_dcm(m.R_cam_from_feat0_triad.T @ R_cam_from_eci)   # eq. (26)
+            if m.R_cam_from_feat0_quest is not None:
+                q_quest = quat_from_dcm(m.R_cam_from_feat0_quest.T @ R_cam_from_eci)
+        R_att = None if m is None else m.R(cfg.attitude_method)
+        if R_att is not None:
+            R_lvlh_from_cam = chaser.R_lvlh_from_chs @ R_cam_from_chs.T
+            C = R_lvlh_from_cam @ R_att                                   # C_t^o, eq. (14)
+            used = [i for i in m.used_ids]
+            obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
+            X, _ = self.tracker.coords(used)
+            r = X - self.assumed_com                                      # r_i in Σr
+            rho_i = (np.array([obs[i] for i in used]) @ R_cam_from_chs
+                     + cfg.rig.p_cam_chs) @ chaser.R_lvlh_from_chs.T      # eq. (16)
+            z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
+            R_kf = R_rot = None
+            if cfg.noise_mode == "propagated":
+                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam, r.mean(axis=0), used)
+            q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
+            kf_nis = self._kf_step(t, z, C, R_kf)
+            ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
+        return StepEstimate(t=t, n_features=len(frame.ids),
+                            frame_k=-1 if m is None else m.frame_k,
+                            q_triad=q_triad, q_quest=q_quest, kf=self.kf, kf_nis=kf_nis,
+                            ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
+        if self.kf is None:
+            s0 = self.cfg.initial_state
+            if s0 is not None:
+                x0 = np.concatenate([s0.rho_lvlh, s0.rhodot_lvlh, s0.b_tgt])
+            else:
+                x0 = np.concatenate([z, np.zeros(6)])                      # b = 0, ρ̇ = 0
+            self.kf = KFState(t=t, x=x0, P=self.cfg.kf.P0_diag * np.eye(9))
+        self.kf, inn = self.kf_filter.update(self.kf, z, C, R_kf)
+        return inn.nis
+
+    def _rot_step(self, t: float, q_meas: np.ndarray, R_rot) -> tuple[float, float]:
+        cfg = self.cfg
+        if self.ekf is None:
+            s0 = cfg.initial_state
+            ratios0 = np.asarray(cfg.rotation.inertia_ratios0, float)
+            if s0 is not None:
+                r0 = ratios0 if s0.inertia_ratios is None else np.asarray(s0.inertia_ratios)
+                self.ekf = RotState.from_parts(t, s0.q_tgt_from_eci, s0.omega_tgt, r0,
+                                               self.P0_rot)
+            else:
+                self._att_buffer.append((t, q_meas))
+                if len(self._att_buffer) < max(2, cfg.omega_init_frames):
+                    return np.nan, np.nan
+                ts = np.array([b[0] for b in self._att_buffer])
+                qs = np.array([b[1] for b in self._att_buffer])
+                dth = qlog(qmul(qconj(qs[:-1]), qs[1:]))                    # in tgt axes
+                omega = dth.sum(axis=0) / (ts[-1] - ts[0])
+                self.ekf = RotState.from_parts(t, qconj(q_meas), omega, ratios0, self.P0_rot)
+                self.ukf = self.ekf
+                return np.nan, np.nan
+            self.ukf = self.ekf
+        self.ekf, inn_e = self.ekf_filter.update(self.ekf, q_meas, R_rot)
+        self.ukf, inn_u = self.ukf_filter.update(self.ukf, q_meas, R_rot)
+        return inn_e.nis, inn_u.nis
+
+    def feature_map(self) -> dict:
+        """feature_map.json content (ids, assumed CoM, averaged coordinates, reframes)."""
+        return self.tracker.to_json(self.assumed_com)
+
+
+__all__ = ["BackEnd", "BackEndConfig", "InitialState", "KFTuning", "RotationTuning",
+           "StepEstimate", "NE"]

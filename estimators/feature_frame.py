@@ -1,0 +1,259 @@
+"""Target feature-frame bookkeeping (paper sections 3.1-3.3).
+
+Σf,0 (``feat0``) is built from three tracked points: origin p_o, x along p_o→p_x, z normal
+to the plane with the third point p_p (eq. 2).  Every tracked point's coordinates in feat0
+are averaged over all frames (eqs. 4-5).  When a point that defines the current frame is
+lost, a new frame Σf,k is built from three other *mapped* points (eq. 10) from their
+averaged feat0 coordinates, and its pose in feat0 is frozen: R_featk_from_feat0 and the
+origin ρ_{f,0}^{f,k} (eqs. 11, 15).  Thereafter each frame's TRIAD of the three Σf,k points
+gives R_cam_from_featk, chained to R_cam_from_feat0 = R_cam_from_featk R_featk_from_feat0.
+QUEST (eqs. 6-9) uses every mapped point tracked in the frame, with the current origin.
+
+Feature choice: explicit ids (synthetic/paper mode) or, when None, the three tracked points
+spanning the largest triangle, with the vertex whose angle is closest to 90° as origin
+(eq. 3: TRIAD's error is smallest there) and the farther of the other two as the x point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+
+from estimators.attitude import quest, quest_weights, triad
+from estimators.stereo_frame import StereoFrame
+
+FD_STEP_M = 1e-6          # finite-difference step for attitude sensitivities [m]
+# A triangle is usable when area / (longest side)² reaches this (0.43 equilateral, 0.25 for
+# a right isosceles one; 0.05 is a 1:10 sliver).  Noisy collinear points (e.g. a corner, an
+# edge midpoint and the next corner) fall far below it.
+MIN_TRIANGLE_SHAPE = 0.05
+
+
+@dataclass
+class _Mapped:
+    """Running mean and scatter (Welford) of one point's feat0 coordinates [m]."""
+
+    n: int = 0
+    mean: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+    def add(self, x: np.ndarray) -> None:
+        self.n += 1
+        d = x - self.mean
+        self.mean = self.mean + d / self.n
+        self.m2 = self.m2 + np.outer(d, x - self.mean)
+
+    def cov_of_mean(self) -> np.ndarray:
+        """(3, 3) covariance of the averaged coordinates [m²] (sample scatter / n)."""
+        if self.n < 2:
+            return np.full((3, 3), np.nan)
+        return self.m2 / (self.n - 1) / self.n
+
+
+@dataclass(frozen=True)
+class FrameDefinition:
+    """Σf,k: its three ids (origin, x point, plane point) and its frozen pose in feat0.
+
+    R_featk_from_feat0 : (3, 3); origin_feat0 : (3,) — ρ_{f,0}^{f,k} [m]; t : build time [s]
+    """
+
+    k: int
+    ids: tuple[int, int, int]
+    R_featk_from_feat0: np.ndarray
+    origin_feat0: np.ndarray
+    t: float
+
+
+@dataclass(frozen=True)
+class AttitudeMeasurement:
+    """One frame's measured target attitude relative to the camera.
+
+    R_cam_from_feat0_triad, R_cam_from_feat0_quest : (3, 3) (quest None with < 2 vectors)
+    origin_cam : (3,) — the feat0 origin in cam [m] (from the TRIAD attitude)
+    used_ids : (M,) — mapped ids tracked in this frame (QUEST / KF use them)
+    """
+
+    t: float
+    frame_k: int
+    R_cam_from_feat0_triad: np.ndarray
+    R_cam_from_feat0_quest: np.ndarray | None
+    origin_cam: np.ndarray
+    used_ids: np.ndarray
+
+    def R(self, method: str) -> np.ndarray | None:
+        return self.R_cam_from_feat0_triad if method == "triad" else self.R_cam_from_feat0_quest
+
+
+def largest_triangle(ids: np.ndarray, pts: np.ndarray) -> tuple[int, int, int] | None:
+    """(origin, x point, plane point) of the largest-area triangle of pts (N, 3), or None."""
+    if len(ids) < 3:
+        return None
+    tri = np.array(list(combinations(range(len(ids)), 3)))
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    longest = np.max(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1),
+                               np.linalg.norm(c - b, axis=1)]), axis=0)
+    area = np.where(area >= MIN_TRIANGLE_SHAPE * longest**2, area, 0.0)
+    best = int(np.argmax(area))
+    if area[best] <= 0.0:
+        return None
+    i = tri[best]
+    P = pts[i]
+
+    def cos_at(k):
+        u, v = P[(k + 1) % 3] - P[k], P[(k + 2) % 3] - P[k]
+        return abs(u @ v) / (np.linalg.norm(u) * np.linalg.norm(v))
+    o = min(range(3), key=cos_at)
+    others = [(o + 1) % 3, (o + 2) % 3]
+    others.sort(key=lambda k: -np.linalg.norm(P[k] - P[o]))
+    return int(ids[i[o]]), int(ids[i[others[0]]]), int(ids[i[others[1]]])
+
+
+class FeatureFrameTracker:
+    """Builds, maps and re-establishes the target feature frame frame by frame.
+
+    initial_ids : (origin, x, plane) ids for Σf,0 or None (largest triangle)
+    reframe_ids : ids for the first re-established frame or None (largest triangle)
+    min_samples : how many averaged samples a point needs to help define a new frame
+    """
+
+    def __init__(self, initial_ids: tuple[int, int, int] | None = None,
+                 reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3):
+        self.initial_ids = None if initial_ids is None else tuple(int(i) for i in initial_ids)
+        self.reframe_ids = None if reframe_ids is None else tuple(int(i) for i in reframe_ids)
+        self.min_samples = min_samples
+        self.points: dict[int, _Mapped] = {}
+        self.frames: list[FrameDefinition] = []
+        self.centroid0_feat0: np.ndarray | None = None   # mapped centroid when feat0 is built
+
+    # --- queries ----------------------------------------------------------------------------
+    @property
+    def current(self) -> FrameDefinition | None:
+        return self.frames[-1] if self.frames else None
+
+    def coords(self, ids) -> tuple[np.ndarray, np.ndarray]:
+        """Averaged feat0 coordinates (N, 3) [m] and their covariances (N, 3, 3) [m²]."""
+        X = np.array([self.points[int(i)].mean for i in ids]).reshape(-1, 3)
+        C = np.array([self.points[int(i)].cov_of_mean() for i in ids]).reshape(-1, 3, 3)
+        return X, C
+
+    def mapped(self, min_n: int = 1) -> set[int]:
+        return {i for i, m in self.points.items() if m.n >= min_n}
+
+    # --- frame management -------------------------------------------------------------------
+    def _build_feat0(self, obs: dict[int, np.ndarray], t: float) -> bool:
+        ids = self.initial_ids
+        if ids is None:
+            keys = np.array(sorted(obs))
+            ids = largest_triangle(keys, np.array([obs[i] for i in keys]))
+            if ids is None:
+                return False
+        elif not all(i in obs for i in ids):
+            return False
+        self.frames.append(FrameDefinition(k=0, ids=ids, R_featk_from_feat0=np.eye(3),
+                                           origin_feat0=np.zeros(3), t=t))
+        return True
+
+    def _reframe(self, obs: dict[int, np.ndarray], t: float) -> bool:
+        cand = sorted(set(obs) & self.mapped(self.min_samples))
+        ids = None
+        if self.reframe_ids is not None and len(self.frames) == 1 and \
+                all(i in cand for i in self.reframe_ids):
+            ids = self.reframe_ids
+        if ids is None:
+            if len(cand) < 3:
+                return False
+            X, _ = self.coords(cand)
+            ids = largest_triangle(np.array(cand), X)
+            if ids is None:
+                return False
+        Xo, Xx, Xp = self.coords(ids)[0]
+        R_feat0_from_featk = triad(Xo, Xx, Xp)                                  # eq. (10)
+        self.frames.append(FrameDefinition(k=len(self.frames), ids=tuple(ids),
+                                           R_featk_from_feat0=R_feat0_from_featk.T,
+                                           origin_feat0=Xo.copy(), t=t))
+        return True
+
+    # --- measurement ------------------------------------------------------------------------
+    def _attitudes(self, obs: dict[int, np.ndarray], used: list[int]):
+        """(R_triad, R_quest) of R_cam_from_feat0 from observed points obs (id -> (3,))."""
+        fr = self.current
+        o, x, p = fr.ids
+        R_triad = triad(obs[o], obs[x], obs[p]) @ fr.R_featk_from_feat0          # eqs. (2), (15)
+        others = [i for i in used if i != o]
+        R_quest = None
+        if len(others) >= 2:
+            X, _ = self.coords(others)
+            v_obs = X - fr.origin_feat0                                         # eq. (6)
+            u = v_obs / np.linalg.norm(v_obs, axis=1, keepdims=True)
+            sv = np.linalg.svd(u, compute_uv=False)
+            if sv[1] < 0.2 * sv[0]:              # all vectors nearly parallel: no attitude
+                return R_triad, None
+            v_ref = np.array([obs[i] for i in others]) - obs[o]                 # eq. (7)
+            R_quest = quest(v_obs, v_ref, quest_weights(v_obs)).T               # eqs. (8)-(9)
+        return R_triad, R_quest
+
+    def sensitivity(self, obs: dict[int, np.ndarray], used: list[int], method: str,
+                    ids: list[int]) -> np.ndarray:
+        """G (3, 3N): ∂δθ/∂p of R_cam_from_feat0 = R exp([δθ×]) (δθ in feat0 axes, rad/m)
+        with respect to the cam coordinates of the points ``ids`` (forward differences)."""
+        k = 0 if method == "triad" else 1
+        R0 = self._attitudes(obs, used)[k]
+        G = np.zeros((3, 3 * len(ids)))
+        for j, i in enumerate(ids):
+            for a in range(3):
+                pert = dict(obs)
+                pert[i] = obs[i].copy()
+                pert[i][a] += FD_STEP_M
+                dR = R0.T @ self._attitudes(pert, used)[k]
+                G[:, 3 * j + a] = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0],
+                                            dR[1, 0] - dR[0, 1]]) / (2.0 * FD_STEP_M)
+        return G
+
+    def process(self, frame: StereoFrame) -> AttitudeMeasurement | None:
+        """Measure this frame's attitude, then map its points; None if no frame can be held.
+
+        Points mapped on earlier frames are used for QUEST; the frame's own samples are
+        added to the averages after the attitude is measured.
+        """
+        obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
+        t = float(frame.t)
+        if self.current is None:
+            if not self._build_feat0(obs, t):
+                return None
+        elif not all(i in obs for i in self.current.ids):
+            if not self._reframe(obs, t):
+                return None
+        fr = self.current
+        first = fr.k == 0 and not self.points
+        used = sorted(set(obs) & self.mapped()) if not first else sorted(obs)
+        if first:
+            # feat0 just built: eq. (4) in the frame itself defines the first coordinates
+            R0 = triad(*(obs[i] for i in fr.ids))
+            for i in obs:
+                self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]))
+            self.centroid0_feat0 = np.mean([m.mean for m in self.points.values()], axis=0)
+            used = sorted(obs)
+        R_triad, R_quest = self._attitudes(obs, used)
+        origin_cam = obs[fr.ids[0]] - R_triad @ fr.origin_feat0
+        meas = AttitudeMeasurement(t=t, frame_k=fr.k, R_cam_from_feat0_triad=R_triad,
+                                   R_cam_from_feat0_quest=R_quest, origin_cam=origin_cam,
+                                   used_ids=np.array(used, dtype=int))
+        if not first:
+            for i in obs:                                                       # eqs. (4)-(5)
+                self.points.setdefault(i, _Mapped()).add(
+                    fr.origin_feat0 + R_triad.T @ (obs[i] - obs[fr.ids[0]]))
+        return meas
+
+    def to_json(self, assumed_com_feat0: np.ndarray | None) -> dict:
+        """feature_map.json content."""
+        return {
+            "frame_ids": list(self.frames[0].ids) if self.frames else [],
+            "assumed_com_feat0_m": None if assumed_com_feat0 is None
+            else [float(v) for v in assumed_com_feat0],
+            "points_feat0_m": {str(i): [float(v) for v in m.mean]
+                               for i, m in sorted(self.points.items())},
+            "reframes": [{"t": f.t, "ids": list(f.ids)} for f in self.frames[1:]],
+        }

@@ -1,0 +1,96 @@
+"""Translational Kalman filter (paper section 4): relative position, velocity, mass centre.
+
+State (eq. 19), x (9,) = [ρ, ρ̇, b]:
+    ρ (3) [m] — target CoM -> chaser CoM, in the target LVLH frame Σo' (x radial out,
+          y along-track, z orbit normal); ρ̇ (3) [m/s] its rate in that frame;
+    b (3) [m] — o_t -> o_r, the offset of the assumed mass centre from the true one,
+          in tgt axes (∥ feat0), constant (eq. 18).
+Dynamics: Clohessy-Wiltshire (eqs. 12, 20) with K(n) = diag(3n², 0, −n²) and −2[n×] ρ̇.
+(The paper's printed K(n) reads diag(−3n², 0, n²), which contradicts its own −2[n×] term
+and the CW equations of its x-radial frame; the signs here are the CW ones, pinned by a test
+against the CW closed form.)  Discretisation per eq. (21): Φ = I + A T, and the per-step
+process noise (the paper's Q1, 9×9) mapped as (I + A T/2) Q1 (I + A T/2)ᵀ.
+Measurement (eq. 17): z = mean_i(C_t^o r_i − ρ_i) = ρ − C_t^o b + ε, H = [I, 0, −C_t^o].
+NEES against truth (evaluator): e = x_true − x̂ with b_true = target.com_offset_b in tgt
+axes; NEES = eᵀ P⁻¹ e (χ², 9 dof), P = covariances.npz["P_kf"].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimators.covariance import Innovation, check_pd, linear_update
+
+
+def cw_matrix(n: float) -> np.ndarray:
+    """A₁ (9, 9) of eq. (20) for mean motion n [rad/s]."""
+    A = np.zeros((9, 9))
+    A[0:3, 3:6] = np.eye(3)
+    A[3:6, 0:3] = np.diag([3.0 * n**2, 0.0, -n**2])                    # K(n)
+    A[3:6, 3:6] = -2.0 * np.array([[0.0, -n, 0.0], [n, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    return A
+
+
+def cw_closed_form(n: float, t: float) -> np.ndarray:
+    """Exact CW state transition (6, 6) for [ρ, ρ̇] over t [s] (e.g. Curtis, eq. 7.53)."""
+    s, c = np.sin(n * t), np.cos(n * t)
+    return np.array([
+        [4 - 3 * c, 0, 0, s / n, 2 * (1 - c) / n, 0],
+        [6 * (s - n * t), 1, 0, 2 * (c - 1) / n, (4 * s - 3 * n * t) / n, 0],
+        [0, 0, c, 0, 0, s / n],
+        [3 * n * s, 0, 0, c, 2 * s, 0],
+        [6 * n * (c - 1), 0, 0, -2 * s, 4 * c - 3, 0],
+        [0, 0, -n * s, 0, 0, c]])
+
+
+def measurement_matrix(R_lvlh_from_tgt: np.ndarray) -> np.ndarray:
+    """H₁ (3, 9) = [I, 0, −C_t^o] of eq. (17)."""
+    return np.hstack([np.eye(3), np.zeros((3, 3)), -R_lvlh_from_tgt])
+
+
+@dataclass(frozen=True)
+class KFState:
+    """x (9,) = [ρ, ρ̇, b] (module docstring); P (9, 9); t [s]."""
+
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+
+
+class TranslationalKF:
+    """Linear KF of section 4.3.  ``predict``/``update`` return new states.
+
+    n : orbit mean motion [rad/s]; Q_proc : (9, 9) per-step noise Q1; R_meas : (3, 3) R1 [m²]
+    """
+
+    name = "kf"
+
+    def __init__(self, n: float, Q_proc: np.ndarray, R_meas: np.ndarray):
+        self.n = float(n)
+        self.A = cw_matrix(self.n)
+        self.Q_proc = np.asarray(Q_proc, float)
+        self.R_meas = np.asarray(R_meas, float)
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Φ₁ and Q₁ₖ of eq. (21) for step dt [s]."""
+        if dt not in self._cache:
+            Phi = np.eye(9) + self.A * dt
+            G = np.eye(9) + self.A * (dt / 2.0)
+            self._cache[dt] = (Phi, G @ self.Q_proc @ G.T)
+        return self._cache[dt]
+
+    def predict(self, s: KFState, dt: float) -> KFState:
+        Phi, Q = self.discretise(dt)                                        # eq. (24)
+        P = check_pd(Phi @ s.P @ Phi.T + Q, f"kf predict t={s.t + dt:.3f}s")
+        return KFState(t=s.t + dt, x=Phi @ s.x, P=P)
+
+    def update(self, s: KFState, z: np.ndarray, R_lvlh_from_tgt: np.ndarray,
+               R_meas: np.ndarray | None = None) -> tuple[KFState, Innovation]:
+        """Measurement update with z (3,) of eq. (17) [m] (Joseph form, eq. 25)."""
+        H = measurement_matrix(R_lvlh_from_tgt)
+        R = self.R_meas if R_meas is None else R_meas
+        dx, P, inn = linear_update(s.P, H, R, z - H @ s.x, f"kf update t={s.t:.3f}s")
+        return KFState(t=s.t, x=s.x + dx, P=P), inn

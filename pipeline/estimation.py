@@ -1,0 +1,164 @@
+"""Run the back end over a sequence of frames and write its outputs into a run directory.
+
+Files (all atomic, via pipeline.io):
+  estimates.csv     one row per frame, columns :data:`ESTIMATE_COLUMNS`
+  covariances.npz   t (N,), P_kf (N, 9, 9), P_ekf (N, 11, 11), P_ukf (N, 11, 11) — error-state
+                    covariances, NaN where a filter is not running yet
+  feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
+
+NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
+  KF  : e = [ρ_true − ρ̂, ρ̇_true − ρ̂̇, b_true − b̂] in target LVLH / tgt axes, NEES = eᵀ P_kf⁻¹ e
+        (9 dof), b_true = target.com_offset_b_mm / 1000 in tgt axes.
+  EKF/UKF : e = [attitude_error(q̂_tgt_from_eci, q_tgt_from_eci) (rad, tgt axes),
+        ω_true − ω̂ (rad/s, tgt), I_true − Î (feat0 axes)], NEES = eᵀ P⁻¹ e (11 dof).
+        Truth in tgt axes: q_tgt_from_eci = q(R_feat0_from_body R_body_from_eci),
+        ω_tgt = R_feat0_from_body ω_body, J_f = R_feat0_from_body J R_feat0_from_bodyᵀ / J_f[0,0].
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from estimators.attitude import triad
+from estimators.back_end import (BackEnd, BackEndConfig, InitialState, KFTuning,
+                                 RotationTuning, StepEstimate)
+from estimators.feature_frame import largest_triangle
+from estimators.rotations import dcm_from_quat, quat_from_dcm, quat_from_rotvec, quat_mul
+from estimators.stereo_frame import ChaserPose, StereoFrame
+from pipeline.io import atomic_path, write_csv, write_json
+from pipeline.rig import StereoRig
+from pipeline.truth import Truth
+from scenes.config import Scenario
+
+_AX = "xyz"
+_RATIOS = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+ESTIMATE_COLUMNS = (
+    ["t", "n_features", "frame_k"]
+    + [f"triad_q_{a}" for a in "wxyz"] + [f"quest_q_{a}" for a in "wxyz"]
+    + [f"kf_rho_{a}" for a in _AX] + [f"kf_rhodot_{a}" for a in _AX] + [f"kf_b_{a}" for a in _AX]
+    + [f"kf_sig_rho_{a}" for a in _AX] + [f"kf_sig_rhodot_{a}" for a in _AX]
+    + [f"kf_sig_b_{a}" for a in _AX] + ["kf_nis"]
+    + [c for f in ("ekf", "ukf") for c in
+       [f"{f}_q_{a}" for a in "wxyz"] + [f"{f}_omega_{a}" for a in _AX]
+       + [f"{f}_{r}" for r in _RATIOS] + [f"{f}_sig_att_{a}" for a in _AX]
+       + [f"{f}_sig_omega_{a}" for a in _AX] + [f"{f}_sig_{r}" for r in _RATIOS]
+       + [f"{f}_nis"]])
+
+
+def mean_motion(scn: Scenario) -> float:
+    """Target orbit mean motion n = √(μ/a³) [rad/s]."""
+    a = scn.orbit.target.a_km * 1e3
+    return float(np.sqrt(scn.environment.mu_m3_s2 / a**3))
+
+
+def true_feature_frame(scn: Scenario, ids: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Truth (evaluation/synthetic set-up only): R_feat0_from_body (3, 3) and the true CoM
+    (body origin) in feat0 coordinates (3,) [m] for the frame built on ``ids``."""
+    pos = scn.target.feature_positions()
+    po, px, pp = (pos[i] for i in ids)
+    R_body_from_feat0 = triad(po, px, pp)
+    return R_body_from_feat0.T, R_body_from_feat0.T @ (-po)
+
+
+def synthetic_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarray,
+                            k0: int = 0) -> InitialState:
+    """Truth at frame k0 plus the paper's stated initial errors (section 6)."""
+    kf, rot = scn.estimation.kf, scn.estimation.rotation
+    q_true = quat_from_dcm(R_feat0_from_body @ dcm_from_quat(truth.q_body_from_eci[k0]))
+    q0 = quat_mul(quat_from_rotvec(np.deg2rad(rot.attitude_err0_deg)), q_true)
+    return InitialState(
+        rho_lvlh=truth.rho_lvlh[k0] + np.asarray(kf.position_err0_mm) * 1e-3,
+        rhodot_lvlh=truth.rhodot_lvlh[k0] + np.asarray(kf.velocity_err0_mm_s) * 1e-3,
+        b_tgt=np.asarray(kf.b0_mm) * 1e-3,
+        q_tgt_from_eci=q0,
+        omega_tgt=R_feat0_from_body @ truth.omega_body[k0] + np.deg2rad(rot.omega_err0_deg_s),
+        inertia_ratios=np.asarray(rot.inertia_ratios0, float))
+
+
+def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],
+                   mode: str) -> BackEnd:
+    """BackEnd from a scenario.  Synthetic mode uses truth for the initial state and the
+    assumed CoM exactly as the paper defines them; rendered mode passes None for both."""
+    if mode not in ("synthetic", "rendered"):
+        raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
+    est = scn.estimation
+    rig = StereoRig.from_config(scn.camera).geometry()
+    r = est.rotation
+    rot = RotationTuning(P0_attitude_omega_diag=r.P0_attitude_omega_diag,
+                         P0_inertia_diag=r.P0_inertia_diag, Q_diag=r.Q_diag, R_diag=r.R_diag,
+                         inertia_ratios0=tuple(r.inertia_ratios0), ukf_kappa=r.ukf_kappa,
+                         ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta)
+    kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)
+    init_ids = reframe_ids = assumed = s0 = None
+    if mode == "synthetic":
+        if truth is None:
+            raise ValueError("synthetic mode needs the truth for its initial state")
+        init_ids = est.initial_frame_ids
+        k0 = 0
+        if init_ids is None:          # same choice the tracker would make on the first frame
+            k0 = next(k for k, f in enumerate(frames) if len(f.ids) >= 3)
+            init_ids = largest_triangle(frames[k0].ids, frames[k0].p_cam)
+        else:
+            k0 = next(k for k, f in enumerate(frames) if all(i in f.ids for i in init_ids))
+        reframe_ids = est.reframe_ids
+        R_f0_b, com_feat0 = true_feature_frame(scn, tuple(init_ids))
+        assumed = com_feat0 + np.asarray(scn.target.com_offset_b_mm) * 1e-3   # o_r = o_t + b
+        s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
+    cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,
+                        attitude_method=est.attitude_method, noise_mode=est.measurement_noise,
+                        kf=kf, rotation=rot, initial_frame_ids=init_ids,
+                        reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0)
+    return BackEnd(cfg)
+
+
+def _nan(n: int) -> list[float]:
+    return [np.nan] * n
+
+
+def estimate_row(e: StepEstimate) -> list[float]:
+    """One estimates.csv row (order of ESTIMATE_COLUMNS)."""
+    row = [e.t, e.n_features, e.frame_k]
+    row += list(e.q_triad) if e.q_triad is not None else _nan(4)
+    row += list(e.q_quest) if e.q_quest is not None else _nan(4)
+    if e.kf is not None:
+        row += list(e.kf.x) + list(np.sqrt(np.diag(e.kf.P))) + [e.kf_nis]
+    else:
+        row += _nan(19)
+    for s, nis in ((e.ekf, e.ekf_nis), (e.ukf, e.ukf_nis)):
+        if s is not None:
+            sig = np.sqrt(np.diag(s.P))
+            row += (list(s.q_tgt_from_eci) + list(s.omega_tgt) + list(s.ratios)
+                    + list(sig) + [nis])
+        else:
+            row += _nan(4 + 3 + 5 + 11 + 1)
+    return row
+
+
+def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],
+                   chaser_poses: list[ChaserPose], run_dir: str | Path, mode: str) -> dict:
+    """Run the back end over the frames and write estimates.csv, covariances.npz and
+    feature_map.json into run_dir.  Returns {"estimation_s", "n_frames", "per_frame_ms"}."""
+    if len(frames) != len(chaser_poses):
+        raise ValueError(f"{len(frames)} frames but {len(chaser_poses)} chaser poses")
+    run_dir = Path(run_dir)
+    t0 = time.perf_counter()
+    be = build_back_end(scn, truth if mode == "synthetic" else None, frames, mode)
+    rows, P_kf, P_ekf, P_ukf = [], [], [], []
+    for f, c in zip(frames, chaser_poses):
+        e = be.step(f, c)
+        rows.append(estimate_row(e))
+        P_kf.append(e.kf.P if e.kf is not None else np.full((9, 9), np.nan))
+        P_ekf.append(e.ekf.P if e.ekf is not None else np.full((11, 11), np.nan))
+        P_ukf.append(e.ukf.P if e.ukf is not None else np.full((11, 11), np.nan))
+    elapsed = time.perf_counter() - t0
+    write_csv(run_dir / "estimates.csv", ESTIMATE_COLUMNS, np.array(rows))
+    with atomic_path(run_dir / "covariances.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, t=np.array([f.t for f in frames]), P_kf=np.array(P_kf),
+                     P_ekf=np.array(P_ekf), P_ukf=np.array(P_ukf))
+    write_json(run_dir / "feature_map.json", be.feature_map())
+    return {"estimation_s": elapsed, "n_frames": len(frames),
+            "per_frame_ms": 1e3 * elapsed / max(1, len(frames))}
