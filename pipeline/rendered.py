@@ -1,0 +1,58 @@
+"""Rendered mode's measurement source: Mitsuba images -> OpenCV front end -> StereoFrames.
+
+The front end sees only what a real camera pair would deliver: the digitised PNGs, the
+calibration in camera.json and the frame times.  Truth reaches the renderer (it is the
+world) and, afterwards, the evaluator; never the front end or the estimators.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import sensor as snr
+from pipeline.frontend import FrontEnd
+from pipeline.render_run import iter_render
+from pipeline.synthetic import FrameRecord
+from pipeline.truth import Truth
+from scenes.config import Scenario
+
+
+def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,
+                          progress: bool = True, log: Callable[[str], None] = lambda s: None
+                          ) -> tuple[list[FrameRecord], float, float]:
+    """Render (resuming what is on disk) and run the front end frame by frame.
+
+    Returns the frame records, the Mitsuba time [s] and the front-end time [s].
+    """
+    run_dir = Path(run_dir)
+    records: list[FrameRecord] = []
+    t_render = t_front = 0.0
+    front_end = None
+    bit_depth = scn.render.sensor.bit_depth
+    bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
+    frames = iter_render(scn, truth, run_dir, seed=scn.run.seed)
+    try:
+        for f in frames:
+            t_render += f.render_s
+            if front_end is None:       # camera.json exists once the first frame is written
+                camera = json.loads((run_dir / "camera.json").read_text())
+                front_end = FrontEnd(camera, rng=rng)
+            left = snr.read_png(f.png["left"], bit_depth)
+            right = snr.read_png(f.png["right"], bit_depth)
+            t0 = time.perf_counter()
+            frame, obs = front_end.process(f.t, left, right)
+            t_front += time.perf_counter() - t0
+            records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
+            bar.update(1)
+            bar.set_postfix(points=len(frame.ids))
+    finally:
+        frames.close()
+        bar.close()
+    log(f"front end: {np.mean([len(r.frame.ids) for r in records]):.1f} points per frame")
+    return records, t_render, t_front
