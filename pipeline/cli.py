@@ -161,5 +161,40 @@ def report(run_dir, compare_to):
     click.echo(str(build_report(run_dir, compare_to=compare_to)))
 
 
+@main.command()
+@config_opt
+@click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
+              help="number of seeded runs")
+@click.option("--first-seed", type=int, default=None, help="default: the scenario's run.seed")
+@duration_opt
+@set_opt
+@out_opt
+@_user_errors
+def montecarlo(config, n_seeds, first_seed, duration, sets, out):
+    """Synthetic Monte Carlo: average NEES/NIS of KF, EKF, UKF against 95 % χ² bands.
+
+    Resumable: seeds whose run directory is complete are not run again."""
+    from pipeline.montecarlo import monte_carlo
+    from pipeline.run import run_scenario
+    from tqdm import tqdm
+    scn = _load(config, duration, None, sets)
+    out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
+    bar = tqdm(total=n_seeds, desc="monte carlo", unit="run")
+
+    def run_fn(s, run_dir):
+        run_scenario(s, "synthetic", run_dir, progress=False, report=False, source=str(config))
+        bar.update(1)
+
+    try:
+        res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed)
+    finally:
+        bar.close()
+    for name, f in res["filters"].items():
+        ne = f["nees"]
+        _log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
+             f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
+    click.echo(str(out / "consistency.json"))
+
+
 if __name__ == "__main__":
     main()
