@@ -684,6 +684,45 @@ def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
     return out
 
 
+def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
+    """(N, 3) [m] residual of the KF measurement eq. (17) evaluated with the true state.
+
+    z_k = mean_i(C r_i − ρ_i) from measurements.csv and the back end's feature map, with
+    the *true* C = R_lvlh_from_tgt (C_o^o' ≈ I, eq. 14) and ρ_i from eq. (16); the residual
+    z_k − (ρ − C b) is what the KF would see with a perfect attitude.  Small residuals
+    (≈ the point noise / √n) mean the measurements and the evaluator's conventions agree,
+    so larger KF errors belong to the filter.  None without measurements or map.
+    """
+    pts = run.fmap.get("points_feat0_m") or {}
+    if run.meas is None or not pts or len(run.meas["t"]) == 0:
+        return None
+    pts = {int(k): np.asarray(v, float) for k, v in pts.items()}
+    a = np.asarray(run.fmap["assumed_com_feat0_m"], float)
+    R_cam_from_chs = np.asarray(run.scn.camera.R_cam_from_chs, float)
+    p_cam_chs = np.asarray(run.scn.camera.left_position_chs_m, float)
+    idx = _truth_index(run.truth["t"], s.t)
+    q_chs = np.column_stack([run.truth[f"q_chs_from_eci_{c}"][idx] for c in "wxyz"])
+    R_lvlh_from_tgt = (Rotation.from_quat(q_chs, scalar_first=True)
+                       * Rotation.from_quat(s.truth.q_tgt_from_eci, scalar_first=True).inv()
+                       ).as_matrix()
+    frame_of_t = {round(float(t), 6): k for k, t in enumerate(s.t)}
+    out = np.full((len(s.t), 3), np.nan)
+    t_m = np.round(run.meas["t"], 6)
+    ids = run.meas["id"].astype(int)
+    p_cam = np.column_stack([run.meas[f"{c}_cam"] for c in AXES])
+    rho_i = p_cam @ R_cam_from_chs + p_cam_chs                       # eq. (16), chs ≈ lvlh
+    for t in np.unique(t_m):
+        k = frame_of_t.get(float(t))
+        rows = np.flatnonzero((t_m == t) & np.isin(ids, list(pts)))
+        if k is None or len(rows) == 0:
+            continue
+        C = R_lvlh_from_tgt[k]
+        r = np.array([pts[i] for i in ids[rows]]) - a
+        z = np.mean(r @ C.T - rho_i[rows], axis=0)                   # eq. (17) left side
+        out[k] = z - (s.truth.rho[k] - C @ s.truth.b_tgt)
+    return out
+
+
 def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     """The metrics.json dict (DESIGN schema) of a loaded run and its error series."""
     m = {
@@ -698,6 +737,11 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
                   "R_feat0_from_body": s.truth.R_feat0_from_body.tolist()},
     }
+    res = eq17_residual_at_truth(run, s)
+    if res is not None and np.isfinite(res).any():
+        ok = np.all(np.isfinite(res), axis=1)
+        m["translation"]["eq17_residual_at_truth_rms_mm"] = (
+            1e3 * np.sqrt(np.mean(res[ok] ** 2, axis=0))).tolist()
     if run.timing:
         m["timing"].update({k: v for k, v in run.timing.items() if k not in m["timing"]})
     pts = run.fmap.get("points_feat0_m") or {}

@@ -264,6 +264,13 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
             f"attitude noise of the stated set-up (above) propagates into ρ and b; the y axis "
             f"(along the optical axis, the depth direction) is the worst, as the paper also "
             f"finds.")
+    res = _get(m, "translation.eq17_residual_at_truth_rms_mm")
+    if res:
+        lines.append(
+            f"- **Measurement check.** Eq. (17) evaluated with the true ρ, b and attitude "
+            f"leaves {_fmt(res)} mm RMS per axis (the averaged point noise; no filter "
+            f"involved). KF errors well above this come from the filter (its attitude input, "
+            f"its ρ/b separation or its tuning), not from the measurements or the evaluator.")
     e, u = _get(m, "rotation.ekf.attitude_err_max_deg"), _get(m, "rotation.ukf.attitude_err_max_deg")
     if e and u:
         r = np.asarray(e) / np.asarray(u)

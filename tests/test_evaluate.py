@@ -249,6 +249,11 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
             p = p_cam[j] + [1e-3, 2e-3, 3e-3]
             rows.append([truth.t[k], k, 100 + i, *(uvl[j] + [0.2, 0.0]), *ur, *p,
                          1e-6, 0, 0, 4e-6, 0, 9e-6])
+    p1 = feats[1]
+    write_json(tmp_path / "feature_map.json", {
+        "frame_ids": [101, 102, 103], "assumed_com_feat0_m": ASSUMED_COM_FEAT0_M.tolist(),
+        "points_feat0_m": {str(100 + i): (R_FEAT0_FROM_BODY_123 @ (feats[i] - p1)).tolist()
+                           for i in ids}, "reframes": []})
     write_json(tmp_path / "labels.json", {"model": {"corners": [
         {"id": i, "kind": "corner", "position_body_m": feats[i].tolist()} for i in ids]},
         "frames": frames})
@@ -278,6 +283,11 @@ def test_front_end_metrics_and_association(tmp_path, small):
     # the track ids of feature_map.json were mapped to corners 1, 2, 3: same Σf,0 as synthetic
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-15)
     np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
+    # eq. (17) at the truth: the [1, 2, 3] mm cam error is (−2, 3, −1) mm in chs ≈ LVLH,
+    # and ρ_i enters with a minus sign; R_lvlh_from_chs ≈ I to ~1e-6 rad (10 µm at 10 m)
+    np.testing.assert_allclose(m["translation"]["eq17_residual_at_truth_rms_mm"],
+                               [2.0, 3.0, 1.0], atol=0.05)
+    assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_association_rejects_far_detections(tmp_path, small):
