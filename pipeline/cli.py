@@ -163,6 +163,22 @@ def report(run_dir, compare_to):
 
 @main.command()
 @config_opt
+@click.option("--resolution", type=click.IntRange(min=16), default=512, show_default=True,
+              help="render width and height [px] for the render stage")
+@click.option("--spp", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              metavar="FILE", help="also write the figures as JSON")
+@_user_errors
+def bench(config, resolution, spp, out):
+    """Performance table: synthetic run, render pair (compile vs cached), front end."""
+    from pipeline.bench import run_bench
+    from pipeline.llvm_check import require_llvm
+    require_llvm()
+    run_bench(load_scenario(config), resolution=resolution, spp=spp, out=out, echo=click.echo)
+
+
+@main.command()
+@config_opt
 @click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
               help="number of seeded runs")
 @click.option("--first-seed", type=int, default=None, help="default: the scenario's run.seed")
