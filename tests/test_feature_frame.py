@@ -1,0 +1,82 @@
+"""Feature-frame bookkeeping (paper 3.1-3.3): the paper's case of point 1 lost at 10 s."""
+
+import numpy as np
+import pytest
+
+from estimators.feature_frame import FeatureFrameTracker, largest_triangle
+from estimators.attitude import triad
+from estimators.rotations import rotvec_from_quat, quat_from_dcm
+from estimators.stereo_frame import StereoFrame
+from pipeline.rig import StereoRig
+
+
+def paper_frames(scn, truth, rng, t_end=20.0, lost_id=1, t_lost=10.0, sigma_px=0.5):
+    """Truth -> noisy triangulated frames, all six points always seen (the paper ignores
+    the image border and self-occlusion), point ``lost_id`` dropped from ``t_lost``."""
+    rig = StereoRig.from_config(scn.camera)
+    feats = scn.target.feature_positions()
+    ids = np.array(sorted(feats))
+    P = np.array([feats[i] for i in ids])
+    out = []
+    for k, t in enumerate(truth.t[truth.t <= t_end + 1e-9]):
+        keep = (ids != lost_id) | (t < t_lost)
+        p = P[keep] @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
+        ul, _ = rig.project(p, "left")
+        ur, _ = rig.project(p, "right")
+        if sigma_px > 0:
+            ul = ul + rng.normal(0, sigma_px, ul.shape)
+            ur = ur + rng.normal(0, sigma_px, ur.shape)
+        pc, cov = rig.triangulate(ul, ur, max(sigma_px, 1e-3))
+        out.append(StereoFrame(t=float(t), ids=ids[keep], p_cam=pc, cov_cam=cov))
+    return out
+
+
+def errors_deg(tracker_out, truth, R_body_from_feat0, method):
+    e = []
+    for k, m in enumerate(tracker_out):
+        R_true = truth.R_cam_from_body[k] @ R_body_from_feat0
+        e.append(np.rad2deg(rotvec_from_quat(quat_from_dcm(R_true.T @ m.R(method)))))
+    return np.array(e)
+
+
+def test_largest_triangle_rejects_collinear_and_prefers_right_angle_origin():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0.5, 0, 0.001], [0, 1, 0.0]])
+    o, x, p = largest_triangle(np.array([10, 11, 12, 13]), pts)
+    assert o == 10 and {x, p} == {11, 13}
+    assert largest_triangle(np.array([1, 2, 3]), pts[:3]) is None          # a 1:1000 sliver
+
+
+def test_noise_free_frames_are_exact_and_chain_across_the_reframe(paper, paper_truth):
+    frames = paper_frames(paper, paper_truth, None, t_end=12.0, sigma_px=0.0)
+    tr = FeatureFrameTracker((1, 2, 3), (4, 2, 3))
+    out = [tr.process(f) for f in frames]
+    R_bf = triad(*(paper.target.feature_positions()[i] for i in (1, 2, 3)))
+    for method in ("triad", "quest"):
+        assert np.abs(errors_deg(out, paper_truth, R_bf, method)).max() < 1e-6
+    assert [f.ids for f in tr.frames] == [(1, 2, 3), (4, 2, 3)]
+    assert tr.frames[1].t == pytest.approx(10.0)
+    # origin of feat0 (point 1) in cam, also after point 1 is gone
+    p1 = paper.target.feature_positions()[1]
+    k = len(frames) - 1
+    np.testing.assert_allclose(out[k].origin_cam, paper_truth.R_cam_from_body[k] @ p1
+                               + paper_truth.p_com_cam[k], atol=1e-6)
+
+
+def test_paper_case_attitude_is_continuous_across_the_switch(paper, paper_truth):
+    rng = np.random.default_rng(2014)
+    frames = paper_frames(paper, paper_truth, rng, t_end=20.0)
+    tr = FeatureFrameTracker((1, 2, 3), (4, 2, 3))
+    out = [tr.process(f) for f in frames]
+    assert [m.frame_k for m in out].index(1) == 100                        # t = 10.0 s
+    R_bf = triad(*(paper.target.feature_positions()[i] for i in (1, 2, 3)))
+    t = np.array([m.t for m in out])
+    for method in ("triad", "quest"):
+        e = errors_deg(out, paper_truth, R_bf, method)
+        before, after = e[(t >= 5) & (t < 10)], e[(t >= 10) & (t < 15)]
+        # no jump: the mean error moves by less than 0.5° per axis across the switch
+        assert np.abs(before.mean(0) - after.mean(0)).max() < 0.5
+        # the scatter stays at the single-frame level (paper Fig. 3: "vary similarly")
+        assert after.std(0).max() < 1.5 and before.std(0).max() < 1.5
+    # averaged coordinates of point 4 in feat0 (true: (1, 1, 0) m) to within 10 mm
+    X4, _ = tr.coords([4])
+    np.testing.assert_allclose(X4[0], [1.0, 1.0, 0.0], atol=0.01)
