@@ -123,9 +123,14 @@ def render_pair(scene, seed: int, spp: int | None = None) -> tuple[np.ndarray, n
 
 
 def jit_misses(dr) -> int:
-    """Number of JIT kernels compiled (cache misses) since the last call; clears history."""
+    """Kernels not found in drjit's in-memory cache since the last call (compiled, or
+    loaded from its on-disk cache) — each costs code generation; clears the history.
+
+    Needs ``dr.set_flag(dr.JitFlag.KernelHistory, True)``.
+    """
     return sum(1 for e in dr.kernel_history()
-               if e.get("cache_hit") is not None and not e["cache_hit"])
+               if e.get("cache_hit") is not None
+               and (not e["cache_hit"] or e.get("cache_disk", 0)))
 
 
 @dataclass(frozen=True)
@@ -159,13 +164,17 @@ class TargetRenderer:
         content = materials.target_shapes(files)
         self.earthshine = scn.environment.earthshine
         earth_map = None
-        if self.earthshine:
+        self.earth_directional = self.earthshine and self.cfg.earthshine_model == "directional"
+        if self.earthshine and not self.earth_directional:
             w, h = self.cfg.earthshine_map_px
             earth_map = materials.earth_disc_map(w, h, self._earth_half_angle())
-        content.update(materials.lights(earth_map))
+        content.update(materials.lights(earth_map, self.earth_directional))
         self.scene = load_scene(content, self.rig, self.cfg)
         self.mi, self.dr = mitsuba(self.cfg.variant, self.cfg.threads)
         self.params = self.mi.traverse(self.scene)
+        self._sun_strength = materials.SOLAR_IRRADIANCE_W_M2
+        self._earth_strength = 0.0
+        self._earth_spp = self.cfg.earthshine_spp or max(1, self.cfg.spp // 4)
 
     def _earth_half_angle(self) -> float:
         a = self.scn.orbit.target.a_km * 1e3 * (1.0 - self.scn.orbit.target.e)
@@ -185,14 +194,48 @@ class TargetRenderer:
             V_cam = (V @ np.asarray(R_cam_from_body).T + p_com_cam).astype(np.float32)
             p[f"target_{name}.vertex_positions"] = mi.Float(V_cam.ravel())
         p["sun.to_world"] = mi.AffineTransform4f(materials.sun_to_world(light.sun_cam))
-        E = 0.0 if light.eclipse else materials.SOLAR_IRRADIANCE_W_M2
-        p["sun.irradiance.value"] = self.dr.opaque(mi.Color3f if "rgb" in mi.variant() else mi.Float, E)
-        if self.earthshine:
+        self._sun_strength = 0.0 if light.eclipse else materials.SOLAR_IRRADIANCE_W_M2
+        if self.earth_directional:      # light travels from the Earth: along -earth_cam
+            p["earthshine.to_world"] = mi.AffineTransform4f(
+                materials.sun_to_world(light.earth_cam))
+            self._earth_strength = materials.earthshine_irradiance(
+                light.earthshine_w_m2_sr, self._earth_half_angle())
+        elif self.earthshine:
             p["earthshine.to_world"] = mi.AffineTransform4f(
                 materials.earth_to_world(light.earth_cam))
-            p["earthshine.scale"] = self.dr.opaque(mi.Float, light.earthshine_w_m2_sr)
-        p.update()
+            self._earth_strength = light.earthshine_w_m2_sr
+        else:
+            self._earth_strength = 0.0
+        self._set_emitters(sun=True, earth=True)
 
     def render(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """(left, right) radiance, (H, W, C) float32 [W/(m² sr)]."""
-        return render_pair(self.scene, seed)
+        """(left, right) radiance, (H, W, C) float32 [W/(m² sr)].
+
+        Mitsuba's path tracer picks one emitter at random per light sample, which with the
+        sun and the Earth both on turns into binary noise at low spp.  With Earthshine on,
+        the sun and the Earth are therefore rendered as two passes, each with the other
+        emitter switched off (zero strength and zero sampling weight), and added: light
+        transport is linear in the emitters, so the sum is the full image.  The Earth pass
+        uses ``render.earthshine_spp`` samples (default spp/4, at least 1).
+        """
+        if not self.earthshine or self._earth_strength == 0.0:
+            self._set_emitters(sun=True, earth=False)
+            return render_pair(self.scene, seed, spp=self.cfg.spp)
+        self._set_emitters(sun=True, earth=False)
+        sun = render_pair(self.scene, seed, spp=self.cfg.spp)
+        self._set_emitters(sun=False, earth=True)
+        earth = render_pair(self.scene, seed + 2**30, spp=self._earth_spp)
+        self._set_emitters(sun=True, earth=True)
+        return sun[0] + earth[0], sun[1] + earth[1]
+
+    def _set_emitters(self, sun: bool, earth: bool) -> None:
+        mi, dr, p = self.mi, self.dr, self.params
+        col = mi.Color3f if "rgb" in mi.variant() else mi.Float
+        p["sun.irradiance.value"] = dr.opaque(col, self._sun_strength if sun else 0.0)
+        p["sun.sampling_weight"] = 1.0 if sun else 0.0
+        if self.earthshine:
+            key = "earthshine.irradiance.value" if self.earth_directional else "earthshine.scale"
+            val = self._earth_strength if earth else 0.0
+            p[key] = dr.opaque(col if self.earth_directional else mi.Float, val)
+            p["earthshine.sampling_weight"] = 1.0 if earth else 0.0
+        p.update()

@@ -22,7 +22,7 @@ from typing import Iterator
 import numpy as np
 
 from pipeline import sensor as snr
-from pipeline.io import write_json
+from pipeline.io import atomic_path, write_json
 from pipeline.labels import CornerLabeller, frame_to_json, model_json
 from pipeline.render import TargetRenderer, jit_misses
 from pipeline.truth import Truth
@@ -40,6 +40,7 @@ class RenderedFrame:
     render_s: float
     skipped: bool
     jit_misses: int
+    radiance: tuple[np.ndarray, np.ndarray] | None = None   # (left, right) if kept
 
 
 def frame_name(index: int) -> str:
@@ -63,8 +64,10 @@ def camera_json(renderer: TargetRenderer, scn: Scenario) -> dict:
 
 
 def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
-                renderer: TargetRenderer | None = None) -> Iterator[RenderedFrame]:
-    """Render (or skip, if done) every truth frame; yields each frame once it is on disk.
+                renderer: TargetRenderer | None = None,
+                keep_radiance: bool = False) -> Iterator[RenderedFrame]:
+    """Render (or skip, if done) every truth frame; yields each frame once it is on disk
+    (with its radiance images if ``keep_radiance``).
 
     labels.json is (re)written when the generator finishes or is closed, for the frames
     reached so far.
@@ -113,7 +116,8 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             write_json(meta_path, {"frame": k, "t_s": float(truth.t[k]), "exposure_s": exposure,
                                    "render_s": render_s, "jit_misses": misses})
             frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids, exposure_s=exposure))
-            yield RenderedFrame(k, float(truth.t[k]), paths, exposure, render_s, False, misses)
+            yield RenderedFrame(k, float(truth.t[k]), paths, exposure, render_s, False, misses,
+                                radiance if keep_radiance else None)
             exposure = ae.next(dn["left"], exposure)
     finally:
         write_json(out_dir / "labels.json", {"model": model_json(renderer.model),
@@ -151,3 +155,57 @@ def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),
             "resolution_px": [renderer.rig.width, renderer.rig.height],
             "spp": scn.render.spp}
+
+
+def make_preview(scn: Scenario, truth: Truth, path: str | Path, frame: int = 0,
+                 width_px: int = 960, seed: int = 0) -> dict:
+    """Render one stereo pair, draw its labelled corners and write a side-by-side PNG.
+
+    Visible corners: green circle with the id (Table 2 ids in yellow); in the image but
+    hidden: small red cross.  The pair is downscaled to ``width_px`` in all.  Returns the
+    render timing and the file size.
+    """
+    import cv2
+
+    renderer = TargetRenderer(scn)
+    s_cfg, c_cfg = scn.render.sensor, scn.camera
+    renderer.set_frame(truth.R_cam_from_body[frame], truth.p_com_cam[frame],
+                       renderer.light_for(truth.sun_cam[frame], truth.earth_cam[frame],
+                                          bool(truth.eclipse[frame])))
+    t0 = time.perf_counter()
+    radiance = renderer.render(seed=seed)
+    render_s = time.perf_counter() - t0
+    lab = CornerLabeller(renderer.model, renderer.rig).frame(
+        truth.R_cam_from_body[frame], truth.p_com_cam[frame], truth.sun_cam[frame],
+        bool(truth.eclipse[frame]))
+    rng = np.random.default_rng([seed, frame])
+    table2 = {f.id for f in scn.target.features}
+    half = width_px // 2
+    scale = half / renderer.rig.width
+    tiles = []
+    for cam, rad in zip(("left", "right"), radiance):
+        dn = snr.digitise(rad, s_cfg, c_cfg.focal_length_mm, c_cfg.pixel_size_um,
+                          s_cfg.exposure_s, rng).astype(np.float64)
+        img8 = np.clip(dn / (2 ** s_cfg.bit_depth - 1) * 255.0, 0, 255).astype(np.uint8)
+        small = cv2.resize(img8, (half, int(round(renderer.rig.height * scale))),
+                           interpolation=cv2.INTER_AREA)
+        tile = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
+        c = lab["cameras"][cam]
+        for cid, uv, vis, inside in zip(renderer.model.corners(), c["uv_px"], c["visible"],
+                                        c["in_image"]):
+            p = tuple(int(round(x)) for x in (uv + 0.5) * scale - 0.5)
+            if vis:
+                colour = (0, 230, 255) if cid[0] in table2 else (60, 220, 60)
+                cv2.circle(tile, p, 4, colour, 1, cv2.LINE_AA)
+                if cid[0] in table2:
+                    cv2.putText(tile, str(cid[0]), (p[0] + 5, p[1] - 5),
+                                cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+            elif inside:
+                cv2.drawMarker(tile, p, (40, 40, 230), cv2.MARKER_TILTED_CROSS, 5, 1)
+        cv2.putText(tile, cam, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1,
+                    cv2.LINE_AA)
+        tiles.append(tile)
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), np.hstack(tiles), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return {"render_s": render_s, "resolution_px": [renderer.rig.width, renderer.rig.height],
+            "spp": scn.render.spp, "bytes": Path(path).stat().st_size}

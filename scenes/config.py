@@ -279,7 +279,12 @@ class RenderConfig(_Model):
                      "cuda_ad_mono"] = "llvm_ad_rgb"
     threads: Annotated[int, Field(ge=0)] = 0           # 0: drjit's default (all cores)
     write_exr: bool = True                             # images/*/NNNNNN.exr (radiance)
+    # Earthshine as a uniform-radiance Earth disc ("envmap": soft, but Monte Carlo noise on
+    # glossy MLI at low spp) or as one directional light of the disc's normal irradiance
+    # from the Earth's centre ("directional": noise-free, hard-shadowed approximation)
+    earthshine_model: Literal["directional", "envmap"] = "directional"
     earthshine_map_px: tuple[Annotated[int, Field(ge=8)], Annotated[int, Field(ge=4)]] = (256, 128)
+    earthshine_spp: Annotated[int, Field(gt=0)] | None = None   # Earth pass; None: spp // 4
     sensor: SensorConfig = SensorConfig()
 
     @field_validator("roi_px")

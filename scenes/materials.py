@@ -102,11 +102,21 @@ def target_shapes(material_files: dict[str, str]) -> dict:
             for m, path in material_files.items()}
 
 
-def lights(earth_map: np.ndarray | None) -> dict:
-    """Sun (directional) and optionally the Earthshine envmap; values set per frame."""
+def earthshine_irradiance(radiance_w_m2_sr: float, half_angle_rad: float) -> float:
+    """Irradiance [W/m²] on a surface facing the centre of a uniform disc of radiance L and
+    angular radius α: E = π L sin²α (the directional Earthshine model)."""
+    return float(np.pi * radiance_w_m2_sr * np.sin(half_angle_rad) ** 2)
+
+
+def lights(earth_map: np.ndarray | None, earth_directional: bool = False) -> dict:
+    """Sun (directional) and optionally Earthshine (an envmap holding ``earth_map``, or a
+    directional light); directions and strengths are set per frame."""
     d = {"sun": {"type": "directional", "to_world": sun_to_world([0.0, 0.0, -1.0]),
                  "irradiance": {"type": "rgb", "value": [SOLAR_IRRADIANCE_W_M2] * 3}}}
-    if earth_map is not None:
+    if earth_directional:
+        d["earthshine"] = {"type": "directional", "to_world": sun_to_world([0.0, 1.0, 0.0]),
+                           "irradiance": {"type": "rgb", "value": [1.0] * 3}}
+    elif earth_map is not None:
         d["earthshine"] = {"type": "envmap", "bitmap": earth_map, "scale": 1.0,
                            "to_world": earth_to_world([0.0, 1.0, 0.0])}
     return d

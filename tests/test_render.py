@@ -80,8 +80,9 @@ def test_eclipse_without_earthshine_is_dark_and_sun_lights_it(truth3):
         assert (im.mean(axis=2) > 20.0).mean() > 0.2
 
 
-def test_earthshine_alone_lights_the_target_faintly(truth3):
-    r = _renderer(small(64, 8))
+@pytest.mark.parametrize("model", ["directional", "envmap"])
+def test_earthshine_alone_lights_the_target_faintly(truth3, model):
+    r = _renderer(small(64, 8, **{"render.earthshine_model": model}))
     k = 0
     light = r.light_for(truth3.sun_cam[k], -truth3.sun_cam[k], eclipse=True)  # full Earth
     r.set_frame(truth3.R_cam_from_body[k], truth3.p_com_cam[k], light)
@@ -93,9 +94,9 @@ def test_earthshine_alone_lights_the_target_faintly(truth3):
 def test_sequence_files_seeds_resume_and_no_recompiles(tmp_path, truth3):
     import json
     from pipeline import sensor as snr
-    from pipeline.render import TargetRenderer
-    from pipeline.render_run import render_sequence
-    scn = small(72, 3)          # a size no other test uses: its kernels are not cached yet
+    from pipeline.render_run import iter_render, render_sequence
+    # settings no other test uses, so that this process has not compiled its kernels yet
+    scn = small(72, 3, **{"render.max_depth": 7, "render.earthshine_spp": 2})
     a = render_sequence(scn, truth3, tmp_path / "a", seed=3, progress=False)
     # kernels compile on the first frame only (KernelHistory: every JIT entry a cache hit)
     assert a["frames_rendered"] == 3 and a["jit_misses_after_first_frame"] == 0
@@ -109,13 +110,12 @@ def test_sequence_files_seeds_resume_and_no_recompiles(tmp_path, truth3):
             pa, pb, pc = (tmp_path / d / "images" / cam / f"{k:06d}.png" for d in "abc")
             assert pa.read_bytes() == pb.read_bytes()
             assert pa.read_bytes() != pc.read_bytes()
-    # EXR read back equals the rendered radiance (re-rendered by a fresh scene, same seed)
-    r = TargetRenderer(scn)
-    r.set_frame(truth3.R_cam_from_body[1], truth3.p_com_cam[1],
-                r.light_for(truth3.sun_cam[1], truth3.earth_cam[1], bool(truth3.eclipse[1])))
-    left, right = r.render(seed=3 * 1_000_003 + 1)
-    assert np.array_equal(snr.read_exr(tmp_path / "a/images/left/000001.exr"), left)
-    assert np.array_equal(snr.read_exr(tmp_path / "a/images/right/000001.exr"), right)
+    # EXR read back equals the rendered radiance, bit for bit
+    frames = list(iter_render(scn, truth3, tmp_path / "d", seed=3, keep_radiance=True))
+    for f in frames:
+        for cam, rad in zip(("left", "right"), f.radiance):
+            assert np.array_equal(snr.read_exr(f.png[cam].with_suffix(".exr")), rad)
+    assert max(float(f.radiance[0].max()) for f in frames) > 10.0   # not a black image
     # resumable: a second run skips everything; a lost frame is redone identically
     again = render_sequence(scn, truth3, tmp_path / "a", seed=3, progress=False)
     assert again["frames_skipped"] == 3 and again["frames_rendered"] == 0
