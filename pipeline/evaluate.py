@@ -398,7 +398,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
         n_feat = np.bincount(frames, minlength=n_frames)
     few = np.asarray(n_feat) < 3
     ids = meas["id"].astype(int)
-    lengths = np.array([len(np.unique(frames[ids == i])) for i in np.unique(ids)])
+    pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
+    lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)

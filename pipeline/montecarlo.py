@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, run_series  # noqa: E402
-from pipeline.io import atomic_path, write_json  # noqa: E402
+from pipeline.io import atomic_path, write_json, write_text  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
@@ -50,7 +50,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     feature_map.json and scenario.toml in run_dir.  Seeds are first_seed … first_seed+N−1
     (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
     holds estimates.csv and covariances.npz is not run again.
-    Writes ``out_dir/consistency.json`` and ``out_dir/consistency.png``; returns the dict.
+    Writes ``out_dir/consistency.json``, ``consistency.png`` and ``consistency.md``; returns
+    the dict.  Example run_fn: ``lambda s, d: run_scenario(s, "synthetic", d, report=False)``.
     """
     if n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
@@ -89,6 +90,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
             "window_s": [float(t[win][0]), float(t[win][-1])] if win.any() else None}
     write_json(out_dir / "consistency.json", result)
     consistency_figure(result, out_dir / "consistency.png")
+    from pipeline.report import consistency_section
+    write_text(out_dir / "consistency.md", consistency_section(result)
+               + "\n![ANEES and ANIS](consistency.png)\n")
     return result
 
 

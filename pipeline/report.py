@@ -418,22 +418,30 @@ def consistency_section(c: Mapping) -> str:
             b = blk.get(q)
             if not b:
                 continue
-            rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(b["average"]),
-                         f"{b['band'][0]:.2f} – {b['band'][1]:.2f}",
-                         _fmt(b["frac_steps_inside_band"]), "yes" if b["inside"] else "no"])
-    return (f"## Monte Carlo consistency ({c.get('n_runs')} runs)\n\n"
+            avg, (lo, hi) = b["average"], b["band"]
+            verdict = ("—" if avg is None else "consistent" if lo <= avg <= hi else
+                       "overconfident (P too small)" if avg > hi else "conservative (P too large)")
+            rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(avg),
+                         f"{lo:.2f} – {hi:.2f}", _fmt(b["frac_steps_inside_band"]), verdict])
+    return (f"## Monte Carlo consistency ({c.get('n_runs')} runs, measurement noise "
+            f"'{c.get('measurement_noise')}')\n\n"
             f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "
             f"compared with chi2.ppf([0.025, 0.975], N·dof)/N; 'average' is its mean over "
             f"the window, 'inside' whether that mean lies in the band.\n\n"
             + _table(["filter", "statistic", "dof", "average", "95 % band (N runs)",
-                      "fraction of steps inside", "inside"], rows) + "\n")
+                      "fraction of steps inside", "verdict"], rows) + "\n")
 
 
-def build_report(run_dir: str | Path, compare_to=None) -> Path:
-    """Evaluate ``run_dir``, write metrics.json, figures/*.png and report.md; returns it."""
+def build_report(run_dir: str | Path, compare_to=None,
+                 consistency: str | Path | None = None) -> Path:
+    """Evaluate ``run_dir``, write metrics.json, figures/*.png and report.md; returns it.
+
+    compare_to: another run directory (or {label: dir}) shown side by side, e.g. the
+    synthetic sibling of a rendered run; consistency: a Monte Carlo consistency.json.
+    """
     run_dir = Path(run_dir)
     run, s, assoc = run_series(run_dir)
     m = compute_metrics(run, s, assoc)
     write_json(run_dir / "metrics.json", m)
     make_figures(run_dir, run, s, assoc)
-    return write_report(run_dir, compare_to, metrics=m)
+    return write_report(run_dir, compare_to, metrics=m, consistency=consistency)

@@ -63,6 +63,7 @@ def test_monte_carlo_consistency(tmp_path, small):
     n = 20
     c = monte_carlo(scn, n, tmp_path / "ok", run_fn)
     assert (tmp_path / "ok" / "consistency.json").exists()
+    assert (tmp_path / "ok" / "consistency.md").read_text().count("| consistent |") == 6
     assert (tmp_path / "ok" / "consistency.png").stat().st_size > 10_000
     for f, dof in (("kf", 9), ("ekf", 11), ("ukf", 11)):
         b = c["filters"][f]["nees"]
