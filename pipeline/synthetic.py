@@ -69,13 +69,17 @@ class SyntheticMeasurer:
         self.rig = rig
         self.sigma_px = scn.camera.pixel_noise_px
         self.culling = scn.synthetic.visibility_culling
+        self.image_bounds = scn.synthetic.image_bounds
         self.loss_t = {e.id: e.t_s for e in scn.synthetic.feature_loss}
         self.rng = rng
 
     def visible(self, t: float, R_cam_from_body: np.ndarray, p_com_cam: np.ndarray,
                 uv_l, z_l, uv_r, z_r) -> np.ndarray:
-        """(N,) bool: features measured at time t (in both images, not lost, facing us)."""
-        ok = self.rig.in_image(uv_l, z_l) & self.rig.in_image(uv_r, z_r)
+        """(N,) bool: features measured at time t (in front of both cameras, inside both
+        images unless ``synthetic.image_bounds`` is off, not lost, facing us if culling)."""
+        ok = (z_l > 0) & (z_r > 0)
+        if self.image_bounds:
+            ok &= self.rig.in_image(uv_l, z_l) & self.rig.in_image(uv_r, z_r)
         ok &= np.array([t < self.loss_t.get(int(i), np.inf) for i in self.ids])
         if self.culling:
             p_cam = self.p_body @ R_cam_from_body.T + p_com_cam

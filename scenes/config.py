@@ -204,7 +204,8 @@ class FeatureLoss(_Model):
 
 
 class SyntheticConfig(_Model):
-    visibility_culling: bool = False
+    image_bounds: bool = True          # drop points outside either image
+    visibility_culling: bool = False   # drop points on faces turned away from the camera
     feature_loss: tuple[FeatureLoss, ...] = ()
 
 

@@ -9,9 +9,20 @@ from pipeline.rig import StereoRig
 from pipeline.synthetic import SyntheticMeasurer
 
 
-def test_feature_loss_and_ids(paper, paper_truth):
+def test_paper_mode_keeps_points_in_view(paper, paper_truth):
+    """As in the paper: all six points until point 1 is lost at 10 s, then five."""
     rig = StereoRig.from_config(paper.camera)
     m = SyntheticMeasurer(paper, rig, np.random.default_rng(0))
+    tr = paper_truth
+    for k in range(0, len(tr), 7):
+        ids = m.measure(tr.t[k], tr.R_cam_from_body[k], tr.p_com_cam[k]).frame.ids.tolist()
+        assert ids == ([1, 2, 3, 4, 5, 6] if tr.t[k] < 10.0 else [2, 3, 4, 5, 6])
+
+
+def test_feature_loss_and_image_bounds(paper, paper_truth):
+    scn = paper.with_overrides(**{"synthetic.image_bounds": True})
+    rig = StereoRig.from_config(scn.camera)
+    m = SyntheticMeasurer(scn, rig, np.random.default_rng(0))
     tr = paper_truth
     ids = [m.measure(tr.t[k], tr.R_cam_from_body[k], tr.p_com_cam[k]).frame.ids.tolist()
            for k in range(0, 301)]                                    # 0 ... 30 s
