@@ -7,6 +7,9 @@ camera adds the translation of its centre in cam.  Mitsuba takes a field of view
 with fov_axis='x', tan(fov/2) = (W/2)/f_px; its film's continuous pixel coordinates put
 pixel centres at i + 1/2, so the film centre W/2 is OpenCV's (W-1)/2.
 
+A region of interest (``render.roi_px``) is its own small film with the principal point
+moved (``roi_rig``), never a film crop: changing ``film.crop_offset`` recompiles kernels.
+
 Per frame only the target's vertex positions, the sun's direction and irradiance and the
 Earthshine map's orientation and scale change (``mi.traverse`` + ``update()``); film sizes
 stay fixed, so the JIT kernels compile once (see :func:`jit_misses` and the test).
@@ -65,18 +68,46 @@ def camera_to_world(rig: StereoRig, camera: str) -> np.ndarray:
 
 
 def sensor_dict(rig: StereoRig, camera: str, spp: int) -> dict:
-    """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area)."""
-    cx, cy = rig.K[0, 2], rig.K[1, 2]
-    if abs(cx - (rig.width - 1) / 2.0) > 1e-9 or abs(cy - (rig.height - 1) / 2.0) > 1e-9:
-        raise ValueError("the renderer supports a centred principal point only")
+    """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area).
+
+    The principal point (cx, cy) may sit anywhere (a region of interest is a small film
+    whose K has a shifted principal point): Mitsuba's ``principal_point_offset_x`` moves
+    the image by -offset·W pixels, so offset = -(cx + 1/2 - W/2) / W (same for y).
+    """
     if abs(rig.K[0, 0] - rig.K[1, 1]) > 1e-9 * rig.K[0, 0]:
         raise ValueError("the renderer supports square pixels only (fx == fy)")
+    cx, cy = rig.K[0, 2], rig.K[1, 2]
     return {"type": "perspective", "fov": camera_fov_deg(rig), "fov_axis": "x",
+            "principal_point_offset_x": -(cx + 0.5 - rig.width / 2.0) / rig.width,
+            "principal_point_offset_y": -(cy + 0.5 - rig.height / 2.0) / rig.height,
             "near_clip": 0.05, "far_clip": 1000.0,
             "to_world": camera_to_world(rig, camera),
             "film": {"type": "hdrfilm", "width": rig.width, "height": rig.height,
                      "rfilter": {"type": "box"}, "pixel_format": "rgb"},
             "sampler": {"type": "independent", "sample_count": spp}}
+
+
+def roi_rig(rig: StereoRig, roi_px: tuple[int, int, int, int] | None) -> StereoRig:
+    """The rig seen through a region of interest (x0, y0, width, height) [px] of ``rig``'s
+    pixel grid: same cameras, film of the ROI's size, principal point shifted by (-x0, -y0).
+    Pixel (u, v) of the ROI image is pixel (u + x0, v + y0) of the full image."""
+    if roi_px is None:
+        return rig
+    x0, y0, w, h = roi_px
+    if x0 + w > rig.width or y0 + h > rig.height:
+        raise ValueError(f"render.roi_px {list(roi_px)} reaches outside the "
+                         f"{rig.width}x{rig.height} image")
+    K = rig.K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return StereoRig(K=K, width=int(w), height=int(h), R_cam_from_chs=rig.R_cam_from_chs,
+                     c_left_chs=rig.c_left_chs, c_right_chs=rig.c_right_chs)
+
+
+def render_rig(scn: Scenario) -> StereoRig:
+    """The rig the renderer films: camera at ``render.resolution_px``, then ``roi_px``."""
+    return roi_rig(StereoRig.from_config(scn.camera, scn.render.resolution_px),
+                   scn.render.roi_px)
 
 
 def _to_mitsuba(mi, node):
@@ -100,9 +131,6 @@ def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig):
     Sensors are ``left`` (index 0) and ``right`` (index 1).
     """
     mi, _ = mitsuba(cfg.variant, cfg.threads)
-    if cfg.roi_px is not None:
-        raise ValueError("render.roi_px: regions of interest are not implemented yet; "
-                         "remove the key to render the full frame")
     scene = {"type": "scene",
              "integrator": ({"type": "path", "max_depth": cfg.max_depth}
                             if cfg.integrator == "path" else {"type": "direct"}),
@@ -152,7 +180,7 @@ class TargetRenderer:
                  work_dir: str | Path | None = None):
         self.scn = scn
         self.cfg = scn.render
-        self.rig = StereoRig.from_config(scn.camera, self.cfg.resolution_px)
+        self.rig = render_rig(scn)
         self.model = model or build_target(scn.target.model, scn.target.features)
         self._tmp = None
         if work_dir is None:

@@ -22,7 +22,7 @@ from typing import Iterator
 import numpy as np
 
 from pipeline import sensor as snr
-from pipeline.io import atomic_path, write_json
+from pipeline.io import atomic_path, write_json, write_text
 from pipeline.labels import CornerLabeller, frame_to_json, model_json
 from pipeline.render import TargetRenderer, jit_misses
 from pipeline.truth import Truth
@@ -120,8 +120,10 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                                 radiance if keep_radiance else None)
             exposure = ae.next(dn["left"], exposure)
     finally:
-        write_json(out_dir / "labels.json", {"model": model_json(renderer.model),
-                                             "frames": frames})
+        # compact (one line): ~25 kB per frame instead of ~120 kB indented
+        write_text(out_dir / "labels.json",
+                   json.dumps({"model": model_json(renderer.model), "frames": frames},
+                              separators=(",", ":")) + "\n")
 
 
 def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,

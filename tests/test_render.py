@@ -31,13 +31,19 @@ def test_mitsuba_to_opencv_flip_and_fov():
     np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.0], atol=1e-12)   # baseline along +x_cam
 
 
-def test_bright_spheres_land_where_cv2_projects_them():
-    """Pins the axis flip and the half-pixel convention: <= 0.1 px in both cameras."""
+@pytest.mark.parametrize("roi", [None, (40, 72, 160, 112)])
+def test_bright_spheres_land_where_cv2_projects_them(roi):
+    """Pins the axis flip and the half-pixel convention: <= 0.1 px in both cameras; with a
+    region of interest, against the full 256^2 camera's pixel grid shifted by (x0, y0)."""
     import cv2
-    from pipeline.render import load_scene, render_pair
+    from pipeline.render import load_scene, render_pair, render_rig
     from pipeline.rig import StereoRig
-    scn = small(256, 64)
-    rig = StereoRig.from_config(scn.camera, scn.render.resolution_px)
+    scn = small(256, 64, **{"render.roi_px": roi})
+    rig = render_rig(scn)
+    full = StereoRig.from_config(scn.camera, scn.render.resolution_px)
+    if roi is not None:
+        assert (rig.width, rig.height) == roi[2:]
+        np.testing.assert_allclose(rig.K[:2, 2], full.K[:2, 2] - roi[:2], atol=1e-12)
     centres = np.array([[0.0, 0.0, 10.0], [0.62, -0.45, 9.0], [-0.35, 0.5, 11.0],
                         [0.25, 0.3, 8.5], [-0.4, -0.4, 9.5]])
     radius = 0.05
@@ -49,9 +55,14 @@ def test_bright_spheres_land_where_cv2_projects_them():
     images = render_pair(scene, seed=5)
     for cam, img in zip(("left", "right"), images):
         R, t = rig.extrinsics(cam)
-        uv_cv, _ = cv2.projectPoints(centres, cv2.Rodrigues(R)[0], t, rig.K, np.zeros(5))
+        uv_cv, _ = cv2.projectPoints(centres, cv2.Rodrigues(R)[0], t, full.K, np.zeros(5))
+        if roi is not None:
+            uv_cv = uv_cv - np.array(roi[:2], float)     # full-grid pixel -> ROI pixel
         gray = img.mean(axis=2)
-        for uv in uv_cv.reshape(-1, 2):
+        uv_all = uv_cv.reshape(-1, 2)
+        inside = ((uv_all >= 11) & (uv_all < np.array([rig.width, rig.height]) - 11)).all(1)
+        assert inside.sum() >= 3, (cam, uv_all)
+        for uv in uv_all[inside]:
             u0, v0 = np.rint(uv).astype(int)
             win = gray[v0 - 10:v0 + 11, u0 - 10:u0 + 11]
             assert win.sum() > 50.0, (cam, uv)        # the ball is there at all
