@@ -67,7 +67,7 @@ def camera_to_world(rig: StereoRig, camera: str) -> np.ndarray:
     return materials.homogeneous(R.T @ R_CAM_FROM_MITSUBA, c_cam)
 
 
-def sensor_dict(rig: StereoRig, camera: str, spp: int) -> dict:
+def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False) -> dict:
     """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area).
 
     The principal point (cx, cy) may sit anywhere (a region of interest is a small film
@@ -83,7 +83,8 @@ def sensor_dict(rig: StereoRig, camera: str, spp: int) -> dict:
             "near_clip": 0.05, "far_clip": 1000.0,
             "to_world": camera_to_world(rig, camera),
             "film": {"type": "hdrfilm", "width": rig.width, "height": rig.height,
-                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                     "rfilter": {"type": "box"},
+                     "pixel_format": "luminance" if mono else "rgb"},
             "sampler": {"type": "independent", "sample_count": spp}}
 
 
@@ -134,15 +135,16 @@ def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig):
     scene = {"type": "scene",
              "integrator": ({"type": "path", "max_depth": cfg.max_depth}
                             if cfg.integrator == "path" else {"type": "direct"}),
-             "left": sensor_dict(rig, "left", cfg.spp),
-             "right": sensor_dict(rig, "right", cfg.spp)}
+             "left": sensor_dict(rig, "left", cfg.spp, "mono" in cfg.variant),
+             "right": sensor_dict(rig, "right", cfg.spp, "mono" in cfg.variant)}
     scene.update(content)
     return mi.load_dict(_to_mitsuba(mi, scene))
 
 
 def render_pair(scene, seed: int, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Left and right radiance images, (H, W, C) float32 [W/(m² sr)]."""
-    mi, _ = mitsuba(_mi.variant() if _mi is not None else "llvm_ad_rgb")
+    """Left and right radiance images, (H, W, C) float32 [W/(m² sr)] of a scene built by
+    :func:`load_scene`; ``spp`` None uses the sensors' sample count."""
+    mi = _mi
     out = []
     for k in range(2):
         img = mi.render(scene, sensor=k, seed=(2 * seed + k) % 2**32, spp=spp or 0)

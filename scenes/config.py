@@ -276,8 +276,8 @@ class RenderConfig(_Model):
     integrator: Literal["path", "direct"] = "path"
     max_depth: Annotated[int, Field(ge=1)] = 4
     roi_px: tuple[int, int, int, int] | None = None   # x0, y0, width, height
-    variant: Literal["llvm_ad_rgb", "llvm_ad_mono", "scalar_rgb", "cuda_ad_rgb",
-                     "cuda_ad_mono"] = "llvm_ad_rgb"
+    variant: Literal["llvm_ad_rgb", "llvm_ad_mono", "cuda_ad_rgb",
+                     "cuda_ad_mono"] = "llvm_ad_rgb"    # mono: panchromatic luminance
     threads: Annotated[int, Field(ge=0)] = 0           # 0: drjit's default (all cores)
     write_exr: bool = True                             # images/*/NNNNNN.exr (radiance)
     # Earthshine as a uniform-radiance Earth disc ("envmap": soft, but Monte Carlo noise on

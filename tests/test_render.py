@@ -139,3 +139,34 @@ def test_sequence_files_seeds_resume_and_no_recompiles(tmp_path, truth3):
     assert len(labels["frames"]) == 3
     cam = json.loads((tmp_path / "a/camera.json").read_text())
     assert cam["width"] == 72 and cam["sensor"]["bit_depth"] == scn.render.sensor.bit_depth
+
+
+def test_rendered_flat_field_png_follows_the_sensor_model(tmp_path):
+    """A Lambertian plane lit head-on by the sun renders L = ρ E_sun / π exactly; its PNG's
+    mean and variance are the shot + read noise prediction."""
+    from pipeline import sensor as snr
+    from pipeline.render import load_scene, render_pair, render_rig
+    from scenes import materials
+    scn = small(128, 4)
+    rig = render_rig(scn)
+    rho = 0.5
+    content = materials.lights(None)
+    content["sun"]["to_world"] = materials.sun_to_world([0.0, 0.0, -1.0])   # from behind
+    content["plane"] = {"type": "rectangle", "to_world": materials.homogeneous(
+        np.diag([20.0, 20.0, -1.0]) @ np.diag([1.0, -1.0, 1.0]), [0.0, 0.0, 6.0]),
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [rho] * 3}}}
+    left, _ = render_pair(load_scene(content, rig, scn.render), seed=0, spp=4)
+    L_expected = rho * materials.SOLAR_IRRADIANCE_W_M2 / np.pi      # 216.6 W/(m^2 sr)
+    assert np.abs(left - L_expected).max() < 1e-3 * L_expected
+    s = scn.render.sensor
+    dn = snr.digitise(left, s, scn.camera.focal_length_mm, scn.camera.pixel_size_um,
+                      s.exposure_s, np.random.default_rng(11))
+    snr.write_png(tmp_path / "flat.png", dn, s.bit_depth)
+    back = snr.read_png(tmp_path / "flat.png", s.bit_depth).astype(float)
+    mu_e = L_expected * snr.electrons_per_radiance(s, scn.camera.focal_length_mm,
+                                                   scn.camera.pixel_size_um, s.exposure_s)
+    assert 1000.0 < mu_e < 0.8 * s.full_well_e          # unsaturated, well exposed
+    mean_pred, var_pred = snr.predicted_dn_stats(mu_e, s)
+    n = back.size
+    assert abs(back.mean() - mean_pred) < 4.0 * np.sqrt(var_pred / n) + 0.01
+    assert abs(back.var(ddof=1) / var_pred - 1.0) < 4.0 * np.sqrt(2.0 / n)
