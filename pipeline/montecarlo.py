@@ -49,7 +49,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     run_fn(scn_with_seed, run_dir) must leave truth.csv, estimates.csv, covariances.npz,
     feature_map.json and scenario.toml in run_dir.  Seeds are first_seed … first_seed+N−1
     (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
-    holds estimates.csv and covariances.npz is not run again.
+    holds estimates.csv and covariances.npz is not run again.  A run_fn that raises (e.g. a
+    filter whose covariance stops being positive definite) is listed in ``failed_runs``
+    and left out of the averages; N is the number of runs that finished.
     Writes ``out_dir/consistency.json``, ``consistency.png`` and ``consistency.md``; returns
     the dict.  Example run_fn: ``lambda s, d: run_scenario(s, "synthetic", d, report=False)``.
     """
@@ -60,12 +62,16 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     nees = {"kf": [], **{f: [] for f in FILTERS}}
     nis = {"kf": [], **{f: [] for f in FILTERS}}
     t = None
-    run_dirs = []
+    run_dirs, seeds, failed = [], [], []
     for seed in range(seed0, seed0 + n_seeds):
         run_dir = out_dir / f"seed_{seed:06d}"
         done = (run_dir / "estimates.csv").exists() and (run_dir / "covariances.npz").exists()
         if not (resume and done):
-            run_fn(scn.with_overrides(**{"run.seed": seed}), run_dir)
+            try:
+                run_fn(scn.with_overrides(**{"run.seed": seed}), run_dir)
+            except Exception as exc:       # a diverged filter is a result, not a crash
+                failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
+                continue
         run, s, _ = run_series(run_dir)
         if t is None:
             t = s.t
@@ -77,10 +83,14 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
             nees[f].append(s.rot[f]["nees"])
             nis[f].append(np.asarray(s.rot[f]["nis"], float))
         run_dirs.append(run_dir.name)
+        seeds.append(seed)
+    if not seeds:
+        raise RuntimeError(f"monte_carlo: all {n_seeds} runs failed; first: {failed[0]['error']}")
     ev = scn.evaluation
     kf_win = t >= ev.convergence_s
     rot_win = (t >= ev.rotation_window_s[0]) & (t <= ev.rotation_window_s[1])
-    result = {"n_runs": n_seeds, "seeds": list(range(seed0, seed0 + n_seeds)),
+    result = {"n_runs": len(seeds), "n_requested": n_seeds, "seeds": seeds,
+              "failed_runs": failed,
               "measurement_noise": scn.estimation.measurement_noise,
               "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
     for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:

@@ -428,6 +428,10 @@ def consistency_section(c: Mapping) -> str:
             f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "
             f"compared with chi2.ppf([0.025, 0.975], N·dof)/N; 'average' is its mean over "
             f"the window, 'inside' whether that mean lies in the band.\n\n"
+            + (f"**{len(c['failed_runs'])} of {c.get('n_requested')} runs failed** and are "
+               f"left out: " + "; ".join(f"seed {f['seed']}: {f['error']}"
+                                         for f in c["failed_runs"]) + "\n\n"
+               if c.get("failed_runs") else "")
             + _table(["filter", "statistic", "dof", "average", "95 % band (N runs)",
                       "fraction of steps inside", "verdict"], rows) + "\n")
 

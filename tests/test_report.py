@@ -70,6 +70,15 @@ def test_monte_carlo_consistency(tmp_path, small):
         assert b["band"] == pytest.approx(list(chi2_band(dof, n)), abs=1e-12)
         assert b["inside"], (f, b["average"], b["band"])
         assert b["frac_steps_inside_band"] >= 0.85
+    # a run that fails is reported and left out of the averages
+    def flaky(s, d):
+        if s.run.seed == 1:
+            raise RuntimeError("ukf predict t=3.0s: covariance is not positive definite")
+        run_fn(s, d)
+    c = monte_carlo(scn, 3, tmp_path / "flaky", flaky, first_seed=0)
+    assert c["n_runs"] == 2 and c["seeds"] == [0, 2]
+    assert c["failed_runs"][0]["seed"] == 1
+    assert "1 of 3 runs failed" in (tmp_path / "flaky" / "consistency.md").read_text()
     # errors 1.5x the stated σ: NEES ≈ 2.25 dof, outside the band
     bad = monte_carlo(scn, n, tmp_path / "bad", lambda s, d: run_fn(s, d, 1.5))
     assert not bad["filters"]["ukf"]["nees"]["inside"]
