@@ -487,11 +487,13 @@ def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray]) -> Targe
     """Bring the truth into the filters' frames (see the module docstring)."""
     ids = [int(i) for i in run.fmap["frame_ids"]]
     missing = [i for i in ids if i not in body_pos]
-    if missing:
-        raise ValueError(f"{run.run_dir}: frame feature ids {missing} have no true body "
-                         f"position (not associated with a model corner)")
-    p1, p2, p3 = (body_pos[i] for i in ids)
-    R_fb = triad_R_frame_from_x(p1, p2, p3)                           # eq. (2), in body
+    if not missing:
+        p1, p2, p3 = (body_pos[i] for i in ids)
+        R_fb = triad_R_frame_from_x(p1, p2, p3)                       # eq. (2), in body
+    else:
+        R_fb, p1 = _frame_from_map(run, body_pos)
+        run.warnings.append(f"feature_map.json: frame ids {missing} match no model corner; "
+                            f"Σf,0 truth taken from a fit of the map to the corners instead")
     idx = _truth_index(run.truth["t"], run.est["t"])
     T = {k: v[idx] for k, v in run.truth.items()}
     q_be = np.column_stack([T[f"q_body_from_eci_{a}"] for a in "wxyz"])
@@ -506,6 +508,26 @@ def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray]) -> Targe
                        rhodot=np.column_stack([T[f"rhodot_{a}_m_s"] for a in AXES]),
                        b_tgt=b, ratios_tgt=matrix_to_ratios(R_fb @ J @ R_fb.T),
                        ratios_body=matrix_to_ratios(J), p_origin_body=np.asarray(p1, float))
+
+
+def _frame_from_map(run: RunData, body_pos: dict[int, np.ndarray]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """R_feat0_from_body (3, 3) and the feat0 origin in body (3,) [m] fitted to the map.
+
+    Least-squares rigid fit (Wahba, via Rotation.align_vectors) of the mapped points
+    (points_feat0_m) to the true body positions of the corners their tracks stand for.
+    """
+    pts = {int(k): np.asarray(v, float) for k, v in (run.fmap.get("points_feat0_m") or {}).items()}
+    common = [i for i in pts if i in body_pos]
+    if len(common) < 3:
+        raise ValueError(f"{run.run_dir}: fewer than 3 mapped features match a model corner; "
+                         f"cannot relate Σf,0 to the body frame")
+    F = np.array([pts[i] for i in common])
+    B = np.array([body_pos[i] for i in common])
+    f0, b0 = F.mean(axis=0), B.mean(axis=0)
+    rot, _ = Rotation.align_vectors(F - f0, B - b0)                  # maps body -> feat0
+    R_fb = rot.as_matrix()
+    return R_fb, b0 - R_fb.T @ f0
 
 
 def _truth_index(t_truth: np.ndarray, t_est: np.ndarray, tol_s: float = 1e-6) -> np.ndarray:

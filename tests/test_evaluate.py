@@ -301,3 +301,16 @@ def test_association_rejects_far_detections(tmp_path, small):
     assert np.all(a["corner_left"] == -1)
     a = associate_detections(run.meas, run.labels)
     assert a["track_map"] == {100 + i: i for i in range(1, 7)}
+
+
+def test_frame_truth_falls_back_to_map_fit(tmp_path, small):
+    """A frame id that matches no model corner: Σf,0 truth from fitting the map instead."""
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    fm = json.loads((tmp_path / "feature_map.json").read_text())
+    fm["frame_ids"] = [999, 102, 103]             # 999: no such track
+    write_json(tmp_path / "feature_map.json", fm)
+    m = evaluate_run(tmp_path)
+    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-12)
+    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
+    assert any("999" in w for w in m["warnings"])
