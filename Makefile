@@ -34,8 +34,15 @@ llvm: $(STAMP)
 test: llvm
 	$(PY) -m pytest -q
 
+# The paper's scenario, first 10 s, rendered at 512² (same field of view as the 2048² camera)
+# beside the synthetic mode over the same 10 s.  Rerunning resumes the rendered sequence.
+DEMO_OUT ?= outputs/demo
+DEMO_ARGS ?= --duration 10 --set 'render.resolution_px=[512,512]'
 demo: llvm
-	$(VENV)/bin/satpose run --config scenes/demo.toml --mode rendered --out outputs/demo
+	$(VENV)/bin/satpose run --mode synthetic $(DEMO_ARGS) --out $(DEMO_OUT)/synthetic --quiet
+	$(VENV)/bin/satpose run --mode rendered $(DEMO_ARGS) --out $(DEMO_OUT)/rendered --no-report
+	@$(VENV)/bin/satpose report $(DEMO_OUT)/rendered --compare-to $(DEMO_OUT)/synthetic \
+	  | sed 's/^/report: /'
 
 bench: llvm
 	$(VENV)/bin/satpose bench
