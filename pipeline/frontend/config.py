@@ -23,10 +23,9 @@ class FrontEndConfig:
     block_size_px: float = 5.0           # Shi-Tomasi structure-tensor window (odd after scaling)
     subpix_half_window_px: float = 3.0   # cornerSubPix half window
     subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
-    noisy_sigma: float = 0.03            # sensor noise [full scale] at the median lit level
-                                         # above which the image is smoothed for detection
-    noisy_blur_sigma_px: float = 1.5     # Gaussian pre-smoothing then [px, not scaled]
-    noisy_quality_level: float = 0.1     # and the Shi-Tomasi quality level then
+    detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
+    detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
+    refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
     roi_threshold: float = 0.02          # the target is where the image is brighter than this
                                          # (fraction of full scale) -> detect in its bounding box
     saturation: float = 0.98             # corners with > 25 % saturated pixels are glints
@@ -48,7 +47,8 @@ class FrontEndConfig:
     klt_half_window_px: float = 7.0
     klt_levels: int = 3
     fb_max_px: float = 0.5               # forward-backward disagreement allowed
-    snap_radius_px: float = 1.5          # KLT prediction -> nearest fresh detection
+    max_coast_frames: int = 10           # frames the pose is predicted without a fit
+                                         # before a new map is anchored
     max_missed: int = 2                  # frames a track may coast without a detection
 
     # --- rigid-body map ----------------------------------------------------------------

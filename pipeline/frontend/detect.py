@@ -31,14 +31,24 @@ class Corners:
 
     uv: np.ndarray
     sigma_px: np.ndarray
+    noise: tuple[float, float] = (0.0, 0.0)   # (a, b) of sigma_n^2 = a + b I (noise_model)
+    ref_image: np.ndarray | None = None       # the (H, W) image the corners were refined on
 
     def __len__(self) -> int:
         return len(self.uv)
 
 
-def to_gray(img: np.ndarray) -> np.ndarray:
-    """(H, W) float32 image in [0, 1] from an 8/16-bit or float, grey or RGB(A) image."""
+def to_gray(img: np.ndarray, full_scale: float | None = None) -> np.ndarray:
+    """(H, W) float32 image in [0, 1] from an 8/16-bit or float, grey or RGB(A) image.
+
+    full_scale : the value of a saturated pixel (e.g. 4095 DN for 12-bit data stored as
+    uint16, ``pipeline.sensor.read_png``); default: the dtype's maximum (1 for floats).
+    """
     a = np.asarray(img)
+    if full_scale is not None:
+        if a.ndim == 3:
+            a = a[..., :3].astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        return np.ascontiguousarray(a.astype(np.float32) * np.float32(1.0 / full_scale))
     if a.ndim == 3:
         a = a[..., :3].astype(np.float32)
         a = a @ np.array([0.299, 0.587, 0.114], dtype=np.float32)   # ITU-R BT.601 luma
@@ -114,54 +124,75 @@ def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[fl
     return sig
 
 
+def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
+                   noise: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine (N, 2) start pixels to sub-pixel corners at full resolution.
+
+    ``cv2.cornerSubPix`` on ``gray`` (H, W) float32 [0, 1]; returns uv (N, 2) [px], ok (N,)
+    bool (stayed inside the image, moved at most ``subpix_max_shift_px``, not a glint) and
+    sigma (N,) [px] (:func:`corner_sigma_px`).  Used for fresh detections and to re-centre
+    tracked points (KLT predictions) on their corner each frame.
+    """
+    H, W = gray.shape
+    n = len(uv0)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros(0, bool), np.zeros(0)
+    half = cfg.win(cfg.subpix_half_window_px, W)
+    inside = ((uv0[:, 0] >= half + 1) & (uv0[:, 0] <= W - half - 2)
+              & (uv0[:, 1] >= half + 1) & (uv0[:, 1] <= H - half - 2))
+    uv = np.asarray(uv0, np.float64).copy()
+    ok = inside.copy()
+    if inside.any():
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+        start = uv0[inside].astype(np.float32).reshape(-1, 1, 2)
+        ref = cv2.cornerSubPix(gray, start.copy(), (half, half), (-1, -1), crit)
+        uv[inside] = ref.reshape(-1, 2)
+        moved = np.linalg.norm(uv[inside] - uv0[inside], axis=1)
+        ok[inside] = moved <= cfg.px(cfg.subpix_max_shift_px, W)
+    # Glints: corners of saturated blobs are not model corners.
+    for k in np.flatnonzero(ok):
+        u, v = np.clip(np.rint(uv[k]).astype(int), [half, half], [W - half - 1, H - half - 1])
+        if np.mean(gray[v - half:v + half + 1, u - half:u + half + 1] >= cfg.saturation) > 0.25:
+            ok[k] = False
+    sigma = np.full(n, np.inf)
+    sigma[ok] = corner_sigma_px(gray, uv[ok], half, noise, cfg)
+    return uv, ok, sigma
+
+
 def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
                    noise: tuple[float, float] | None = None) -> Corners:
-    """Sub-pixel corners of one (H, W) float32 image in [0, 1] (see module doc)."""
+    """Sub-pixel corners of one (H, W) float32 image in [0, 1] (see module doc).
+
+    Shi-Tomasi runs inside the target's bounding box on a copy downscaled to about
+    ``cfg.detect_width_px`` wide and smoothed by ``cfg.detect_blur_px`` (low-sample
+    renders have noisy edge pixels that otherwise make corners along every edge); the
+    corners are then refined at full resolution (:func:`refine_corners`).
+    """
     H, W = gray.shape
     half = cfg.win(cfg.subpix_half_window_px, W)
-    block = 2 * cfg.win(cfg.block_size_px / 2.0, W) + 1
     roi = target_roi(gray, cfg.roi_threshold, margin=4 * half)
     if roi is None:
-        return Corners(np.zeros((0, 2)), np.zeros(0))
+        return Corners(np.zeros((0, 2)), np.zeros(0), noise or (0.0, 0.0), gray)
     x0, y0, x1, y1 = roi
-    crop = gray[y0:y1, x0:x1]
     if noise is None:
-        noise = noise_model(crop)
-    quality = cfg.quality_level
-    lit = crop[crop > cfg.roi_threshold]
-    level = float(np.median(lit)) if lit.size else 0.0
-    if np.sqrt(noise[0] + noise[1] * level) > cfg.noisy_sigma:
-        # Very noisy (few samples per pixel): smooth so that noise does not make corners.
-        gray = cv2.GaussianBlur(gray, (0, 0), cfg.noisy_blur_sigma_px)
-        crop = gray[y0:y1, x0:x1]
-        quality = cfg.noisy_quality_level
-        s2 = 1.0 / (4.0 * np.pi * cfg.noisy_blur_sigma_px**2)   # white-noise variance ratio
-        noise = (noise[0] * s2, noise[1] * s2)
-    pts = cv2.goodFeaturesToTrack(crop, maxCorners=cfg.max_corners,
-                                  qualityLevel=quality,
-                                  minDistance=cfg.px(cfg.min_distance_px, W),
+        noise = noise_model(gray[y0:y1, x0:x1])
+    s = max(1, int(round(W / cfg.detect_width_px)))
+    x1, y1 = x0 + (x1 - x0) // s * s, y0 + (y1 - y0) // s * s
+    crop = gray[y0:y1, x0:x1]
+    small = (cv2.resize(crop, ((x1 - x0) // s, (y1 - y0) // s), interpolation=cv2.INTER_AREA)
+             if s > 1 else crop)
+    Ws = W / s
+    small = cv2.GaussianBlur(small, (0, 0), cfg.px(cfg.detect_blur_px, Ws))
+    block = 2 * cfg.win(cfg.block_size_px / 2.0, Ws) + 1
+    pts = cv2.goodFeaturesToTrack(small, maxCorners=cfg.max_corners,
+                                  qualityLevel=cfg.quality_level,
+                                  minDistance=cfg.px(cfg.min_distance_px, Ws),
                                   blockSize=block, useHarrisDetector=False)
     if pts is None:
-        return Corners(np.zeros((0, 2)), np.zeros(0))
-    pts = pts.reshape(-1, 2).astype(np.float32)
-    inside = ((pts[:, 0] >= half + 1) & (pts[:, 0] <= crop.shape[1] - half - 2)
-              & (pts[:, 1] >= half + 1) & (pts[:, 1] <= crop.shape[0] - half - 2))
-    pts = pts[inside]
-    if len(pts) == 0:
-        return Corners(np.zeros((0, 2)), np.zeros(0))
-    start = pts.copy()
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
-    refined = cv2.cornerSubPix(crop, pts.reshape(-1, 1, 2), (half, half), (-1, -1), crit)
-    refined = refined.reshape(-1, 2).astype(np.float64)
-    keep = np.linalg.norm(refined - start, axis=1) <= cfg.px(cfg.subpix_max_shift_px, W)
-    refined = refined[keep]
-    refined[:, 0] += x0
-    refined[:, 1] += y0
-    # Glints: corners of saturated blobs are not model corners.
-    if len(refined):
-        iu = np.clip(np.rint(refined).astype(int), [half, half], [W - half - 1, H - half - 1])
-        sat = np.array([np.mean(gray[v - half:v + half + 1, u - half:u + half + 1]
-                                >= cfg.saturation) for u, v in iu])
-        refined = refined[sat <= 0.25]
-    sigma = corner_sigma_px(gray, refined, half, noise, cfg)
-    return Corners(refined, sigma)
+        return Corners(np.zeros((0, 2)), np.zeros(0), noise, gray)
+    # small pixel i covers full pixels i*s .. i*s+s-1: its centre is i*s + (s-1)/2
+    uv0 = pts.reshape(-1, 2).astype(np.float64) * s + (s - 1) / 2.0 + [x0, y0]
+    g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.px(cfg.refine_blur_px, W))
+             if cfg.refine_blur_px > 0 else gray)
+    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise)
+    return Corners(uv[ok], sigma[ok], noise, g_ref)

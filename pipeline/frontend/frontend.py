@@ -3,10 +3,13 @@
 Per stereo pair (``FrontEnd.process``):
 
 1. detect sub-pixel corners in both images (detect.py);
-2. carry every track forward with KLT (forward-backward checked) and snap it to the
-   nearest fresh corner in each image; the pair must stay on its epipolar line;
-3. fit the pose of the rigid map with RANSAC; tracks that fail the χ² gate repeatedly are
-   dropped (and their point leaves the map when it was never confirmed);
+2. carry every track forward with KLT (forward-backward checked, started from the rigid
+   map's constant-rate prediction) and re-centre it on its corner with ``cornerSubPix``
+   at full resolution; the pair must stay on its epipolar line;
+3. fit the pose of the target-fixed rigid map with RANSAC; tracks that fail the χ² gate
+   repeatedly are dropped (and their point leaves the map when it was never confirmed);
+   without a fit the pose is predicted (constant rotation rate and centroid velocity) for
+   up to ``max_coast_frames`` frames, and only then is a new map anchored;
 4. re-identify mapped points that are not tracked from their predicted pixels, with their
    old ids, so the attitude does not drift over revolutions;
 5. match the remaining corners along the epipolar lines (NCC + left-right check) into new
@@ -22,14 +25,15 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from estimators.stereo_frame import StereoFrame
 from pipeline.frontend.config import FrontEndConfig
-from pipeline.frontend.detect import Corners, detect_corners, to_gray
+from pipeline.frontend.detect import Corners, detect_corners, refine_corners, to_gray
 from pipeline.frontend.rigid_map import RigidMap
 from pipeline.frontend.stereo import Rectifier, match_stereo, ncc_pairs, patches
-from pipeline.frontend.track import klt_track, snap, stretch, to_uint8
+from pipeline.frontend.track import klt_track, stretch, to_uint8
 from pipeline.rig import StereoRig
 
 
@@ -57,7 +61,7 @@ class _Track:
     missed: int = 0
     inlier_frames: int = 0
     outlier_streak: int = 0
-    seen: bool = True          # snapped in both images this frame
+    seen: bool = True          # refined in both images this frame
 
 
 @dataclass
@@ -93,12 +97,18 @@ class FrontEnd:
         self.rig = StereoRig.from_json(camera_json)
         self.rect = Rectifier.from_camera_json(camera_json)
         self.rng = rng if rng is not None else np.random.default_rng(self.cfg.seed)
+        # DN arrays (pipeline.sensor.read_png) are 0 .. 2^bit_depth - 1, not the dtype's max
+        bits = camera_json.get("sensor", {}).get("bit_depth")
+        self.full_scale = float(2**int(bits) - 1) if bits else None
         self.map = RigidMap()
         self.tracks: list[_Track] = []
         self.next_id = 0
         self.timing = Timing()
         self._prev8: tuple[np.ndarray, np.ndarray] | None = None
         self._pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._poses: list[tuple[int, np.ndarray, np.ndarray]] = []   # (frame, R, t) fitted
+        self._frame = 0
+        self._inlier_now: set[int] = set()
 
     # ------------------------------------------------------------------------------------
     def process(self, t: float, img_left: np.ndarray, img_right: np.ndarray
@@ -106,7 +116,7 @@ class FrontEnd:
         """One stereo pair at time t [s] -> (StereoFrame, FrameObservations)."""
         cfg, W = self.cfg, self.rig.width
         t0 = time.perf_counter()
-        gl, gr = to_gray(img_left), to_gray(img_right)
+        gl, gr = to_gray(img_left, self.full_scale), to_gray(img_right, self.full_scale)
         cl, cr = detect_corners(gl, cfg), detect_corners(gr, cfg)
         t1 = time.perf_counter()
         claimed_l, claimed_r = np.zeros(len(cl), bool), np.zeros(len(cr), bool)
@@ -123,6 +133,7 @@ class FrontEnd:
         t4 = time.perf_counter()
         frame, obs = self._emit(t)
         self._prev8 = g8
+        self._frame += 1
         tm = self.timing
         tm.frames += 1
         tm.detect_s += t1 - t0
@@ -148,7 +159,29 @@ class FrontEnd:
         return ((np.abs(rl[:, 1] - rr[:, 1]) <= cfg.px(cfg.epipolar_tol_px, W))
                 & (d >= d_lo) & (d <= d_hi))
 
+    def _predicted_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """R_cam_from_map (3, 3), t_cam (3,) [m] at this frame from the last two fitted
+        poses: constant rotation rate and constant velocity of the map centroid."""
+        if not self._poses:
+            return None
+        if len(self._poses) == 1:
+            return self._poses[-1][1:]
+        (ta, Ra, tva), (tb, Rb, tvb) = self._poses[-2], self._poses[-1]
+        steps = (self._frame - tb) / max(tb - ta, 1)
+        if steps > self.cfg.max_coast_frames:
+            return None
+        dR = Rb @ Ra.T                                  # cam-frame rotation per frame step
+        rv = cv2.Rodrigues(dR)[0].ravel()
+        R = cv2.Rodrigues(rv * steps)[0] @ Rb
+        m = self.map.centroid()
+        ca, cb = Ra @ m + tva, Rb @ m + tvb             # map centroid in cam
+        c = cb + (cb - ca) * steps
+        return R, c - R @ m
+
     def _track(self, g8, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:
+        """KLT from the previous pair, then re-centre on the corner at full resolution
+        (``refine_corners``); a track that fails either coasts on KLT for ``max_missed``
+        frames and then ends.  Detections near a tracked point are claimed (no new id)."""
         cfg, W = self.cfg, self.rig.width
         if self._prev8 is None or not self.tracks:
             for tr in self.tracks:
@@ -156,34 +189,33 @@ class FrontEnd:
             return
         half = cfg.win(cfg.klt_half_window_px, W)
         fb = cfg.px(cfg.fb_max_px, W)
-        ul, okl = klt_track(self._prev8[0], g8[0], np.array([tr.uv_l for tr in self.tracks]),
-                            half, cfg.klt_levels, fb)
-        ur, okr = klt_track(self._prev8[1], g8[1], np.array([tr.uv_r for tr in self.tracks]),
-                            half, cfg.klt_levels, fb)
-        radius = cfg.px(cfg.snap_radius_px, W)
-        jl = snap(ul, okl, cl.uv, claimed_l, radius)
-        jr = snap(ur, okr, cr.uv, claimed_r, radius)
+        pl = np.array([tr.uv_l for tr in self.tracks])
+        pr = np.array([tr.uv_r for tr in self.tracks])
+        guess_l = guess_r = None
+        pose = self._predicted_pose()
+        if pose is not None:                           # KLT starts from the rigid prediction
+            guess_l, guess_r = pl.copy(), pr.copy()
+            ids = np.array([tr.id for tr in self.tracks])
+            inm = np.array([i in self.map for i in ids], bool)
+            if inm.any():
+                P = self.map.points(ids[inm]) @ pose[0].T + pose[1]
+                guess_l[inm] = self.rig.project(P, "left")[0]
+                guess_r[inm] = self.rig.project(P, "right")[0]
+        ul, okl = klt_track(self._prev8[0], g8[0], pl, half, cfg.klt_levels, fb, guess_l)
+        ur, okr = klt_track(self._prev8[1], g8[1], pr, half, cfg.klt_levels, fb, guess_r)
+        rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise)
+        rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise)
+        epi = self._epipolar_ok(rl, rr)
+        radius = cfg.px(cfg.min_distance_px, W)
         keep = []
         for k, tr in enumerate(self.tracks):
             if not (okl[k] and okr[k]):
-                if jl[k] >= 0:
-                    claimed_l[jl[k]] = False
-                if jr[k] >= 0:
-                    claimed_r[jr[k]] = False
                 continue                                    # lost by KLT: track ends
-            both = jl[k] >= 0 and jr[k] >= 0
-            if both and not self._epipolar_ok(cl.uv[[jl[k]]], cr.uv[[jr[k]]])[0]:
-                claimed_l[jl[k]] = claimed_r[jr[k]] = False
-                both = False
-            if both:
-                tr.uv_l, tr.uv_r = cl.uv[jl[k]], cr.uv[jr[k]]
-                tr.sigma = float(max(cl.sigma_px[jl[k]], cr.sigma_px[jr[k]]))
+            if rokl[k] and rokr[k] and epi[k]:
+                tr.uv_l, tr.uv_r = rl[k], rr[k]
+                tr.sigma = float(max(sl[k], sr[k]))
                 tr.missed, tr.seen = 0, True
             else:
-                if jl[k] >= 0:
-                    claimed_l[jl[k]] = False
-                if jr[k] >= 0:
-                    claimed_r[jr[k]] = False
                 tr.uv_l, tr.uv_r = ul[k], ur[k]
                 tr.missed += 1
                 tr.seen = False
@@ -191,8 +223,24 @@ class FrontEnd:
                     continue
             keep.append(tr)
         self.tracks = keep
+        # two tracks on one corner: keep the older id
+        self.tracks.sort(key=lambda tr: tr.id)
+        uniq: list[_Track] = []
+        for tr in self.tracks:
+            if tr.seen and any(u.seen and np.linalg.norm(u.uv_l - tr.uv_l) < 0.5 * radius
+                               for u in uniq):
+                continue
+            uniq.append(tr)
+        self.tracks = uniq
+        for det, claimed, side in ((cl, claimed_l, "uv_l"), (cr, claimed_r, "uv_r")):
+            if len(det) and self.tracks:
+                P = np.array([getattr(tr, side) for tr in self.tracks])
+                D = np.linalg.norm(det.uv[:, None, :] - P[None, :, :], axis=2)
+                claimed |= D.min(axis=1) < radius
 
     def _fit_map(self, seen: list[_Track], p: np.ndarray, C: np.ndarray) -> None:
+        """RANSAC pose of the map; the map is target-fixed and never re-anchored while a
+        pose can be fitted or predicted (``max_coast_frames``)."""
         cfg = self.cfg
         in_map = [k for k, tr in enumerate(seen) if tr.id in self.map]
         fit = None
@@ -200,26 +248,39 @@ class FrontEnd:
             ids = np.array([seen[k].id for k in in_map])
             fit = self.map.fit(ids, p[in_map], C[in_map], self.rng, cfg.ransac_iterations,
                                cfg.chi2_gate, cfg.map_floor_m)
-        if fit is None:
-            # No pose (start, or the target turned every mapped point away): re-anchor the
-            # map in the current camera frame; ids continue, old points cannot be re-found.
-            if len(self.map):
-                self.timing.counters["map_resets"] += 1
-            self.map.clear()
-            R, tvec = np.eye(3), np.zeros(3)
-            inlier = np.ones(len(seen), bool)
-        else:
+        inlier = np.zeros(len(seen), bool)
+        if fit is not None:
             R, tvec, inl = fit
-            inlier = np.ones(len(seen), bool)
             inlier[in_map] = inl
-        self._pose = (R, tvec)
+            self._poses = (self._poses + [(self._frame, R, tvec)])[-2:]
+            pose = (R, tvec)
+            new_ok = True
+        else:
+            pose = self._predicted_pose()
+            new_ok = False
+            if len(self.map) < 3 or pose is None:
+                # No pose for a long time (or the start): anchor a new map here.
+                if len(self.map):
+                    self.timing.counters["map_resets"] += 1
+                self.map.clear()
+                self._poses = [(self._frame, np.eye(3), np.zeros(3))]
+                pose = self._poses[-1][1:]
+                inlier[:] = True
+                new_ok = True
+        self._pose = pose
         drop = set()
         for k, tr in enumerate(seen):
+            if tr.id not in self.map:
+                if new_ok and pose is not None:             # learn new points only under a fitted pose
+                    self.map.add_or_update(tr.id, p[k], C[k], *pose)
+                    inlier[k] = True
+                continue
+            if fit is None:
+                continue                                     # no fit: no verdict this frame
             if inlier[k]:
                 tr.outlier_streak = 0
-                if tr.id in self.map:
-                    tr.inlier_frames += 1
-                self.map.add_or_update(tr.id, p[k], C[k], R, tvec)
+                tr.inlier_frames += 1
+                self.map.add_or_update(tr.id, p[k], C[k], *pose)
             else:
                 tr.outlier_streak += 1
                 if tr.outlier_streak > cfg.max_outlier_frames or tr.inlier_frames < cfg.n_confirm:
@@ -227,7 +288,7 @@ class FrontEnd:
                     if tr.inlier_frames < cfg.n_confirm:
                         self.map.remove(tr.id)
                     self.timing.counters["dropped_outliers"] += 1
-        self._inlier_now = {tr.id for k, tr in enumerate(seen) if inlier[k]}
+        self._inlier_now = {tr.id for k, tr in enumerate(seen) if inlier[k]} if fit else set()
         self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
 
     def _reidentify(self, gl, gr, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:

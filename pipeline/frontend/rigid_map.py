@@ -61,6 +61,10 @@ class RigidMap:
         self.p_map[fid] = np.linalg.solve(I_sum, I_old @ self.p_map[fid] + I_new @ p)
         self.info[fid] = I_sum
 
+    def centroid(self) -> np.ndarray:
+        """(3,) mean of the mapped points [m, map frame] (zeros when empty)."""
+        return np.mean(list(self.p_map.values()), axis=0) if self.p_map else np.zeros(3)
+
     def points(self, ids) -> np.ndarray:
         return np.array([self.p_map[int(i)] for i in ids]).reshape(-1, 3)
 

@@ -21,45 +21,29 @@ def stretch(gray: np.ndarray) -> float:
 
 
 def klt_track(prev8: np.ndarray, next8: np.ndarray, uv: np.ndarray, half_window: int,
-              levels: int, fb_max_px: float) -> tuple[np.ndarray, np.ndarray]:
+              levels: int, fb_max_px: float, guess: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """Track points from ``prev8`` to ``next8``.
 
     uv : (N, 2) [px] in prev; returns uv_next (N, 2) [px] and ok (N,) bool: found both
-    ways and back within ``fb_max_px`` of where it started.
+    ways and back within ``fb_max_px`` of where it started.  guess : (N, 2) [px] initial
+    positions in next (e.g. predicted by the rigid map), default uv.
     """
     if len(uv) == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
     p0 = np.asarray(uv, np.float32).reshape(-1, 1, 2)
     win = (2 * half_window + 1, 2 * half_window + 1)
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev8, next8, p0, None, winSize=win,
-                                          maxLevel=levels, criteria=crit)
+    if guess is None:
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev8, next8, p0, None, winSize=win,
+                                              maxLevel=levels, criteria=crit)
+    else:
+        p1 = np.asarray(guess, np.float32).reshape(-1, 1, 2).copy()
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev8, next8, p0, p1, winSize=win,
+                                              maxLevel=levels, criteria=crit,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(next8, prev8, p1, None, winSize=win,
                                            maxLevel=levels, criteria=crit)
     fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= fb_max_px)
     return p1.reshape(-1, 2).astype(np.float64), ok
-
-
-def snap(pred: np.ndarray, ok: np.ndarray, det: np.ndarray, claimed: np.ndarray,
-         radius: float) -> np.ndarray:
-    """(N,) index into ``det`` of the detection each predicted point snaps to, -1 if none.
-
-    Greedy by distance, each detection used once; ``claimed`` (len(det),) bool is updated.
-    """
-    out = np.full(len(pred), -1, dtype=int)
-    if len(pred) == 0 or len(det) == 0:
-        return out
-    D = np.linalg.norm(pred[:, None, :] - det[None, :, :], axis=2)
-    D[~ok, :] = np.inf
-    D[:, claimed] = np.inf
-    order = np.argsort(D, axis=None)
-    for flat in order:
-        i, j = divmod(int(flat), len(det))
-        if D[i, j] > radius:
-            break
-        if out[i] >= 0 or claimed[j]:
-            continue
-        out[i] = j
-        claimed[j] = True
-    return out
