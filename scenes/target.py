@@ -6,7 +6,9 @@ faces.  The frame on the -y face is laid out from the Table 2 points: its outer 
 has them as corners (ids 1-4) and its cross bars meet the rectangle at the T-junctions
 (ids 5, 6), all on the frame's top plane y = -(bus_y/2 + frame_height) = -1.0 m.  The other
 faces carry an inset frame with a cross, so at least three corners look at any viewing
-direction.  Two solar wings (cell grid on the -y side, frame = the substrate margin) stand
+direction.  Labelled corners: the frames' outer corners, T-junctions (where a cross bar's
+centre line meets the outer edge) and crossings, the inner corners of every window
+between the bars, the bus's eight vertices and the wing substrates' corners.  Two solar wings (cell grid on the -y side, frame = the substrate margin) stand
 off the ±x faces on yokes, and a dish antenna on a mast sits on the +z face.
 
 :func:`build_target` returns the parts (mesh + material name) and the corner list.  The
@@ -54,7 +56,7 @@ class Corner:
     id: int
     position_body: np.ndarray
     normals_body: np.ndarray
-    kind: str = "corner"        # "corner", "t_junction", "cross", "bus_vertex", "wing"
+    kind: str = "corner"  # "corner", "t_junction", "cross", "window", "bus_vertex", "wing"
 
 
 @dataclass(frozen=True)
@@ -199,7 +201,21 @@ def _frame_on_face(face: _Face, rect: tuple[float, float, float, float],
     for cu in cross_u:
         for cv in cross_v:
             corners.append((face.point(cu, cv, h), n[None, :], "cross"))
+    # inner corners of every window between the bars (where a corner detector fires)
+    for ua, ub in _windows(u0, u1, cross_u, w):
+        for va, vb in _windows(v0, v1, cross_v, w):
+            for uu, su in ((ua, 1.0), (ub, -1.0)):
+                for vv, sv in ((va, 1.0), (vb, -1.0)):
+                    corners.append((face.point(uu, vv, h),
+                                    np.array([n, su * e_u, sv * e_v]), "window"))
     return bars, corners
+
+
+def _windows(lo: float, hi: float, cross: list[float], w: float) -> list[tuple[float, float]]:
+    """Open intervals between the bars along one axis: outer bars of width w inside
+    [lo, hi], cross bars of width w centred on ``cross``."""
+    edges = [lo + w] + [x for c in sorted(cross) for x in (c - w / 2, c + w / 2)] + [hi - w]
+    return [(edges[i], edges[i + 1]) for i in range(0, len(edges), 2)]
 
 
 def _feature_face_layout(features: tuple[Feature, ...], face: _Face, h: float):

@@ -78,18 +78,21 @@ def test_visible_corners_are_first_hits_of_mitsuba_rays(truth):
             ray = mi.Ray3f(mi.Point3f(*[np.full(len(d), o[i], np.float32) for i in range(3)]),
                            mi.Vector3f(*[d[:, i].astype(np.float32) for i in range(3)]))
             hit_t = np.array(r.scene.ray_intersect(ray).t)
-            # skip grazing views (every face within 12 deg of edge-on): there the ray enters
-            # the corner's own face centimetres before the aim point
+            # skip views where one of the corner's faces is within 3 deg of edge-on (there
+            # a ray grazing the face plane is occluded or not by float rounding) or all
+            # faces are within 12 deg of edge-on
             d_body = (-d) @ truth.R_cam_from_body[k]            # corner -> camera, body
-            steep = np.array([(n @ v).max() > 0.2 for n, v in zip(normals, d_body)])
-            sel = c["in_image"] & c["facing"] & steep
+            clear = np.array([(n @ v).max() > 0.2 and np.abs(n @ v).min() > 0.05
+                              for n, v in zip(normals, d_body)])
+            sel = c["in_image"] & c["facing"] & clear
             vis, occ = sel & c["unoccluded"], sel & ~c["unoccluded"]
-            dt = hit_t - dist
-            # visible: the first hit is the corner's own surface (entered at most 1 cm
-            # before the aim point when the ray grazes a face)
-            assert np.all((dt[vis] > -1e-2) & (dt[vis] < 1e-3)), (k, cam, dt[vis])
-            # occluded: something is hit well before the corner
-            assert np.all(dt[occ] < -1e-2), (k, cam, dt[occ])
+            p_hit = o + hit_t[:, None] * d
+            near = np.linalg.norm(p_hit - p_cam, axis=1) < 0.03
+            # visible: the first hit is on the corner's own solid (within 3 cm of the aim,
+            # entered through one of its faces)
+            assert np.all(near[vis] & (hit_t[vis] < dist[vis] + 1e-3)), (k, cam)
+            # occluded: something else, farther than 3 cm from the corner, is hit first
+            assert np.all(~near[occ] & (hit_t[occ] < dist[occ])), (k, cam)
             n_vis += vis.sum()
             n_occ += occ.sum()
     assert n_vis > 50 and n_occ > 5            # the check saw both kinds
