@@ -122,7 +122,8 @@ def attitude_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     q_est = np.atleast_2d(q_est)
     q_true = np.atleast_2d(q_true)
     out = np.full((len(q_est), 3), np.nan)
-    ok = np.all(np.isfinite(q_est), axis=1) & (np.linalg.norm(np.nan_to_num(q_est), axis=1) > 0)
+    ok = (np.all(np.isfinite(q_est), axis=1) & np.all(np.isfinite(q_true), axis=1)
+          & (np.linalg.norm(np.nan_to_num(q_est), axis=1) > 0))
     if ok.any():
         Re = Rotation.from_quat(q_est[ok], scalar_first=True)
         Rt = Rotation.from_quat(q_true[ok], scalar_first=True)
@@ -491,14 +492,23 @@ def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray]) -> Targe
         p1, p2, p3 = (body_pos[i] for i in ids)
         R_fb = triad_R_frame_from_x(p1, p2, p3)                       # eq. (2), in body
     else:
-        R_fb, p1 = _frame_from_map(run, body_pos)
-        run.warnings.append(f"feature_map.json: frame ids {missing} match no model corner; "
-                            f"Σf,0 truth taken from a fit of the map to the corners instead")
+        try:
+            R_fb, p1 = _frame_from_map(run, body_pos)
+            run.warnings.append(f"feature_map.json: frame ids {missing} match no model "
+                                f"corner; Σf,0 truth taken from a fit of the map instead")
+        except ValueError as exc:
+            # rendered mode with too few detections on labelled corners: only ρ, ρ̇ and the
+            # front end can be evaluated; everything in Σf,0 axes is left NaN (null)
+            R_fb, p1 = np.full((3, 3), np.nan), np.full(3, np.nan)
+            run.warnings.append(f"{exc}; attitude, b and inertia metrics unavailable")
     idx = _truth_index(run.truth["t"], run.est["t"])
     T = {k: v[idx] for k, v in run.truth.items()}
     q_be = np.column_stack([T[f"q_body_from_eci_{a}"] for a in "wxyz"])
-    R_te = Rotation.from_matrix(R_fb) * Rotation.from_quat(q_be, scalar_first=True)
-    q_te = R_te.as_quat(scalar_first=True)
+    if np.all(np.isfinite(R_fb)):
+        R_te = Rotation.from_matrix(R_fb) * Rotation.from_quat(q_be, scalar_first=True)
+        q_te = R_te.as_quat(scalar_first=True)
+    else:
+        q_te = np.full((len(idx), 4), np.nan)
     w_b = np.column_stack([T[f"omega_body_{a}_rad_s"] for a in AXES])
     J = run.scn.target.inertia
     com_feat0 = R_fb @ (np.zeros(3) - p1)                             # true CoM in feat0
@@ -657,7 +667,10 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
     e = np.hstack([s.pos_err, s.vel_err, s.b_err])[win]
     sig = np.hstack([s.pos_sig, s.vel_sig, s.b_sig])[win]
     ok = np.isfinite(e) & np.isfinite(sig)
-    scale = lambda x, k: None if x is None else (np.asarray(x) * k).tolist()
+    def scale(x, k):
+        if x is None or not np.all(np.isfinite(x)):
+            return None
+        return (np.asarray(x) * k).tolist()
     return {
         "position_err_max_mm": scale(_nanmax_abs(s.pos_err[win]), 1e3),
         "velocity_err_max_mm_s": scale(_nanmax_abs(s.vel_err[win]), 1e3),
@@ -688,12 +701,13 @@ def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
     deg = lambda x: None if x is None else np.rad2deg(x).tolist()
     out = {"attitude_err_max_deg": deg(_nanmax_abs(r["att_err"][win])),
            "omega_err_max_deg_s": deg(_nanmax_abs(r["omega_err"][win])),
-           "inertia_ratios": None, "inertia_ratios_true": dict(zip(RATIO_NAMES,
-                                                                     s.truth.ratios_tgt.tolist())),
+           "inertia_ratios": None,
+           "inertia_ratios_true": (dict(zip(RATIO_NAMES, s.truth.ratios_tgt.tolist()))
+                                   if np.all(np.isfinite(s.truth.ratios_tgt)) else None),
            "nees_mean": _nanmean(r["nees"][win]), "nees_dof": 11,
            "nis_mean": _nanmean(np.asarray(r["nis"])[win]), "nis_dof": 3,
            "window_s": [lo, hi], "inertia_window_s": [ilo, ihi]}
-    if len(ratios):
+    if len(ratios) and np.all(np.isfinite(s.truth.R_feat0_from_body)):
         mean = ratios.mean(axis=0)
         # Table 3 in body axes: rotate the estimated matrix back, J_b = Rᵀ J_f R
         body = rotate_ratios(mean, s.truth.R_feat0_from_body.T)
@@ -717,7 +731,8 @@ def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
     so larger KF errors belong to the filter.  None without measurements or map.
     """
     pts = run.fmap.get("points_feat0_m") or {}
-    if run.meas is None or not pts or len(run.meas["t"]) == 0:
+    if (run.meas is None or not pts or len(run.meas["t"]) == 0
+            or not np.all(np.isfinite(s.truth.q_tgt_from_eci))):
         return None
     pts = {int(k): np.asarray(v, float) for k, v in pts.items()}
     a = np.asarray(run.fmap["assumed_com_feat0_m"], float)
@@ -758,7 +773,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                    ("wall_s", "render_s", "front_end_s", "estimation_s")},
         "paper": PAPER,
         "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
-                  "R_feat0_from_body": s.truth.R_feat0_from_body.tolist()},
+                  "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
+                      np.isfinite(s.truth.R_feat0_from_body)) else None)},
     }
     res = eq17_residual_at_truth(run, s)
     if res is not None and np.isfinite(res).any():
@@ -773,7 +789,7 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     errs = [np.asarray(p, float) - s.truth.R_feat0_from_body @ (body_pos[int(i)]
                                                                   - s.truth.p_origin_body)
             for i, p in pts.items() if int(i) in body_pos]
-    if errs:
+    if errs and np.all(np.isfinite(errs)):
         m["feature_map"] = {"n_points": len(errs),
                             "point_err_max_mm": float(1e3 * np.max(np.linalg.norm(errs, axis=1)))}
     if run.mode == "rendered" and run.labels is not None and run.meas is not None:

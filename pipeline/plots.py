@@ -117,9 +117,13 @@ def _mass_centre(path: Path, s: Series) -> Path:
             ax.plot(s.t, b[:, i] + 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7,
                     label="±3σ")
             ax.plot(s.t, b[:, i] - 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7)
-            ax.axhline(1e3 * s.truth.b_tgt[i], color="k", lw=0.8, label="true")
-            lo, hi = 1e3 * s.truth.b_tgt[i] - 60, 1e3 * s.truth.b_tgt[i] + 60
-            ax.set_ylim(min(lo, np.nanmin(b[:, i])) - 5, max(hi, np.nanmax(b[:, i])) + 5)
+            bt = 1e3 * s.truth.b_tgt[i]
+            if np.isfinite(bt):
+                ax.axhline(bt, color="k", lw=0.8, label="true")
+                fin = b[np.isfinite(b[:, i]), i]
+                lo = min(bt - 60, fin.min() if len(fin) else bt) - 5
+                hi = max(bt + 60, fin.max() if len(fin) else bt) + 5
+                ax.set_ylim(lo, hi)
             ax.set_ylabel(f"b {a} [mm]")
         axes[0].legend(loc="upper right", ncol=3)
         axes[-1].set_xlabel("time [s]")
@@ -138,10 +142,11 @@ def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, fl
             ax.plot(s.t, est[:, i], color=c, label=f"{n}/Ixx")
             ax.fill_between(s.t, est[:, i] - 3 * sig[:, i], est[:, i] + 3 * sig[:, i],
                             color=c, alpha=0.12, lw=0)
-            ax.axhline(true[i], color=c, ls="--", lw=0.8)
+            if np.isfinite(true[i]):
+                ax.axhline(true[i], color=c, ls="--", lw=0.8)
         ax.axvspan(*window, color="0.85", alpha=0.5, lw=0, label="Table 3 window")
-        lo, hi = true.min() - 0.6, true.max() + 0.6
-        ax.set_ylim(lo, hi)
+        if np.all(np.isfinite(true)):
+            ax.set_ylim(true.min() - 0.6, true.max() + 0.6)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("inertia ratio [-]")
         ax.legend(loc="upper right", ncol=3)
