@@ -314,3 +314,23 @@ def test_frame_truth_falls_back_to_map_fit(tmp_path, small):
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-12)
     np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
     assert any("999" in w for w in m["warnings"])
+
+
+def test_rendered_without_associations_still_evaluates_translation(tmp_path, small):
+    """No detection near a labelled corner: ρ, ρ̇ and front-end metrics only, no crash."""
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    from pipeline.io import read_csv
+    meas = read_csv(tmp_path / "measurements.csv")
+    meas["u_left"] = meas["u_left"] + 10.0          # every detection 10 px off its corner
+    write_csv(tmp_path / "measurements.csv", list(meas), np.column_stack(list(meas.values())))
+    m = evaluate_run(tmp_path)
+    assert m["front_end"]["false_match_rate"] == pytest.approx(1.0, abs=1e-12)
+    assert m["rotation"]["ukf"]["attitude_err_max_deg"] is None
+    assert m["translation"]["com_err_mm"] is None
+    win = truth.t >= 5.0
+    np.testing.assert_allclose(m["translation"]["position_err_max_mm"],
+                               np.abs(1e3 * np.column_stack([
+                                   2e-3 * np.sin(0.3 * truth.t), 5e-3 * np.cos(0.2 * truth.t),
+                                   -3e-3 * np.sin(0.1 * truth.t + 1)]))[win].max(0), atol=1e-6)
+    assert any("unavailable" in w for w in m["warnings"])
