@@ -762,7 +762,10 @@ def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
 
 
 def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
-    """The metrics.json dict (DESIGN schema) of a loaded run and its error series."""
+    """The metrics.json dict (DESIGN schema) of a loaded run and its error series.
+
+    Non-finite values may remain; :func:`json_safe` turns them into None for the file.
+    """
     m = {
         "mode": run.mode,
         "attitude_determination": {"triad": _std_deg(s.triad_err),
@@ -799,9 +802,22 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     return m
 
 
+def json_safe(x):
+    """A copy of nested dicts/lists with non-finite floats replaced by None (valid JSON)."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
 def evaluate_run(run_dir: str | Path) -> dict:
     """Evaluate a run directory against its truth and write ``metrics.json``; returns it."""
     run, s, assoc = run_series(run_dir)
-    m = compute_metrics(run, s, assoc)
+    m = json_safe(compute_metrics(run, s, assoc))
     write_json(Path(run_dir) / "metrics.json", m)
     return m

@@ -15,7 +15,7 @@ from typing import Mapping
 import numpy as np
 
 from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
-                               run_series)
+                               json_safe, run_series)
 from pipeline.io import read_csv, write_json, write_text
 from pipeline.plots import FIGURES, make_figures
 from scenes.config import Scenario, load_scenario
@@ -445,7 +445,7 @@ def build_report(run_dir: str | Path, compare_to=None,
     """
     run_dir = Path(run_dir)
     run, s, assoc = run_series(run_dir)
-    m = compute_metrics(run, s, assoc)
+    m = json_safe(compute_metrics(run, s, assoc))
     write_json(run_dir / "metrics.json", m)
     make_figures(run_dir, run, s, assoc)
     return write_report(run_dir, compare_to, metrics=m, consistency=consistency)
