@@ -108,6 +108,7 @@ class FrontEnd:
         self._pose: tuple[np.ndarray, np.ndarray] | None = None
         self._poses: list[tuple[int, np.ndarray, np.ndarray]] = []   # (frame, R, t) fitted
         self._frame = 0
+        self._n_fits = 0               # pose fits since the map was anchored
         self._inlier_now: set[int] = set()
 
     # ------------------------------------------------------------------------------------
@@ -162,7 +163,7 @@ class FrontEnd:
     def _predicted_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         """R_cam_from_map (3, 3), t_cam (3,) [m] at this frame from the last two fitted
         poses: constant rotation rate and constant velocity of the map centroid."""
-        if not self._poses:
+        if not self._poses or self._frame - self._poses[-1][0] > self.cfg.max_coast_frames:
             return None
         if len(self._poses) == 1:
             return self._poses[-1][1:]
@@ -253,17 +254,19 @@ class FrontEnd:
             R, tvec, inl = fit
             inlier[in_map] = inl
             self._poses = (self._poses + [(self._frame, R, tvec)])[-2:]
+            self._n_fits += 1
             pose = (R, tvec)
             new_ok = True
         else:
             pose = self._predicted_pose()
             new_ok = False
-            if len(self.map) < 3 or pose is None:
-                # No pose for a long time (or the start): anchor a new map here.
-                if len(self.map):
-                    self.timing.counters["map_resets"] += 1
+            if len(self.map) < 3 or pose is None or self._n_fits < self.cfg.n_confirm:
+                # the start, a map that never got going, or no pose for max_coast_frames
+                if len(self.map) and self._n_fits >= self.cfg.n_confirm:
+                    self.timing.counters["map_resets"] += 1     # a settled map was lost
                 self.map.clear()
                 self._poses = [(self._frame, np.eye(3), np.zeros(3))]
+                self._n_fits = 0
                 pose = self._poses[-1][1:]
                 inlier[:] = True
                 new_ok = True

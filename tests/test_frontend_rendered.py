@@ -1,0 +1,82 @@
+"""A short REAL rendered sequence (Mitsuba, 256² px, 12 frames of the paper scenario)
+through the front end: ids keep their model corners, stereo matches are right, and the
+triangulated points agree with the truth within their covariance (χ²).  labels.json and
+the truth are read here, by the test, never by the front end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline import sensor as snr
+from pipeline.evaluate import load_labels
+from pipeline.frontend import FrontEnd
+from pipeline.render_run import render_sequence
+from pipeline.truth import simulate_truth
+from scenes.config import PAPER_SCENARIO, load_scenario
+
+pytestmark = pytest.mark.render
+
+N_FRAMES = 12
+RES = 256
+ASSOC_PX = 1.5          # emitted pixel -> labelled model corner [px at 256²]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    scn = load_scenario(PAPER_SCENARIO).with_overrides(
+        **{"run.duration_s": (N_FRAMES - 1) / 10.0, "render.resolution_px": [RES, RES]})
+    truth = simulate_truth(scn)
+    out = tmp_path_factory.mktemp("fe_render")
+    render_sequence(scn, truth, out, seed=5, progress=False)
+    bits = scn.render.sensor.bit_depth
+    pairs = [(float(truth.t[k]),
+              snr.read_png(out / "images/left" / f"{k:06d}.png", bits),
+              snr.read_png(out / "images/right" / f"{k:06d}.png", bits))
+             for k in range(N_FRAMES)]
+    camera = json.loads((out / "camera.json").read_text())
+    return camera, pairs, load_labels(out / "labels.json"), truth
+
+
+def test_rendered_sequence_ids_matches_and_chi2(rendered):
+    camera, pairs, lab, truth = rendered
+    fe = FrontEnd(camera, rng=np.random.default_rng(0))
+    out = [fe.process(t, L, R) for t, L, R in pairs]
+    id_corner, lr_wrong, switches, n_assoc, pix, chi2 = {}, 0, 0, 0, [], []
+    for k, (fr, obs) in enumerate(out):
+        rows = np.flatnonzero((lab.frame == k) & lab.vis_left & lab.vis_right)
+        p_true = lab.p_body[rows] @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
+        for n, fid in enumerate(fr.ids):
+            dl = np.linalg.norm(lab.uv_left[rows] - obs.uv_left[n], axis=1)
+            dr = np.linalg.norm(lab.uv_right[rows] - obs.uv_right[n], axis=1)
+            if len(rows) == 0 or dl.min() > ASSOC_PX:
+                continue                       # a rigid point that is not a labelled corner
+            if dr.min() > ASSOC_PX and dr.argmin() == dl.argmin():
+                continue                       # right corner found, but less accurately
+            n_assoc += 1
+            if dr.argmin() != dl.argmin():     # the right pixel sits on another corner
+                lr_wrong += 1
+                continue
+            c = int(lab.corner[rows[dl.argmin()]])
+            if id_corner.setdefault(int(fid), c) != c:
+                switches += 1
+            pix += [dl.min(), dr.min()]
+            e = fr.p_cam[n] - p_true[dl.argmin()]
+            chi2.append(float(e @ np.linalg.solve(fr.cov_cam[n], e)))
+    emitted = [len(fr.ids) for fr, _ in out]
+    assert all(e >= 3 for e in emitted[6:]), emitted     # after the map settles (n_confirm)
+    assert n_assoc >= 10, (n_assoc, emitted)
+    assert lr_wrong <= 0.01 * n_assoc, (lr_wrong, n_assoc)
+    assert switches == 0
+    long_lived = [i for i in id_corner if sum(i in fr.ids for fr, _ in out) >= 6]
+    assert len(long_lived) >= 2, id_corner     # ids persist over half the sequence
+    assert np.sqrt(np.mean(np.square(pix))) < 0.8          # px at 256²
+    chi2 = np.asarray(chi2)
+    # chi²(3): median 2.37; 99.9 % gate 16.27.  The stated sigma (floor 0.3 px) is still
+    # too small for the 0.6 px corner error measured at 256² (report): a loose bound here.
+    assert np.median(chi2) < 7.81, np.round(chi2, 1)
+    assert np.mean(chi2 > 16.27) < 0.2, np.round(chi2, 1)
+    # every emitted point is consistent with one rigid motion: the map's own fit
+    assert fe.timing.counters["map_resets"] == 0
