@@ -248,15 +248,19 @@ class TargetRenderer:
         transport is linear in the emitters, so the sum is the full image.  The Earth pass
         uses ``render.earthshine_spp`` samples (default spp/4, at least 1).
         """
-        if not self.earthshine or self._earth_strength == 0.0:
+        if not self.earthshine or self._earth_strength == 0.0 or self._sun_strength == 0.0:
+            # one emitter at most: a single pass (in eclipse only the Earth, at full spp)
+            only_earth = self.earthshine and self._sun_strength == 0.0
+            self._set_emitters(sun=not only_earth, earth=only_earth)
+            out = render_pair(self.scene, seed, spp=self.cfg.spp)
+        else:
             self._set_emitters(sun=True, earth=False)
-            return render_pair(self.scene, seed, spp=self.cfg.spp)
-        self._set_emitters(sun=True, earth=False)
-        sun = render_pair(self.scene, seed, spp=self.cfg.spp)
-        self._set_emitters(sun=False, earth=True)
-        earth = render_pair(self.scene, seed + 2**30, spp=self._earth_spp)
+            sun = render_pair(self.scene, seed, spp=self.cfg.spp)
+            self._set_emitters(sun=False, earth=True)
+            earth = render_pair(self.scene, seed + 2**30, spp=self._earth_spp)
+            out = (sun[0] + earth[0], sun[1] + earth[1])
         self._set_emitters(sun=True, earth=True)
-        return sun[0] + earth[0], sun[1] + earth[1]
+        return out
 
     def _set_emitters(self, sun: bool, earth: bool) -> None:
         mi, dr, p = self.mi, self.dr, self.params

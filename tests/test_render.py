@@ -170,3 +170,24 @@ def test_rendered_flat_field_png_follows_the_sensor_model(tmp_path):
     n = back.size
     assert abs(back.mean() - mean_pred) < 4.0 * np.sqrt(var_pred / n) + 0.01
     assert abs(back.var(ddof=1) / var_pred - 1.0) < 4.0 * np.sqrt(2.0 / n)
+
+
+@pytest.mark.parametrize("model", ["directional", "envmap"])
+def test_sun_plus_earth_passes_equal_one_pass_with_both(truth3, model):
+    """The two-pass render (sun, then Earth) is the one-pass image with both emitters
+    on, without its emitter-selection noise: image means agree to 1.5 %."""
+    from pipeline.render import render_pair
+    scn = small(48, 64, **{"render.earthshine_model": model, "render.earthshine_spp": 64})
+    r = _renderer(scn)
+    # Earth on the camera side too, so both light what the cameras see
+    earth = np.array([0.5, 0.3, -0.8]) / np.linalg.norm([0.5, 0.3, -0.8])
+    light = r.light_for(truth3.sun_cam[0], earth, eclipse=False)
+    r.set_frame(truth3.R_cam_from_body[0], truth3.p_com_cam[0], light)
+    two = r.render(seed=4)
+    r._set_emitters(sun=False, earth=True)
+    earth_only = render_pair(r.scene, seed=5, spp=64)
+    assert earth_only[0].mean() > 0.05 * two[0].mean()   # the Earth's share is visible
+    r._set_emitters(sun=True, earth=True)             # both on, one pass, 4x the samples
+    one = render_pair(r.scene, seed=9, spp=256)
+    for a, b in zip(two, one):
+        assert abs(a.mean() / b.mean() - 1.0) < 0.015
