@@ -24,8 +24,10 @@ error within ``CONVERGED_COM_MM``.  The fraction of those samples inside the fil
 convergence, because a consistent filter leaves its 3σ band 0.3 % of the time.
 
 Attitude errors are rotation vectors of ``q_est ⊗ q_true⁻¹`` (``estimators.rotations.
-attitude_error``), i.e. small-angle errors resolved in tgt axes, the same error state as
-the EKF/UKF covariances; every other error is "estimate minus truth".
+attitude_error``), i.e. small-angle errors resolved in tgt axes, the δθ of the EKF/UKF
+error state; every other reported error is "estimate minus truth".  The EKF/UKF NEES uses
+the filters' own error state [δθ, δω = ω − ω̂, δI = I − Î] (estimators/rotational.py), so
+the signs of the rate and ratio parts are flipped there; the KF NEES uses [ρ̂−ρ, ρ̂̇−ρ̇, b̂−b].
 """
 
 from __future__ import annotations
@@ -598,7 +600,10 @@ def error_series(run: RunData, tt: TargetTruth) -> Series:
         nees_f = np.full(n, np.nan)
         key = f"P_{f}"
         if key in cov and len(cov[key]) == n:
-            nees_f = nees(np.hstack([att_err, om_err, ratios - tt.ratios_tgt]), cov[key])
+            # the filters' error state (estimators/rotational.py): q_true = q̂ ⊗ exp(δθ) on
+            # q_eci_from_tgt, i.e. δθ = attitude_error(q̂_tgt_from_eci, q_tgt_from_eci), with
+            # δω = ω − ω̂ and δI = I − Î: truth minus estimate for the rate and the ratios
+            nees_f = nees(np.hstack([att_err, -om_err, -(ratios - tt.ratios_tgt)]), cov[key])
         rot[f] = {"att_err": att_err, "att_sig": c3(f"{f}_sig_att"), "omega_err": om_err,
                   "omega_sig": c3(f"{f}_sig_omega"), "ratios": ratios,
                   "ratios_sig": _cols(E, [f"{f}_sig_{r}" for r in RATIO_NAMES], w,

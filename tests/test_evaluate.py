@@ -76,7 +76,9 @@ def make_fake_run(run_dir: Path, scn, truth: Truth, rng: np.random.Generator | N
     sig_rot = np.concatenate([np.deg2rad([0.1, 0.2, 0.1]), np.deg2rad([0.01, 0.03, 0.01]),
                               [0.01, 0.02, 0.005, 0.004, 0.003]])
     A = np.random.default_rng(99).normal(size=(11, 11)) * 0.3
-    C = np.diag(sig_rot) @ (np.eye(11) + A @ A.T / 11) @ np.diag(sig_rot)  # correlated SPD
+    Corr = np.eye(11) + A @ A.T / 11
+    Corr[0, 3] = Corr[3, 0] = 0.9 * np.sqrt(Corr[0, 0] * Corr[3, 3])   # δθx-δωx strongly tied
+    C = np.diag(sig_rot) @ Corr @ np.diag(sig_rot)                     # correlated SPD
     P_kf = np.broadcast_to(np.diag(sig_kf ** 2), (n, 9, 9)).copy()
     P_rot = np.broadcast_to(C, (n, 11, 11)).copy()
     if rng is None:
@@ -99,7 +101,9 @@ def make_fake_run(run_dir: Path, scn, truth: Truth, rng: np.random.Generator | N
         err = {"triad": np.full((n, 3), np.nan), "quest": np.full((n, 3), np.nan),
                "pos": e_kf[:, :3], "vel": e_kf[:, 3:6], "b": e_kf[:, 6:]}
         for f in FILTERS:
-            err[f] = scale * rng.standard_normal((n, 11)) @ Lr.T
+            # the filters' error state [δθ, ω − ω̂, I − Î] ~ N(0, C); est = truth + err
+            v = scale * rng.standard_normal((n, 11)) @ Lr.T
+            err[f] = np.hstack([v[:, :3], -v[:, 3:]])
 
     def perturb(q, d):
         out = np.full((n, 4), np.nan)
