@@ -63,14 +63,21 @@ class RotationTuning:
     ukf_kappa: float = 0.0
     ukf_alpha: float = 0.005
     ukf_beta: float = 3.0
-    substeps: int = 2
+    substeps: int = 1          # RK4 steps per frame: 1.5e-8 deg from 2 steps over 300 s
+    # "propagated" noise mode only (not in paper): process noise on the attitude and rate
+    # errors per step (δq13 units for attitude, like Q_diag), standing for the model error
+    # of the inertia ratios while they converge (docs/estimation-notes.md); inertia block
+    # keeps Q_diag.
+    Q_attitude_omega_propagated_diag: float = 1e-9
 
-    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def matrices(self, noise_mode: str = "paper") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """P0 (11, 11), Q (11, 11), R (3, 3) on the δθ error state."""
         att = np.array([4.0] * 3 + [1.0] * 8)           # δθ = 2 δq13
         P0 = np.diag(np.r_[[self.P0_attitude_omega_diag] * 6, [self.P0_inertia_diag] * 5]
                      * att)
-        Q = np.diag(self.Q_diag * att)
+        q_aw = self.Q_attitude_omega_propagated_diag if noise_mode == "propagated" \
+            else self.Q_diag
+        Q = np.diag(np.r_[[q_aw] * 6, [self.Q_diag] * 5] * att)
         return P0, Q, 4.0 * self.R_diag * np.eye(3)
 
 
@@ -150,7 +157,7 @@ class BackEnd:
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
         r = cfg.rotation
-        self.P0_rot, Q_rot, self.R_rot = r.matrices()
+        self.P0_rot, Q_rot, self.R_rot = r.matrices(cfg.noise_mode)
         self.ekf_filter = RotationalEKF(Q_rot, self.R_rot, substeps=r.substeps)
         self.ukf_filter = RotationalUKF(Q_rot, self.R_rot, alpha=r.ukf_alpha, beta=r.ukf_beta,
                                         kappa=r.ukf_kappa, substeps=r.substeps)

@@ -177,37 +177,84 @@ class FeatureFrameTracker:
         return True
 
     # --- measurement ------------------------------------------------------------------------
-    def _attitudes(self, obs: dict[int, np.ndarray], used: list[int]):
-        """(R_triad, R_quest) of R_cam_from_feat0 from observed points obs (id -> (3,))."""
+    def _triad(self, obs: dict[int, np.ndarray]) -> np.ndarray:
+        """R_cam_from_feat0 (3, 3) by TRIAD on the current frame's points, eqs. (2), (15)."""
         fr = self.current
         o, x, p = fr.ids
-        R_triad = triad(obs[o], obs[x], obs[p]) @ fr.R_featk_from_feat0          # eqs. (2), (15)
-        others = [i for i in used if i != o]
-        R_quest = None
-        if len(others) >= 2:
-            X, _ = self.coords(others)
-            v_obs = X - fr.origin_feat0                                         # eq. (6)
-            u = v_obs / np.linalg.norm(v_obs, axis=1, keepdims=True)
-            sv = np.linalg.svd(u, compute_uv=False)
-            if sv[1] < 0.2 * sv[0]:              # all vectors nearly parallel: no attitude
-                return R_triad, None
-            v_ref = np.array([obs[i] for i in others]) - obs[o]                 # eq. (7)
-            R_quest = quest(v_obs, v_ref, quest_weights(v_obs)).T               # eqs. (8)-(9)
-        return R_triad, R_quest
+        return triad(obs[o], obs[x], obs[p]) @ fr.R_featk_from_feat0
+
+    def _quest_vectors(self, used: list[int]) -> tuple[list[int], np.ndarray | None]:
+        """(ids, v_feat0 (m, 3)) of QUEST's reference vectors (eq. 6), or None if degenerate."""
+        fr = self.current
+        others = [i for i in used if i != fr.ids[0]]
+        if len(others) < 2:
+            return others, None
+        X, _ = self.coords(others)
+        v = X - fr.origin_feat0
+        u = v / np.linalg.norm(v, axis=1, keepdims=True)
+        sv = np.linalg.svd(u, compute_uv=False)
+        if sv[1] < 0.2 * sv[0]:                  # all vectors nearly parallel: no attitude
+            return others, None
+        return others, v
+
+    def _quest(self, obs: dict[int, np.ndarray], others: list[int],
+               v_feat0: np.ndarray) -> np.ndarray:
+        """R_cam_from_feat0 (3, 3) by QUEST, eqs. (7)-(9)."""
+        o = self.current.ids[0]
+        v_cam = np.array([obs[i] for i in others]) - obs[o]                     # eq. (7)
+        return quest(v_feat0, v_cam, quest_weights(v_feat0)).T
+
+    def _attitudes(self, obs: dict[int, np.ndarray], used: list[int]):
+        """(R_triad, R_quest) of R_cam_from_feat0 from observed points obs (id -> (3,))."""
+        others, v = self._quest_vectors(used)
+        return self._triad(obs), None if v is None else self._quest(obs, others, v)
+
+    def _triad_sensitivity(self, obs: dict[int, np.ndarray], ids: list[int]) -> np.ndarray:
+        """``sensitivity`` for TRIAD: its 9 forward differences in one batched call."""
+        fr = self.current
+        base = np.array([obs[i] for i in fr.ids])                            # (3, 3)
+        pts = np.repeat(base[None], 10, axis=0)                              # (10, 3, 3)
+        for j in range(3):
+            for a in range(3):
+                pts[1 + 3 * j + a, j, a] += FD_STEP_M
+        R = triad(pts[:, 0], pts[:, 1], pts[:, 2]) @ fr.R_featk_from_feat0     # (10, 3, 3)
+        dR = np.einsum("ji,kjl->kil", R[0], R[1:])                            # R0ᵀ R_k
+        g = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                      dR[:, 1, 0] - dR[:, 0, 1]], axis=0) / (2.0 * FD_STEP_M)  # (3, 9)
+        G = np.zeros((3, 3 * len(ids)))
+        for j, i in enumerate(fr.ids):
+            if i in ids:
+                c = ids.index(i)
+                G[:, 3 * c:3 * c + 3] = g[:, 3 * j:3 * j + 3]
+        return G
 
     def sensitivity(self, obs: dict[int, np.ndarray], used: list[int], method: str,
                     ids: list[int]) -> np.ndarray:
         """G (3, 3N): ∂δθ/∂p of R_cam_from_feat0 = R exp([δθ×]) (δθ in feat0 axes, rad/m)
-        with respect to the cam coordinates of the points ``ids`` (forward differences)."""
-        k = 0 if method == "triad" else 1
-        R0 = self._attitudes(obs, used)[k]
+        with respect to the cam coordinates of the points ``ids`` (forward differences).
+
+        Only the points the method reads are perturbed (TRIAD: the frame's three; QUEST:
+        the origin and the mapped points), and only that method is re-evaluated.
+        """
+        if method == "triad":
+            return self._triad_sensitivity(obs, ids)
+        else:
+            others, v = self._quest_vectors(used)
+            if v is None:
+                raise ValueError("sensitivity: QUEST has no attitude for this frame")
+            att = lambda o: self._quest(o, others, v)                          # noqa: E731
+            reads = set(others) | {self.current.ids[0]}
+        R0T = att(obs).T
         G = np.zeros((3, 3 * len(ids)))
         for j, i in enumerate(ids):
+            if i not in reads:
+                continue
+            pert = dict(obs)
             for a in range(3):
-                pert = dict(obs)
-                pert[i] = obs[i].copy()
-                pert[i][a] += FD_STEP_M
-                dR = R0.T @ self._attitudes(pert, used)[k]
+                pi = obs[i].copy()
+                pi[a] += FD_STEP_M
+                pert[i] = pi
+                dR = R0T @ att(pert)
                 G[:, 3 * j + a] = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0],
                                             dR[1, 0] - dR[0, 1]]) / (2.0 * FD_STEP_M)
         return G

@@ -132,23 +132,28 @@ def _inv3(I: np.ndarray) -> np.ndarray:
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 def _derivative(x: np.ndarray, I: np.ndarray, I_inv: np.ndarray) -> np.ndarray:
     """ẋ (…, 12) of eq. (36), w = 0, with I and I⁻¹ given (they are constant, İ = 0)."""
-    q, w = x[..., 0:4], x[..., 4:7]
-    Iw = (I @ w[..., None])[..., 0]
-    wdot = -(I_inv @ _cross(w, Iw)[..., None])[..., 0]                 # Euler, eq. (32)
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    w0, w1, w2 = w[..., 0], w[..., 1], w[..., 2]
-    qdot = 0.5 * np.stack([-qx * w0 - qy * w1 - qz * w2,                 # ½ q ⊗ [0, ω]
-                           qw * w0 + qy * w2 - qz * w1,
-                           qw * w1 - qx * w2 + qz * w0,
-                           qw * w2 + qx * w1 - qy * w0], axis=-1)         # eq. (28)
-    return np.concatenate([qdot, wdot, np.zeros_like(x[..., 7:12])], axis=-1)
+    out = np.zeros_like(x)
+    w = x[..., 4:7]
+    Iw = np.einsum("...ij,...j->...i", I, w)
+    out[..., 4:7] = -np.einsum("...ij,...j->...i", I_inv, _cross(w, Iw))   # Euler, eq. (32)
+    qw, qx, qy, qz = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    w0, w1, w2 = 0.5 * x[..., 4], 0.5 * x[..., 5], 0.5 * x[..., 6]
+    out[..., 0] = -qx * w0 - qy * w1 - qz * w2                            # ½ q ⊗ [0, ω],
+    out[..., 1] = qw * w0 + qy * w2 - qz * w1                             # eq. (28)
+    out[..., 2] = qw * w1 - qx * w2 + qz * w0
+    out[..., 3] = qw * w2 + qx * w1 - qy * w0
+    return out
 
 
 def state_derivative(x: np.ndarray) -> np.ndarray:
@@ -231,6 +236,21 @@ def fx_and_phi(x: np.ndarray, dt: float, substeps: int = 2) -> tuple[np.ndarray,
     return x, Phi
 
 
+def fx_and_phi_fast(x: np.ndarray, dt: float, substeps: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Propagated state (12,) by RK4 (``fx``) and Φ (11, 11) ≈ exp(A(x̄) dt), 3rd order.
+
+    A is taken at the midpoint rate ω̄ = (ω(t) + ω(t+dt))/2 (I is constant), so Φ is exact
+    to O(dt³ ‖dA/dt‖) — ~1e-7 for the paper's 0.1 s step and 6 °/s spin — at one Jacobian
+    per step instead of the four RK4 stages × substeps of ``fx_and_phi``.
+    """
+    I = inertia_matrix(x[7:12])
+    I_inv = _inv3(I)
+    x1 = fx(x, dt, substeps)
+    Ah = _jacobian(0.5 * (x[4:7] + x1[4:7]), I, I_inv) * dt
+    Ah2 = Ah @ Ah
+    return x1, np.eye(NE) + Ah + Ah2 / 2.0 + Ah2 @ Ah / 6.0
+
+
 def state_add(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """x ⊕ δx for (…, 12) ⊕ (…, 11): q ⊗ exp(δθ), ω + δω, I + δI (eq. 35)."""
     q = qmul(x[..., 0:4], qexp(dx[..., 0:3]))
@@ -302,7 +322,7 @@ class RotationalEKF:
     name = "ekf"
 
     def __init__(self, Q_proc: np.ndarray, R_meas: np.ndarray, substeps: int = 2,
-                 fx_phi: Callable = fx_and_phi):
+                 fx_phi: Callable = fx_and_phi_fast):
         self.Q_proc = np.asarray(Q_proc, float)
         self.R_meas = np.asarray(R_meas, float)
         self.substeps = substeps

@@ -79,7 +79,8 @@ class TranslationalKF:
         if dt not in self._cache:
             Phi = np.eye(9) + self.A * dt
             G = np.eye(9) + self.A * (dt / 2.0)
-            self._cache[dt] = (Phi, G @ self.Q_proc @ G.T)
+            Q = G @ self.Q_proc @ G.T
+            self._cache[dt] = (Phi, 0.5 * (Q + Q.T))        # exactly symmetric (BLAS order)
         return self._cache[dt]
 
     def predict(self, s: KFState, dt: float) -> KFState:

@@ -40,6 +40,10 @@ def test_transition_matrix_matches_finite_differences_of_rk4_map():
         fd[:, j] = (rot.state_residual(rot.fx(rot.state_add(x, e), dt, 2), x1)
                     - rot.state_residual(rot.fx(rot.state_add(x, -e), dt, 2), x1)) / (2 * eps)
     np.testing.assert_allclose(Phi, fd, atol=1e-8)
+    # the filter's Φ: exp(A(ω̄) dt) at the midpoint rate, O(dt³) (measured 2e-7)
+    x1f, Phi_fast = rot.fx_and_phi_fast(x, dt, 2)
+    np.testing.assert_allclose(x1f, x1, atol=1e-15)
+    np.testing.assert_allclose(Phi_fast, fd, atol=1e-6)
     # the paper's first-order Φ = I + A T (eq. 38) is close but not exact
     assert np.abs(Phi - np.eye(11) - rot.error_jacobian(x) * dt).max() < 1e-2
 
