@@ -11,6 +11,16 @@ corner its true pixel (OpenCV convention) and flags:
 - ``visible`` = all three; ``lit``: not in eclipse, a face towards the sun and the ray to
   the sun unblocked.
 
+Layout of labels.json (written by ``pipeline/render_run.py``)::
+
+    {"model": {"frame": "...", "corners": [{"id", "kind", "position_body_m"}, ...]},
+     "frames": [{"frame": k, "t_s", "exposure_s", "lit": {"<id>": bool, ...},
+                 "cameras": {"left"|"right": {"q_camera_from_body": [w, x, y, z],
+                                              "r_body_camera_m": [x, y, z],
+                                              "corners": [{"id", "uv_px": [u, v],
+                                                           "visible", "in_image",
+                                                           "facing", "unoccluded"}]}}}]}
+
 Truth only — for evaluation; never an input of the front end or the estimators.
 """
 
@@ -75,15 +85,19 @@ class CornerLabeller:
 
 
 def frame_to_json(index: int, t: float, lab: dict, ids: np.ndarray, **extra) -> dict:
-    """Plain-JSON form of :meth:`CornerLabeller.frame` with the corner ids spelled out."""
+    """Plain-JSON form of :meth:`CornerLabeller.frame` with the corner ids spelled out.
+
+    Pixels are rounded to 1e-4 px; ``in_image``/``facing``/``unoccluded`` are 0/1 (to keep
+    a 3000-frame labels.json near 80 MB), ``visible`` is a JSON boolean.
+    """
     cams = {}
     for camera, c in lab["cameras"].items():
         cams[camera] = {
             "q_camera_from_body": [float(x) for x in c["q_camera_from_body"]],
             "r_body_camera_m": [float(x) for x in c["r_body_camera_m"]],
-            "corners": [{"id": int(i), "uv_px": [float(u), float(v)],
-                         "visible": bool(vis), "in_image": bool(ii), "facing": bool(f),
-                         "unoccluded": bool(un)}
+            "corners": [{"id": int(i), "uv_px": [round(float(u), 4), round(float(v), 4)],
+                         "visible": bool(vis), "in_image": int(ii), "facing": int(f),
+                         "unoccluded": int(un)}
                         for i, (u, v), vis, ii, f, un in zip(ids, c["uv_px"], c["visible"],
                                                              c["in_image"], c["facing"],
                                                              c["unoccluded"])]}
