@@ -7,7 +7,7 @@ corner its true pixel (OpenCV convention) and flags:
 - ``in_image``: in front of the camera and inside the image,
 - ``facing``: one of the faces meeting at the corner faces the camera centre,
 - ``unoccluded``: a ray from the corner to the camera centre hits no part of the model
-  (trimesh ray casting in the body frame),
+  (trimesh ray casting in the body frame; cast for facing corners only, 0 for the rest),
 - ``visible`` = all three; ``lit``: not in eclipse, a face towards the sun and the ray to
   the sun unblocked.
 
@@ -44,17 +44,24 @@ class CornerLabeller:
         corners = model.corners()
         self.ids = np.array([c[0] for c in corners], dtype=int)
         self.P_body = np.array([c[1] for c in corners])                  # (N, 3) [m]
-        self.normals = [c[2] for c in corners]                            # N x (K, 3)
+        # (N, 3, 3) face normals per corner, zero-padded (a zero row never faces anything)
+        self.normals = np.zeros((len(corners), 3, 3))
+        for i, c in enumerate(corners):
+            self.normals[i, :len(c[2])] = c[2]
         self.mesh: trimesh.Trimesh = model.combined()
 
     def _facing(self, d_body: np.ndarray) -> np.ndarray:
         """(N,) bool: a face at corner i has a positive component along d_body[i]."""
-        return np.array([(n @ d).max() > 1e-9 for n, d in zip(self.normals, d_body)])
+        return np.einsum("nkj,nj->nk", self.normals, d_body).max(axis=1) > 1e-9
 
-    def _unblocked(self, d_body: np.ndarray) -> np.ndarray:
-        """(N,) bool: the ray from corner i along the unit d_body[i] leaves the model."""
-        origins = self.P_body + RAY_OFFSET_M * d_body
-        return ~self.mesh.ray.intersects_any(origins, d_body)
+    def _unblocked(self, d_body: np.ndarray, test: np.ndarray) -> np.ndarray:
+        """(N,) bool: the ray from corner i along the unit d_body[i] leaves the model;
+        only rays with ``test[i]`` are cast (False elsewhere)."""
+        out = np.zeros(len(d_body), dtype=bool)
+        if test.any():
+            origins = self.P_body[test] + RAY_OFFSET_M * d_body[test]
+            out[test] = ~self.mesh.ray.intersects_any(origins, d_body[test])
+        return out
 
     def frame(self, R_cam_from_body: np.ndarray, p_com_cam: np.ndarray,
               sun_cam: np.ndarray, eclipse: bool) -> dict:
@@ -63,7 +70,8 @@ class CornerLabeller:
         p_cam = self.P_body @ R_cam_from_body.T + p_com_cam                # (N, 3)
         sun_body = R_body_from_cam @ (np.asarray(sun_cam) / np.linalg.norm(sun_cam))
         d_sun = np.broadcast_to(sun_body, self.P_body.shape)
-        lit = self._facing(d_sun) & self._unblocked(np.array(d_sun)) & (not bool(eclipse))
+        facing_sun = self._facing(d_sun) & (not bool(eclipse))
+        lit = self._unblocked(np.array(d_sun), facing_sun)
         out = {"cameras": {}, "lit": lit}
         for camera in ("left", "right"):
             R, t = self.rig.extrinsics(camera)
@@ -74,7 +82,7 @@ class CornerLabeller:
             uv, depth = self.rig.project(p_cam, camera)
             in_img = self.rig.in_image(uv, depth)
             facing = self._facing(d)
-            unocc = self._unblocked(d)
+            unocc = self._unblocked(d, facing)
             R_c_b = R @ R_cam_from_body
             out["cameras"][camera] = {
                 "q_camera_from_body": quat_from_dcm(R_c_b),
