@@ -25,21 +25,25 @@ from scenes.config import Scenario
 
 def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,
                           progress: bool = True, log: Callable[[str], None] = lambda s: None
-                          ) -> tuple[list[FrameRecord], float, float]:
+                          ) -> tuple[list[FrameRecord], dict]:
     """Render (resuming what is on disk) and run the front end frame by frame.
 
-    Returns the frame records, the Mitsuba time [s] and the front-end time [s].
+    Returns the frame records and a timing block: render_s and front_end_s in all [s],
+    s_per_stereo_pair (Mitsuba, pairs after the first, which compiles the kernels),
+    first_pair_s, jit_misses_after_first_frame, frames_rendered (not resumed from disk).
     """
     run_dir = Path(run_dir)
     records: list[FrameRecord] = []
-    t_render = t_front = 0.0
+    t_front = 0.0
+    rendered = []
     front_end = None
     bit_depth = scn.render.sensor.bit_depth
     bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
     frames = iter_render(scn, truth, run_dir, seed=scn.run.seed)
     try:
         for f in frames:
-            t_render += f.render_s
+            if not f.skipped:
+                rendered.append(f)
             if front_end is None:       # camera.json exists once the first frame is written
                 camera = json.loads((run_dir / "camera.json").read_text())
                 front_end = FrontEnd(camera, rng=rng)
@@ -55,4 +59,13 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
         frames.close()
         bar.close()
     log(f"front end: {np.mean([len(r.frame.ids) for r in records]):.1f} points per frame")
-    return records, t_render, t_front
+    steady = [f.render_s for f in rendered[1:]]
+    timing = {"render_s": float(sum(f.render_s for f in rendered)), "front_end_s": t_front,
+              "front_end_s_per_pair": t_front / max(len(records), 1),
+              "frames_rendered": len(rendered),
+              "first_pair_s": rendered[0].render_s if rendered else None,
+              "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
+              "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),
+              "render_resolution_px": list(scn.render.resolution_px or scn.camera.resolution_px),
+              "spp": scn.render.spp}
+    return records, timing

@@ -68,9 +68,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
         timing["measure_s"] = time.perf_counter() - t0
     elif mode == "rendered":
         from pipeline.rendered import rendered_measurements
-        records, t_render, t_front = rendered_measurements(scn, truth, run_dir, rng,
-                                                           progress=progress, log=log)
-        timing["render_s"], timing["front_end_s"] = t_render, t_front
+        records, render_timing = rendered_measurements(scn, truth, run_dir, rng,
+                                                       progress=progress, log=log)
+        timing.update(render_timing)
     else:
         raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     write_measurements(records, run_dir)
