@@ -89,6 +89,7 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     r = est.rotation
     rot = RotationTuning(P0_attitude_omega_diag=r.P0_attitude_omega_diag,
                          P0_inertia_diag=r.P0_inertia_diag, Q_diag=r.Q_diag, R_diag=r.R_diag,
+                         Q_attitude_omega_propagated_diag=r.Q_attitude_omega_propagated_diag,
                          inertia_ratios0=tuple(r.inertia_ratios0), ukf_kappa=r.ukf_kappa,
                          ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta)
     kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)

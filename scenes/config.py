@@ -222,6 +222,7 @@ class RotationConfig(_Model):
     P0_attitude_omega_diag: PosFloat
     P0_inertia_diag: PosFloat
     Q_diag: NonNegFloat
+    Q_attitude_omega_propagated_diag: NonNegFloat = 1e-9   # propagated mode only (δq13 units)
     R_diag: PosFloat
     attitude_err0_deg: Vec3
     omega_err0_deg_s: Vec3
