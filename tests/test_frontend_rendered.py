@@ -74,8 +74,8 @@ def test_rendered_sequence_ids_matches_and_chi2(rendered):
     assert len(long_lived) >= 2, id_corner     # ids persist over half the sequence
     assert np.sqrt(np.mean(np.square(pix))) < 0.8          # px at 256²
     chi2 = np.asarray(chi2)
-    # chi²(3): median 2.37; 99.9 % gate 16.27.  The stated sigma (floor 0.3 px) is still
-    # too small for the 0.6 px corner error measured at 256² (report): a loose bound here.
+    # chi²(3): median 2.37; 99.9 % gate 16.27.  sigma_floor_px / lr_error_correlation are
+    # calibrated on 512² renders (chi² mean 2.2-2.4, < 5 % above 7.81); 256² is coarser.
     assert np.median(chi2) < 7.81, np.round(chi2, 1)
     assert np.mean(chi2 > 16.27) < 0.2, np.round(chi2, 1)
     # every emitted point is consistent with one rigid motion: the map's own fit

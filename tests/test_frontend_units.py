@@ -119,3 +119,41 @@ def test_ransac_rejects_non_rigid_points():
     assert not inl[3] and not inl[7] and inl.sum() == 10
     assert np.rad2deg(Rotation.from_matrix(R_f @ R.T).magnitude()) < 0.2
     np.testing.assert_allclose(t_f, t, atol=3e-3)
+
+
+def test_stereo_cov_reduces_to_independent_errors_and_grows_laterally_with_correlation():
+    from dataclasses import replace
+
+    from pipeline.frontend import FrontEnd
+    from pipeline.rig import StereoRig
+    from scenes.config import PAPER_SCENARIO, load_scenario
+
+    rig = StereoRig.from_config(load_scenario(PAPER_SCENARIO).camera, resolution_px=(512, 512))
+    p = np.array([[0.3, -0.2, 9.9], [-0.5, 0.4, 10.2]])
+    uv_l, uv_r = rig.project(p, "left")[0], rig.project(p, "right")[0]
+    sigma = np.array([0.4, 0.6])
+    _, C_ref = rig.triangulate(uv_l, uv_r, sigma)
+    fe0 = FrontEnd(rig.to_json(), replace(FrontEndConfig(), lr_error_correlation=0.0))
+    np.testing.assert_allclose(fe0._stereo_cov(p, sigma), C_ref, rtol=1e-9, atol=0)
+    fe7 = FrontEnd(rig.to_json(), replace(FrontEndConfig(), lr_error_correlation=0.7))
+    # on the rig's axis of symmetry a shared pixel error moves the point sideways (x, y:
+    # variance x (1 + rho)) and cancels in the disparity (z: variance x (1 - rho))
+    q = np.array([[0.25, 0.0, 9.9], [0.25, 0.0, 12.0]])
+    C0 = fe0._stereo_cov(q, sigma)
+    C7 = fe7._stereo_cov(q, sigma)
+    np.testing.assert_allclose(np.diagonal(C7, axis1=1, axis2=2),
+                               np.diagonal(C0, axis1=1, axis2=2) * [1.7, 1.7, 0.3], rtol=1e-6)
+
+
+def test_residual_m2_is_chi2_for_fixed_points_and_large_for_a_sliding_one():
+    rng = np.random.default_rng(4)
+    A = rng.uniform(-1, 1, (40, 3))
+    m = RigidMap()
+    C = np.tile(np.eye(3) * 1e-6, (40, 1, 1))                  # 1 mm sigma
+    for i in range(40):
+        m.add_or_update(i, A[i], C[i] * 1e-4, np.eye(3), np.zeros(3))   # well-known map
+    obs = A + rng.normal(0, 1e-3, A.shape)
+    obs[0] += [0.01, 0.0, 0.0]                                  # slid by 1 cm = 10 sigma
+    m2 = m.residual_m2(np.arange(40), obs, C, np.eye(3), np.zeros(3), 0.0)
+    assert 1.8 < np.mean(m2[1:]) < 4.5                         # E chi²(3) = 3
+    assert m2[0] > 50.0

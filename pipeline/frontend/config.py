@@ -31,9 +31,16 @@ class FrontEndConfig:
     saturation: float = 0.98             # corners with > 25 % saturated pixels are glints
     # Per-corner noise: sigma_px^2 = (k * sigma_foerstner)^2 + floor^2 (detect.py)
     sigma_gain: float = 1.5              # k: measured on synthetic images (tests)
-    sigma_floor_px: float = 0.3          # model error of cornerSubPix: it pulls exactly
-                                         # anti-aliased L-corners 0.06-0.35 px toward their
-                                         # inside (measured, tests/test_frontend_detect.py)
+    sigma_floor_px: float = 0.45         # model error of cornerSubPix (not scaled with the
+                                         # width): it pulls anti-aliased L-corners toward
+                                         # their inside; measured on real 512² renders
+                                         # (31 frames, 390 labelled points): RMS 0.31 px (u),
+                                         # 0.43 px (v) per image; with lr_error_correlation
+                                         # this gives chi²(3) mean 2.3, 4.6 % > 7.81 there
+    lr_error_correlation: float = 0.7    # that bias is nearly the same in both images (same
+                                         # view, 0.5 m apart): measured disparity error
+                                         # 0.32 px RMS vs 0.45 px per image -> rho ~ 0.7;
+                                         # enters the triangulated covariance (frontend.py)
 
     # --- stereo matching -----------------------------------------------------------------
     range_min_m: float = 5.0             # expected range -> disparity window
@@ -57,6 +64,11 @@ class FrontEndConfig:
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
     n_confirm: int = 3                   # frames a new point must be an inlier before emission
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped
+    drift_window: int = 10               # frames of map residual history per point
+    drift_gate: float = 4.0              # mean χ²(3) of a point's map residual over the
+                                         # window above which it is not body-fixed (a shadow
+                                         # corner slides as the target turns to the sun):
+                                         # dropped and removed from the map
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed

@@ -7,7 +7,9 @@ Per stereo pair (``FrontEnd.process``):
    map's constant-rate prediction) and re-centre it on its corner with ``cornerSubPix``
    at full resolution; the pair must stay on its epipolar line;
 3. fit the pose of the target-fixed rigid map with RANSAC; tracks that fail the χ² gate
-   repeatedly are dropped (and their point leaves the map when it was never confirmed);
+   repeatedly are dropped (and their point leaves the map when it was never confirmed),
+   and so are points whose map residual's mean χ² over the last ``drift_window`` frames
+   exceeds ``drift_gate`` (they slide on the target: shadow corners);
    without a fit the pose is predicted (constant rotation rate and centroid velocity) for
    up to ``max_coast_frames`` frames, and only then is a new map anchored;
 4. re-identify mapped points that are not tracked from their predicted pixels, with their
@@ -62,6 +64,7 @@ class _Track:
     inlier_frames: int = 0
     outlier_streak: int = 0
     seen: bool = True          # refined in both images this frame
+    m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
 
 
 @dataclass
@@ -75,7 +78,8 @@ class Timing:
     match_s: float = 0.0
     total_s: float = 0.0
     counters: dict = field(default_factory=lambda: {"reidentified": 0, "new_tracks": 0,
-                                                    "dropped_outliers": 0, "map_resets": 0})
+                                                    "dropped_outliers": 0, "map_resets": 0,
+                                                    "dropped_drifting": 0})
 
     def per_frame(self) -> dict[str, float]:
         n = max(self.frames, 1)
@@ -150,7 +154,26 @@ class FrontEnd:
             return np.zeros((0, 3)), np.zeros((0, 3, 3))
         uv_l = np.array([tr.uv_l for tr in tracks])
         uv_r = np.array([tr.uv_r for tr in tracks])
-        return self.rig.triangulate(uv_l, uv_r, np.array([tr.sigma for tr in tracks]))
+        sigma = np.array([tr.sigma for tr in tracks])
+        p, _ = self.rig.triangulate(uv_l, uv_r, sigma)
+        return p, self._stereo_cov(p, sigma)
+
+    def _stereo_cov(self, p_cam: np.ndarray, sigma_px: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) covariance [m²] of triangulated points p_cam (N, 3) [m, cam].
+
+        The pixel errors (u_l, v_l, u_r, v_r) have σ² [[I, ρI], [ρI, I]] (σ = sigma_px (N,)
+        [px], ρ = ``lr_error_correlation``: the corner bias is shared by both views); the
+        linear triangulation is the least-squares solution p = A⁺ uv of the stacked
+        projection Jacobian A (4, 3), so cov = A⁺ Σ A⁺ᵀ.  With ρ = 0 this is
+        ``StereoRig.triangulate``'s (Σ J_cᵀ J_c / σ²)⁻¹."""
+        rho = self.cfg.lr_error_correlation
+        A = np.concatenate([self.rig.projection_jacobian(p_cam, "left"),
+                            self.rig.projection_jacobian(p_cam, "right")], axis=1)  # (N, 4, 3)
+        A_pinv = np.linalg.solve(np.einsum("nki,nkj->nij", A, A), np.swapaxes(A, 1, 2))
+        S = np.eye(4) + rho * np.block([[np.zeros((2, 2)), np.eye(2)],
+                                        [np.eye(2), np.zeros((2, 2))]])
+        cov = np.einsum("nik,kl,njl->nij", A_pinv, S, A_pinv) * (sigma_px**2)[:, None, None]
+        return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     def _epipolar_ok(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
         cfg, W = self.cfg, self.rig.width
@@ -272,6 +295,9 @@ class FrontEnd:
                 new_ok = True
         self._pose = pose
         drop = set()
+        m2 = np.zeros(len(seen))
+        if fit is not None:
+            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m)
         for k, tr in enumerate(seen):
             if tr.id not in self.map:
                 if new_ok and pose is not None:             # learn new points only under a fitted pose
@@ -281,6 +307,14 @@ class FrontEnd:
             if fit is None:
                 continue                                     # no fit: no verdict this frame
             if inlier[k]:
+                tr.m2_hist = (tr.m2_hist + [float(m2[k])])[-cfg.drift_window:]
+                if (len(tr.m2_hist) == cfg.drift_window
+                        and np.mean(tr.m2_hist) > cfg.drift_gate):
+                    drop.add(id(tr))                # not body-fixed (step 2 of the doc)
+                    self.map.remove(tr.id)
+                    inlier[k] = False
+                    self.timing.counters["dropped_drifting"] += 1
+                    continue
                 tr.outlier_streak = 0
                 tr.inlier_frames += 1
                 self.map.add_or_update(tr.id, p[k], C[k], *pose)

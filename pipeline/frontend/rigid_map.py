@@ -71,6 +71,17 @@ class RigidMap:
     def covariances(self, ids) -> np.ndarray:
         return np.array([np.linalg.inv(self.info[int(i)]) for i in ids]).reshape(-1, 3, 3)
 
+    def residual_m2(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
+                    R_cam_from_map: np.ndarray, t_cam: np.ndarray, floor_m: float
+                    ) -> np.ndarray:
+        """(N,) squared Mahalanobis distance [-] of observations p_cam (N, 3) [m, cam] with
+        covariance (N, 3, 3) [m²] from their map points under pose (R, t): χ²(3) for a
+        body-fixed point (map covariance and ``floor_m`` [m] added)."""
+        A = self.points(ids)
+        S = cov_cam + self.covariances(ids) + floor_m**2 * np.eye(3)
+        r = p_cam - (A @ R_cam_from_map.T + t_cam)
+        return np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+
     def fit(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
             rng: np.random.Generator, iterations: int, chi2_gate: float, floor_m: float
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
