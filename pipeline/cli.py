@@ -158,6 +158,8 @@ def report(run_dir, compare_to):
                                  f"(create one with 'satpose run --out {d}')")
     load_scenario(run_dir / "scenario.toml")
     from pipeline.report import build_report
+    if compare_to and not (compare_to / "metrics.json").is_file():
+        build_report(compare_to)              # the sibling's metrics are needed beside ours
     click.echo(str(build_report(run_dir, compare_to=compare_to)))
 
 
