@@ -97,6 +97,40 @@ def stated_setup_noise(scn: Scenario, range_m: float) -> dict:
             "paper_R1_sigma_mm": 1e3 * np.sqrt(scn.estimation.kf.R_diag_m2)}
 
 
+def predicted_triad_sigma_deg(run_dir: Path, scn: Scenario, rng: np.random.Generator,
+                              n_frames: int = 100, n_draws: int = 10) -> list[float]:
+    """(3,) per-axis σ [deg] of single-frame TRIAD on the stated set-up, by simulation.
+
+    Independent of the back end: the scenario's initial frame points are projected into
+    both cameras at ``n_frames`` truth samples, given N(0, σ_px²) pixel noise ``n_draws``
+    times, triangulated (pipeline.rig) and put through eq. (2); the error rotation vector
+    of R_feat_from_cam is resolved in feature (tgt) axes.  No feature loss, no chaining.
+    """
+    from pipeline.evaluate import _true_points_cam, triad_R_frame_from_x
+    from pipeline.rig import StereoRig
+    from scipy.spatial.transform import Rotation
+    rig = StereoRig.from_config(scn.camera)
+    feats = scn.target.feature_positions()
+    ids = list(scn.estimation.initial_frame_ids or sorted(feats)[:3])
+    P = np.array([feats[i] for i in ids])
+    truth = read_csv(run_dir / "truth.csv")
+    n = len(truth["t"])
+    errs = []
+    for k in np.linspace(0, n - 1, min(n_frames, n)).astype(int):
+        row = {c: v[k] for c, v in truth.items()}
+        p_cam = _true_points_cam(row, scn, P)
+        R_fc_true = triad_R_frame_from_x(*p_cam)          # feat <- cam from noise-free points
+        uvl, _ = rig.project(p_cam, "left")
+        uvr, _ = rig.project(p_cam, "right")
+        s_px = scn.camera.pixel_noise_px
+        for _ in range(n_draws):
+            q, _ = rig.triangulate(uvl + rng.normal(0, s_px, uvl.shape),
+                                   uvr + rng.normal(0, s_px, uvr.shape), s_px)
+            R_fc = triad_R_frame_from_x(*q)
+            errs.append(Rotation.from_matrix(R_fc @ R_fc_true.T).as_rotvec())
+    return np.rad2deg(np.std(errs, axis=0, ddof=1)).tolist()
+
+
 def mean_feature_depth(run_dir: Path, scn: Scenario) -> float:
     """Mean depth z_cam [m] of the Table 2 features over the run (from truth.csv)."""
     from pipeline.evaluate import _true_points_cam
@@ -230,16 +264,21 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
     tri = _get(m, "attitude_determination.triad.std_deg")
     que = _get(m, "attitude_determination.quest.std_deg")
     paper_tri = np.mean(PAPER["attitude_determination"]["triad"]["std_deg"])
-    factor = (np.mean(tri) if tri else noise["triad_eq3_phi_deg"]) / paper_tri
+    sim = noise.get("triad_sim_sigma_deg")
+    factor = (np.mean(sim) if sim else np.mean(tri) if tri else noise["triad_eq3_phi_deg"]) / paper_tri
     lines.append(
         f"- **TRIAD/QUEST σ.** With the paper's stated camera (f = {noise['focal_px']:.1f} px, "
         f"B = {noise['baseline_m']:.2f} m, σ = {noise['sigma_px']:g} px) at the feature "
         f"range {noise['range_m']:.2f} m, one point's depth σ is "
         f"{noise['sigma_depth_mm']:.1f} mm (lateral {noise['sigma_lateral_mm']:.2f} mm). Two "
         f"such errors tilt the TRIAD axis p1→p2 by ≈ {noise['triad_axis_tilt_deg']:.2f}° and "
-        f"eq. (3) gives φ ≈ {noise['triad_eq3_phi_deg']:.2f}° — several times the 0.27°/0.11°/"
-        f"0.26° the paper reports. We reproduce what the stated set-up gives "
-        f"(TRIAD σ {_fmt(tri)}°, QUEST σ {_fmt(que)}°) and do not tune the truth to match; "
+        f"eq. (3) gives φ ≈ {noise['triad_eq3_phi_deg']:.2f}° for a face seen square on. "
+        f"Simulating single-frame TRIAD on points {list(scn.estimation.initial_frame_ids or [])} "
+        f"over this run's geometry (project, add noise, triangulate, eq. 2; no back end) gives "
+        f"σ = {_fmt(noise.get('triad_sim_sigma_deg'))}° per tgt axis — the set-up's own "
+        f"figure, several times the 0.27°/0.11°/0.26° the paper reports. The back end "
+        f"measures TRIAD σ {_fmt(tri)}° and QUEST σ {_fmt(que)}° (TRIAD after 10 s uses "
+        f"the chained frame of points 4, 2, 3). We do not tune the truth to match; "
         f"the paper's values would need ≈ {factor:.1f}× less depth noise than its stated "
         f"camera gives (e.g. σ ≈ {noise['sigma_px'] / factor:.2f} px, or a "
         f"{noise['baseline_m'] * factor:.1f} m baseline). Rotation about the line of sight is "
@@ -361,6 +400,8 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     others = _load_others(compare_to)
     scn = load_scenario(run_dir / "scenario.toml")
     noise = stated_setup_noise(scn, mean_feature_depth(run_dir, scn))
+    noise["triad_sim_sigma_deg"] = predicted_triad_sigma_deg(run_dir, scn,
+                                                             np.random.default_rng(scn.run.seed))
     est_t = read_csv(run_dir / "estimates.csv")["t"]
     ev = scn.evaluation
     n_frames = {"kf": int(np.sum(est_t >= ev.convergence_s)),

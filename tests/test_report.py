@@ -12,7 +12,7 @@ import pytest
 from pipeline.evaluate import chi2_band
 from pipeline.montecarlo import monte_carlo
 from pipeline.plots import FIGURES
-from pipeline.report import build_report, stated_setup_noise
+from pipeline.report import build_report, predicted_triad_sigma_deg, stated_setup_noise
 from pipeline.truth import simulate_truth
 from test_evaluate import _fake_rendered, make_fake_run, small_scenario
 
@@ -96,3 +96,14 @@ def test_detections_figure_over_image(tmp_path, small):
     build_report(tmp_path)
     assert (tmp_path / "figures" / "detections.png").stat().st_size > 10_000
     assert "figures/detections.png" in (tmp_path / "report.md").read_text()
+
+
+def test_simulated_triad_sigma_of_stated_setup(tmp_path, small):
+    """The paper's stated camera gives single-frame TRIAD σ well above its 0.27/0.11/0.26°."""
+    scn, truth = small
+    make_fake_run(tmp_path, scn, truth)
+    sig = np.array(predicted_triad_sigma_deg(tmp_path, scn, np.random.default_rng(3),
+                                             n_frames=60, n_draws=10))
+    # 600 samples per axis: the sample σ is within ~6 % (1σ) of the true one
+    assert np.all((sig > 0.35) & (sig < 1.2)), sig
+    assert np.mean(sig) > 2.0 * np.mean([0.27, 0.11, 0.26])
