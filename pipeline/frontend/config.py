@@ -21,7 +21,11 @@ class FrontEndConfig:
     quality_level: float = 0.02          # Shi-Tomasi: fraction of the strongest response
     min_distance_px: float = 4.0         # between two corners
     block_size_px: float = 5.0           # Shi-Tomasi structure-tensor window (odd after scaling)
-    subpix_half_window_px: float = 3.0   # cornerSubPix half window
+    subpix_half_window_px: float = 3.0   # cornerSubPix half window (scaled with the width...
+    subpix_max_half_window: int = 3      # ...up to this many full-resolution px: a larger
+                                         # window pulls L-corners toward their inside; on
+                                         # 1024² renders a scaled 6 px window gave a median
+                                         # corner error of 1.1 px, 3 px gave 0.36 px
     subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
@@ -76,6 +80,10 @@ class FrontEndConfig:
     def px(self, value_px: float, width_px: int) -> float:
         """A ``*_px`` value at this image width."""
         return value_px * width_px / REFERENCE_WIDTH_PX
+
+    def subpix_half(self, width_px: int) -> int:
+        """cornerSubPix half window [full-resolution px] at this image width."""
+        return min(self.win(self.subpix_half_window_px, width_px), self.subpix_max_half_window)
 
     def win(self, half_px: float, width_px: int) -> int:
         """Integer half window (>= 1) at this image width."""

@@ -137,7 +137,7 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     n = len(uv0)
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, bool), np.zeros(0)
-    half = cfg.win(cfg.subpix_half_window_px, W)
+    half = cfg.subpix_half(W)
     inside = ((uv0[:, 0] >= half + 1) & (uv0[:, 0] <= W - half - 2)
               & (uv0[:, 1] >= half + 1) & (uv0[:, 1] <= H - half - 2))
     uv = np.asarray(uv0, np.float64).copy()
@@ -169,8 +169,7 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
     corners are then refined at full resolution (:func:`refine_corners`).
     """
     H, W = gray.shape
-    half = cfg.win(cfg.subpix_half_window_px, W)
-    roi = target_roi(gray, cfg.roi_threshold, margin=4 * half)
+    roi = target_roi(gray, cfg.roi_threshold, margin=4 * cfg.win(cfg.subpix_half_window_px, W))
     if roi is None:
         return Corners(np.zeros((0, 2)), np.zeros(0), noise or (0.0, 0.0), gray)
     x0, y0, x1, y1 = roi
