@@ -294,22 +294,27 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
         f"and ignores the attitude error that eq. (17) multiplies by |r_i| ≈ 1 m. The NEES "
         f"table says which way that tuning errs in this run.")
     pos = _get(m, "translation.position_err_max_mm")
+    res = _get(m, "translation.eq17_residual_at_truth_rms_mm")
     if pos:
         ratio = np.asarray(pos) / np.asarray(PAPER["translation"]["position_err_max_mm"])
-        lines.append(
-            f"- **Position/velocity/mass centre.** Our maxima after convergence are "
-            f"{_fmt(ratio, 2)}× the paper's bounds for position. The measurement of eq. (17) "
-            f"carries the attitude error (TRIAD tilt × |r_i + b|), so the larger single-frame "
-            f"attitude noise of the stated set-up (above) propagates into ρ and b; the y axis "
-            f"(along the optical axis, the depth direction) is the worst, as the paper also "
-            f"finds.")
-    res = _get(m, "translation.eq17_residual_at_truth_rms_mm")
-    if res:
-        lines.append(
-            f"- **Measurement check.** Eq. (17) evaluated with the true ρ, b and attitude "
-            f"leaves {_fmt(res)} mm RMS per axis (the averaged point noise; no filter "
-            f"involved). KF errors well above this come from the filter (its attitude input, "
-            f"its ρ/b separation or its tuning), not from the measurements or the evaluator.")
+        text = (f"- **Position/velocity/mass centre.** From {scn.evaluation.convergence_s:g} s "
+                f"on, our position maxima are {_fmt(ratio, 2)}× the paper's bounds. ")
+        if res and np.max(pos) > 5.0 * 3.0 * np.max(res):
+            text += (f"That is far above what the measurements allow: eq. (17) evaluated with "
+                     f"the true ρ, b and attitude leaves only {_fmt(res)} mm RMS (no filter "
+                     f"involved), so the KF does not reach its measurements' accuracy — its "
+                     f"ρ/b separation, its attitude input or its tuning is at fault, not the "
+                     f"measurements or the evaluator (the NEES below says how overconfident "
+                     f"it is).")
+        else:
+            text += (f"Eq. (17) carries the attitude error (TRIAD tilt × |r_i + b|), so the "
+                     f"larger single-frame attitude noise of the stated set-up propagates into "
+                     f"ρ and b"
+                     + (f"; with the true attitude eq. (17) leaves {_fmt(res)} mm RMS" if res
+                        else "")
+                     + ". The y axis (along the optical axis, the depth direction) is the "
+                       "worst, as the paper also finds.")
+        lines.append(text)
     e, u = _get(m, "rotation.ekf.attitude_err_max_deg"), _get(m, "rotation.ukf.attitude_err_max_deg")
     if e and u:
         r = np.asarray(e) / np.asarray(u)
@@ -319,7 +324,7 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
             f"{_fmt(r, 2)}. Both filters share one model, one multiplicative error state and "
             f"the same noise; at {scn.run.camera_rate_hz:g} Hz the target turns "
             f"{np.rad2deg(np.linalg.norm(np.deg2rad(scn.target.omega0_deg_s))) / scn.run.camera_rate_hz:.2f}° "
-            f"per step and the filters' errors are a fraction of a degree, so the model is "
+            f"per step and the filters' errors are of order a degree or less, so the model is "
             f"nearly linear over a step and a carefully linearised EKF should not be much worse "
             f"than the UKF. A large gap like the paper's more plausibly comes from how that EKF "
             f"was discretised (Φ = I + A T, eq. 38) or tuned than from the filter type; we did "
