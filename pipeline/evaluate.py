@@ -676,7 +676,17 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
         if x is None or not np.all(np.isfinite(x)):
             return None
         return (np.asarray(x) * k).tolist()
+    # eq. (17) sees C_t^o b: the part of b along the (nearly fixed) spin axis barely rotates,
+    # so it is weakly observable — split the final mass-centre error along / across it
+    w_mean = np.nanmean(s.truth.omega_tgt, axis=0)
+    spin = w_mean / np.linalg.norm(w_mean) if np.all(np.isfinite(w_mean)) else np.full(3, np.nan)
+    b_last = s.b_err[-1]
+    along = float(b_last @ spin)
+    perp = float(np.linalg.norm(b_last - along * spin))
     return {
+        "com_err_final_along_spin_mm": 1e3 * abs(along),
+        "com_err_final_across_spin_mm": 1e3 * perp,
+        "spin_axis_tgt": spin.tolist(),
         "position_err_max_mm": scale(_nanmax_abs(s.pos_err[win]), 1e3),
         "velocity_err_max_mm_s": scale(_nanmax_abs(s.vel_err[win]), 1e3),
         "com_err_mm": scale(_nanmax_abs(s.b_err[win]), 1e3),

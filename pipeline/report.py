@@ -314,6 +314,14 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
                         else "")
                      + ". The y axis (along the optical axis, the depth direction) is the "
                        "worst, as the paper also finds.")
+        al, ac = (_get(m, "translation.com_err_final_along_spin_mm"),
+                  _get(m, "translation.com_err_final_across_spin_mm"))
+        if al is not None and ac is not None:
+            text += (f" At the end of the run the mass-centre error is {al:.1f} mm along the "
+                     f"mean spin axis and {ac:.1f} mm across it: eq. (17) sees C_t^o b, and "
+                     f"the component along the spin axis rotates only with the nutation and "
+                     f"the orbital rate, so within {scn.run.duration_s:g} s it is hard to "
+                     f"tell from ρ.")
         lines.append(text)
     e, u = _get(m, "rotation.ekf.attitude_err_max_deg"), _get(m, "rotation.ukf.attitude_err_max_deg")
     if e and u:

@@ -180,6 +180,12 @@ def test_metrics_recover_injected_errors(tmp_path, small):
     np.testing.assert_allclose(tr["com_err_mm"], [1.0, 4.0, 2.0], atol=atol_mm)
     np.testing.assert_allclose(tr["com_true_mm"], 1e3 * err["tt"]["b"], atol=atol_mm)
     assert tr["converged_s"] == pytest.approx(0.0, abs=1e-9)   # all errors < tolerances
+    spin = np.mean(err["tt"]["omega"], axis=0)
+    spin /= np.linalg.norm(spin)
+    b_err = np.array([1.0, -4.0, 2.0])
+    assert tr["com_err_final_along_spin_mm"] == pytest.approx(abs(b_err @ spin), abs=1e-6)
+    assert np.hypot(tr["com_err_final_along_spin_mm"], tr["com_err_final_across_spin_mm"]) \
+        == pytest.approx(np.sqrt(21.0), abs=1e-6)
     rw = (t >= 10.0) & (t <= 60.0)
     iw = (t >= 30.0) & (t <= 50.0)
     for k, f in enumerate(FILTERS):
