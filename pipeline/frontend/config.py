@@ -25,7 +25,9 @@ class FrontEndConfig:
     subpix_max_half_window: int = 3      # ...up to this many full-resolution px: a larger
                                          # window pulls L-corners toward their inside; on
                                          # 1024² renders a scaled 6 px window gave a median
-                                         # corner error of 1.1 px, 3 px gave 0.36 px
+                                         # corner error of 1.1 px, 3 px gave 0.38 px
+                                         # (refine_corners converges with the scaled
+                                         # window first, then settles with this one)
     subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi

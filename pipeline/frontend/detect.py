@@ -138,14 +138,19 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, bool), np.zeros(0)
     half = cfg.subpix_half(W)
-    inside = ((uv0[:, 0] >= half + 1) & (uv0[:, 0] <= W - half - 2)
-              & (uv0[:, 1] >= half + 1) & (uv0[:, 1] <= H - half - 2))
+    coarse = cfg.win(cfg.subpix_half_window_px, W)       # >= half
+    inside = ((uv0[:, 0] >= coarse + 1) & (uv0[:, 0] <= W - coarse - 2)
+              & (uv0[:, 1] >= coarse + 1) & (uv0[:, 1] <= H - coarse - 2))
     uv = np.asarray(uv0, np.float64).copy()
     ok = inside.copy()
     if inside.any():
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
         start = uv0[inside].astype(np.float32).reshape(-1, 1, 2)
-        ref = cv2.cornerSubPix(gray, start.copy(), (half, half), (-1, -1), crit)
+        # the start (detected at ~512 px width, or KLT) may be pixels off at full
+        # resolution: converge with the scaled window, then settle with the small one
+        ref = cv2.cornerSubPix(gray, start.copy(), (coarse, coarse), (-1, -1), crit)
+        if half < coarse:
+            ref = cv2.cornerSubPix(gray, ref, (half, half), (-1, -1), crit)
         uv[inside] = ref.reshape(-1, 2)
         moved = np.linalg.norm(uv[inside] - uv0[inside], axis=1)
         ok[inside] = moved <= cfg.px(cfg.subpix_max_shift_px, W)
