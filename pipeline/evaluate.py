@@ -678,8 +678,9 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
         return (np.asarray(x) * k).tolist()
     # eq. (17) sees C_t^o b: the part of b along the (nearly fixed) spin axis barely rotates,
     # so it is weakly observable — split the final mass-centre error along / across it
-    w_mean = np.nanmean(s.truth.omega_tgt, axis=0)
-    spin = w_mean / np.linalg.norm(w_mean) if np.all(np.isfinite(w_mean)) else np.full(3, np.nan)
+    fin = np.all(np.isfinite(s.truth.omega_tgt), axis=1)
+    w_mean = s.truth.omega_tgt[fin].mean(axis=0) if fin.any() else np.full(3, np.nan)
+    spin = w_mean / np.linalg.norm(w_mean) if fin.any() else np.full(3, np.nan)
     b_last = s.b_err[-1]
     along = float(b_last @ spin)
     perp = float(np.linalg.norm(b_last - along * spin))
