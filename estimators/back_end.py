@@ -40,7 +40,7 @@ from estimators.translational import KFState, TranslationalKF
 
 @dataclass(frozen=True)
 class KFTuning:
-    """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 per step, R1 = R_diag_m2 I3 [m²]."""
+    """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²]."""
 
     P0_diag: float = 1e-2
     Q_diag: float = 1e-8

@@ -8,8 +8,12 @@ State (eq. 19), x (9,) = [ρ, ρ̇, b]:
 Dynamics: Clohessy-Wiltshire (eqs. 12, 20) with K(n) = diag(3n², 0, −n²) and −2[n×] ρ̇.
 (The paper's printed K(n) reads diag(−3n², 0, n²), which contradicts its own −2[n×] term
 and the CW equations of its x-radial frame; the signs here are the CW ones, pinned by a test
-against the CW closed form.)  Discretisation per eq. (21): Φ = I + A T, and the per-step
-process noise (the paper's Q1, 9×9) mapped as (I + A T/2) Q1 (I + A T/2)ᵀ.
+against the CW closed form.)  Discretisation per eq. (21): Φ = I + A T and
+Q₁ₖ = T (I + A T/2) ηηᵀ (I + A T/2)ᵀ T, with the paper's Q1 = 1e-8 I9 standing for ηηᵀ
+(eq. 21 writes Q₁ₖ in terms of ηηᵀ; at T = 0.1 s that is 1e-10 per step).  Taking Q1 as
+the per-step matrix instead lets ρ̇ random-walk by ~5 mm/s over 300 s, which soaks up the
+slow signal that separates b from ρ (final mass-centre error 30/34/48 mm instead of
+10/10/15 mm on the paper scenario, seed 2014).
 Measurement (eq. 17): z = mean_i(C_t^o r_i − ρ_i) = ρ − C_t^o b + ε, H = [I, 0, −C_t^o].
 NEES against truth (evaluator): e = x_true − x̂ with b_true = target.com_offset_b in tgt
 axes; NEES = eᵀ P⁻¹ e (χ², 9 dof), P = covariances.npz["P_kf"].
@@ -62,7 +66,8 @@ class KFState:
 class TranslationalKF:
     """Linear KF of section 4.3.  ``predict``/``update`` return new states.
 
-    n : orbit mean motion [rad/s]; Q_proc : (9, 9) per-step noise Q1; R_meas : (3, 3) R1 [m²]
+    n : orbit mean motion [rad/s]; Q_proc : (9, 9) ηηᵀ of eq. (21) (the paper's Q1);
+    R_meas : (3, 3) R1 [m²]
     """
 
     name = "kf"
@@ -79,7 +84,7 @@ class TranslationalKF:
         if dt not in self._cache:
             Phi = np.eye(9) + self.A * dt
             G = np.eye(9) + self.A * (dt / 2.0)
-            Q = G @ self.Q_proc @ G.T
+            Q = dt * G @ self.Q_proc @ G.T * dt                            # eq. (21)
             self._cache[dt] = (Phi, 0.5 * (Q + Q.T))        # exactly symmetric (BLAS order)
         return self._cache[dt]
 

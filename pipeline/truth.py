@@ -148,6 +148,8 @@ def propagate_orbits(scn: Scenario, t: np.ndarray):
     r_t, v_t = elements_to_eci(scn.orbit.target, mu)
     r_c, v_c = elements_to_eci(scn.orbit.chaser, mu)
     s0 = np.concatenate([r_t, v_t, r_c - r_t, v_c - v_t])
+    if len(t) == 1:                       # a single frame: nothing to integrate
+        return r_t[None], v_t[None], s0[None, 6:9], s0[None, 9:12]
     # atol per component: 1e-6 m on the 6700 km orbit, 1e-12 m on the 10 m offset
     atol = np.array([1e-6] * 3 + [1e-9] * 3 + [1e-12] * 3 + [1e-15] * 3)
     sol = solve_ivp(two_body_rhs(mu), (t[0], t[-1]), s0, method="DOP853", t_eval=t,
@@ -162,6 +164,8 @@ def propagate_attitude(J: np.ndarray, q0_eci_from_body: np.ndarray, omega0_body:
                        t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Torque-free rigid body: q_eci_from_body (N, 4) and ω_body (N, 3) at t."""
     s0 = np.concatenate([q0_eci_from_body, omega0_body])
+    if len(t) == 1:
+        return s0[None, :4] / np.linalg.norm(s0[:4]), s0[None, 4:]
     sol = solve_ivp(rigid_body_rhs(J), (t[0], t[-1]), s0, method="DOP853", t_eval=t,
                     rtol=RTOL, atol=1e-14)
     if not sol.success:

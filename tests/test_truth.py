@@ -116,3 +116,11 @@ def test_eclipse_flag_in_run(paper):
     scn = paper.with_overrides(**{"environment.sun_dir_eci": (-1.0, 0.0, 0.0),
                                   "run.duration_s": 2.0})
     assert simulate_truth(scn).eclipse.all()
+
+
+def test_single_frame_run(paper):
+    """A duration shorter than one camera period still gives the t = 0 frame."""
+    scn = paper.with_overrides(**{"run.duration_s": 0.05})
+    tr = simulate_truth(scn)
+    assert len(tr) == 1
+    assert np.allclose(tr.rho_lvlh[0], simulate_truth(paper, np.array([0.0, 0.1])).rho_lvlh[0])
