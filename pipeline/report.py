@@ -473,8 +473,10 @@ def consistency_section(c: Mapping) -> str:
             if not b:
                 continue
             avg, (lo, hi) = b["average"], b["band"]
+            cov = "P" if q == "nees" else "S = HPHᵀ + R"
             verdict = ("—" if avg is None else "consistent" if lo <= avg <= hi else
-                       "overconfident (P too small)" if avg > hi else "conservative (P too large)")
+                       f"overconfident ({cov} too small)" if avg > hi
+                       else f"conservative ({cov} too large)")
             rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(avg),
                          f"{lo:.2f} – {hi:.2f}", _fmt(b["frac_steps_inside_band"]), verdict])
     return (f"## Monte Carlo consistency ({c.get('n_runs')} runs, measurement noise "
