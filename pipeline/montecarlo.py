@@ -28,7 +28,7 @@ RunFn = Callable[[Scenario, Path], object]
 NIS_DOF = 3
 
 
-def _stats(values: np.ndarray, t: np.ndarray, window: np.ndarray, dof: int) -> dict:
+def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
     """Consistency block of an (N_runs, K) array of per-step NEES or NIS values."""
     n_runs = values.shape[0]
     lo, hi = chi2_band(dof, n_runs)
@@ -95,8 +95,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
               "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
     for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:
         result["filters"][name] = {
-            "nees": _stats(np.array(nees[name]), t, win, dof),
-            "nis": _stats(np.array(nis[name]), t, win, NIS_DOF),
+            "nees": _stats(np.array(nees[name]), win, dof),
+            "nis": _stats(np.array(nis[name]), win, NIS_DOF),
             "window_s": [float(t[win][0]), float(t[win][-1])] if win.any() else None}
     write_json(out_dir / "consistency.json", result)
     consistency_figure(result, out_dir / "consistency.png")
