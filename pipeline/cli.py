@@ -201,14 +201,21 @@ def montecarlo(config, n_seeds, first_seed, duration, sets, out):
 
     def run_fn(s, run_dir):
         run_scenario(s, "synthetic", run_dir, progress=False, report=False, source=str(config))
+
+    def done(_seed):                       # called for every seed, run or resumed
         bar.update(1)
 
     try:
-        res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed)
+        res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed, on_seed=done)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     finally:
         bar.close()
     for name, f in res["filters"].items():
         ne = f["nees"]
+        if ne["average"] is None:
+            _log(f"{name}: no estimates inside its evaluation window (is --duration too short?)")
+            continue
         _log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
              f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
     click.echo(str(out / "consistency.json"))

@@ -42,8 +42,20 @@ def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
             "n_steps": int(w.sum()), "per_step": avg.tolist()}
 
 
+def _same_scenario(run_dir: Path, scn: Scenario) -> bool:
+    """Whether a finished run directory holds this very scenario (meta aside)."""
+    from scenes.config import load_scenario
+    try:
+        done = load_scenario(run_dir / "scenario.toml")
+    except Exception:
+        return False
+    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
+    return done.with_overrides(**keep) == scn.with_overrides(**keep)
+
+
 def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
-                first_seed: int | None = None, resume: bool = True) -> dict:
+                first_seed: int | None = None, resume: bool = True,
+                on_seed: Callable[[int], None] | None = None) -> dict:
     """Run ``n_seeds`` seeds of ``scn`` through ``run_fn`` and test NEES/NIS consistency.
 
     run_fn(scn_with_seed, run_dir) must leave truth.csv, estimates.csv, covariances.npz,
@@ -66,12 +78,20 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     for seed in range(seed0, seed0 + n_seeds):
         run_dir = out_dir / f"seed_{seed:06d}"
         done = (run_dir / "estimates.csv").exists() and (run_dir / "covariances.npz").exists()
+        seed_scn = scn.with_overrides(**{"run.seed": seed})
+        if resume and done and not _same_scenario(run_dir, seed_scn):
+            raise ValueError(f"{run_dir}: holds a run of another scenario; choose another "
+                             f"--out or remove that directory")
         if not (resume and done):
             try:
-                run_fn(scn.with_overrides(**{"run.seed": seed}), run_dir)
+                run_fn(seed_scn, run_dir)
             except Exception as exc:       # a diverged filter is a result, not a crash
                 failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
+                if on_seed is not None:
+                    on_seed(seed)
                 continue
+        if on_seed is not None:
+            on_seed(seed)
         run, s, _ = run_series(run_dir)
         if t is None:
             t = s.t
