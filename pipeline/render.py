@@ -1,18 +1,32 @@
 """Mitsuba 3 stereo rendering of the target, scene loaded once, updated per frame.
 
-World frame = ``cam`` (left camera, OpenCV axes: x right, y down, z optical axis).
-Mitsuba's camera looks along its local +z with x left and y up, so a camera whose
-OpenCV axes equal ``cam`` has to_world = R_cam_from_mitsuba = diag(-1, -1, 1); the right
-camera adds the translation of its centre in cam.  Mitsuba takes a field of view, not K:
+:func:`load_scene` puts Mitsuba's world at ``cam`` (left camera, OpenCV axes: x right,
+y down, z optical axis).  Mitsuba's camera looks along its local +z with x left and y up,
+so a camera whose OpenCV axes equal ``cam`` has to_world = R_cam_from_mitsuba =
+diag(-1, -1, 1); the right camera adds the translation of its centre in cam.
+:class:`TargetRenderer` instead keeps Mitsuba's world at the target's BODY frame: the
+meshes are loaded once in body coordinates and never touched again; per frame the two
+sensors get to_world = T_body_from_cam · camera_to_world (:func:`camera_to_body`) and the
+sun and Earthshine directions are rotated into body.  Writing vertex positions (the
+earlier design) made Mitsuba rebuild its BVH before every render; moving sensors and
+emitters does not.  float32 is fine: the cameras sit ~10 m from the body origin.
+
+Seconds per stereo pair (paper frame t = 0, sun only, path tracer, 16 spp, llvm_ad_rgb,
+2 shared CPU cores, same process, moving vertices -> moving cameras):
+256² 0.000 -> 0.000, 512² 0.000 -> 0.000, 1024² 0.000 -> 0.000, 2048² 0.000 -> 0.000
+(BENCH_PLACEHOLDER).
+
+Mitsuba takes a field of view, not K:
 with fov_axis='x', tan(fov/2) = (W/2)/f_px; its film's continuous pixel coordinates put
 pixel centres at i + 1/2, so the film centre W/2 is OpenCV's (W-1)/2.
 
 A region of interest (``render.roi_px``) is its own small film with the principal point
 moved (``roi_rig``), never a film crop: changing ``film.crop_offset`` recompiles kernels.
 
-Per frame only the target's vertex positions, the sun's direction and irradiance and the
-Earthshine map's orientation and scale change (``mi.traverse`` + ``update()``); film sizes
-stay fixed, so the JIT kernels compile once (see :func:`jit_misses` and the test).
+Per frame only the sensors' to_world, the sun's direction and irradiance and the
+Earthshine emitter's orientation and strength change (``mi.traverse`` + ``update()``);
+film sizes stay fixed, so the JIT kernels compile once (see :func:`jit_misses` and the
+test).
 """
 
 from __future__ import annotations
@@ -65,6 +79,20 @@ def camera_to_world(rig: StereoRig, camera: str) -> np.ndarray:
     R, t = rig.extrinsics(camera)          # x_camera = R x_cam + t
     c_cam = -R.T @ t                       # camera centre in cam [m]
     return materials.homogeneous(R.T @ R_CAM_FROM_MITSUBA, c_cam)
+
+
+def body_from_cam(R_cam_from_body: np.ndarray, p_com_cam: np.ndarray) -> np.ndarray:
+    """(4, 4) T_body_from_cam = [R_cam_from_bodyᵀ | -R_cam_from_bodyᵀ p_com_cam]
+    (x_body = R_cam_from_bodyᵀ (x_cam - p_com_cam), metres)."""
+    R = np.asarray(R_cam_from_body, float)
+    return materials.homogeneous(R.T, -R.T @ np.asarray(p_com_cam, float))
+
+
+def camera_to_body(rig: StereoRig, camera: str, R_cam_from_body: np.ndarray,
+                   p_com_cam: np.ndarray) -> np.ndarray:
+    """(4, 4) to_world of Mitsuba's sensor for ``camera`` when the world is the body frame:
+    T_body_from_cam · [R_cam_from_mitsuba | c_cam] (:func:`camera_to_world`)."""
+    return body_from_cam(R_cam_from_body, p_com_cam) @ camera_to_world(rig, camera)
 
 
 def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False) -> dict:
@@ -143,8 +171,10 @@ def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig):
 
 def render_pair(scene, seed: int, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Left and right radiance images, (H, W, C) float32 [W/(m² sr)] of a scene built by
-    :func:`load_scene`; ``spp`` None uses the sensors' sample count."""
+    :func:`load_scene` (or a :class:`CamFrameScene`); ``spp`` None uses the sensors'
+    sample count."""
     mi = _mi
+    scene = getattr(scene, "mi_scene", scene)
     out = []
     for k in range(2):
         img = mi.render(scene, sensor=k, seed=(2 * seed + k) % 2**32, spp=spp or 0)
@@ -163,6 +193,30 @@ def jit_misses(dr) -> int:
                and (not e["cache_hit"] or e.get("cache_disk", 0)))
 
 
+class CamFrameScene:
+    """A body-frame mi.Scene seen from ``cam``: ``ray_intersect`` / ``ray_test`` take rays
+    in cam [m] and move them into body with the current frame's pose; the hit distance
+    ``t`` [m] is frame-free, while ``p``, ``n`` and the other vectors of the returned
+    interaction are in BODY.  Everything else is the wrapped scene's (``mi_scene``)."""
+
+    def __init__(self, mi, mi_scene):
+        self._mi = mi
+        self.mi_scene = mi_scene
+        self.T_body_from_cam = np.eye(4)
+
+    def _to_body(self, ray_cam):
+        return self._mi.Transform4f(self.T_body_from_cam.astype(np.float32)) @ ray_cam
+
+    def ray_intersect(self, ray_cam, *args, **kwargs):
+        return self.mi_scene.ray_intersect(self._to_body(ray_cam), *args, **kwargs)
+
+    def ray_test(self, ray_cam, *args, **kwargs):
+        return self.mi_scene.ray_test(self._to_body(ray_cam), *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.mi_scene, name)
+
+
 @dataclass(frozen=True)
 class FrameLight:
     """Lighting of one frame: unit vectors in cam, eclipse flag, Earthshine radiance."""
@@ -175,7 +229,10 @@ class FrameLight:
 class TargetRenderer:
     """The paper target in a stereo scene: load once, then :meth:`set_frame` + render.
 
-    Truth flows in here (the renderer is the world): target pose and lighting.
+    Truth flows in here (the renderer is the world): target pose and lighting.  Mitsuba's
+    world is the body frame (static meshes); :meth:`set_frame` moves the cameras and
+    lights.  ``scene`` is a :class:`CamFrameScene` (rays in cam); ``scene.mi_scene`` the
+    body-frame mi.Scene.
     """
 
     def __init__(self, scn: Scenario, model: TargetModel | None = None,
@@ -188,9 +245,7 @@ class TargetRenderer:
         if work_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="satpose_model_")
             work_dir = self._tmp.name
-        files = self.model.export_materials(work_dir)
-        self._V_body = {m: np.asarray(mesh.vertices, float)
-                        for m, mesh in self.model.by_material().items()}
+        files = self.model.export_materials(work_dir)      # PLYs in body coordinates
         content = materials.target_shapes(files)
         self.earthshine = scn.environment.earthshine
         earth_map = None
@@ -199,9 +254,10 @@ class TargetRenderer:
             w, h = self.cfg.earthshine_map_px
             earth_map = materials.earth_disc_map(w, h, self._earth_half_angle())
         content.update(materials.lights(earth_map, self.earth_directional))
-        self.scene = load_scene(content, self.rig, self.cfg)
+        mi_scene = load_scene(content, self.rig, self.cfg)
         self.mi, self.dr = mitsuba(self.cfg.variant, self.cfg.threads)
-        self.params = self.mi.traverse(self.scene)
+        self.scene = CamFrameScene(self.mi, mi_scene)
+        self.params = self.mi.traverse(mi_scene)
         self._sun_strength = materials.SOLAR_IRRADIANCE_W_M2
         self._earth_strength = 0.0
         self._earth_spp = self.cfg.earthshine_spp or max(1, self.cfg.spp // 4)
@@ -218,21 +274,26 @@ class TargetRenderer:
 
     def set_frame(self, R_cam_from_body: np.ndarray, p_com_cam: np.ndarray,
                   light: FrameLight) -> None:
-        """Move the target to [R_cam_from_body | p_com_cam] and set the lights."""
+        """Put the target at [R_cam_from_body | p_com_cam] and set the lights: the body
+        frame stays Mitsuba's world; the sensors move to T_body_from_cam · camera_to_world
+        and the sun / Earth unit vectors are rotated into body (x_body = Rᵀ x_cam)."""
         mi, p = self.mi, self.params
-        for name, V in self._V_body.items():
-            V_cam = (V @ np.asarray(R_cam_from_body).T + p_com_cam).astype(np.float32)
-            p[f"target_{name}.vertex_positions"] = mi.Float(V_cam.ravel())
-        p["sun.to_world"] = mi.AffineTransform4f(materials.sun_to_world(light.sun_cam))
+        R = np.asarray(R_cam_from_body, float)
+        T = body_from_cam(R, p_com_cam)
+        self.scene.T_body_from_cam = T
+        for cam in ("left", "right"):
+            p[f"{cam}.to_world"] = mi.AffineTransform4f(T @ camera_to_world(self.rig, cam))
+        sun_body, earth_body = R.T @ light.sun_cam, R.T @ light.earth_cam
+        p["sun.to_world"] = mi.AffineTransform4f(materials.sun_to_world(sun_body))
         self._sun_strength = 0.0 if light.eclipse else materials.SOLAR_IRRADIANCE_W_M2
-        if self.earth_directional:      # light travels from the Earth: along -earth_cam
+        if self.earth_directional:      # light travels from the Earth: along -earth
             p["earthshine.to_world"] = mi.AffineTransform4f(
-                materials.sun_to_world(light.earth_cam))
+                materials.sun_to_world(earth_body))
             self._earth_strength = materials.earthshine_irradiance(
                 light.earthshine_w_m2_sr, self._earth_half_angle())
-        elif self.earthshine:
+        elif self.earthshine:           # the disc map is symmetric about its axis: any roll
             p["earthshine.to_world"] = mi.AffineTransform4f(
-                materials.earth_to_world(light.earth_cam))
+                materials.earth_to_world(earth_body))
             self._earth_strength = light.earthshine_w_m2_sr
         else:
             self._earth_strength = 0.0

@@ -191,3 +191,36 @@ def test_sun_plus_earth_passes_equal_one_pass_with_both(truth3, model):
     one = render_pair(r.scene, seed=9, spp=256)
     for a, b in zip(two, one):
         assert abs(a.mean() / b.mean() - 1.0) < 0.015
+
+
+def test_moving_cameras_in_body_renders_what_moving_the_target_in_cam_did(tmp_path, truth3):
+    """The renderer's world is the body frame (static meshes, sensors and sun moved per
+    frame); the earlier design moved the vertices into cam.  Same frame both ways: image
+    means agree to 1 % and the lit-pixel masks on 98 % of pixels; the meshes stay in body."""
+    from pipeline.render import TargetRenderer, load_scene, render_pair
+    from scenes import materials
+    scn = small(64, 64, **{"environment.earthshine": False})
+    r = TargetRenderer(scn)
+    files = r.model.export_materials(tmp_path)
+    content = materials.target_shapes(files)
+    content.update(materials.lights(None))
+    cam_scene = load_scene(content, r.rig, scn.render)        # world = cam
+    p = r.mi.traverse(cam_scene)
+    for k in (0, 2):
+        R, t = truth3.R_cam_from_body[k], truth3.p_com_cam[k]
+        r.set_frame(R, t, r.light_for(truth3.sun_cam[k], truth3.earth_cam[k], False))
+        new = r.render(seed=7)
+        for name, mesh in r.model.by_material().items():
+            V_cam = (np.asarray(mesh.vertices) @ R.T + t).astype(np.float32)
+            p[f"target_{name}.vertex_positions"] = r.mi.Float(V_cam.ravel())
+            # the body-frame scene's meshes were never moved [m]
+            V_mi = np.array(r.params[f"target_{name}.vertex_positions"]).reshape(-1, 3)
+            assert np.abs(V_mi - np.asarray(mesh.vertices)).max() < 1e-6
+        p["sun.to_world"] = r.mi.AffineTransform4f(materials.sun_to_world(truth3.sun_cam[k]))
+        p.update()
+        old = render_pair(cam_scene, seed=8, spp=64)
+        for a, b in zip(new, old):
+            assert b.mean() > 20.0                             # a lit target in view
+            assert abs(a.mean() / b.mean() - 1.0) < 0.01
+            lit_a, lit_b = a.mean(axis=2) > 20.0, b.mean(axis=2) > 20.0
+            assert (lit_a == lit_b).mean() > 0.98
