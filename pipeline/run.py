@@ -78,7 +78,10 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     from pipeline.estimation import run_estimation
     t0 = time.perf_counter()
     log("estimation: KF, EKF, UKF")
-    run_estimation(scn, truth, [r.frame for r in records], poses, run_dir, mode)
+    # rendered mode: the back end gets no truth at all (initial state and assumed CoM come
+    # from the measurements); synthetic mode uses it for the paper's initial errors and b
+    run_estimation(scn, truth if mode == "synthetic" else None, [r.frame for r in records],
+                   poses, run_dir, mode)
     timing["estimation_s"] = time.perf_counter() - t0
     timing["wall_s"] = time.perf_counter() - t_start
     write_json(run_dir / "timing.json", timing)
