@@ -3,8 +3,15 @@
 Truth is used here and only here (and in the plots and report built on it).  The filters
 estimate in their own frames, so the truth is first brought into them:
 
-* Σf,0 (``feat0``) is rebuilt with TRIAD (paper eq. 2) from the true body positions of the
-  three ``frame_ids`` of ``feature_map.json``; ``R_feat0_from_body`` follows.
+* Σf,0 (``feat0``), synthetic mode: rebuilt with TRIAD (paper eq. 2) from the true body
+  positions of the three ``frame_ids`` of ``feature_map.json``; ``R_feat0_from_body``
+  follows.  Rendered mode, without labels: every track id of measurements.csv gets its
+  true body point, the covariance-weighted mean over the track of R_body_from_cam (p_cam −
+  p_com_cam) with the true pose (:func:`track_points`); the evaluation's definition of the
+  true Σf,0 is the weighted least-squares rigid fit (Kabsch) of the map's points_feat0_m
+  to those body points (:func:`frame_from_tracks`), which gives R_feat0_from_body and the
+  true centre of mass in feat0.  Tracks that are no body-fixed point of the target's
+  surface (the front end's false matches, see :func:`front_end_metrics`) are left out.
 * ``R_tgt_from_eci = R_feat0_from_body R_body_from_eci`` (Σt axes ∥ Σf,0),
   ``ω_tgt = R_feat0_from_body ω_body``.
 * the inertia ratios in tgt axes are ``J_f / J_f[0,0]`` with ``J_f = R J Rᵀ`` (eq. 51, 52);
@@ -47,6 +54,10 @@ CONVERGED_POS_MM = 10.0      # |position error| per axis after convergence [mm]
 CONVERGED_VEL_MM_S = 1.0     # |velocity error| per axis after convergence [mm/s]
 CONVERGED_COM_MM = 10.0      # |mass-centre error| per axis after convergence [mm]
 ASSOCIATION_TOL_PX = 3.0     # detection ↔ labelled corner association radius [px]
+RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mahalanobis² gate
+RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
+SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
+SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
 
 RATIO_NAMES = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
 FILTERS = ("ekf", "ukf")
@@ -170,6 +181,7 @@ class RunData:
     labels: "Labels | None"
     timing: dict | None
     warnings: list[str] = field(default_factory=list)
+    tracks: "TrackPoints | None" = None          # cache of :func:`track_points`
 
 
 @dataclass(frozen=True)
@@ -358,22 +370,32 @@ def _longest_run(mask: np.ndarray) -> int:
 def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     """The DESIGN ``front_end`` block of a rendered run (truth used, evaluation only).
 
-    pixel_err_rms_px: RMS of |uv_detected − uv_label| over every correctly associated
-      detection, left and right images together;
-    match_rate: correct stereo matches / corners visible in both images, over all frames;
-    false_match_rate: rows handed to the estimators that are wrong (left pixel near no
-      corner, right pixel on another corner than the left, or a corner other than the one
-      its track id stands for) / all rows;
-    triangulation_err_rms_mm: RMS of |p_cam − p_true_cam| over the correct rows
-      (``triangulation_nees_mean`` ≈ 3 when the stated covariance is right);
+    Label-based (a row is *labelled* when its left pixel lies within ASSOCIATION_TOL_PX of
+    a labelled model corner, its right pixel on the same corner, and that corner is its
+    track's majority corner):
+    pixel_err_rms_px: RMS of |uv_detected − uv_label| over the labelled rows, left and
+      right images together;
+    match_rate: labelled stereo matches / corners visible in both images, over all frames;
+    unlabelled_point_rate: rows that are not labelled / all rows — information only: the
+      front end legitimately tracks body-fixed points that are no labelled corner;
+    triangulation_err_rms_mm: RMS of |p_cam − p_true_cam| over the labelled rows
+      (``triangulation_nees_mean`` ≈ 3 when the stated covariance is right).
+    Label-free (:func:`track_points`, true pose):
+    false_match_rate: rows handed to the estimators that are false / all rows, a row being
+      false when its body point is not its track's (Mahalanobis² from the track's weighted
+      mean > χ²(3) 99.9 %) or its track's mean lies > SURFACE_TOL_M and > SURFACE_TOL_SIGMA σ
+      off the target's mesh (``n_not_rigid``, ``n_off_surface`` rows of each kind);
+    surface_distance_rms_mm: RMS distance of every row's body point to the mesh;
     frames_with_fewer_than_3_features and the longest such gap, track lengths in frames.
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
         assoc = associate_detections(meas, labels)
     cl, cr, tc = assoc["corner_left"], assoc["corner_right"], assoc["track_corner"]
-    good = (cl >= 0) & (cr == cl) & (tc == cl)
-    false = ~good
+    good = (cl >= 0) & (cr == cl) & (tc == cl)                      # labelled rows
+    tp = track_points(run)
+    false = ~tp.true_row
+    off_surface = ~tp.valid_track[tp.track]
     e2 = np.concatenate([assoc["dist_left"][good] ** 2, assoc["dist_right"][good] ** 2])
     both = labels.vis_left & labels.vis_right
     n_visible = int(both.sum())
@@ -426,7 +448,17 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
         "false_match_rate": float(false.mean()) if len(false) else None,
         "n_false_matches": int(false.sum()),
+        "n_not_rigid": int((~tp.rigid).sum()),
+        "n_off_surface": int(off_surface.sum()),
+        "n_off_surface_tracks": int((~tp.valid_track).sum()),
+        "unlabelled_point_rate": float((~good).mean()) if len(good) else None,
         "n_points": int(len(false)),
+        "surface_distance_rms_mm": (float(1e3 * np.sqrt(np.mean(tp.surface_dist ** 2)))
+                                    if len(false) else None),
+        "surface_distance_rms_true_mm": (float(1e3 * np.sqrt(np.mean(
+            tp.surface_dist[tp.true_row] ** 2))) if tp.true_row.any() else None),
+        "rigid_gate_chi2": RIGID_GATE_CHI2,
+        "surface_tol_mm": 1e3 * SURFACE_TOL_M,
         "triangulation_err_rms_mm": (float(1e3 * np.sqrt((tri_err ** 2).sum(1).mean()))
                                      if len(tri_err) else None),
         "triangulation_err_rms_axis_mm": (1e3 * np.sqrt((tri_err ** 2).mean(0))).tolist()
@@ -448,6 +480,163 @@ def _cov_from_meas(meas: dict) -> np.ndarray:
     return np.stack([np.stack([c["xx"], c["xy"], c["xz"]], -1),
                      np.stack([c["xy"], c["yy"], c["yz"]], -1),
                      np.stack([c["xz"], c["yz"], c["zz"]], -1)], -2)
+
+
+# --------------------------------------------------------------------------- body-fixed tracks
+
+@dataclass(frozen=True)
+class TrackPoints:
+    """Every measurement row brought into the body frame with the true pose (truth only).
+
+    Rows (R,): ``ids`` track id; ``p_body`` (R, 3) [m] = R_body_from_cam (p_cam − p_com_cam);
+    ``cov_body`` (R, 3, 3) [m²]; ``track`` index into the track arrays; ``d2_rigid``
+    Mahalanobis² of the row from its track's mean with the row's own covariance;
+    ``rigid`` d2_rigid ≤ RIGID_GATE_CHI2; ``surface_dist`` [m] row point to the mesh.
+    Tracks (T,): ``track_ids``; ``mean_body`` (T, 3) [m] information-weighted mean of the
+    track's rigid rows; ``cov_mean`` (T, 3, 3) [m²] its covariance; ``mean_surface_dist``
+    [m] and ``mean_surface_sigma`` [m] (1σ of the mean along the mesh normal direction);
+    ``on_surface`` (T,) bool; ``n_rigid`` (T,) rows of the track inside the gate.
+    """
+
+    ids: np.ndarray
+    p_body: np.ndarray
+    cov_body: np.ndarray
+    track: np.ndarray
+    d2_rigid: np.ndarray
+    rigid: np.ndarray
+    surface_dist: np.ndarray
+    track_ids: np.ndarray
+    mean_body: np.ndarray
+    cov_mean: np.ndarray
+    mean_surface_dist: np.ndarray
+    mean_surface_sigma: np.ndarray
+    on_surface: np.ndarray
+    n_rigid: np.ndarray
+
+    @property
+    def valid_track(self) -> np.ndarray:
+        """(T,) bool: a body-fixed physical point of the target (rigid rows, on the surface)."""
+        return self.on_surface & (self.n_rigid > 0)
+
+    @property
+    def true_row(self) -> np.ndarray:
+        """(R,) bool: the row is its track's body-fixed surface point (not a false match)."""
+        return self.rigid & self.valid_track[self.track]
+
+    def body_positions(self) -> dict[int, np.ndarray]:
+        """Valid track id -> true body position (3,) [m] (its weighted mean)."""
+        return {int(i): self.mean_body[j] for j, i in enumerate(self.track_ids)
+                if self.valid_track[j]}
+
+
+def _R_cam_from_body(truth: dict[str, np.ndarray], scn: Scenario) -> np.ndarray:
+    """(K, 3, 3) true R_cam_from_body at every truth row."""
+    q_b = np.column_stack([truth[f"q_body_from_eci_{a}"] for a in "wxyz"])
+    q_c = np.column_stack([truth[f"q_chs_from_eci_{a}"] for a in "wxyz"])
+    R_cb = (Rotation.from_quat(q_c, scalar_first=True)
+            * Rotation.from_quat(q_b, scalar_first=True).inv()).as_matrix()
+    return np.asarray(scn.camera.R_cam_from_chs, float) @ R_cb
+
+
+def _weighted_track_means(p: np.ndarray, W: np.ndarray, track: np.ndarray, use: np.ndarray,
+                          n_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Information-weighted means (T, 3) and their covariances (T, 3, 3) over rows ``use``.
+
+    mean = (Σ W_i)⁻¹ Σ W_i p_i with W_i = C_i⁻¹; a track without rows gets NaN.
+    """
+    A = np.zeros((n_tracks, 3, 3))
+    b = np.zeros((n_tracks, 3))
+    np.add.at(A, track[use], W[use])
+    np.add.at(b, track[use], np.einsum("nij,nj->ni", W[use], p[use]))
+    mean = np.full((n_tracks, 3), np.nan)
+    cov = np.full((n_tracks, 3, 3), np.nan)
+    has = np.bincount(track[use], minlength=n_tracks) > 0
+    if has.any():
+        cov[has] = np.linalg.inv(A[has])
+        mean[has] = np.einsum("nij,nj->ni", cov[has], b[has])
+    return mean, cov
+
+
+def target_surface(scn: Scenario):
+    """The target's mesh (trimesh.Trimesh, body frame [m]) rebuilt from the scenario."""
+    from scenes.target import build_target
+    return build_target(scn.target.model, scn.target.features).combined()
+
+
+def track_points(run: RunData) -> TrackPoints:
+    """Body coordinates of every measurement row and the body-fixed test of every track.
+
+    A track's true body point is the information-weighted mean of its rows' body points
+    (true pose).  Rows whose Mahalanobis² from that mean (own covariance) exceeds the
+    χ²(3) 99.9 % gate are not the same physical point; the mean is re-taken over the rows
+    inside the gate (RIGID_ITERATIONS times, a track with no row inside keeps none).  A
+    track whose mean lies more than SURFACE_TOL_M and SURFACE_TOL_SIGMA σ off the target's
+    mesh is no point of the target (reflection, shadow, background).  Cached on ``run``.
+    """
+    if run.tracks is not None:
+        return run.tracks
+    meas = run.meas
+    frames = meas["frame"].astype(int)
+    R_cb = _R_cam_from_body(run.truth, run.scn)[frames]
+    p_com = np.column_stack([run.truth[f"p_com_cam_{a}_m"] for a in AXES])[frames]
+    p_cam = np.column_stack([meas[f"{a}_cam"] for a in AXES])
+    p_body = np.einsum("nji,nj->ni", R_cb, p_cam - p_com)               # R_cbᵀ (p − p_com)
+    cov_body = np.swapaxes(R_cb, 1, 2) @ _cov_from_meas(meas) @ R_cb
+    W = np.linalg.inv(cov_body)
+    track_ids, track = np.unique(meas["id"].astype(int), return_inverse=True)
+    T = len(track_ids)
+    use = np.ones(len(track), bool)
+    for _ in range(RIGID_ITERATIONS):
+        mean, cov_mean = _weighted_track_means(p_body, W, track, use, T)
+        d = p_body - mean[track]
+        d2 = np.einsum("ni,nij,nj->n", d, W, d)
+        new = np.nan_to_num(d2, nan=np.inf) <= RIGID_GATE_CHI2
+        if np.array_equal(new, use):
+            break
+        use = new
+    n_rigid = np.bincount(track[use], minlength=T)
+    mesh = target_surface(run.scn)
+    row_dist = np.abs(mesh.nearest.on_surface(p_body)[1]) if len(p_body) else np.zeros(0)
+    ok = np.all(np.isfinite(mean), axis=1)
+    m_dist = np.full(T, np.nan)
+    m_sig = np.full(T, np.nan)
+    if ok.any():
+        closest, dist, _ = mesh.nearest.on_surface(mean[ok])
+        n = mean[ok] - closest
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        m_dist[ok] = dist
+        m_sig[ok] = np.sqrt(np.einsum("ni,nij,nj->n", n, cov_mean[ok], n))
+    on_surface = ok & ~((m_dist > SURFACE_TOL_M) & (m_dist > SURFACE_TOL_SIGMA * m_sig))
+    run.tracks = TrackPoints(ids=track_ids[track], p_body=p_body, cov_body=cov_body, track=track,
+                             d2_rigid=d2, rigid=new, surface_dist=row_dist, track_ids=track_ids,
+                             mean_body=mean, cov_mean=cov_mean, mean_surface_dist=m_dist,
+                             mean_surface_sigma=m_sig, on_surface=on_surface, n_rigid=n_rigid)
+    return run.tracks
+
+
+def frame_from_tracks(run: RunData, tp: TrackPoints) -> tuple[np.ndarray, np.ndarray]:
+    """R_feat0_from_body (3, 3) and the feat0 origin in body (3,) [m]: the true Σf,0.
+
+    Rendered mode defines the true Σf,0 as the weighted least-squares rigid fit (Wahba /
+    Kabsch, ``Rotation.align_vectors``) of the back end's map (points_feat0_m) to the true
+    body points of the same track ids (:func:`track_points`; valid tracks only), weights
+    1 / trace(cov of the track mean).  No labels are used.  Raises ValueError with fewer
+    than 3 common points.
+    """
+    pts = {int(k): np.asarray(v, float) for k, v in (run.fmap.get("points_feat0_m") or {}).items()}
+    body = tp.body_positions()
+    common = [i for i in pts if i in body]
+    if len(common) < 3:
+        raise ValueError(f"{run.run_dir}: fewer than 3 mapped features are body-fixed "
+                         f"points of the target; cannot relate Σf,0 to the body frame")
+    j = {int(i): k for k, i in enumerate(tp.track_ids)}
+    w = np.array([1.0 / np.trace(tp.cov_mean[j[i]]) for i in common])
+    F = np.array([pts[i] for i in common])
+    B = np.array([body[i] for i in common])
+    f0, b0 = w @ F / w.sum(), w @ B / w.sum()
+    rot, _ = Rotation.align_vectors(F - f0, B - b0, weights=w)        # maps body -> feat0
+    R_fb = rot.as_matrix()
+    return R_fb, b0 - R_fb.T @ f0
 
 
 # --------------------------------------------------------------------------- truth in tgt
@@ -472,13 +661,20 @@ class TargetTruth:
     p_origin_body: np.ndarray
 
 
+def _has_tracks(run: RunData) -> bool:
+    return run.mode == "rendered" and run.meas is not None and len(run.meas["t"]) > 0
+
+
 def frame_body_positions(run: RunData, assoc: dict | None = None) -> dict[int, np.ndarray]:
     """Feature id (as the back end names it) -> true body position [m].
 
-    Synthetic mode: the ids are the Table 2 ids.  Rendered mode: each track id is mapped to
-    a model corner by :func:`associate_detections`, then to the corner's body position.
+    Synthetic mode: the ids are the Table 2 ids.  Rendered mode: each body-fixed track's
+    weighted mean body point (:func:`track_points`, no labels).  Rendered without any
+    measurement: the track ids mapped to labelled corners by :func:`associate_detections`.
     """
-    if run.mode != "rendered" or run.labels is None:
+    if _has_tracks(run):
+        return track_points(run).body_positions()
+    if run.mode != "rendered" or run.labels is None or run.meas is None:
         return run.scn.target.feature_positions()
     if assoc is None:
         assoc = associate_detections(run.meas, run.labels)
@@ -486,11 +682,18 @@ def frame_body_positions(run: RunData, assoc: dict | None = None) -> dict[int, n
     return {tid: corners[c] for tid, c in assoc["track_map"].items() if c in corners}
 
 
-def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray]) -> TargetTruth:
-    """Bring the truth into the filters' frames (see the module docstring)."""
+def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray],
+                         frame: tuple[np.ndarray, np.ndarray] | None = None) -> TargetTruth:
+    """Bring the truth into the filters' frames (see the module docstring).
+
+    ``frame`` (R_feat0_from_body, feat0 origin in body [m]) given: the true Σf,0 as already
+    fitted (rendered mode, :func:`frame_from_tracks`); else TRIAD on ``body_pos``.
+    """
     ids = [int(i) for i in run.fmap["frame_ids"]]
     missing = [i for i in ids if i not in body_pos]
-    if not missing:
+    if frame is not None:
+        R_fb, p1 = frame
+    elif not missing:
         p1, p2, p3 = (body_pos[i] for i in ids)
         R_fb = triad_R_frame_from_x(p1, p2, p3)                       # eq. (2), in body
     else:
@@ -623,7 +826,17 @@ def run_series(run_dir: str | Path) -> tuple[RunData, Series, dict | None]:
     assoc = None
     if run.mode == "rendered" and run.labels is not None and run.meas is not None:
         assoc = associate_detections(run.meas, run.labels)
-    tt = truth_in_target_axes(run, frame_body_positions(run, assoc))
+    if _has_tracks(run):
+        tp = track_points(run)
+        try:
+            frame = frame_from_tracks(run, tp)
+        except ValueError as exc:
+            # only ρ, ρ̇ and the front end can be evaluated; everything in Σf,0 axes is NaN
+            frame = (np.full((3, 3), np.nan), np.full(3, np.nan))
+            run.warnings.append(f"{exc}; attitude, b and inertia metrics unavailable")
+        tt = truth_in_target_axes(run, tp.body_positions(), frame)
+    else:
+        tt = truth_in_target_axes(run, frame_body_positions(run, assoc))
     return run, error_series(run, tt), assoc
 
 
@@ -803,14 +1016,14 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     if run.timing:
         m["timing"].update({k: v for k, v in run.timing.items() if k not in m["timing"]})
     pts = run.fmap.get("points_feat0_m") or {}
-    body_pos = (frame_body_positions(run, assoc) if run.mode == "rendered"
-                else run.scn.target.feature_positions())
+    body_pos = frame_body_positions(run, assoc)
     errs = [np.asarray(p, float) - s.truth.R_feat0_from_body @ (body_pos[int(i)]
                                                                   - s.truth.p_origin_body)
             for i, p in pts.items() if int(i) in body_pos]
     if errs and np.all(np.isfinite(errs)):
-        m["feature_map"] = {"n_points": len(errs),
-                            "point_err_max_mm": float(1e3 * np.max(np.linalg.norm(errs, axis=1)))}
+        d = np.linalg.norm(errs, axis=1)
+        m["feature_map"] = {"n_points": len(errs), "point_err_max_mm": float(1e3 * d.max()),
+                            "point_err_rms_mm": float(1e3 * np.sqrt(np.mean(d ** 2)))}
     if run.mode == "rendered" and run.labels is not None and run.meas is not None:
         m["front_end"] = front_end_metrics(run, assoc)
     if run.warnings:

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, associate_detections, chi2_band,
                                converged_time, evaluate_run, matrix_to_ratios, rotate_ratios,
-                               triad_R_frame_from_x)
+                               target_surface, track_points, triad_R_frame_from_x)
 from pipeline.io import write_csv, write_json, write_text
 from pipeline.rig import StereoRig
 from pipeline.truth import Truth, simulate_truth
@@ -231,14 +231,26 @@ def test_nees_of_consistent_fake_inside_chi2_band(tmp_path, small):
     assert m["rotation"]["ukf"]["nees_mean"] > 2.0 * hi
 
 
+SHADOW_ID, OFF_SURFACE_ID = 200, 300
+WRONG_DEPTH = (3, 5)                   # (frame, Table 2 id) of the wrong-depth stereo match
+
+
 def _fake_rendered(tmp_path: Path, scn, truth: Truth):
-    """A synthetic fake turned into a 'rendered' one: labels.json + measurements.csv with
-    known pixel offset (0.2 px), known 3-D error [1, 2, 3] mm and one false stereo match."""
+    """A synthetic fake turned into a 'rendered' one: labels.json + measurements.csv.
+
+    Tracks 101…106 are the Table 2 corners with a known pixel offset (0.2 px) and a known
+    3-D error ±[1, 2, 3] mm in cam (sign alternating with the frame, σ = 1, 2, 3 mm); at
+    WRONG_DEPTH the right pixel sits on corner 6 and the point is 3 % too far (a wrong-depth
+    stereo match).  Two unlabelled tracks (pixels 100 px off every corner): SHADOW_ID slides
+    over the -y face (on the surface, ±15 cm, never within 1.6 cm of its mean) and
+    OFF_SURFACE_ID is body-fixed 20 cm in front of corner 4.  Returns the row count.
+    """
     make_fake_run(tmp_path, scn, truth, frame_ids=(101, 102, 103))
     rig = StereoRig.from_config(scn.camera)
     feats = scn.target.feature_positions()
     ids = sorted(feats)
     P = np.array([feats[i] for i in ids])
+    mesh = target_surface(scn)
     frames, rows = [], []
     for k in range(len(truth)):
         p_cam = P @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
@@ -252,13 +264,23 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
                             "in_image": True, "facing": True, "unoccluded": True}
                            for j, i in enumerate(ids)]} for side, uv in (("left", uvl),
                                                                          ("right", uvr))}})
+        e = (-1.0) ** k * np.array([1e-3, 2e-3, 3e-3])
+        cov = [1e-6, 0, 0, 4e-6, 0, 9e-6]
         for j, i in enumerate(ids):
             ur = uvr[j] + [0.2, 0.0]
-            if k == 3 and i == 5:
-                ur = uvr[ids.index(6)]           # the false match: right pixel on corner 6
-            p = p_cam[j] + [1e-3, 2e-3, 3e-3]
-            rows.append([truth.t[k], k, 100 + i, *(uvl[j] + [0.2, 0.0]), *ur, *p,
-                         1e-6, 0, 0, 4e-6, 0, 9e-6])
+            p = p_cam[j] + e
+            if (k, i) == WRONG_DEPTH:
+                ur = uvr[ids.index(6)]
+                p = 1.03 * p_cam[j] + e
+            rows.append([truth.t[k], k, 100 + i, *(uvl[j] + [0.2, 0.0]), *ur, *p, *cov])
+        s = 0.15 * ((k % 10) - 4.5) / 4.5
+        shadow = mesh.nearest.on_surface((feats[1] + [s, 0.0, 0.0])[None])[0][0]
+        for tid, pb in ((SHADOW_ID, shadow), (OFF_SURFACE_ID, feats[4] + [0.0, -0.2, 0.0])):
+            pc = truth.R_cam_from_body[k] @ pb + truth.p_com_cam[k]
+            ul, _ = rig.project(pc[None], "left")
+            ur, _ = rig.project(pc[None], "right")
+            rows.append([truth.t[k], k, tid, *(ul[0] + [100.0, 0.0]), *(ur[0] + [100.0, 0.0]),
+                         *(pc + e), *cov])
     p1 = feats[1]
     write_json(tmp_path / "feature_map.json", {
         "frame_ids": [101, 102, 103], "assumed_com_feat0_m": ASSUMED_COM_FEAT0_M.tolist(),
@@ -275,29 +297,45 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
 
 def test_front_end_metrics_and_association(tmp_path, small):
     scn, truth = small
+    n = len(truth)
     n_rows = _fake_rendered(tmp_path, scn, truth)
+    assert n_rows == 8 * n
     m = evaluate_run(tmp_path)
     assert m["mode"] == "rendered"
     fe = m["front_end"]
+    # label-based figures: the 6 corner tracks less the wrong-depth row
     assert fe["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
-    assert fe["false_match_rate"] == pytest.approx(1.0 / n_rows, abs=1e-12)
-    assert fe["match_rate"] == pytest.approx(1.0 - 1.0 / n_rows, abs=1e-12)
+    assert fe["match_rate"] == pytest.approx(1.0 - 1.0 / (6 * n), abs=1e-12)
+    assert fe["unlabelled_point_rate"] == pytest.approx((2 * n + 1) / n_rows, abs=1e-12)
     assert fe["triangulation_err_rms_mm"] == pytest.approx(np.sqrt(14.0), abs=1e-6)
     # per-point NEES: (1² + 2² + 3²)/σ² with σ² = 1, 4, 9 mm² -> 3 exactly
     assert fe["triangulation_nees_mean"] == pytest.approx(3.0, abs=1e-6)
+    # label-free false matches: the wrong-depth row (not rigid), every shadow row (not
+    # rigid, its track has no physical point) and every off-surface row (body-fixed, 20 cm
+    # off the mesh); the body-fixed corner rows are all true
+    assert fe["n_false_matches"] == 2 * n + 1
+    assert fe["false_match_rate"] == pytest.approx((2 * n + 1) / n_rows, abs=1e-12)
+    assert fe["n_not_rigid"] == n + 1
+    assert fe["n_off_surface"] == 2 * n
+    assert fe["n_off_surface_tracks"] == 2
+    # every true row lies within |e| = √14 mm of the surface; the off-surface track's rows
+    # 200 ± 3.7 mm, the wrong-depth row ≤ 0.3 m: RMS over all 8n rows in [69.4, 72.7] mm
+    assert 0.0 <= fe["surface_distance_rms_true_mm"] <= np.sqrt(14.0) + 1e-6
+    assert 69.0 <= fe["surface_distance_rms_mm"] <= 73.0
     assert fe["frames_with_fewer_than_3_features"] == 0
-    assert fe["track_lengths"]["max"] == len(truth)
-    assert fe["lighting"]["unlit"]["n_correct_points"] == len(truth)          # corner 6
-    assert fe["lighting"]["lit"]["n_correct_points"] == n_rows - len(truth) - 1
+    assert fe["track_lengths"]["max"] == n
+    assert fe["lighting"]["unlit"]["n_correct_points"] == n          # corner 6
+    assert fe["lighting"]["lit"]["n_correct_points"] == 5 * n - 1
     assert fe["lighting"]["unlit"]["match_rate"] == pytest.approx(1.0, abs=1e-12)
-    # the track ids of feature_map.json were mapped to corners 1, 2, 3: same Σf,0 as synthetic
-    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-15)
-    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
-    # eq. (17) at the truth: the [1, 2, 3] mm cam error is (−2, 3, −1) mm in chs ≈ LVLH,
-    # and ρ_i enters with a minus sign; R_lvlh_from_chs ≈ I to ~1e-6 rad (10 µm at 10 m)
-    np.testing.assert_allclose(m["translation"]["eq17_residual_at_truth_rms_mm"],
-                               [2.0, 3.0, 1.0], atol=0.05)
-    assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=1e-9)
+    # Σf,0 from the tracks' body points (no labels): the same as synthetic; the ±e errors
+    # average out to ≲ 0.3 mm over a track, i.e. ≲ 3e-4 rad over the 1 m baseline
+    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
+    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=0.5)
+    # eq. (17) at the truth: the ±[1, 2, 3] mm cam error is ∓(2, −3, 1) mm in chs ≈ LVLH;
+    # the wrong-depth row adds 0.3 m / 6 in one of n frames (≈ 4.5 mm RMS along z_cam)
+    res = m["translation"]["eq17_residual_at_truth_rms_mm"]
+    assert res[0] == pytest.approx(2.0, abs=0.05) and res[2] == pytest.approx(1.0, abs=0.05)
+    assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=0.5)
 
 
 def test_association_rejects_far_detections(tmp_path, small):
@@ -310,32 +348,64 @@ def test_association_rejects_far_detections(tmp_path, small):
     a = associate_detections(meas, run.labels)
     assert np.all(a["corner_left"] == -1)
     a = associate_detections(run.meas, run.labels)
-    assert a["track_map"] == {100 + i: i for i in range(1, 7)}
+    assert a["track_map"] == {**{100 + i: i for i in range(1, 7)}, SHADOW_ID: -1,
+                              OFF_SURFACE_ID: -1}
 
 
-def test_frame_truth_falls_back_to_map_fit(tmp_path, small):
-    """A frame id that matches no model corner: Σf,0 truth from fitting the map instead."""
+def test_track_points_body_fixed_shadow_and_off_surface(tmp_path, small):
+    """Per-track truth: the body-fixed corner track is one point, the shadow is none."""
     scn, truth = small
     _fake_rendered(tmp_path, scn, truth)
+    from pipeline.evaluate import load_run
+    run = load_run(tmp_path)
+    tp = track_points(run)
+    body = tp.body_positions()
+    assert set(body) == {101, 102, 103, 104, 105, 106}
+    feats = scn.target.feature_positions()
+    for i in range(1, 7):
+        assert np.linalg.norm(body[100 + i] - feats[i]) < 3e-4            # [m]
+    j = {int(t): k for k, t in enumerate(tp.track_ids)}
+    assert tp.n_rigid[j[SHADOW_ID]] == 0
+    assert tp.n_rigid[j[OFF_SURFACE_ID]] == len(truth)                   # body-fixed …
+    assert tp.mean_surface_dist[j[OFF_SURFACE_ID]] == pytest.approx(0.2, abs=3e-4)  # … but off
+    bad = np.flatnonzero(~tp.rigid & (tp.ids == 105))
+    assert bad.tolist() == [np.flatnonzero((tp.ids == 105)
+                                           & (run.meas["frame"] == WRONG_DEPTH[0]))[0]]
+
+
+def test_frame_truth_needs_no_labels(tmp_path, small):
+    """Σf,0 truth comes from the tracks: frame ids, labels and false tracks in the map
+    do not move it; every pixel 10 px off its corner leaves the false-match rate alone."""
+    scn, truth = small
+    n = len(truth)
+    n_rows = _fake_rendered(tmp_path, scn, truth)
     fm = json.loads((tmp_path / "feature_map.json").read_text())
     fm["frame_ids"] = [999, 102, 103]             # 999: no such track
+    fm["points_feat0_m"][str(OFF_SURFACE_ID)] = [5.0, -3.0, 2.0]   # left out of the fit
     write_json(tmp_path / "feature_map.json", fm)
-    m = evaluate_run(tmp_path)
-    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-12)
-    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-6)
-    assert any("999" in w for w in m["warnings"])
-
-
-def test_rendered_without_associations_still_evaluates_translation(tmp_path, small):
-    """No detection near a labelled corner: ρ, ρ̇ and front-end metrics only, no crash."""
-    scn, truth = small
-    _fake_rendered(tmp_path, scn, truth)
     from pipeline.io import read_csv
     meas = read_csv(tmp_path / "measurements.csv")
     meas["u_left"] = meas["u_left"] + 10.0          # every detection 10 px off its corner
     write_csv(tmp_path / "measurements.csv", list(meas), np.column_stack(list(meas.values())))
     m = evaluate_run(tmp_path)
-    assert m["front_end"]["false_match_rate"] == pytest.approx(1.0, abs=1e-12)
+    fe = m["front_end"]
+    assert fe["unlabelled_point_rate"] == pytest.approx(1.0, abs=1e-12)
+    assert fe["false_match_rate"] == pytest.approx((2 * n + 1) / n_rows, abs=1e-12)
+    assert fe["pixel_err_rms_px"] is None
+    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
+    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=0.5)
+    assert m["rotation"]["ukf"]["attitude_err_max_deg"] is not None
+
+
+def test_rendered_without_body_fixed_map_still_evaluates_translation(tmp_path, small):
+    """No mapped id is a body-fixed track: ρ, ρ̇ and front-end metrics only, no crash."""
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    fm = json.loads((tmp_path / "feature_map.json").read_text())
+    fm["points_feat0_m"] = {str(SHADOW_ID): [0.0, 0.0, 0.0], str(OFF_SURFACE_ID): [1.0, 0, 0],
+                            "101": [0.0, 1.0, 0.0]}
+    write_json(tmp_path / "feature_map.json", fm)
+    m = evaluate_run(tmp_path)
     assert m["rotation"]["ukf"]["attitude_err_max_deg"] is None
     assert m["translation"]["com_err_mm"] is None
     win = truth.t >= 5.0
