@@ -104,9 +104,12 @@ class SyntheticMeasurer:
 
 
 def chaser_poses(truth: Truth) -> list[ChaserPose]:
-    """What the chaser's AOCS reports at each frame (its own attitude; paper eq. 14, 26)."""
-    return [ChaserPose(t=float(t), R_chs_from_eci=dcm_from_quat(q), R_lvlh_from_chs=R)
-            for t, q, R in zip(truth.t, truth.q_chs_from_eci, truth.R_lvlh_from_chs)]
+    """What the chaser's AOCS reports at each frame: its own attitude (eq. 26, C_i^s) and
+    its body-to-LVLH rotation C_s^o = I (it is held on its own LVLH frame).  As in the
+    paper's eq. (14) the target's LVLH is taken as the chaser's (C_o^o' ≈ I, 1.5e-6 rad
+    here), so nothing of the target's truth reaches the back end through this path."""
+    return [ChaserPose(t=float(t), R_chs_from_eci=dcm_from_quat(q), R_lvlh_from_chs=np.eye(3))
+            for t, q in zip(truth.t, truth.q_chs_from_eci)]
 
 
 def measure_sequence(scn: Scenario, truth: Truth, rig: StereoRig, rng: np.random.Generator,
