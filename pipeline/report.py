@@ -372,8 +372,12 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
         return ""
     keys = [("corner pixel error RMS [px]", "pixel_err_rms_px", "≤ 0.3"),
             ("stereo match rate", "match_rate", "—"),
-            ("false-match rate (of points to estimators)", "false_match_rate", "≤ 0.01"),
-            ("triangulation error RMS [mm]", "triangulation_err_rms_mm", "—"),
+            ("false-match rate (of points to estimators; not its track's body point, "
+             "or track off the surface)", "false_match_rate", "≤ 0.01"),
+            ("points on no labelled corner (information)", "unlabelled_point_rate", "—"),
+            ("triangulation error RMS, labelled corners [mm]", "triangulation_err_rms_mm", "—"),
+            ("distance to the true surface RMS, all points [mm]", "surface_distance_rms_mm",
+             "—"),
             ("triangulation NEES mean (3 if consistent)", "triangulation_nees_mean", "3"),
             ("frames with < 3 features", "frames_with_fewer_than_3_features", "—"),
             ("longest gap with < 3 features [frames]", "longest_gap_fewer_than_3_frames", "≤ 2"),
@@ -395,8 +399,14 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
             if lrows else "")
     return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
-            f"Detections are associated with labelled model corners within "
-            f"{fe.get('association_tol_px')} px.\n\n"
+            f"Pixel error, match rate and triangulation error: detections associated with "
+            f"labelled model corners within {fe.get('association_tol_px')} px.  False "
+            f"matches need no labels: a point handed to the estimators is false when, in "
+            f"the body frame (true pose), it is not the same physical point as the rest of "
+            f"its track (χ²(3) 99.9 % gate on its covariance) or its track's mean point lies "
+            f"more than {_fmt(fe.get('surface_tol_mm'))} mm and 3σ off the target's surface "
+            f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
+            f"{fe.get('n_points', '—')}).\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
             + ltab + "\n")
 
