@@ -3,12 +3,13 @@ rectification, stereo matching, Kabsch/RANSAC."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.frontend.config import FrontEndConfig
-from pipeline.frontend.detect import detect_corners, noise_model, to_gray
+from pipeline.frontend.detect import detect_corners, edge_junction, noise_model, to_gray
 from pipeline.frontend.rigid_map import RigidMap, kabsch
 from pipeline.frontend.stereo import Rectifier, match_stereo
 from pipeline.frontend.synthetic_images import (BoxModel, digitise, render_view,
@@ -157,3 +158,41 @@ def test_residual_m2_is_chi2_for_fixed_points_and_large_for_a_sliding_one():
     m2 = m.residual_m2(np.arange(40), obs, C, np.eye(3), np.zeros(3), 0.0)
     assert 1.8 < np.mean(m2[1:]) < 4.5                         # E chi²(3) = 3
     assert m2[0] > 50.0
+
+
+def _wedge(c: np.ndarray, a1: float, a2: float, size: int = 48, ss: int = 8,
+           blur_px: float = 0.7) -> np.ndarray:
+    """(size, size) float32 image of a bright wedge from vertex ``c`` [px] between the
+    directions a1..a2 [rad], pixel-area anti-aliased (ss² samples) and Gaussian blurred."""
+    ys, xs = np.mgrid[0:size * ss, 0:size * ss]
+    x, y = (xs + 0.5) / ss - 0.5, (ys + 0.5) / ss - 0.5   # pixel centres at integers
+    ang = np.mod(np.arctan2(y - c[1], x - c[0]) - a1, 2 * np.pi)
+    img = (ang < a2 - a1).astype(np.float32)
+    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) * 0.8 + 0.05
+    return cv2.GaussianBlur(img, (0, 0), blur_px)
+
+
+def test_edge_junction_removes_the_l_corner_bias_of_cornersubpix():
+    rng = np.random.default_rng(3)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    e_csp, e_edge = [], []
+    for _ in range(30):
+        c = 24.0 + rng.uniform(-0.5, 0.5, 2)
+        a1 = rng.uniform(0.0, 2 * np.pi)
+        img = _wedge(c, a1, a1 + rng.uniform(np.radians(60), np.radians(120)))
+        img = img + rng.normal(0.0, 0.01, img.shape).astype(np.float32)
+        start = (c + rng.uniform(-1.0, 1.0, 2)).astype(np.float32).reshape(1, 1, 2)
+        uv_csp = cv2.cornerSubPix(img, start, (3, 3), (-1, -1), crit).reshape(2)
+        uv, ok = edge_junction(img, uv_csp, half=10, band=4.0, hole=3.5)
+        assert ok
+        e_csp.append(np.linalg.norm(uv_csp - c))
+        e_edge.append(np.linalg.norm(uv - c))
+    rms_csp, rms_edge = np.sqrt(np.mean(np.square(e_csp))), np.sqrt(np.mean(np.square(e_edge)))
+    assert rms_edge < 0.15                      # px
+    assert rms_edge < 0.7 * rms_csp
+    # two parallel edges are no junction
+    bar = np.zeros((48, 48), np.float32)
+    bar[:, 20:28] = 0.8
+    _, ok = edge_junction(cv2.GaussianBlur(bar, (0, 0), 0.7), np.array([23.5, 24.0]),
+                          half=10, band=4.0, hole=3.5)
+    assert not ok

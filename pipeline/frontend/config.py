@@ -29,6 +29,13 @@ class FrontEndConfig:
                                          # (refine_corners converges with the scaled
                                          # window first, then settles with this one)
     subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
+    edge_refine: bool = True             # then intersect the edges meeting at the corner
+                                         # (detect.edge_junction); sizes at 512 px width,
+                                         # capped at 1024 px width (best there and at 2048²)
+    edge_half_window_px: float = 6.0     # edge-fit window half size
+    edge_band_px: float = 1.5            # half width of the band around each edge (+1 px)
+    edge_hole_px: float = 1.5            # radius around the vertex left out (+0.5 px)
+    edge_max_shift_px: float = 0.5       # a junction further from cornerSubPix is not used
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
     refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
@@ -86,6 +93,14 @@ class FrontEndConfig:
     def subpix_half(self, width_px: int) -> int:
         """cornerSubPix half window [full-resolution px] at this image width."""
         return min(self.win(self.subpix_half_window_px, width_px), self.subpix_max_half_window)
+
+    def edge_windows(self, width_px: int) -> tuple[int, float, float]:
+        """(half window, band, hole) [full-resolution px] of the edge-junction fit: scaled
+        with the width up to 1024 px, constant above (measured on 1024² and 2048² renders:
+        a larger window reaches the bars' parallel inner edges and side faces)."""
+        w = min(width_px, 2 * REFERENCE_WIDTH_PX)
+        return (self.win(self.edge_half_window_px, w), self.px(self.edge_band_px, w) + 1.0,
+                self.px(self.edge_hole_px, w) + 0.5)
 
     def win(self, half_px: float, width_px: int) -> int:
         """Integer half window (>= 1) at this image width."""
