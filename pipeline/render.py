@@ -6,7 +6,7 @@ so a camera whose OpenCV axes equal ``cam`` has to_world = R_cam_from_mitsuba =
 diag(-1, -1, 1); the right camera adds the translation of its centre in cam.
 :class:`TargetRenderer` instead keeps Mitsuba's world at the target's BODY frame: the
 meshes are loaded once in body coordinates and never touched again; per frame the two
-sensors get to_world = T_body_from_cam · camera_to_world (:func:`camera_to_body`) and the
+sensors get to_world = T_body_from_cam · camera_to_world (:func:`body_from_cam`) and the
 sun and Earthshine directions are rotated into body.  Writing vertex positions (the
 earlier design) made Mitsuba rebuild its BVH before every render; moving sensors and
 emitters does not.  float32 is fine: the cameras sit ~10 m from the body origin.
@@ -88,15 +88,10 @@ def body_from_cam(R_cam_from_body: np.ndarray, p_com_cam: np.ndarray) -> np.ndar
     return materials.homogeneous(R.T, -R.T @ np.asarray(p_com_cam, float))
 
 
-def camera_to_body(rig: StereoRig, camera: str, R_cam_from_body: np.ndarray,
-                   p_com_cam: np.ndarray) -> np.ndarray:
-    """(4, 4) to_world of Mitsuba's sensor for ``camera`` when the world is the body frame:
-    T_body_from_cam · [R_cam_from_mitsuba | c_cam] (:func:`camera_to_world`)."""
-    return body_from_cam(R_cam_from_body, p_com_cam) @ camera_to_world(rig, camera)
-
-
-def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False) -> dict:
-    """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area).
+def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False,
+                world_from_cam: np.ndarray | None = None) -> dict:
+    """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area);
+    ``world_from_cam`` (4, 4) places cam in Mitsuba's world (None: world = cam).
 
     The principal point (cx, cy) may sit anywhere (a region of interest is a small film
     whose K has a shifted principal point): Mitsuba's ``principal_point_offset_x`` moves
@@ -109,7 +104,8 @@ def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False) -> di
             "principal_point_offset_x": -(cx + 0.5 - rig.width / 2.0) / rig.width,
             "principal_point_offset_y": -(cy + 0.5 - rig.height / 2.0) / rig.height,
             "near_clip": 0.05, "far_clip": 1000.0,
-            "to_world": camera_to_world(rig, camera),
+            "to_world": (camera_to_world(rig, camera) if world_from_cam is None
+                         else world_from_cam @ camera_to_world(rig, camera)),
             "film": {"type": "hdrfilm", "width": rig.width, "height": rig.height,
                      "rfilter": {"type": "box"},
                      "pixel_format": "luminance" if mono else "rgb"},
@@ -154,17 +150,22 @@ def _to_mitsuba(mi, node):
     return node
 
 
-def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig):
+def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig,
+               world_from_cam: np.ndarray | None = None):
     """mi.Scene of ``content`` (shapes, emitters from scenes/) seen by both cameras.
 
-    Sensors are ``left`` (index 0) and ``right`` (index 1).
+    Sensors are ``left`` (index 0) and ``right`` (index 1); ``world_from_cam`` (4, 4) is
+    the pose of cam in the world ``content`` is written in (None: world = cam), e.g.
+    :func:`body_from_cam` for a body-frame scene.
     """
     mi, _ = mitsuba(cfg.variant, cfg.threads)
     scene = {"type": "scene",
              "integrator": ({"type": "path", "max_depth": cfg.max_depth}
                             if cfg.integrator == "path" else {"type": "direct"}),
-             "left": sensor_dict(rig, "left", cfg.spp, "mono" in cfg.variant),
-             "right": sensor_dict(rig, "right", cfg.spp, "mono" in cfg.variant)}
+             "left": sensor_dict(rig, "left", cfg.spp, "mono" in cfg.variant,
+                                 world_from_cam),
+             "right": sensor_dict(rig, "right", cfg.spp, "mono" in cfg.variant,
+                                  world_from_cam)}
     scene.update(content)
     return mi.load_dict(_to_mitsuba(mi, scene))
 

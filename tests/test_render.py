@@ -31,12 +31,16 @@ def test_mitsuba_to_opencv_flip_and_fov():
     np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.0], atol=1e-12)   # baseline along +x_cam
 
 
-@pytest.mark.parametrize("roi", [None, (40, 72, 160, 112)])
-def test_bright_spheres_land_where_cv2_projects_them(roi):
+@pytest.mark.parametrize("roi, posed", [(None, False), ((40, 72, 160, 112), False),
+                                        (None, True), ((40, 72, 160, 112), True)])
+def test_bright_spheres_land_where_cv2_projects_them(roi, posed):
     """Pins the axis flip and the half-pixel convention: <= 0.1 px in both cameras; with a
-    region of interest, against the full 256^2 camera's pixel grid shifted by (x0, y0)."""
+    region of interest, against the full 256^2 camera's pixel grid shifted by (x0, y0);
+    posed: the scene written in a body frame at [R_cam_from_body | p] and the sensors
+    moved there (how TargetRenderer renders)."""
     import cv2
-    from pipeline.render import load_scene, render_pair, render_rig
+    from estimators.rotations import dcm_from_quat
+    from pipeline.render import body_from_cam, load_scene, render_pair, render_rig
     from pipeline.rig import StereoRig
     scn = small(256, 64, **{"render.roi_px": roi})
     rig = render_rig(scn)
@@ -47,11 +51,19 @@ def test_bright_spheres_land_where_cv2_projects_them(roi):
     centres = np.array([[0.0, 0.0, 10.0], [0.62, -0.45, 9.0], [-0.35, 0.5, 11.0],
                         [0.25, 0.3, 8.5], [-0.4, -0.4, 9.5]])
     radius = 0.05
+    T = None
+    c_world = centres
+    if posed:
+        q = np.array([0.8, -0.3, 0.4, 0.33])
+        R_cam_from_body = dcm_from_quat(q / np.linalg.norm(q))
+        T = body_from_cam(R_cam_from_body, np.array([0.3, -0.2, 9.9]))
+        c_world = centres @ T[:3, :3].T + T[:3, 3]         # the centres in body [m]
+        assert np.abs(c_world - centres).max() > 1.0       # really another frame
     content = {f"ball{i}": {"type": "sphere", "center": c.tolist(), "radius": radius,
                             "emitter": {"type": "area",
                                         "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}}
-               for i, c in enumerate(centres)}
-    scene = load_scene(content, rig, scn.render)
+               for i, c in enumerate(c_world)}
+    scene = load_scene(content, rig, scn.render, world_from_cam=T)
     images = render_pair(scene, seed=5)
     for cam, img in zip(("left", "right"), images):
         R, t = rig.extrinsics(cam)
