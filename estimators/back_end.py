@@ -12,7 +12,12 @@ Measurement noise, ``noise_mode``:
       KF (eq. 17): z = (1/n) Σ_i (C r_i − ρ_i).  A point error δp_j enters twice: directly
       through ρ_j (−(1/n) C_o^c δp_j) and through the attitude, C(I + [δθ×]) r_i, whose
       mean over the points is the lever arm of the attitude error about the assumed mass
-      centre: −C [r̄×] G δp with r̄ = (1/n) Σ r_i.  So J = −(1/n) C_o^c S − C [r̄×] G and
+      centre: −C [r̄×] G δp with r̄ = (1/n) Σ r_i.  The residual z − H x, H = [I, 0, −C],
+      holds C (r̄ + b) (the points about the *true* mass centre), so the attitude error's
+      lever arm is r̄ + b, linearised at the KF's predicted b̂ (with r̄ alone and
+      |b| = 0.37 m the paper scenario's KF NIS was 8 for 3 dof).
+      The spread of b about b̂ (P_bb) adds C E[[δb×] R_rot [δb×]ᵀ] Cᵀ (independent of δθ).
+      So J = −(1/n) C_o^c S − C [(r̄ + b̂)×] G and
       R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
       coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
       Not modelled: the frozen error of a re-established frame (eq. 10) — a constant
@@ -170,7 +175,8 @@ class BackEnd:
 
     # --- measurement construction -----------------------------------------------------------
     def _noise(self, frame: StereoFrame, m: AttitudeMeasurement, C: np.ndarray,
-               R_lvlh_from_cam: np.ndarray, r_bar: np.ndarray, used: list[int]):
+               R_lvlh_from_cam: np.ndarray, r_bar: np.ndarray, used: list[int],
+               P_bb: np.ndarray | None = None):
         """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²]) propagated from cov_cam (module doc)."""
         obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
         cov = {int(i): c for i, c in zip(frame.ids, frame.cov_cam)}
@@ -189,6 +195,12 @@ class BackEnd:
         _, Cx = self.tracker.coords(used)
         Cx = np.nan_to_num(Cx, nan=0.0).sum(axis=0) / n**2
         R_kf = J @ Sig @ J.T + C @ Cx @ C.T
+        if P_bb is not None:
+            # b uncertain: E[[δb×] R_θ [δb×]ᵀ] = Σ_k λ_k [e_k×] R_θ [e_k×]ᵀ, P_bb = Σ λ_k e_k e_kᵀ
+            lam, E = np.linalg.eigh(0.5 * (P_bb + P_bb.T))
+            for lk, ek in zip(np.clip(lam, 0.0, None), E.T):
+                S = skew(ek)
+                R_kf = R_kf + lk * C @ S @ R_rot @ S.T @ C.T
         return 0.5 * (R_kf + R_kf.T), 0.5 * (R_rot + R_rot.T)
 
     # --- the step ---------------------------------------------------------------------------
@@ -225,7 +237,14 @@ class BackEnd:
             z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
             R_kf = R_rot = None
             if cfg.noise_mode == "propagated":
-                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam, r.mean(axis=0), used)
+                # z − H x carries C [δθ×](r̄ + b) (module doc): lever arm r̄ + b0 with b's
+                # prior spread P1,0[b] as noise — not the running b̂ (that feeds back:
+                # b̂ diverged to −0.8 m on the paper scenario)
+                b_hat = self._b_hat() if self.kf is None else np.asarray(
+                    self.cfg.initial_state.b_tgt if self.cfg.initial_state else np.zeros(3))
+                P_bb = self.cfg.kf.P0_diag * np.eye(3)
+                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam,
+                                          r.mean(axis=0) + b_hat, used, P_bb)
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
             kf_nis = self._kf_step(t, z, C, R_kf)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
@@ -233,6 +252,14 @@ class BackEnd:
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _b_hat(self) -> np.ndarray:
+        """Current (predicted) mass-centre offset b̂ (3,) [m, tgt axes]; initial value before
+        the KF starts (0 in rendered mode)."""
+        if self.kf is not None:
+            return self.kf.x[6:9]
+        s0 = self.cfg.initial_state
+        return np.zeros(3) if s0 is None else np.asarray(s0.b_tgt, float)
 
     def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
         if self.kf is None:

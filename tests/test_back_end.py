@@ -86,3 +86,6 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     # [mm] at 300 s; target 10 not reachable: b along the spin axis is unobservable apart
     # from nutation and the LVLH rotation (notes); 119 mm measured
     assert 1e3 * np.abs(b[-1] - b_true).max() < 150.0
+    # KF NIS (3 dof): 4.87 with the attitude lever arm r̄ + b0 and b's prior spread in R_kf
+    # (7.8 with r̄ alone); still above 3: see docs/estimation-notes.md section 4
+    assert 3.0 < np.nanmean(e["kf_nis"]) < 6.0
