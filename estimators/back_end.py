@@ -240,8 +240,8 @@ class BackEnd:
                 # z − H x carries C [δθ×](r̄ + b) (module doc): lever arm r̄ + b0 with b's
                 # prior spread P1,0[b] as noise — not the running b̂ (that feeds back:
                 # b̂ diverged to −0.8 m on the paper scenario)
-                b_hat = self._b_hat() if self.kf is None else np.asarray(
-                    self.cfg.initial_state.b_tgt if self.cfg.initial_state else np.zeros(3))
+                s0 = self.cfg.initial_state
+                b_hat = np.zeros(3) if s0 is None else np.asarray(s0.b_tgt, float)
                 P_bb = self.cfg.kf.P0_diag * np.eye(3)
                 R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam,
                                           r.mean(axis=0) + b_hat, used, P_bb)
@@ -252,14 +252,6 @@ class BackEnd:
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
-
-    def _b_hat(self) -> np.ndarray:
-        """Current (predicted) mass-centre offset b̂ (3,) [m, tgt axes]; initial value before
-        the KF starts (0 in rendered mode)."""
-        if self.kf is not None:
-            return self.kf.x[6:9]
-        s0 = self.cfg.initial_state
-        return np.zeros(3) if s0 is None else np.asarray(s0.b_tgt, float)
 
     def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
         if self.kf is None:
