@@ -14,10 +14,10 @@ Measurement noise, ``noise_mode``:
       mean over the points is the lever arm of the attitude error about the assumed mass
       centre: −C [r̄×] G δp with r̄ = (1/n) Σ r_i.  The residual z − H x, H = [I, 0, −C],
       holds C (r̄ + b) (the points about the *true* mass centre), so the attitude error's
-      lever arm is r̄ + b, linearised at the KF's predicted b̂ (with r̄ alone and
-      |b| = 0.37 m the paper scenario's KF NIS was 8 for 3 dof).
-      The spread of b about b̂ (P_bb) adds C E[[δb×] R_rot [δb×]ᵀ] Cᵀ (independent of δθ).
-      So J = −(1/n) C_o^c S − C [(r̄ + b̂)×] G and
+      lever arm is r̄ + b, taken at the prior b0 (not the running b̂: that feeds back and
+      b̂ diverged); with r̄ alone and |b| = 0.37 m the paper scenario's KF NIS was 8.
+      b's prior spread P_bb = P1,0[b] adds C E[[δb×] R_rot [δb×]ᵀ] Cᵀ (independent of δθ).
+      So J = −(1/n) C_o^c S − C [(r̄ + b0)×] G and
       R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
       coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
       Not modelled: the frozen error of a re-established frame (eq. 10) — a constant
