@@ -7,14 +7,24 @@ diag(-1, -1, 1); the right camera adds the translation of its centre in cam.
 :class:`TargetRenderer` instead keeps Mitsuba's world at the target's BODY frame: the
 meshes are loaded once in body coordinates and never touched again; per frame the two
 sensors get to_world = T_body_from_cam · camera_to_world (:func:`body_from_cam`) and the
-sun and Earthshine directions are rotated into body.  Writing vertex positions (the
-earlier design) made Mitsuba rebuild its BVH before every render; moving sensors and
-emitters does not.  float32 is fine: the cameras sit ~10 m from the body origin.
+sun and Earthshine directions are rotated into body.  The scene's bounding box (the
+target's, Mitsuba leaves sensors out) then never changes and no shape is rebuilt.  float32
+is fine: the cameras sit ~10 m from the body origin.
 
-Seconds per stereo pair (paper frame t = 0, sun only, path tracer, 16 spp, llvm_ad_rgb,
-2 shared CPU cores, same process, moving vertices -> moving cameras):
-256² 0.000 -> 0.000, 512² 0.000 -> 0.000, 1024² 0.000 -> 0.000, 2048² 0.000 -> 0.000
-(BENCH_PLACEHOLDER).
+Measured (2026-12-14, this repo's 2-core CPU box shared with other jobs, llvm_ad_rgb, paper
+scenario: path tracer depth 4, 16 spp sun pass + 4 spp directional Earthshine pass, frames
+t = 1..5 s (1024²: 1..3 s, 2048²: 1 s) after a warm-up frame, one process, the
+vertex-moving renderer and this one alternating frame by frame; set_frame + render per
+stereo pair, median; process CPU seconds, then wall seconds):
+  256²   CPU 1.08 -> 0.62 s   wall 1.01 -> 0.71 s
+  512²   CPU 3.42 -> 2.01 s   wall 3.65 -> 2.03 s
+  1024²  CPU 9.87 -> 6.48 s   wall 9.10 -> 6.49 s
+  2048²  CPU 30.0 -> 23.8 s   wall 24.1 -> 12.6 s   (one pair)
+set_frame 0.012-0.043 s -> 0.002-0.010 s; image mean radiance new/old within ±0.09 % in
+every frame and camera.  Wall times vary up to 2x with the box's load.  Rewriting the
+7120-triangle mesh itself costs no measurable render time (a fresh cam-frame load renders
+as fast as a moved one); most of the gain is a per-render cost of the vertex-moving scene
+with the Earthshine emitter present, whose cause was not isolated.
 
 Mitsuba takes a field of view, not K:
 with fov_axis='x', tan(fov/2) = (W/2)/f_px; its film's continuous pixel coordinates put
