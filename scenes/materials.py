@@ -96,7 +96,7 @@ def earth_half_angle_rad(r_tgt_m: float, earth_radius_m: float) -> float:
 
 def target_shapes(material_files: dict[str, str]) -> dict:
     """Scene-dict entries of the target, one PLY per material (flat shaded, body frame;
-    ``pipeline/render.py`` moves their vertices into cam every frame)."""
+    they stay put: ``pipeline/render.py`` moves the cameras and lights around them)."""
     return {f"target_{m}": {"type": "ply", "filename": str(path), "face_normals": True,
                             "bsdf": dict(MATERIALS[m])}
             for m, path in material_files.items()}
