@@ -131,9 +131,10 @@ def render(config, duration, seed, sets, out, quiet):
     from pipeline.llvm_check import require_llvm
     require_llvm()
     from pipeline.render_run import render_sequence
-    from pipeline.run import resolve, write_scenario, write_truth
+    from pipeline.run import check_resumable, resolve, write_scenario, write_truth
     from pipeline.truth import simulate_truth
     scn = resolve(scn, "render", str(config))
+    check_resumable(scn, out)
     out.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, out)
     truth = simulate_truth(scn)

@@ -19,7 +19,7 @@ from pipeline.io import write_csv, write_json, write_text
 from pipeline.rig import StereoRig
 from pipeline.synthetic import MEASUREMENT_COLUMNS, FrameRecord, chaser_poses, measure_sequence
 from pipeline.truth import Truth, simulate_truth
-from scenes.config import Scenario, scenario_to_dict
+from scenes.config import Scenario, ScenarioError, load_scenario, scenario_to_dict
 
 Mode = Literal["synthetic", "rendered"]
 
@@ -28,6 +28,25 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
     """The scenario as this run uses it, with version, mode and source recorded."""
     return scn.with_overrides(**{"meta.satpose_version": __version__, "meta.mode": mode,
                                  "meta.source": source})
+
+
+def check_resumable(scn: Scenario, run_dir: Path) -> None:
+    """Refuse to resume rendered frames that another scenario produced.
+
+    A directory that already holds images is resumed frame by frame; that is only right
+    when its scenario.toml is this scenario (meta aside).  Raises ScenarioError otherwise.
+    """
+    old_path = run_dir / "scenario.toml"
+    if not (run_dir / "images").is_dir() or not old_path.is_file():
+        return
+    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
+    try:
+        same = load_scenario(old_path).with_overrides(**keep) == scn.with_overrides(**keep)
+    except ScenarioError:
+        same = False
+    if not same:
+        raise ScenarioError(f"{run_dir}: holds images of another scenario (see its "
+                            f"scenario.toml); choose another --out or remove that directory")
 
 
 def write_scenario(scn: Scenario, run_dir: Path) -> None:
@@ -49,9 +68,10 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
                  log: Callable[[str], None] = lambda s: None) -> dict:
     """Run one scenario end to end; returns the timing block written to timing.json."""
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     scn = resolve(scn, mode, source)
+    check_resumable(scn, run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, run_dir)
     rng = np.random.default_rng(scn.run.seed)
 

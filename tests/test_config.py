@@ -126,3 +126,12 @@ def test_resolved_scenario_round_trips(paper, tmp_path):
     back = load_scenario(tmp_path / "scenario.toml")
     assert back == scn and back.meta.mode == "synthetic" and back.meta.satpose_version
     assert np.allclose(back.target.inertia, paper.target.inertia)
+
+
+def test_rendered_dir_of_another_scenario_is_not_resumed(paper, tmp_path):
+    """Resuming would reuse another scenario's images: refused with exit code 2."""
+    from pipeline.run import resolve, write_scenario
+    write_scenario(resolve(paper.with_overrides(**{"run.seed": 1}), "rendered"), tmp_path)
+    (tmp_path / "images").mkdir()
+    res = CliRunner().invoke(main, ["render", "--seed", "2", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "another scenario" in res.output, res.output
