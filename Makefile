@@ -35,9 +35,12 @@ test: llvm
 	$(PY) -m pytest -q
 
 # The paper's scenario, first 10 s, rendered at 512² (same field of view as the 2048² camera)
-# beside the synthetic mode over the same 10 s.  Rerunning resumes the rendered sequence.
+# beside the synthetic mode over the same 10 s, with the evaluation windows shrunk to fit.
+# Rerunning resumes the rendered sequence.
 DEMO_OUT ?= outputs/demo
-DEMO_ARGS ?= --duration 10 --set 'render.resolution_px=[512,512]'
+DEMO_ARGS ?= --duration 10 --set 'render.resolution_px=[512,512]' \
+  --set evaluation.convergence_s=5.0 --set 'evaluation.rotation_window_s=[5.0,10.0]' \
+  --set 'evaluation.inertia_window_s=[8.0,10.0]'
 demo: llvm
 	$(VENV)/bin/satpose run --mode synthetic $(DEMO_ARGS) --out $(DEMO_OUT)/synthetic --quiet
 	$(VENV)/bin/satpose run --mode rendered $(DEMO_ARGS) --out $(DEMO_OUT)/rendered --no-report
