@@ -45,7 +45,7 @@ def test_cw_matches_two_body(paper, chaser_over):
     assert err <= budget_m, (err, budget_m)
 
 
-def test_paper_geometry(paper_truth):
+def test_paper_geometry(paper, paper_truth):
     tr = paper_truth
     # chaser ~9.94 m behind the target along-track (Table 1), held there
     assert np.allclose(tr.rho_lvlh[0], [0, -6700e3 * np.deg2rad(8.5e-5), 0], atol=1e-4)
@@ -54,16 +54,11 @@ def test_paper_geometry(paper_truth):
     assert np.allclose(tr.p_com_cam[0], [0.25, 0.0, 9.93965 - 0.55], atol=1e-4)
     # initially aligned with its orbital frame: body axes = target LVLH = chaser axes here
     # (the two LVLH frames differ by the 8.5e-5 deg phase angle, 1.5e-6 rad)
-    R_cam_from_chs = np.asarray(paper_truth_scn_R())
+    R_cam_from_chs = np.asarray(paper.camera.R_cam_from_chs)
     assert np.allclose(tr.R_cam_from_body[0], R_cam_from_chs, atol=2e-6)
     assert np.allclose(tr.R_lvlh_from_chs[0], np.eye(3), atol=2e-6)
     assert np.allclose(tr.omega_body[0], np.deg2rad([2.5, 5.0, 3.0]))
     assert not tr.eclipse.any()
-
-
-def paper_truth_scn_R():
-    from scenes.config import PAPER_SCENARIO, load_scenario
-    return load_scenario(PAPER_SCENARIO).camera.R_cam_from_chs
 
 
 def test_rigid_body_invariants(paper, paper_truth):
