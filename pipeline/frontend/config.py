@@ -76,6 +76,15 @@ class FrontEndConfig:
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
     n_confirm: int = 3                   # frames a new point must be an inlier before emission
+    n_confirm_startup: int = 1           # ...while the map itself has had fewer than n_confirm
+                                         # fits (start-up, re-anchoring): inlier frames needed,
+                                         # at least one rigid check; the first frames then
+                                         # emit from frame 2 on (gap 2 frames, was 4)
+    emit_gate: float = 11.34             # χ²(3) 99 %: a point is emitted only when its map
+                                         # residual (with map_floor_m) is below this, tighter
+                                         # than chi2_gate that keeps it in the map; rejects
+                                         # the rows of a track that has begun to slide
+                                         # (the frames before it is dropped)
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped
     drift_window: int = 10               # frames of map residual history per point
     drift_gate: float = 4.0              # mean χ²(3) of a point's map residual over the

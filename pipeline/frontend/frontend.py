@@ -17,7 +17,8 @@ Per stereo pair (``FrontEnd.process``):
 5. match the remaining corners along the epipolar lines (NCC + left-right check) into new
    tracks with new ids;
 6. triangulate with a per-point σ (``StereoRig.triangulate``) and emit the points whose map
-   point has been a rigid-fit inlier for ``n_confirm`` frames.
+   point has been a rigid-fit inlier for ``n_confirm`` frames (``n_confirm_startup`` while
+   the map is young) and whose map residual is inside ``emit_gate`` this frame.
 
 Nothing here reads truth: the inputs are the images and camera.json only.
 """
@@ -65,6 +66,7 @@ class _Track:
     outlier_streak: int = 0
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
+    m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
 
 
 @dataclass
@@ -295,10 +297,11 @@ class FrontEnd:
                 new_ok = True
         self._pose = pose
         drop = set()
-        m2 = np.zeros(len(seen))
+        m2 = np.full(len(seen), np.inf)
         if fit is not None:
             m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m)
         for k, tr in enumerate(seen):
+            tr.m2_now = float(m2[k])
             if tr.id not in self.map:
                 if new_ok and pose is not None:             # learn new points only under a fitted pose
                     self.map.add_or_update(tr.id, p[k], C[k], *pose)
@@ -379,10 +382,14 @@ class FrontEnd:
             self.timing.counters["new_tracks"] += 1
 
     def _emit(self, t: float) -> tuple[StereoFrame, FrameObservations]:
+        """Points seen this frame, rigid-fit inliers for ``n_confirm`` frames (for
+        ``n_confirm_startup`` while the map has had fewer than ``n_confirm`` fits) and with
+        a map residual χ² below ``emit_gate`` now."""
         cfg = self.cfg
+        need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
         out = [tr for tr in self.tracks
                if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-               and tr.inlier_frames >= cfg.n_confirm]
+               and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate]
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)
