@@ -25,6 +25,22 @@ Measurement noise, ``noise_mode``:
 
 The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
 run on δθ, so their attitude blocks of P0, Q and R are multiplied by 4 (equivalent).
+
+Mass-centre prior, ``com_prior`` (rendered mode; the paper's P1,0 needs a known CoM):
+  "paper"   — b0 = initial_state.b_tgt (or 0), P_bb = P1,0[b] = P0_diag I3.
+  "extent"  — the assumed CoM o_r is the centroid c of the points mapped when Σf,0 is built,
+      i.e. of the visible surface only; the true CoM lies inside the body, *behind* that
+      surface as seen from the camera.  Model (feat0 = tgt axes): v = unit(c − o_cam) the
+      viewing direction through the centroid, camera o_cam = −R_cam_from_feat0ᵀ origin_cam;
+      w = the largest extent of the mapped points across v (max − min along the principal
+      in-plane axis); the body is taken ``com_depth_over_width`` × w deep, so the CoM sits
+      at depth h = w·com_depth_over_width/2 behind c, uncertain by σ_v = h (anywhere from
+      the surface to the full depth at 1σ);  across v the CoM is uncertain by the per-axis
+      RMS spread of the points about c, σ⊥ (floored at √P0_diag).  With b = o_r − o_t:
+      b0 = −h v,  P_bb = σ_v² v vᵀ + σ⊥² (I − v vᵀ).
+      The KF starts at ρ0 = z + C b0 (eq. 17, H = [I, 0, −C]), so ρ0's error is C (b0 − b):
+      P0 = P1,0 with its b block removed, + J P_bb Jᵀ, J = [C; 0; I] (b block P_bb, ρ block
+      P1,0[ρ] + C P_bb Cᵀ for the eq. 17 noise, ρ–b cross-covariance C P_bb).
 """
 
 from __future__ import annotations
@@ -112,6 +128,9 @@ class BackEndConfig:
     initial_state : explicit, or None = from the first measurements (rendered mode):
         ρ from eq. (17) with b = 0, ρ̇ = 0, q from the ``omega_init_frames``-th attitude,
         ω from the mean rotation between the first ``omega_init_frames`` attitudes.
+    com_prior : "paper" (b0 = initial_state.b_tgt or 0, P1,0[b]) or "extent" (module doc:
+        the CoM behind the visible surface, from the mapped points; rendered mode)
+    com_depth_over_width : "extent" only: assumed body depth / visible width [-]
     """
 
     n_rad_s: float
@@ -126,6 +145,8 @@ class BackEndConfig:
     assumed_com_feat0_m: np.ndarray | None = None
     initial_state: InitialState | None = None
     omega_init_frames: int = 5
+    com_prior: Literal["paper", "extent"] = "paper"
+    com_depth_over_width: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -172,6 +193,28 @@ class BackEnd:
         self.assumed_com = (None if cfg.assumed_com_feat0_m is None
                             else np.asarray(cfg.assumed_com_feat0_m, float))
         self._att_buffer: list[tuple[float, np.ndarray]] = []
+        if cfg.com_prior not in ("paper", "extent"):
+            raise ValueError(f"com_prior must be 'paper' or 'extent', got {cfg.com_prior!r}")
+        s0 = cfg.initial_state
+        # b prior: mean b0 (3,) [m] and covariance P_bb (3, 3) [m²], tgt axes
+        self.b0 = np.zeros(3) if s0 is None else np.asarray(s0.b_tgt, float)
+        self.P_bb = cfg.kf.P0_diag * np.eye(3)
+
+    def _extent_prior(self, m: AttitudeMeasurement) -> None:
+        """b0, P_bb from the points mapped when Σf,0 is built ("extent", module doc)."""
+        X = np.array([p.mean for p in self.tracker.points.values()])      # (N, 3) feat0 [m]
+        c = X.mean(axis=0)
+        o_cam = -m.R_cam_from_feat0_triad.T @ m.origin_cam                # camera in feat0
+        v = (c - o_cam) / np.linalg.norm(c - o_cam)
+        Pv = np.eye(3) - np.outer(v, v)
+        D = (X - c) @ Pv                                                  # across v
+        U = np.linalg.svd(D, full_matrices=False)[2][0] if len(X) > 1 else np.zeros(3)
+        w = float(np.ptp(D @ U)) if len(X) > 1 else 0.0
+        h = 0.5 * self.cfg.com_depth_over_width * w
+        s_floor2 = self.cfg.kf.P0_diag
+        s_perp2 = max(float(np.mean(np.sum(D**2, axis=1))) / 2.0, s_floor2)
+        self.b0 = -h * v
+        self.P_bb = max(h * h, s_floor2) * np.outer(v, v) + s_perp2 * Pv
 
     # --- measurement construction -----------------------------------------------------------
     def _noise(self, frame: StereoFrame, m: AttitudeMeasurement, C: np.ndarray,
@@ -210,6 +253,8 @@ class BackEnd:
         m = self.tracker.process(frame)
         if m is not None and self.assumed_com is None:
             self.assumed_com = self.tracker.centroid0_feat0.copy()
+            if cfg.com_prior == "extent":
+                self._extent_prior(m)
         # time update
         if self.kf is not None:
             self.kf = self.kf_filter.predict(self.kf, t - self.kf.t)
@@ -240,11 +285,8 @@ class BackEnd:
                 # z − H x carries C [δθ×](r̄ + b) (module doc): lever arm r̄ + b0 with b's
                 # prior spread P1,0[b] as noise — not the running b̂ (that feeds back:
                 # b̂ diverged to −0.8 m on the paper scenario)
-                s0 = self.cfg.initial_state
-                b_hat = np.zeros(3) if s0 is None else np.asarray(s0.b_tgt, float)
-                P_bb = self.cfg.kf.P0_diag * np.eye(3)
                 R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam,
-                                          r.mean(axis=0) + b_hat, used, P_bb)
+                                          r.mean(axis=0) + self.b0, used, self.P_bb)
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
             kf_nis = self._kf_step(t, z, C, R_kf)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
@@ -254,13 +296,19 @@ class BackEnd:
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
 
     def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
+        """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof)."""
         if self.kf is None:
             s0 = self.cfg.initial_state
+            P0 = self.cfg.kf.P0_diag * np.eye(9)
             if s0 is not None:
                 x0 = np.concatenate([s0.rho_lvlh, s0.rhodot_lvlh, s0.b_tgt])
             else:
-                x0 = np.concatenate([z, np.zeros(6)])                      # b = 0, ρ̇ = 0
-            self.kf = KFState(t=t, x=x0, P=self.cfg.kf.P0_diag * np.eye(9))
+                x0 = np.concatenate([z + C @ self.b0, np.zeros(3), self.b0])  # eq. 17, ρ̇ = 0
+            if self.cfg.com_prior == "extent":
+                J = np.vstack([C, np.zeros((3, 3)), np.eye(3)])            # δρ0 = C δb0 + n
+                P0[6:, 6:] = 0.0
+                P0 = P0 + J @ self.P_bb @ J.T
+            self.kf = KFState(t=t, x=x0, P=P0)
         self.kf, inn = self.kf_filter.update(self.kf, z, C, R_kf)
         return inn.nis
 

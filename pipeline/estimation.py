@@ -94,6 +94,11 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                          ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta)
     kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)
     init_ids = reframe_ids = assumed = s0 = None
+    # rendered mode: b prior from the extent of the mapped points (BackEnd module doc);
+    # synthetic mode keeps the paper's P1,0.  Keys not (yet) in scenes/config.py: defaults.
+    com_prior = ("paper" if mode == "synthetic"
+                 else getattr(est.kf, "com_prior_rendered", "extent"))
+    depth = float(getattr(est.kf, "com_depth_over_width", 1.0))
     if mode == "synthetic":
         if truth is None:
             raise ValueError("synthetic mode needs the truth for its initial state")
@@ -111,7 +116,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,
                         attitude_method=est.attitude_method, noise_mode=est.measurement_noise,
                         kf=kf, rotation=rot, initial_frame_ids=init_ids,
-                        reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0)
+                        reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
+                        com_prior=com_prior, com_depth_over_width=depth)
     return BackEnd(cfg)
 
 

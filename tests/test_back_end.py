@@ -89,3 +89,28 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     # KF NIS (3 dof): 4.87 with the attitude lever arm r̄ + b0 and b's prior spread in R_kf
     # (7.8 with r̄ alone); still above 3: see docs/estimation-notes.md section 4
     assert 3.0 < np.nanmean(e["kf_nis"]) < 6.0
+
+
+def test_rendered_com_prior_covers_the_hidden_mass_centre(paper, paper_truth):
+    """"extent" b prior (rendered mode): the true offset b = o_r − o_t of the centroid of
+    the visible -y face points from the CoM (1.0 m behind that face) is inside the prior,
+    the paper's P1,0 (σ 0.1 m) is not; the KF starts at ρ0 = z + C b0 with Cov(δρ, δb)."""
+    from pipeline.estimation import build_back_end
+    rng = np.random.default_rng(3)
+    frames = paper_frames(paper, paper_truth, rng, t_end=0.5)
+    poses = chaser_poses(paper_truth)[:len(frames)]
+    be = build_back_end(paper, None, frames, "rendered")
+    for f, c in zip(frames, poses):
+        be.step(f, c)
+    ids = tuple(be.tracker.frames[0].ids)
+    _, com_feat0 = true_feature_frame(paper, ids)
+    b_true = be.assumed_com - com_feat0                                   # [m], feat0
+    assert np.linalg.norm(b_true) > 0.9                                   # 1 m behind
+    e = b_true - be.b0
+    d2_extent = e @ np.linalg.solve(be.P_bb, e)
+    d2_paper = b_true @ b_true / paper.estimation.kf.P0_diag
+    assert d2_extent < 9.0 and d2_paper > 50.0                            # 3σ vs ~10σ
+    assert be.b0 @ b_true > 0.0                                           # shifted the right way
+    P = be.kf.P
+    assert np.allclose(P, P.T, atol=1e-12) and np.linalg.eigvalsh(P).min() > 0.0
+    assert np.abs(P[0:3, 6:9]).max() > 1e-2                              # ρ–b correlated [m²]
