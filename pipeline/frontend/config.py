@@ -85,6 +85,13 @@ class FrontEndConfig:
                                          # than chi2_gate that keeps it in the map; rejects
                                          # the rows of a track that has begun to slide
                                          # (the frames before it is dropped)
+    emit_ncc_min: float = 0.85           # mean left-right NCC of a track's patches (ncc_half_
+                                         # window_px) over the frames it was seen: below it the
+                                         # two views see different structure (occlusion
+                                         # T-junctions of edges at different depths, speckle
+                                         # on an edge): a rigid but biased disparity, 3-8 cm
+                                         # off the surface. 512² 10 s run: true tracks' rows
+                                         # median 0.97, the three off-surface tracks 0.71-0.85
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped
     drift_window: int = 10               # frames of map residual history per point
     drift_gate: float = 4.0              # mean χ²(3) of a point's map residual over the

@@ -18,7 +18,8 @@ Per stereo pair (``FrontEnd.process``):
    tracks with new ids;
 6. triangulate with a per-point σ (``StereoRig.triangulate``) and emit the points whose map
    point has been a rigid-fit inlier for ``n_confirm`` frames (``n_confirm_startup`` while
-   the map is young) and whose map residual is inside ``emit_gate`` this frame.
+   the map is young), whose map residual is inside ``emit_gate`` this frame and whose
+   mean left-right NCC over the track is at least ``emit_ncc_min``.
 
 Nothing here reads truth: the inputs are the images and camera.json only.
 """
@@ -67,6 +68,8 @@ class _Track:
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
+    ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
+    ncc_n: int = 0
 
 
 @dataclass
@@ -138,7 +141,7 @@ class FrontEnd:
             self._reidentify(gl, gr, cl, cr, claimed_l, claimed_r)
         self._new_tracks(gl, gr, cl, cr, claimed_l, claimed_r)
         t4 = time.perf_counter()
-        frame, obs = self._emit(t)
+        frame, obs = self._emit(t, gl, gr)
         self._prev8 = g8
         self._frame += 1
         tm = self.timing
@@ -381,15 +384,26 @@ class FrontEnd:
             self.next_id += 1
             self.timing.counters["new_tracks"] += 1
 
-    def _emit(self, t: float) -> tuple[StereoFrame, FrameObservations]:
+    def _emit(self, t: float, gl: np.ndarray, gr: np.ndarray
+              ) -> tuple[StereoFrame, FrameObservations]:
         """Points seen this frame, rigid-fit inliers for ``n_confirm`` frames (for
-        ``n_confirm_startup`` while the map has had fewer than ``n_confirm`` fits) and with
-        a map residual χ² below ``emit_gate`` now."""
+        ``n_confirm_startup`` while the map has had fewer than ``n_confirm`` fits), with
+        a map residual χ² below ``emit_gate`` now and a mean left-right NCC over the
+        track's frames (gl, gr: this pair's gray images) of at least ``emit_ncc_min``."""
         cfg = self.cfg
+        seen = [tr for tr in self.tracks if tr.seen]
+        if seen:
+            half = cfg.win(cfg.ncc_half_window_px, self.rig.width)
+            s = ncc_pairs(patches(gl, np.array([tr.uv_l for tr in seen]), half),
+                          patches(gr, np.array([tr.uv_r for tr in seen]), half))
+            for tr, s_k in zip(seen, s):
+                tr.ncc_sum += float(s_k)
+                tr.ncc_n += 1
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
         out = [tr for tr in self.tracks
                if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-               and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate]
+               and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate
+               and tr.ncc_sum >= cfg.emit_ncc_min * tr.ncc_n]
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)
