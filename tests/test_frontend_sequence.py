@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import builtins
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -72,6 +73,8 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
     emitted = [len(fr.ids) for fr, _ in out]
     assert total >= 40, emitted
     assert sum(e >= 3 for e in emitted) >= 8, emitted
+    # start-up (issue 5): one rigid check confirms while the map is young -> frames 0, 1 only
+    assert emitted[0] == emitted[1] == 0 and all(e >= 3 for e in emitted[2:5]), emitted
     assert lr_wrong == 0
     assert switches == 0
     assert unlabelled <= 0.25 * total            # junctions of occluding edges, not model corners
@@ -85,6 +88,15 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
     assert np.mean(chi2 > 16.27) < 0.05          # chi²(3) 99.9 % gate
     assert any(len(set(fr.ids) & set(out[-1][0].ids)) for fr, _ in out[4:8])  # ids persist
     assert fe.timing.frames == N_FRAMES and fe.timing.total_s > 0
+
+
+def test_emission_gates_reject_points(sequence):
+    """The emission gates act: an NCC gate above 1 and an emission χ² gate of 0 emit
+    nothing; the defaults emit from frame 2 on."""
+    rig, frames = sequence
+    for cfg in (replace(FrontEndConfig(), emit_ncc_min=1.01), replace(FrontEndConfig(), emit_gate=0.0)):
+        fe = FrontEnd(rig.to_json(), cfg)
+        assert sum(len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]) == 0
 
 
 def test_front_end_is_built_without_truth(sequence, tmp_path, monkeypatch):
