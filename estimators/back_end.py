@@ -51,8 +51,8 @@ from typing import Literal
 import numpy as np
 
 from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
-from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF, qconj, qlog,
-                                   qmul)
+from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF, qconj, qexp,
+                                   qlog, qmul)
 from estimators.rotational import quat_from_matrix as quat_from_dcm
 from estimators.rotations import skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
@@ -126,8 +126,9 @@ class BackEndConfig:
     assumed_com_feat0_m : (3,) assumed mass centre in feat0 coordinates [m], or None for
         the centroid of the points mapped when Σf,0 is built (rendered mode)
     initial_state : explicit, or None = from the first measurements (rendered mode):
-        ρ from eq. (17) with b = 0, ρ̇ = 0, q from the ``omega_init_frames``-th attitude,
-        ω from the mean rotation between the first ``omega_init_frames`` attitudes.
+        ρ from eq. (17) with b = b0 (0 for "paper"), ρ̇ = 0; q and ω from a least-squares
+        line through the first ``omega_init_frames`` attitudes, its covariance added to P0
+        (``BackEnd._attitude_fit``).
     com_prior : "paper" (b0 = initial_state.b_tgt or 0, P1,0[b]) or "extent" (module doc:
         the CoM behind the visible surface, from the mapped points; rendered mode)
     com_depth_over_width : "extent" only: assumed body depth / visible width [-]
@@ -325,17 +326,49 @@ class BackEnd:
                 self._att_buffer.append((t, q_meas))
                 if len(self._att_buffer) < max(2, cfg.omega_init_frames):
                     return np.nan, np.nan
-                ts = np.array([b[0] for b in self._att_buffer])
-                qs = np.array([b[1] for b in self._att_buffer])
-                dth = qlog(qmul(qconj(qs[:-1]), qs[1:]))                    # in tgt axes
-                omega = dth.sum(axis=0) / (ts[-1] - ts[0])
-                self.ekf = RotState.from_parts(t, qconj(q_meas), omega, ratios0, self.P0_rot)
+                q_end, omega, P_fit = self._attitude_fit()
+                self.ekf = RotState.from_parts(t, qconj(q_end), omega, ratios0,
+                                               self.P0_rot + P_fit)
                 self.ukf = self.ekf
                 return np.nan, np.nan
             self.ukf = self.ekf
         self.ekf, inn_e = self.ekf_filter.update(self.ekf, q_meas, R_rot)
         self.ukf, inn_u = self.ukf_filter.update(self.ukf, q_meas, R_rot)
         return inn_e.nis, inn_u.nis
+
+    def _attitude_fit(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start-up of the rotational filters from the buffered attitudes (rendered mode).
+
+        θ_k = log(q_0⁻¹ ⊗ q_k) (tgt axes, q = q_eci_from_tgt) is fitted per axis by least
+        squares as θ_k = a + ω τ_k, τ_k = t_k − t_0 (ω constant over the window; torque-free
+        nutation is slow against ~1 s).  The scatter about the line, σ_j² (N − 2 dof), gives
+        the fit covariance of (θ(τ_N), ω_j): σ_j² [[1/N + d²/S, d/S], [d/S, 1/S]],
+        d = τ_N − τ̄, S = Σ(τ_k − τ̄)².  With 1.5° attitude noise a two-point difference over
+        0.4 s has σ_ω ≈ 5.3 °/s; the fit through 15 frames (0.1 s) 0.9 °/s.  Rendered demo
+        (512²): the old 5-frame difference started 5.7 °/s off with σ 0.5 °/s (EKF NEES 10⁴);
+        the 15-frame fit 2.4 °/s off with σ 1.7 °/s.
+        Returns q_eci_from_tgt at the last time (4,), ω_tgt (3,) [rad/s] and P_fit (11, 11)
+        [rad², rad²/s²] (attitude–rate block only) to add to P0.
+        """
+        ts = np.array([b[0] for b in self._att_buffer])
+        qs = np.array([b[1] for b in self._att_buffer])
+        tau = ts - ts[0]
+        th = qlog(qmul(qconj(qs[0])[None, :], qs))                          # (N, 3) [rad]
+        N = len(tau)
+        A = np.column_stack([np.ones(N), tau])
+        coef, *_ = np.linalg.lstsq(A, th, rcond=None)                        # (2, 3)
+        omega = coef[1]
+        q_end = qmul(qs[0], qexp(coef[0] + omega * tau[-1]))
+        P_fit = np.zeros((11, 11))
+        if N > 2:
+            sig2 = np.sum((th - A @ coef) ** 2, axis=0) / (N - 2)            # (3,) [rad²]
+            S = np.sum((tau - tau.mean()) ** 2)
+            d = tau[-1] - tau.mean()
+            for j in range(3):
+                P_fit[j, j] = sig2[j] * (1.0 / N + d * d / S)
+                P_fit[j, 3 + j] = P_fit[3 + j, j] = sig2[j] * d / S
+                P_fit[3 + j, 3 + j] = sig2[j] / S
+        return q_end, omega, P_fit
 
     def feature_map(self) -> dict:
         """feature_map.json content (ids, assumed CoM, averaged coordinates, reframes)."""

@@ -99,6 +99,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     com_prior = ("paper" if mode == "synthetic"
                  else getattr(est.kf, "com_prior_rendered", "extent"))
     depth = float(getattr(est.kf, "com_depth_over_width", 1.0))
+    # rendered mode: rotational filters start from a line fit to the first attitudes
+    n_omega = int(getattr(est.rotation, "omega_init_frames", 15))
     if mode == "synthetic":
         if truth is None:
             raise ValueError("synthetic mode needs the truth for its initial state")
@@ -117,7 +119,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         attitude_method=est.attitude_method, noise_mode=est.measurement_noise,
                         kf=kf, rotation=rot, initial_frame_ids=init_ids,
                         reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
-                        com_prior=com_prior, com_depth_over_width=depth)
+                        com_prior=com_prior, com_depth_over_width=depth,
+                        omega_init_frames=n_omega)
     return BackEnd(cfg)
 
 

@@ -114,3 +114,30 @@ def test_rendered_com_prior_covers_the_hidden_mass_centre(paper, paper_truth):
     P = be.kf.P
     assert np.allclose(P, P.T, atol=1e-12) and np.linalg.eigvalsh(P).min() > 0.0
     assert np.abs(P[0:3, 6:9]).max() > 1e-2                              # ρ–b correlated [m²]
+
+
+def test_rendered_start_up_fits_the_rate_through_noisy_attitudes():
+    """ω from a line through 15 attitudes (0.1 s apart) with 1.5° noise per axis: RMS error
+    ≤ 1.2 °/s per axis (fit σ 0.9 °/s; a two-point difference over 1.4 s has 1.5 °/s,
+    over 0.4 s 5.3 °/s) and NEES against its own fit covariance ≈ 3."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.rotational import qexp, qmul
+    from estimators.stereo_frame import RigGeometry
+    rng = np.random.default_rng(7)
+    be = BackEnd(BackEndConfig(n_rad_s=1e-3, dt_s=0.1,
+                               rig=RigGeometry(np.eye(3), np.zeros(3)), omega_init_frames=15))
+    w = np.deg2rad([3.7, 1.0, 5.1])                                       # [rad/s], tgt
+    q0 = qexp(np.array([0.3, -0.2, 0.5]))
+    d2, errs = [], []
+    for _ in range(20):
+        be._att_buffer = [(0.1 * k, qmul(qmul(q0, qexp(w * 0.1 * k)),
+                                        qexp(rng.normal(0, np.deg2rad(1.5), 3))))
+                          for k in range(15)]
+        q_end, omega, P = be._attitude_fit()
+        e = omega - w
+        errs.append(e)
+        d2.append(e @ np.linalg.solve(P[3:6, 3:6], e))
+        e_q = attitude_error(q_end, qmul(q0, qexp(w * 1.4)))
+        assert np.abs(e_q).max() < np.deg2rad(2.0)
+    assert np.rad2deg(np.sqrt(np.mean(np.square(errs), axis=0))).max() < 1.2   # [deg/s]
+    assert 0.6 < np.mean(d2) / 3.0 < 1.6                                  # NEES ≈ 3 dof
