@@ -162,13 +162,18 @@ class FeatureFrameTracker:
         if self.reframe_ids is not None and len(self.frames) == 1 and \
                 all(i in cand for i in self.reframe_ids):
             ids = self.reframe_ids
+        # a young map (a frame point lost on the frame after Σf,0 was built) has too few
+        # points with min_samples samples: fall back to fewer samples rather than stall —
+        # no frame held means no samples are added, so the tracker would never recover
+        n = self.min_samples
+        while ids is None and n >= 1:
+            cand = sorted(set(obs) & self.mapped(n))
+            if len(cand) >= 3:
+                X, _ = self.coords(cand)
+                ids = largest_triangle(np.array(cand), X)
+            n -= 1
         if ids is None:
-            if len(cand) < 3:
-                return False
-            X, _ = self.coords(cand)
-            ids = largest_triangle(np.array(cand), X)
-            if ids is None:
-                return False
+            return False
         Xo, Xx, Xp = self.coords(ids)[0]
         R_feat0_from_featk = triad(Xo, Xx, Xp)                                  # eq. (10)
         self.frames.append(FrameDefinition(k=len(self.frames), ids=tuple(ids),

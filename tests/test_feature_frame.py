@@ -80,3 +80,25 @@ def test_paper_case_attitude_is_continuous_across_the_switch(paper, paper_truth)
     # averaged coordinates of point 4 in feat0 (true: (1, 1, 0) m) to within 10 mm
     X4, _ = tr.coords([4])
     np.testing.assert_allclose(X4[0], [1.0, 1.0, 0.0], atol=0.01)
+
+
+def test_young_map_reframes_instead_of_stalling():
+    """A frame point lost on the frame right after Σf,0 (every point has 1 sample < 3):
+    the tracker re-establishes the frame on single-sample points and keeps measuring."""
+    P = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [0.0, 1.0, 10.0], [1.0, 1.0, 10.2],
+                  [0.5, -0.6, 10.1]])                                     # [m], cam
+    tr = FeatureFrameTracker()
+
+    def frame(t, ids):
+        return StereoFrame(t=t, ids=np.array(ids), p_cam=P[np.array(ids) - 1],
+                           cov_cam=np.tile(1e-6 * np.eye(3), (len(ids), 1, 1)))
+
+    m0 = tr.process(frame(0.0, [1, 2, 3, 4, 5]))
+    assert m0 is not None
+    lost = tr.frames[0].ids[0]
+    keep = [i for i in (1, 2, 3, 4, 5) if i != lost]
+    for k in range(1, 4):
+        m = tr.process(frame(0.1 * k, keep))
+        assert m is not None and m.frame_k == 1
+        # static, noise-free target: the re-established frame measures the frame-0 attitude
+        assert np.abs(m.R_cam_from_feat0_triad - m0.R_cam_from_feat0_triad).max() < 1e-9
