@@ -95,12 +95,11 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)
     init_ids = reframe_ids = assumed = s0 = None
     # rendered mode: b prior from the extent of the mapped points (BackEnd module doc);
-    # synthetic mode keeps the paper's P1,0.  Keys not (yet) in scenes/config.py: defaults.
-    com_prior = ("paper" if mode == "synthetic"
-                 else getattr(est.kf, "com_prior_rendered", "extent"))
-    depth = float(getattr(est.kf, "com_depth_over_width", 1.0))
+    # synthetic mode keeps the paper's P1,0.
+    com_prior = "paper" if mode == "synthetic" else est.kf.com_prior_rendered
+    depth = est.kf.com_depth_over_width
     # rendered mode: rotational filters start from a line fit to the first attitudes
-    n_omega = int(getattr(est.rotation, "omega_init_frames", 15))
+    n_omega = est.rotation.omega_init_frames
     if mode == "synthetic":
         if truth is None:
             raise ValueError("synthetic mode needs the truth for its initial state")

@@ -216,6 +216,8 @@ class KFConfig(_Model):
     position_err0_mm: Vec3
     velocity_err0_mm_s: Vec3
     b0_mm: Vec3 = (0.0, 0.0, 0.0)
+    com_prior_rendered: Literal["paper", "extent"] = "extent"   # rendered mode's b prior
+    com_depth_over_width: PosFloat = 1.0    # "extent": CoM depth behind the seen face / its width
 
 
 class RotationConfig(_Model):
@@ -227,6 +229,7 @@ class RotationConfig(_Model):
     attitude_err0_deg: Vec3
     omega_err0_deg_s: Vec3
     inertia_ratios0: tuple[float, float, float, float, float] = (1.0, 1.0, 0.0, 0.0, 0.0)
+    omega_init_frames: Annotated[int, Field(ge=2)] = 15   # rendered start-up: attitudes fitted
     ukf_kappa: float = 0.0
     ukf_alpha: Annotated[float, Field(gt=0.0, le=1.0)] = 0.005
     ukf_beta: NonNegFloat = 3.0
