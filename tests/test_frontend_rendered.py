@@ -67,7 +67,6 @@ def test_rendered_sequence_ids_matches_and_chi2(rendered):
             chi2.append(float(e @ np.linalg.solve(fr.cov_cam[n], e)))
     emitted = [len(fr.ids) for fr, _ in out]
     assert all(e >= 3 for e in emitted[6:]), emitted     # after the map settles (n_confirm)
-    assert emitted[3] >= 3, emitted     # start-up: one rigid check while the map is young
     assert n_assoc >= 10, (n_assoc, emitted)
     assert lr_wrong <= 0.01 * n_assoc, (lr_wrong, n_assoc)
     assert switches == 0

@@ -73,8 +73,7 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
     emitted = [len(fr.ids) for fr, _ in out]
     assert total >= 40, emitted
     assert sum(e >= 3 for e in emitted) >= 8, emitted
-    # start-up (issue 5): one rigid check confirms while the map is young -> frames 0, 1 only
-    assert emitted[0] == emitted[1] == 0 and all(e >= 3 for e in emitted[2:5]), emitted
+    assert emitted[3] == 0 and emitted[4] >= 3, emitted          # n_confirm = 3 rigid checks
     assert lr_wrong == 0
     assert switches == 0
     assert unlabelled <= 0.25 * total            # junctions of occluding edges, not model corners
@@ -92,8 +91,11 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
 
 def test_emission_gates_reject_points(sequence):
     """The emission gates act: an NCC gate above 1 and an emission χ² gate of 0 emit
-    nothing; the defaults emit from frame 2 on."""
+    nothing; one rigid check at start-up (n_confirm_startup = 1) emits from frame 2 on."""
     rig, frames = sequence
+    fe = FrontEnd(rig.to_json(), replace(FrontEndConfig(), n_confirm_startup=1))
+    emitted = [len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]]
+    assert emitted[0] == emitted[1] == 0 and all(e >= 3 for e in emitted[2:]), emitted
     for cfg in (replace(FrontEndConfig(), emit_ncc_min=1.01), replace(FrontEndConfig(), emit_gate=0.0)):
         fe = FrontEnd(rig.to_json(), cfg)
         assert sum(len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]) == 0

@@ -76,10 +76,14 @@ class FrontEndConfig:
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
     n_confirm: int = 3                   # frames a new point must be an inlier before emission
-    n_confirm_startup: int = 1           # ...while the map itself has had fewer than n_confirm
-                                         # fits (start-up, re-anchoring): inlier frames needed,
-                                         # at least one rigid check; the first frames then
-                                         # emit from frame 2 on (gap 2 frames, was 4)
+    n_confirm_startup: int = 3           # ...while the map itself has had fewer than n_confirm
+                                         # fits (start-up, re-anchoring): inlier frames needed.
+                                         # 1 emits from frame 2 (gap 2, was 4) and 2 from
+                                         # frame 3, but on the 512² 10 s run one of the back
+                                         # end's three Σf,0 points (picked in the first emitted
+                                         # frame) then ends after one frame, before the back end
+                                         # has mapped a replacement: TRIAD/QUEST get 1 frame.
+                                         # Kept at n_confirm until the back end re-picks Σf,0
     emit_gate: float = 11.34             # χ²(3) 99 %: a point is emitted only when its map
                                          # residual (with map_floor_m) is below this, tighter
                                          # than chi2_gate that keeps it in the map; rejects
