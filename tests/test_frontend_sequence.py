@@ -73,7 +73,8 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
     emitted = [len(fr.ids) for fr, _ in out]
     assert total >= 40, emitted
     assert sum(e >= 3 for e in emitted) >= 8, emitted
-    assert emitted[3] == 0 and emitted[4] >= 3, emitted          # n_confirm = 3 rigid checks
+    # start-up: one rigid check (n_confirm_startup = 1) -> points from frame 2 on (gap <= 2)
+    assert emitted[1] == 0 and all(e >= 3 for e in emitted[2:5]), emitted
     assert lr_wrong == 0
     assert switches == 0
     assert unlabelled <= 0.25 * total            # junctions of occluding edges, not model corners

@@ -76,8 +76,10 @@ class FrontEndConfig:
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
     n_confirm: int = 3                   # frames a new point must be an inlier before emission
-    n_confirm_startup: int = 3           # ...while the map itself has had fewer than n_confirm
+    n_confirm_startup: int = 1           # ...while the map itself has had fewer than n_confirm
                                          # fits (start-up, re-anchoring): inlier frames needed.
+                                         # 1 keeps the start-up gap at 2 frames (issue 5); the
+                                         # back end re-frames on young points if one drops.
                                          # 1 emits from frame 2 (gap 2, was 4) and 2 from
                                          # frame 3, but on the 512² 10 s run one of the back
                                          # end's three Σf,0 points (picked in the first emitted
