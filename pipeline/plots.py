@@ -174,7 +174,12 @@ def _nees(path: Path, s: Series) -> Path:
 
 def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
                       frame: int | None = None) -> Path | None:
-    """Detections (+) and labelled corners (○) over one left image; None without images."""
+    """Detections over one left image with the labelled corners (○); None without images.
+
+    Markers follow the front-end metrics: + on a labelled corner, · a body-fixed point that
+    is no labelled corner (MLI texture, inner corners), × a false match (not its track's
+    body-fixed point, or off the target's surface).
+    """
     images = sorted((run.run_dir / "images" / "left").glob("*.png"))
     if not images or run.meas is None:
         return None
@@ -198,13 +203,22 @@ def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
             lab = (run.labels.frame == frame) & run.labels.vis_left
             ax.scatter(*run.labels.uv_left[lab].T, s=40, facecolors="none", edgecolors="lime",
                        lw=0.8, label="labelled corner (truth)")
-        good = np.ones(rows.sum(), bool)
+        labelled = np.zeros(rows.sum(), bool)
         if assoc is not None:
-            good = ((assoc["corner_left"] >= 0) & (assoc["corner_right"] == assoc["corner_left"])
-                    & (assoc["track_corner"] == assoc["corner_left"]))[rows]
+            labelled = ((assoc["corner_left"] >= 0)
+                        & (assoc["corner_right"] == assoc["corner_left"])
+                        & (assoc["track_corner"] == assoc["corner_left"]))[rows]
+        from pipeline.evaluate import track_points
+        true_row = track_points(run).true_row[rows]
         u, v, ids = run.meas["u_left"][rows], run.meas["v_left"][rows], run.meas["id"][rows]
-        ax.scatter(u[good], v[good], marker="+", s=50, c="cyan", lw=0.8, label="detection")
-        ax.scatter(u[~good], v[~good], marker="x", s=50, c="red", lw=0.8, label="false match")
+        on = true_row & labelled
+        other = true_row & ~labelled
+        ax.scatter(u[on], v[on], marker="+", s=50, c="cyan", lw=0.8,
+                   label="detection on a labelled corner")
+        ax.scatter(u[other], v[other], marker=".", s=30, c="orange",
+                   label="body-fixed, not a labelled corner")
+        ax.scatter(u[~true_row], v[~true_row], marker="x", s=50, c="red", lw=0.8,
+                   label="false match")
         for x, y, i in zip(u, v, ids):
             ax.annotate(str(int(i)), (x, y), xytext=(4, 4), textcoords="offset points",
                         color="yellow", fontsize=6)
