@@ -51,8 +51,8 @@ from typing import Literal
 import numpy as np
 
 from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
-from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF, qconj, qexp,
-                                   qlog, qmul)
+from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
+                                   inertia_process_noise, qconj, qexp, qlog, qmul)
 from estimators.rotational import quat_from_matrix as quat_from_dcm
 from estimators.rotations import skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
@@ -90,6 +90,11 @@ class RotationTuning:
     # of the inertia ratios while they converge (docs/estimation-notes.md); inertia block
     # keeps Q_diag.
     Q_attitude_omega_propagated_diag: float = 1e-9
+    # "propagated" mode: "constant" = the value above on q and ω every step; "inertia" = that
+    # value as a floor plus inertia_q_gain × the first-order effect of the inertia
+    # uncertainty P_II over one step (rotational.inertia_process_noise, estimation notes)
+    propagated_q_model: Literal["constant", "inertia"] = "constant"
+    inertia_q_gain: float = 1.0
 
     def matrices(self, noise_mode: str = "paper") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """P0 (11, 11), Q (11, 11), R (3, 3) on the δθ error state."""
@@ -260,8 +265,9 @@ class BackEnd:
         if self.kf is not None:
             self.kf = self.kf_filter.predict(self.kf, t - self.kf.t)
         if self.ekf is not None:
-            self.ekf = self.ekf_filter.predict(self.ekf, t - self.ekf.t)
-            self.ukf = self.ukf_filter.predict(self.ukf, t - self.ukf.t)
+            dt = t - self.ekf.t
+            self.ekf = self.ekf_filter.predict(self.ekf, dt, self._q_rot(self.ekf, dt))
+            self.ukf = self.ukf_filter.predict(self.ukf, dt, self._q_rot(self.ukf, dt))
         kf_nis = ekf_nis = ukf_nis = np.nan
         q_triad = q_quest = None
         R_cam_from_chs = cfg.rig.R_cam_from_chs
@@ -295,6 +301,21 @@ class BackEnd:
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _q_rot(self, s: RotState, dt: float) -> np.ndarray | None:
+        """Per-step rotational process noise (11, 11), or None for the filter's constant Q.
+
+        "inertia" model (propagated mode only): Q_proc (the constant floor) plus
+        gain × G P_II Gᵀ on δθ/δω (``inertia_process_noise``), from this filter's own state.
+        """
+        r = self.cfg.rotation
+        if self.cfg.noise_mode != "propagated" or r.propagated_q_model == "constant":
+            return None
+        if r.propagated_q_model != "inertia":
+            raise ValueError(f"propagated_q_model must be 'constant' or 'inertia', "
+                             f"got {r.propagated_q_model!r}")
+        Q_inertia = inertia_process_noise(s.x, s.P[6:11, 6:11], dt)
+        return self.ekf_filter.Q_proc + r.inertia_q_gain * Q_inertia
 
     def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
         """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof)."""

@@ -210,6 +210,27 @@ def error_jacobian(x: np.ndarray) -> np.ndarray:
     return _jacobian(x[4:7], I, _inv3(I))
 
 
+def inertia_process_noise(x: np.ndarray, P_II: np.ndarray, dt: float) -> np.ndarray:
+    """Attitude/rate process noise (11, 11) [rad², rad²/s²] standing for the inertia error.
+
+    First-order effect of δI over one step dt [s] at the nominal state x (12,) with the
+    inertia block P_II (5, 5) of the error covariance: δω̇ = M(Î, ω̂) δI (eq. 40), so over
+    one step δω ≈ M δI dt and δθ ≈ M δI dt²/2; with G = [M dt²/2; M dt] (6, 5) the
+    returned matrix holds G P_II Gᵀ in its δθ/δω block, zeros elsewhere.  Not in the
+    paper (docs/estimation-notes.md): it shrinks with P_II, so early on the filter follows
+    the measurements and late it trusts the dynamics.
+    """
+    I = inertia_matrix(x[7:12])
+    I_inv = _inv3(I)
+    w = x[4:7]
+    m = I_inv @ _cross(w, I @ w)
+    M = I_inv @ (_pattern(m) - skew(w) @ _pattern(w))                  # (3, 5), eq. (40)
+    G = np.vstack([0.5 * dt * dt * M, dt * M])
+    Q = np.zeros((NE, NE))
+    Q[0:6, 0:6] = G @ P_II @ G.T
+    return Q
+
+
 def fx_and_phi(x: np.ndarray, dt: float, substeps: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Propagated state (12,) and error-state transition Φ (11, 11) over dt, both by RK4.
 
@@ -328,9 +349,11 @@ class RotationalEKF:
         self.substeps = substeps
         self.fx_phi = fx_phi
 
-    def predict(self, s: RotState, dt: float) -> RotState:
+    def predict(self, s: RotState, dt: float, Q: np.ndarray | None = None) -> RotState:
+        """Time update; Q (11, 11) replaces Q_proc for this step when given."""
+        Q = self.Q_proc if Q is None else Q
         x, Phi = self.fx_phi(s.x, dt, self.substeps)                       # eq. (44)
-        P = check_pd(Phi @ s.P @ Phi.T + self.Q_proc, f"{self.name} predict t={s.t + dt:.3f}s")
+        P = check_pd(Phi @ s.P @ Phi.T + Q, f"{self.name} predict t={s.t + dt:.3f}s")
         return RotState(t=s.t + dt, x=x, P=P)
 
     def update(self, s: RotState, q_meas_eci_from_tgt: np.ndarray,
@@ -384,14 +407,15 @@ class RotationalUKF:
         C = self.w_i * d[1:].T @ e[1:] + c * np.outer(mean_d, mean_e)
         return mean_d, mean_e, C
 
-    def predict(self, s: RotState, dt: float) -> RotState:
+    def predict(self, s: RotState, dt: float, Q: np.ndarray | None = None) -> RotState:
+        """Time update; Q (11, 11) replaces Q_proc for this step when given."""
         where = f"{self.name} predict t={s.t + dt:.3f}s"
         chi = state_add(s.x[None, :], self._sigma(s, where))
         chi = self.fx(chi, dt, self.substeps)                               # eq. (48)
         d = state_residual(chi, chi[0][None, :])
         mean_d, _, P = self._moments(d)
         x = state_add(chi[0], mean_d)
-        P = check_pd(P + self.Q_proc, where)
+        P = check_pd(P + (self.Q_proc if Q is None else Q), where)
         return RotState(t=s.t + dt, x=x, P=P)
 
     def update(self, s: RotState, q_meas_eci_from_tgt: np.ndarray,

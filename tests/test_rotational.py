@@ -132,3 +132,28 @@ def test_non_pd_covariance_names_the_step():
     g = rot.RotationalUKF(1e-12 * np.eye(11), 1e-4 * np.eye(3))
     with pytest.raises(CovarianceError, match=r"ukf predict t=12\.400s"):
         g.predict(bad, 0.1)
+
+
+def test_inertia_process_noise_is_the_one_step_effect_of_the_inertia_error():
+    """G δI of inertia_process_noise matches the RK4 map's response to an inertia error
+    over one 0.1 s step: δω to 1 % and δθ to 5 % of their size (first order in dt)."""
+    x = nominal(3)
+    dt = 0.1
+    base = rot.fx(x, dt)
+    rng = np.random.default_rng(5)
+    P_II = np.diag(rng.uniform(1e-4, 4e-2, 5))
+    Q = rot.inertia_process_noise(x, P_II, dt)
+    assert np.abs(Q[6:, :]).max() == 0.0 and np.abs(Q[:, 6:]).max() == 0.0
+    assert np.allclose(Q, Q.T, atol=1e-30) and np.linalg.eigvalsh(Q).min() > -1e-12 * np.abs(Q).max()
+    for j in range(5):
+        dI = np.zeros(5)
+        dI[j] = 1e-6
+        xp = x.copy()
+        xp[7:12] += dI
+        d = rot.state_residual(rot.fx(xp, dt), base)[0:6]          # (δθ, δω) after dt
+        Qj = rot.inertia_process_noise(x, np.outer(dI, dI), dt)[0:6, 0:6]
+        # diag of G δI δIᵀ Gᵀ = (G δI)²: compare magnitudes per component
+        assert np.allclose(np.abs(d[3:6]), np.sqrt(np.diag(Qj))[3:6], rtol=1e-2, atol=1e-12)
+        assert np.allclose(np.abs(d[0:3]), np.sqrt(np.diag(Qj))[0:3], rtol=5e-2, atol=1e-13)
+    P0 = np.zeros((5, 5))
+    assert np.abs(rot.inertia_process_noise(x, P0, dt)).max() == 0.0
