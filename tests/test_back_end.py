@@ -141,3 +141,34 @@ def test_rendered_start_up_fits_the_rate_through_noisy_attitudes():
         assert np.abs(e_q).max() < np.deg2rad(2.0)
     assert np.rad2deg(np.sqrt(np.mean(np.square(errs), axis=0))).max() < 1.2   # [deg/s]
     assert 0.6 < np.mean(d2) / 3.0 < 1.6                                  # NEES ≈ 3 dof
+
+
+def test_inertia_process_noise_model_decays_with_the_inertia_covariance():
+    """Propagated mode, propagated_q_model="inertia": Q = floor + gain·G P_II Gᵀ from each
+    filter's own state — at P0 (σ_I 0.2) the rate block is ≥ 100× the 1e-11 floor, with
+    P_II shrunk 10⁴× it is within 2 % of the floor; paper mode and "constant" use the
+    filter's fixed Q (None), so paper mode keeps the paper's Q2 exactly."""
+    from dataclasses import replace
+    from estimators.back_end import BackEnd, BackEndConfig, RotationTuning
+    from estimators.rotational import RotState, qexp
+    from estimators.stereo_frame import RigGeometry
+    rig = RigGeometry(np.eye(3), np.zeros(3))
+    tun = RotationTuning(Q_attitude_omega_propagated_diag=1e-11, propagated_q_model="inertia",
+                         inertia_q_gain=10.0)
+    be = BackEnd(BackEndConfig(n_rad_s=1e-3, dt_s=0.1, rig=rig, noise_mode="propagated",
+                               rotation=tun))
+    x = np.concatenate([qexp(np.array([0.1, 0.2, 0.3])), np.deg2rad([2.5, 5.0, 3.0]),
+                        [1.0, 1.0, 0.0, 0.0, 0.0]])
+    P0 = be.P0_rot
+    floor = be.ekf_filter.Q_proc
+    Q_early = be._q_rot(RotState(t=0.0, x=x, P=P0), 0.1)
+    P_late = P0.copy()
+    P_late[6:, 6:] *= 1e-4
+    Q_late = be._q_rot(RotState(t=0.0, x=x, P=P_late), 0.1)
+    rate = slice(3, 6)
+    assert np.diag(Q_early)[rate].max() > 100 * 1e-11                    # [rad²/s²]
+    assert np.allclose(np.diag(Q_late)[rate], np.diag(floor)[rate], rtol=2e-2)
+    assert np.array_equal(Q_early[6:, 6:], floor[6:, 6:])               # inertia block: Q2
+    for cfg in (replace(be.cfg, noise_mode="paper"),
+                replace(be.cfg, rotation=replace(tun, propagated_q_model="constant"))):
+        assert BackEnd(cfg)._q_rot(RotState(t=0.0, x=x, P=P0), 0.1) is None
