@@ -92,11 +92,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                          Q_attitude_omega_propagated_diag=r.Q_attitude_omega_propagated_diag,
                          inertia_ratios0=tuple(r.inertia_ratios0), ukf_kappa=r.ukf_kappa,
                          ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta,
-                         # not yet scenario keys: read with the tuning's defaults
-                         propagated_q_model=getattr(r, "propagated_q_model",
-                                                    RotationTuning.propagated_q_model),
-                         inertia_q_gain=getattr(r, "inertia_q_gain",
-                                                RotationTuning.inertia_q_gain))
+                         propagated_q_model=r.propagated_q_model,
+                         inertia_q_gain=r.inertia_q_gain)
     kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)
     init_ids = reframe_ids = assumed = s0 = None
     # rendered mode: b prior from the extent of the mapped points (BackEnd module doc);
