@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 
 from estimators.covariance import CovarianceError, Innovation, check_pd, linear_update, symmetrize
+from estimators.rotations import quat_conj as qconj, quat_mul as qmul
 
 NX = 12        # nominal state size
 NE = 11        # error state size
@@ -41,20 +42,6 @@ _INERTIA_IDX = ((1, 1), (2, 2), (0, 1), (0, 2), (1, 2))   # Iyy, Izz, Ixy, Ixz, 
 
 
 # --- batched quaternion algebra (scalar first, Hamilton) -----------------------------------
-def qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p ⊗ q for (…, 4) arrays."""
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
-                     pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
 def qexp(phi: np.ndarray) -> np.ndarray:
     """Unit quaternion (…, 4) of rotation vectors phi (…, 3) [rad]."""
     ang = np.linalg.norm(phi, axis=-1, keepdims=True)

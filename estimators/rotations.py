@@ -17,15 +17,18 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p ⊗ q of scalar-first quaternions (4,) -> (4,)."""
-    pw, pv = p[0], p[1:]
-    qw, qv = q[0], q[1:]
-    return np.concatenate(([pw * qw - pv @ qv], pw * qv + qw * pv + np.cross(pv, qv)))
+    """Hamilton product p ⊗ q of scalar-first quaternions, (…, 4) arrays."""
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
+                     pw * qx + px * qw + py * qz - pz * qy,
+                     pw * qy - px * qz + py * qw + pz * qx,
+                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (inverse for unit q): q_b_from_a from q_a_from_b."""
-    return np.array([q[0], -q[1], -q[2], -q[3]])
+    """Conjugate (inverse for unit q), (…, 4): q_b_from_a from q_a_from_b."""
+    return np.asarray(q, float) * np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:

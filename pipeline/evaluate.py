@@ -47,6 +47,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
+from estimators.attitude import triad
 from pipeline.io import read_csv, write_json
 from scenes.config import Scenario, load_scenario
 
@@ -91,16 +92,7 @@ def triad_R_frame_from_x(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> np.n
     Paper eq. (2): c1 = p1p2/|p1p2|, c3 = p1p2 × p1p3 / |…|, c2 = c3 × c1, the c's being
     the feature-frame axes written in the x frame (the frame of p1, p2, p3 (3,) [m]).
     """
-    a = np.asarray(p2, float) - np.asarray(p1, float)
-    c = np.asarray(p3, float) - np.asarray(p1, float)
-    c1 = a / np.linalg.norm(a)
-    n = np.cross(a, c)
-    norm = np.linalg.norm(n)
-    if norm < 1e-9:
-        raise ValueError("TRIAD: the three frame points are collinear")
-    c3 = n / norm
-    c2 = np.cross(c3, c1)
-    return np.vstack([c1, c2, c3])
+    return triad(p1, p2, p3).T            # triad gives R_x_from_feat (columns c1, c2, c3)
 
 
 def ratios_to_matrix(r: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, run_series  # noqa: E402
 from pipeline.io import atomic_path, write_json, write_text  # noqa: E402
+from pipeline.run import same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
@@ -40,17 +41,6 @@ def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
             "inside": bool(mean is not None and lo <= mean <= hi),
             "frac_steps_inside_band": float(np.mean(inside[w])) if w.any() else None,
             "n_steps": int(w.sum()), "per_step": avg.tolist()}
-
-
-def _same_scenario(run_dir: Path, scn: Scenario) -> bool:
-    """Whether a finished run directory holds this very scenario (meta aside)."""
-    from scenes.config import load_scenario
-    try:
-        done = load_scenario(run_dir / "scenario.toml")
-    except Exception:
-        return False
-    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
-    return done.with_overrides(**keep) == scn.with_overrides(**keep)
 
 
 def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
@@ -79,7 +69,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         run_dir = out_dir / f"seed_{seed:06d}"
         done = (run_dir / "estimates.csv").exists() and (run_dir / "covariances.npz").exists()
         seed_scn = scn.with_overrides(**{"run.seed": seed})
-        if resume and done and not _same_scenario(run_dir, seed_scn):
+        if resume and done and not same_scenario(run_dir, seed_scn):
             raise ValueError(f"{run_dir}: holds a run of another scenario; choose another "
                              f"--out or remove that directory")
         if not (resume and done):

@@ -30,21 +30,25 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
                                  "meta.source": source})
 
 
+def same_scenario(run_dir: Path, scn: Scenario) -> bool:
+    """Whether run_dir/scenario.toml is this scenario (the [meta] block aside)."""
+    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
+    try:
+        old = load_scenario(run_dir / "scenario.toml")
+    except ScenarioError:
+        return False
+    return old.with_overrides(**keep) == scn.with_overrides(**keep)
+
+
 def check_resumable(scn: Scenario, run_dir: Path) -> None:
     """Refuse to resume rendered frames that another scenario produced.
 
     A directory that already holds images is resumed frame by frame; that is only right
     when its scenario.toml is this scenario (meta aside).  Raises ScenarioError otherwise.
     """
-    old_path = run_dir / "scenario.toml"
-    if not (run_dir / "images").is_dir() or not old_path.is_file():
+    if not (run_dir / "images").is_dir() or not (run_dir / "scenario.toml").is_file():
         return
-    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
-    try:
-        same = load_scenario(old_path).with_overrides(**keep) == scn.with_overrides(**keep)
-    except ScenarioError:
-        same = False
-    if not same:
+    if not same_scenario(run_dir, scn):
         raise ScenarioError(f"{run_dir}: holds images of another scenario (see its "
                             f"scenario.toml); choose another --out or remove that directory")
 
