@@ -2,7 +2,8 @@
 
 Per step: feature-frame bookkeeping and TRIAD/QUEST (section 3) -> translational KF on
 eq. (17) (section 4) -> rotational EKF and UKF on eq. (26)/(41) (section 5), both fed the
-same measured attitude (TRIAD or QUEST, ``attitude_method``).
+same measured attitude (TRIAD, QUEST or the rigid fit of all mapped points,
+``attitude_method``; feature_frame module doc).
 
 Measurement noise, ``noise_mode``:
   "paper"      — the fixed R1 (KF) and R2 (rotation) of section 6.
@@ -54,7 +55,7 @@ from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
                                    inertia_process_noise, qconj, qexp, qlog, qmul)
 from estimators.rotational import quat_from_matrix as quat_from_dcm
-from estimators.rotations import skew
+from estimators.rotations import dcm_from_quat, skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
 from estimators.translational import KFState, TranslationalKF
 
@@ -142,7 +143,7 @@ class BackEndConfig:
     n_rad_s: float
     dt_s: float
     rig: RigGeometry
-    attitude_method: Literal["triad", "quest"] = "triad"
+    attitude_method: Literal["triad", "quest", "rigid"] = "triad"
     noise_mode: Literal["paper", "propagated"] = "paper"
     kf: KFTuning = field(default_factory=KFTuning)
     rotation: RotationTuning = field(default_factory=RotationTuning)
@@ -159,7 +160,7 @@ class BackEndConfig:
 class StepEstimate:
     """One step's output.  Filters not yet initialised are None; NIS NaN without update.
 
-    q_triad, q_quest : (4,) measured q_tgt_from_eci or None
+    q_triad, q_quest, q_rigid : (4,) measured q_tgt_from_eci or None
     """
 
     t: float
@@ -167,6 +168,7 @@ class StepEstimate:
     frame_k: int
     q_triad: np.ndarray | None
     q_quest: np.ndarray | None
+    q_rigid: np.ndarray | None
     kf: KFState | None
     kf_nis: float
     ekf: RotState | None
@@ -179,13 +181,14 @@ class BackEnd:
     """Stateful driver of the stateless filters (section 3-5 pipeline of one target)."""
 
     def __init__(self, cfg: BackEndConfig):
-        if cfg.attitude_method not in ("triad", "quest"):
-            raise ValueError(f"attitude_method must be 'triad' or 'quest', "
+        if cfg.attitude_method not in ("triad", "quest", "rigid"):
+            raise ValueError(f"attitude_method must be 'triad', 'quest' or 'rigid', "
                              f"got {cfg.attitude_method!r}")
         if cfg.noise_mode not in ("paper", "propagated"):
             raise ValueError(f"noise_mode must be 'paper' or 'propagated', got {cfg.noise_mode!r}")
         self.cfg = cfg
-        self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids)
+        self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids,
+                                           method=cfg.attitude_method)
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
         r = cfg.rotation
@@ -210,7 +213,7 @@ class BackEnd:
         """b0, P_bb from the points mapped when Σf,0 is built ("extent", module doc)."""
         X = np.array([p.mean for p in self.tracker.points.values()])      # (N, 3) feat0 [m]
         c = X.mean(axis=0)
-        o_cam = -m.R_cam_from_feat0_triad.T @ m.origin_cam                # camera in feat0
+        o_cam = -m.R(self.cfg.attitude_method).T @ m.origin_cam          # camera in feat0
         v = (c - o_cam) / np.linalg.norm(c - o_cam)
         Pv = np.eye(3) - np.outer(v, v)
         D = (X - c) @ Pv                                                  # across v
@@ -236,6 +239,16 @@ class BackEnd:
         for j, i in enumerate(ids):
             Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
         R_rot = G @ Sig @ G.T
+        if method == "rigid":
+            # the fit also reads the averaged coordinates X_j: δp_j ≡ −R δX_j to first order
+            R_fit = m.R_cam_from_feat0_rigid
+            fit_ids = [int(i) for i in m.used_ids]
+            _, CX = self.tracker.coords(fit_ids)
+            for i, CXi in zip(fit_ids, CX):
+                if np.isfinite(CXi).all():
+                    j = ids.index(i)
+                    Gj = G[:, 3 * j:3 * j + 3] @ R_fit
+                    R_rot = R_rot + Gj @ CXi @ Gj.T
         J = -C @ skew(r_bar) @ G
         n = len(used)
         for j, i in enumerate(ids):
@@ -256,7 +269,8 @@ class BackEnd:
     def step(self, frame: StereoFrame, chaser: ChaserPose) -> StepEstimate:
         cfg = self.cfg
         t = float(frame.t)
-        m = self.tracker.process(frame)
+        rigid = cfg.attitude_method == "rigid"
+        m = self.tracker.process(frame, defer_mapping=rigid)
         if m is not None and self.assumed_com is None:
             self.assumed_com = self.tracker.centroid0_feat0.copy()
             if cfg.com_prior == "extent":
@@ -269,13 +283,16 @@ class BackEnd:
             self.ekf = self.ekf_filter.predict(self.ekf, dt, self._q_rot(self.ekf, dt))
             self.ukf = self.ukf_filter.predict(self.ukf, dt, self._q_rot(self.ukf, dt))
         kf_nis = ekf_nis = ukf_nis = np.nan
-        q_triad = q_quest = None
+        q_triad = q_quest = q_rigid = None
         R_cam_from_chs = cfg.rig.R_cam_from_chs
+        if m is None and len(frame.ids):
+            self._bridge(frame, chaser)
         if m is not None:
             R_cam_from_eci = R_cam_from_chs @ chaser.R_chs_from_eci
-            q_triad = quat_from_dcm(m.R_cam_from_feat0_triad.T @ R_cam_from_eci)   # eq. (26)
-            if m.R_cam_from_feat0_quest is not None:
-                q_quest = quat_from_dcm(m.R_cam_from_feat0_quest.T @ R_cam_from_eci)
+            q_triad, q_quest, q_rigid = (
+                None if R is None else quat_from_dcm(R.T @ R_cam_from_eci)      # eq. (26)
+                for R in (m.R_cam_from_feat0_triad, m.R_cam_from_feat0_quest,
+                          m.R_cam_from_feat0_rigid))
         R_att = None if m is None else m.R(cfg.attitude_method)
         if R_att is not None:
             R_lvlh_from_cam = chaser.R_lvlh_from_chs @ R_cam_from_chs.T
@@ -284,8 +301,7 @@ class BackEnd:
             obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
             X, _ = self.tracker.coords(used)
             r = X - self.assumed_com                                      # r_i in Σr
-            rho_i = (np.array([obs[i] for i in used]) @ R_cam_from_chs
-                     + cfg.rig.p_cam_chs) @ chaser.R_lvlh_from_chs.T      # eq. (16)
+            rho_i = self._rho_points(np.array([obs[i] for i in used]), chaser)  # eq. (16)
             z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
             R_kf = R_rot = None
             if cfg.noise_mode == "propagated":
@@ -297,10 +313,44 @@ class BackEnd:
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
             kf_nis = self._kf_step(t, z, C, R_kf)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
+        if rigid and m is not None:
+            # map with the UKF's updated attitude (FeatureFrameTracker.map_pending)
+            R_map = None if self.ukf is None else (
+                R_cam_from_chs @ chaser.R_chs_from_eci @ dcm_from_quat(self.ukf.q_eci_from_tgt))
+            self.tracker.map_pending(R_map)
         return StepEstimate(t=t, n_features=len(frame.ids),
                             frame_k=-1 if m is None else m.frame_k,
-                            q_triad=q_triad, q_quest=q_quest, kf=self.kf, kf_nis=kf_nis,
+                            q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
+                            kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _rho_points(self, p_cam: np.ndarray, chaser: ChaserPose) -> np.ndarray:
+        """ρ_i (N, 3) [m, LVLH] of points p_cam (N, 3) [m, cam], eq. (16)."""
+        rig = self.cfg.rig
+        return (p_cam @ rig.R_cam_from_chs + rig.p_cam_chs) @ chaser.R_lvlh_from_chs.T
+
+    def _bridge(self, frame: StereoFrame, chaser: ChaserPose) -> None:
+        """No frame can be held this step (the points that map to Σf,0 are all out of view):
+        give the tracker feat0 coordinates of this frame's points from the predicted state so
+        that the next step re-establishes a frame on them (FeatureFrameTracker.bridge).
+
+        Attitude from the UKF's prediction, Ĉ = C_t^o = R_lvlh_from_cam R̂_cam_from_feat0;
+        position from the KF's predicted measurement ẑ = H x̂ = ρ̂ − Ĉ b̂ (eq. 17: the
+        combination the KF is measured on, so the best-known one), hence for each point
+        r_i = Ĉᵀ (ẑ + ρ_i) and X_i = o_r + r_i.  Nothing happens before the filters run
+        (start-up: the tracker waits for three mapped points as before)."""
+        if self.ukf is None or self.kf is None or self.assumed_com is None:
+            return
+        cfg = self.cfg
+        R_cam_from_eci = cfg.rig.R_cam_from_chs @ chaser.R_chs_from_eci
+        R_lvlh_from_cam = chaser.R_lvlh_from_chs @ cfg.rig.R_cam_from_chs.T
+        R_eci_from_tgt = dcm_from_quat(self.ukf.q_eci_from_tgt)
+        C = R_lvlh_from_cam @ R_cam_from_eci @ R_eci_from_tgt             # Ĉ, eq. (14)
+        x = self.kf.x
+        z_hat = x[0:3] - C @ x[6:9]                                       # H x̂, eq. (17)
+        rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)
+        X = self.assumed_com + (z_hat + rho_i) @ C                        # o_r + Ĉᵀ(ẑ + ρ_i)
+        self.tracker.bridge(frame.ids, X, frame.t)
 
     def _q_rot(self, s: RotState, dt: float) -> np.ndarray | None:
         """Per-step rotational process noise (11, 11), or None for the filter's constant Q.

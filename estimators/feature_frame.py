@@ -9,6 +9,15 @@ origin ρ_{f,0}^{f,k} (eqs. 11, 15).  Thereafter each frame's TRIAD of the three
 gives R_cam_from_featk, chained to R_cam_from_feat0 = R_cam_from_featk R_featk_from_feat0.
 QUEST (eqs. 6-9) uses every mapped point tracked in the frame, with the current origin.
 
+Attitude method "rigid" (beyond the paper, for image-derived points that live a few
+seconds each): R_cam_from_feat0 is the least-squares rigid fit of *all* mapped points in
+view to their averaged feat0 coordinates — Wahba's problem on the vectors from the two
+centroids, solved by the same QUEST (eq. 8, weights |W||V| so that Σ a W Vᵀ is the
+unnormalised cross-covariance).  It needs no three particular points: no reframe chain
+(the TRIAD frames are still kept, as a diagnostic), and new points are mapped with the
+fit.  When fewer than three mapped points are in view, ``bridge`` maps the new ones from
+the back end's prediction.
+
 Feature choice: explicit ids (synthetic/paper mode) or, when None, the three tracked points
 spanning the largest triangle, with the vertex whose angle is closest to 90° as origin
 (eq. 3: TRIAD's error is smallest there) and the farther of the other two as the x point.
@@ -29,6 +38,10 @@ FD_STEP_M = 1e-6          # finite-difference step for attitude sensitivities [m
 # a right isosceles one; 0.05 is a 1:10 sliver).  Noisy collinear points (e.g. a corner, an
 # edge midpoint and the next corner) fall far below it.
 MIN_TRIANGLE_SHAPE = 0.05
+# Rigid fit (method "rigid"): χ²(3) 99.9 % gate on a point's residual, and a floor [m] for
+# what neither covariance holds (the bias of a corner seen from another side).
+RIGID_GATE = 16.27
+RIGID_FLOOR_M = 0.005
 
 
 @dataclass
@@ -70,20 +83,24 @@ class FrameDefinition:
 class AttitudeMeasurement:
     """One frame's measured target attitude relative to the camera.
 
-    R_cam_from_feat0_triad, R_cam_from_feat0_quest : (3, 3) (quest None with < 2 vectors)
-    origin_cam : (3,) — the feat0 origin in cam [m] (from the TRIAD attitude)
-    used_ids : (M,) — mapped ids tracked in this frame (QUEST / KF use them)
+    R_cam_from_feat0_triad, R_cam_from_feat0_quest, R_cam_from_feat0_rigid : (3, 3), each
+        None when unavailable (TRIAD: the frame chain is broken; QUEST: < 2 vectors;
+        rigid: < 3 mapped points spanning a plane)
+    origin_cam : (3,) — the feat0 origin in cam [m] (from the attitude that maps points)
+    used_ids : (M,) — mapped ids tracked in this frame (QUEST / rigid / KF use them)
     """
 
     t: float
     frame_k: int
-    R_cam_from_feat0_triad: np.ndarray
+    R_cam_from_feat0_triad: np.ndarray | None
     R_cam_from_feat0_quest: np.ndarray | None
     origin_cam: np.ndarray
     used_ids: np.ndarray
+    R_cam_from_feat0_rigid: np.ndarray | None = None
 
     def R(self, method: str) -> np.ndarray | None:
-        return self.R_cam_from_feat0_triad if method == "triad" else self.R_cam_from_feat0_quest
+        return {"triad": self.R_cam_from_feat0_triad, "quest": self.R_cam_from_feat0_quest,
+                "rigid": self.R_cam_from_feat0_rigid}[method]
 
 
 def largest_triangle(ids: np.ndarray, pts: np.ndarray) -> tuple[int, int, int] | None:
@@ -120,13 +137,20 @@ class FeatureFrameTracker:
     """
 
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
-                 reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3):
+                 reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
+                 method: str = "triad"):
+        if method not in ("triad", "quest", "rigid"):
+            raise ValueError(f"method must be 'triad', 'quest' or 'rigid', got {method!r}")
+        self.method = method        # "rigid": the rigid fit maps points (else TRIAD does)
         self.initial_ids = None if initial_ids is None else tuple(int(i) for i in initial_ids)
         self.reframe_ids = None if reframe_ids is None else tuple(int(i) for i in reframe_ids)
         self.min_samples = min_samples
         self.points: dict[int, _Mapped] = {}
         self.frames: list[FrameDefinition] = []
         self.centroid0_feat0: np.ndarray | None = None   # mapped centroid when feat0 is built
+        self.bridged: set[int] = set()      # ids whose coordinates came from ``bridge``
+        self._pending = None                # the last frame's samples until map_pending
+        self.bridges: list[dict] = []       # one entry per gap: t, ids
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -181,6 +205,25 @@ class FeatureFrameTracker:
                                            origin_feat0=Xo.copy(), t=t))
         return True
 
+    def bridge(self, ids, X_feat0: np.ndarray, t: float) -> None:
+        """Map points across a gap in which no frame can be held (no three mapped points in
+        view): X_feat0 (N, 3) [m] are feat0 coordinates of ``ids`` that the caller predicts
+        (the back end: from its filters' predicted attitude and position).  Only points
+        without measured coordinates take the sample; the next ``process`` re-establishes a
+        frame on them (eq. 10) and the chain to Σf,0 goes on, carrying the prediction's
+        error as a constant bias (like any re-established frame's)."""
+        new_gap = not self.bridges or self.bridges[-1]["closed"]
+        if new_gap:
+            self.bridges.append({"t": float(t), "ids": [], "closed": False})
+        for i, x in zip(ids, np.asarray(X_feat0, float)):
+            i = int(i)
+            if i in self.points and i not in self.bridged:
+                continue
+            self.points.setdefault(i, _Mapped()).add(x)
+            self.bridged.add(i)
+            if i not in self.bridges[-1]["ids"]:
+                self.bridges[-1]["ids"].append(i)
+
     # --- measurement ------------------------------------------------------------------------
     def _triad(self, obs: dict[int, np.ndarray]) -> np.ndarray:
         """R_cam_from_feat0 (3, 3) by TRIAD on the current frame's points, eqs. (2), (15)."""
@@ -208,6 +251,57 @@ class FeatureFrameTracker:
         o = self.current.ids[0]
         v_cam = np.array([obs[i] for i in others]) - obs[o]                     # eq. (7)
         return quest(v_feat0, v_cam, quest_weights(v_feat0)).T
+
+    def _rigid(self, obs: dict[int, np.ndarray], used: list[int]
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(R_cam_from_feat0 (3, 3), feat0 origin in cam (3,) [m]) of the rigid fit of the
+        mapped points ``used`` (module doc), or None with fewer than three that span a plane.
+        Equal weights: the points lie at nearly one range, so their covariances are alike."""
+        if len(used) < 3:
+            return None
+        X, _ = self.coords(used)
+        P = np.array([obs[i] for i in used])
+        cX, cP = X.mean(axis=0), P.mean(axis=0)
+        V, W = X - cX, P - cP
+        sv = np.linalg.svd(V, compute_uv=False)
+        if sv[1] < 0.05 * sv[0]:                 # nearly collinear: rotation about the line free
+            return None
+        a = np.linalg.norm(V, axis=1) * np.linalg.norm(W, axis=1)
+        keep = a > 0.0
+        R = quest(W[keep], V[keep], a[keep])      # R_cam_from_feat0: feat0 vectors -> cam
+        return R, cP - R @ cX
+
+    def _rigid_gated(self, obs: dict[int, np.ndarray], cov: dict[int, np.ndarray],
+                     used: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
+        """The rigid fit with outliers left out: (R_cam_from_feat0, origin in cam, inlier
+        ids), or None.
+
+        Points with ``min_samples`` samples fit first (when at least four are in view, else
+        all mapped points: a young map); a point is an outlier when its residual
+        p − (R X + t) fails the χ²(3) gate ``RIGID_GATE`` against cov_cam + R Cov(X) Rᵀ +
+        ``RIGID_FLOOR_M``² I (Cov(X) of a single sample taken as cov_cam); refit without the
+        outliers, twice.  The front end's false matches (a few %) would otherwise tilt the
+        fit."""
+        mature = [i for i in used if self.points[i].n >= self.min_samples]
+        cand = mature if len(mature) >= 4 else list(used)
+        fit = self._rigid(obs, cand)
+        if fit is None:
+            return None
+        X, CX = self.coords(used)
+        P = np.array([obs[i] for i in used])
+        C = np.array([cov[i] for i in used])
+        for _ in range(2):
+            R, t = fit
+            CXc = np.where(np.isfinite(CX), R @ CX @ R.T, C)
+            S = C + CXc + RIGID_FLOOR_M**2 * np.eye(3)
+            r = P - (X @ R.T + t)
+            d2 = np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+            inl = [i for i, ok in zip(used, d2 <= RIGID_GATE) if ok]
+            new = self._rigid(obs, inl)
+            if new is None:
+                return None
+            fit = new
+        return fit[0], fit[1], inl
 
     def _attitudes(self, obs: dict[int, np.ndarray], used: list[int]):
         """(R_triad, R_quest) of R_cam_from_feat0 from observed points obs (id -> (3,))."""
@@ -243,6 +337,11 @@ class FeatureFrameTracker:
         """
         if method == "triad":
             return self._triad_sensitivity(obs, ids)
+        if method == "rigid":
+            if self._rigid(obs, used) is None:
+                raise ValueError("sensitivity: no rigid fit for this frame")
+            att = lambda o: self._rigid(o, used)[0]                             # noqa: E731
+            reads = set(used)
         else:
             others, v = self._quest_vectors(used)
             if v is None:
@@ -264,20 +363,22 @@ class FeatureFrameTracker:
                                             dR[1, 0] - dR[0, 1]]) / (2.0 * FD_STEP_M)
         return G
 
-    def process(self, frame: StereoFrame) -> AttitudeMeasurement | None:
+    def process(self, frame: StereoFrame, defer_mapping: bool = False
+                ) -> AttitudeMeasurement | None:
         """Measure this frame's attitude, then map its points; None if no frame can be held.
 
         Points mapped on earlier frames are used for QUEST; the frame's own samples are
-        added to the averages after the attitude is measured.
+        added to the averages after the attitude is measured — at once, or, with
+        ``defer_mapping``, when the caller calls :meth:`map_pending`.
         """
         obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
         t = float(frame.t)
         if self.current is None:
             if not self._build_feat0(obs, t):
                 return None
-        elif not all(i in obs for i in self.current.ids):
-            if not self._reframe(obs, t):
-                return None
+            chain = True
+        else:
+            chain = all(i in obs for i in self.current.ids) or self._reframe(obs, t)
         fr = self.current
         first = fr.k == 0 and not self.points
         used = sorted(set(obs) & self.mapped()) if not first else sorted(obs)
@@ -288,16 +389,59 @@ class FeatureFrameTracker:
                 self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]))
             self.centroid0_feat0 = np.mean([m.mean for m in self.points.values()], axis=0)
             used = sorted(obs)
-        R_triad, R_quest = self._attitudes(obs, used)
-        origin_cam = obs[fr.ids[0]] - R_triad @ fr.origin_feat0
+        rigid = None
+        if not first and len(used) >= 3:
+            cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
+            rigid = self._rigid_gated(obs, cov, used)
+        elif first:
+            rigid = self._rigid(obs, used)
+        if not (rigid is not None if self.method == "rigid" else chain):
+            return None
+        outliers: set[int] = set()
+        if rigid is not None and self.method == "rigid":
+            outliers = set(used) - set(rigid[2]) if len(rigid) == 3 else set()
+            used = sorted(set(used) - outliers)
+        R_triad = R_quest = None
+        if chain:
+            R_triad, R_quest = self._attitudes(obs, used)
+        if self.method == "rigid":
+            R_map, origin_cam = rigid[0], rigid[1]
+        else:
+            R_map, origin_cam = R_triad, obs[fr.ids[0]] - R_triad @ fr.origin_feat0
         meas = AttitudeMeasurement(t=t, frame_k=fr.k, R_cam_from_feat0_triad=R_triad,
                                    R_cam_from_feat0_quest=R_quest, origin_cam=origin_cam,
-                                   used_ids=np.array(used, dtype=int))
+                                   used_ids=np.array(used, dtype=int),
+                                   R_cam_from_feat0_rigid=None if rigid is None else rigid[0])
+        self._pending = None
         if not first:
-            for i in obs:                                                       # eqs. (4)-(5)
-                self.points.setdefault(i, _Mapped()).add(
-                    fr.origin_feat0 + R_triad.T @ (obs[i] - obs[fr.ids[0]]))
+            self._pending = (obs, outliers, used, R_map, origin_cam)
+            if not defer_mapping:
+                self.map_pending()
         return meas
+
+    def map_pending(self, R_cam_from_feat0: np.ndarray | None = None) -> None:
+        """Add the last processed frame's samples to the averages, eqs. (4)-(5).
+
+        R_cam_from_feat0 : the attitude to map with, or None for the measured one.  The back
+        end passes its filter's updated attitude in "rigid" mode: it fuses the dynamics with
+        the measurement, so new points inherit less of one frame's fit error and the map
+        drifts less over a revolution.  The translation then follows from the inliers'
+        centroids (t = p̄ − R X̄), so the points still agree with the fit on average.
+        """
+        if self._pending is None:
+            return
+        obs, outliers, used, R_map, origin_cam = self._pending
+        self._pending = None
+        if R_cam_from_feat0 is not None and used:
+            X, _ = self.coords(used)
+            R_map = R_cam_from_feat0
+            origin_cam = np.mean([obs[i] for i in used], axis=0) - R_map @ X.mean(axis=0)
+        for i in obs:                                                           # eqs. (4)-(5)
+            if i not in outliers:
+                self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam))
+        self.bridged -= set(obs)          # measured from here on
+        if self.bridges:
+            self.bridges[-1]["closed"] = True
 
     def to_json(self, assumed_com_feat0: np.ndarray | None) -> dict:
         """feature_map.json content."""
@@ -308,4 +452,5 @@ class FeatureFrameTracker:
             "points_feat0_m": {str(i): [float(v) for v in m.mean]
                                for i, m in sorted(self.points.items())},
             "reframes": [{"t": f.t, "ids": list(f.ids)} for f in self.frames[1:]],
+            "bridges": [{"t": b["t"], "ids": list(b["ids"])} for b in self.bridges],
         }

@@ -38,6 +38,7 @@ _RATIOS = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
 ESTIMATE_COLUMNS = (
     ["t", "n_features", "frame_k"]
     + [f"triad_q_{a}" for a in "wxyz"] + [f"quest_q_{a}" for a in "wxyz"]
+    + [f"rigid_q_{a}" for a in "wxyz"]
     + [f"kf_rho_{a}" for a in _AX] + [f"kf_rhodot_{a}" for a in _AX] + [f"kf_b_{a}" for a in _AX]
     + [f"kf_sig_rho_{a}" for a in _AX] + [f"kf_sig_rhodot_{a}" for a in _AX]
     + [f"kf_sig_b_{a}" for a in _AX] + ["kf_nis"]
@@ -78,6 +79,15 @@ def synthetic_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.n
         inertia_ratios=np.asarray(rot.inertia_ratios0, float))
 
 
+def attitude_and_noise(scn: Scenario, mode: str) -> tuple[str, str]:
+    """(attitude method, measurement-noise mode) the back end uses in this mode: rendered
+    mode has its own keys (``estimation.*_rendered``)."""
+    est = scn.estimation
+    if mode == "rendered":
+        return est.attitude_method_rendered, est.measurement_noise_rendered
+    return est.attitude_method, est.measurement_noise
+
+
 def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],
                    mode: str) -> BackEnd:
     """BackEnd from a scenario.  Synthetic mode uses truth for the initial state and the
@@ -116,8 +126,9 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
         R_f0_b, com_feat0 = true_feature_frame(scn, tuple(init_ids))
         assumed = com_feat0 + np.asarray(scn.target.com_offset_b_mm) * 1e-3   # o_r = o_t + b
         s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
+    method, noise = attitude_and_noise(scn, mode)
     cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,
-                        attitude_method=est.attitude_method, noise_mode=est.measurement_noise,
+                        attitude_method=method, noise_mode=noise,
                         kf=kf, rotation=rot, initial_frame_ids=init_ids,
                         reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
                         com_prior=com_prior, com_depth_over_width=depth,
@@ -134,6 +145,7 @@ def estimate_row(e: StepEstimate) -> list[float]:
     row = [e.t, e.n_features, e.frame_k]
     row += list(e.q_triad) if e.q_triad is not None else _nan(4)
     row += list(e.q_quest) if e.q_quest is not None else _nan(4)
+    row += list(e.q_rigid) if e.q_rigid is not None else _nan(4)
     if e.kf is not None:
         row += list(e.kf.x) + list(np.sqrt(np.diag(e.kf.P))) + [e.kf_nis]
     else:

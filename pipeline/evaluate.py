@@ -752,7 +752,8 @@ def _truth_index(t_truth: np.ndarray, t_est: np.ndarray, tol_s: float = 1e-6) ->
 class Series:
     """Error time series of a run (for metrics and figures); angles in rad, SI units.
 
-    t : (N,) [s]; triad_err, quest_err : (N, 3) [rad]; pos_err, vel_err, b_err : (N, 3)
+    t : (N,) [s]; triad_err, quest_err, rigid_err : (N, 3) [rad] (rigid: NaN in runs
+    written before the column existed); pos_err, vel_err, b_err : (N, 3)
     [m], [m/s], [m]; b_est : (N, 3) [m]; *_sig : (N, 3) 1σ from the filter; kf_nees : (N,);
     rot[f] for f in ekf, ukf: dict att_err, att_sig, omega_err, omega_sig (N, 3), ratios,
     ratios_sig (N, 5) in tgt axes, nees (N,), nis (N,).
@@ -762,6 +763,7 @@ class Series:
     truth: TargetTruth
     triad_err: np.ndarray
     quest_err: np.ndarray
+    rigid_err: np.ndarray
     pos_err: np.ndarray
     vel_err: np.ndarray
     b_est: np.ndarray
@@ -806,6 +808,8 @@ def error_series(run: RunData, tt: TargetTruth) -> Series:
                   "nees": nees_f, "nis": E.get(f"{f}_nis", np.full(n, np.nan))}
     return Series(t=E["t"], truth=tt, triad_err=attitude_errors(quat("triad"), tt.q_tgt_from_eci),
                   quest_err=attitude_errors(quat("quest"), tt.q_tgt_from_eci),
+                  rigid_err=(attitude_errors(quat("rigid"), tt.q_tgt_from_eci)
+                             if "rigid_q_w" in E else np.full((n, 3), np.nan)),
                   pos_err=pos_err, vel_err=vel_err, b_est=b, b_err=b_err,
                   pos_sig=c3("kf_sig_rho"), vel_sig=c3("kf_sig_rhodot"), b_sig=c3("kf_sig_b"),
                   kf_nees=kf_nees, kf_nis=E.get("kf_nis", np.full(n, np.nan)), rot=rot,
@@ -990,7 +994,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     m = {
         "mode": run.mode,
         "attitude_determination": {"triad": _std_deg(s.triad_err),
-                                   "quest": _std_deg(s.quest_err)},
+                                   "quest": _std_deg(s.quest_err),
+                                   "rigid": _std_deg(s.rigid_err)},
         "translation": _translation_metrics(s, run.scn),
         "rotation": {f: _rotation_metrics(s, run.scn, f) for f in FILTERS},
         "timing": {k: (run.timing or {}).get(k) for k in

@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
                                json_safe, run_series)
+from pipeline.estimation import attitude_and_noise
 from pipeline.io import read_csv, write_json, write_text
 from pipeline.plots import FIGURES, make_figures
 from scenes.config import Scenario, load_scenario
@@ -192,6 +193,7 @@ def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
     spec = [
         ("TRIAD σ [deg]", "attitude_determination.triad.std_deg"),
         ("QUEST σ [deg]", "attitude_determination.quest.std_deg"),
+        ("rigid fit σ [deg] (not in paper)", "attitude_determination.rigid.std_deg"),
         ("position error max [mm]", "translation.position_err_max_mm"),
         ("velocity error max [mm/s]", "translation.velocity_err_max_mm_s"),
         ("mass-centre error max [mm]", "translation.com_err_mm"),
@@ -430,11 +432,12 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     n_frames = {"kf": int(np.sum(est_t >= ev.convergence_s)),
                 "rot": int(np.sum((est_t >= ev.rotation_window_s[0])
                                   & (est_t <= ev.rotation_window_s[1])))}
+    method, noise_mode = attitude_and_noise(scn, m.get("mode", "synthetic"))
     parts = [f"# satpose report — `{run_dir.name}`\n",
              f"Mode **{m.get('mode')}**, seed {scn.run.seed}, {scn.run.duration_s:g} s at "
              f"{scn.run.camera_rate_hz:g} Hz; attitude measurement "
-             f"{scn.estimation.attitude_method.upper()}, measurement noise "
-             f"'{scn.estimation.measurement_noise}'. Windows: translation from "
+             f"{method.upper()}, measurement noise "
+             f"'{noise_mode}'. Windows: translation from "
              f"{ev.convergence_s:g} s, rotation {ev.rotation_window_s[0]:g}-"
              f"{ev.rotation_window_s[1]:g} s, inertia {ev.inertia_window_s[0]:g}-"
              f"{ev.inertia_window_s[1]:g} s. Paper: Yu et al. 2014, section 6.\n",

@@ -238,8 +238,11 @@ class RotationConfig(_Model):
 
 
 class EstimationConfig(_Model):
-    attitude_method: Literal["triad", "quest"] = "triad"
+    attitude_method: Literal["triad", "quest", "rigid"] = "triad"
     measurement_noise: Literal["paper", "propagated"] = "paper"
+    # rendered mode's own choices (image-derived points: short tracks, noise per frame)
+    attitude_method_rendered: Literal["triad", "quest", "rigid"] = "rigid"
+    measurement_noise_rendered: Literal["paper", "propagated"] = "propagated"
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None
     kf: KFConfig

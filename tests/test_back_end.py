@@ -172,3 +172,54 @@ def test_inertia_process_noise_model_decays_with_the_inertia_covariance():
     for cfg in (replace(be.cfg, noise_mode="paper"),
                 replace(be.cfg, rotation=replace(tun, propagated_q_model="constant"))):
         assert BackEnd(cfg)._q_rot(RotState(t=0.0, x=x, P=P0), 0.1) is None
+
+
+@pytest.mark.parametrize("method", ["rigid", "triad"])
+def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth, method):
+    """Body-fixed cloud on the paper's truth: points A are seen up to 5 s, then only points
+    B, never seen before (every mapped point out of view at once).  Without a bridge the
+    tracker can never measure again; with it (FeatureFrameTracker.bridge from the filters'
+    prediction) the measurements resume on the next frame, the UKF attitude does not jump
+    across the switch (mean error moves ≤ 0.3°; 0.04-0.16° seen) and stays ≤ 0.5° off the
+    truth (0.14° rigid, 0.23° TRIAD seen)."""
+    from estimators.attitude import triad
+    from estimators.back_end import BackEnd, BackEndConfig
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    from scipy.spatial.transform import Rotation
+    from estimators.stereo_frame import StereoFrame
+    rng = np.random.default_rng(11)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (40, 3))                                   # [m], body
+    A, B = np.arange(20), np.arange(20, 40)
+    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                               attitude_method=method, noise_mode="propagated",
+                               omega_init_frames=15))
+    poses = chaser_poses(paper_truth)
+    err, t_all, k_meas = [], [], []
+    R_fb = None
+    for k in range(100):
+        t = paper_truth.t[k]
+        ids = A if t < 5.0 - 1e-9 else B
+        p = X[ids] @ paper_truth.R_cam_from_body[k].T + paper_truth.p_com_cam[k]
+        ul = rig.project(p, "left")[0] + rng.normal(0, 0.2, (len(ids), 2))
+        ur = rig.project(p, "right")[0] + rng.normal(0, 0.2, (len(ids), 2))
+        pc, cov = rig.triangulate(ul, ur, 0.2)
+        e = be.step(StereoFrame(t=float(t), ids=ids, p_cam=pc, cov_cam=cov), poses[k])
+        if R_fb is None and be.tracker.frames:
+            o, x, q = be.tracker.frames[0].ids
+            R_fb = triad(X[o], X[x], X[q]).T                              # feat0 <- body
+        if e.frame_k >= 0:
+            k_meas.append(k)
+        if e.ukf is not None:
+            q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
+            err.append(np.rad2deg(attitude_error(e.ukf.q_tgt_from_eci, q_true)))
+            t_all.append(t)
+    assert 51 in k_meas and all(k in k_meas for k in range(52, 100))     # resumes at once
+    assert be.feature_map()["bridges"] and be.feature_map()["bridges"][0]["t"] == \
+        pytest.approx(5.0)
+    err, t_all = np.array(err), np.array(t_all)
+    before = err[(t_all >= 3.0) & (t_all < 5.0)].mean(0)
+    after = err[(t_all >= 5.5) & (t_all < 7.5)].mean(0)
+    assert np.abs(before - after).max() < 0.3
+    assert np.abs(err[t_all >= 3.0]).max() < 0.5

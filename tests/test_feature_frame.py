@@ -102,3 +102,70 @@ def test_young_map_reframes_instead_of_stalling():
         assert m is not None and m.frame_k == 1
         # static, noise-free target: the re-established frame measures the frame-0 attitude
         assert np.abs(m.R_cam_from_feat0_triad - m0.R_cam_from_feat0_triad).max() < 1e-9
+
+
+def _cloud_frame(t, ids, X_body, R_cam_from_body, p_com_cam, sigma_m=0.0, rng=None):
+    p = X_body[ids] @ R_cam_from_body.T + p_com_cam
+    if sigma_m:
+        p = p + rng.normal(0.0, sigma_m, p.shape)
+    return StereoFrame(t=t, ids=np.asarray(ids), p_cam=p,
+                       cov_cam=np.tile(max(sigma_m, 1e-4) ** 2 * np.eye(3), (len(ids), 1, 1)))
+
+
+def test_rigid_fit_is_exact_agrees_with_scipy_and_leaves_out_a_false_match():
+    """Method "rigid": twelve body points, a second view turned 40°; noise-free the fit is
+    the true attitude (≤ 1e-9 rad), equal to scipy's align_vectors on the same centroid
+    vectors; one point moved 0.1 m (a false match) fails the χ² gate, is not used and
+    does not enter the averages."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1.0, 1.0, (12, 3))                                  # [m], body
+    ids = np.arange(12)
+    R1 = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    R2 = Rotation.from_rotvec([0.5, 0.4, -0.2]).as_matrix()
+    c = np.array([0.2, -0.1, 10.0])
+    tr = FeatureFrameTracker(method="rigid")
+    m1 = tr.process(_cloud_frame(0.0, ids, X, R1, c))
+    R_body_from_feat0 = R1.T @ m1.R_cam_from_feat0_rigid
+    f2 = _cloud_frame(0.1, ids, X, R2, c)
+    p_bad = f2.p_cam.copy()
+    p_bad[5] += [0.1, 0.0, 0.0]
+    X5_before = tr.coords([5])[0].copy()
+    m2 = tr.process(StereoFrame(t=0.1, ids=ids, p_cam=p_bad, cov_cam=f2.cov_cam))
+    R_true = R2 @ R_body_from_feat0
+    d = Rotation.from_matrix(R_true.T @ m2.R_cam_from_feat0_rigid).magnitude()
+    assert d < 1e-9 and 5 not in m2.used_ids and len(m2.used_ids) == 11
+    keep = m2.used_ids
+    V = tr.coords(keep)[0]
+    W = p_bad[keep]
+    ref, _ = Rotation.align_vectors(W - W.mean(0), V - V.mean(0))
+    assert Rotation.from_matrix(ref.as_matrix().T @ m2.R_cam_from_feat0_rigid).magnitude() < 1e-9
+    np.testing.assert_array_equal(tr.coords([5])[0], X5_before)          # not averaged in
+
+
+def test_rigid_method_needs_no_three_particular_points():
+    """Noisy cloud, the three Σf,0 points leave after 1 s and the rest is replaced a few
+    points at a time: the rigid fit keeps measuring every frame (TRIAD may lose its chain)
+    with the error at the noise level (≤ 0.25°; 0.14° seen, TRIAD 0.32°) and little drift
+    between the first and last second (mean moves ≤ 0.08°; 0.04° seen, TRIAD 0.11°)."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(9)
+    X = rng.uniform(-1.0, 1.0, (60, 3))
+    c = np.array([0.0, 0.0, 10.0])
+    w = np.deg2rad([4.0, 2.0, 1.0])
+    tr = FeatureFrameTracker(method="rigid")
+    errs, R_bf = [], None
+    for k in range(100):
+        t = 0.1 * k
+        R = Rotation.from_rotvec(w * t).as_matrix()
+        lo = min(k // 5, 45)                                              # a sliding window
+        ids = np.arange(lo, lo + 15)
+        m = tr.process(_cloud_frame(t, ids, X, R, c, 0.002, rng))
+        assert m is not None and m.R_cam_from_feat0_rigid is not None
+        if R_bf is None:
+            o, x, p = tr.frames[0].ids
+            R_bf = triad(X[o], X[x], X[p])
+        errs.append(Rotation.from_matrix((R @ R_bf).T @ m.R_cam_from_feat0_rigid).as_rotvec())
+    e = np.rad2deg(np.array(errs))
+    assert np.abs(e).max() < 0.25
+    assert np.abs(e[:10].mean(0) - e[-10:].mean(0)).max() < 0.08
