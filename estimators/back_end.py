@@ -53,7 +53,8 @@ import numpy as np
 
 from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
-                                   inertia_process_noise, qconj, qexp, qlog, qmul)
+                                   inertia_matrix, inertia_process_noise, qconj, qexp, qlog,
+                                   qmul, ratios_from_inertia)
 from estimators.rotational import quat_from_matrix as quat_from_dcm
 from estimators.rotations import dcm_from_quat, skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
@@ -161,6 +162,9 @@ class StepEstimate:
     """One step's output.  Filters not yet initialised are None; NIS NaN without update.
 
     q_triad, q_quest, q_rigid : (4,) measured q_tgt_from_eci or None
+    ekf_P_consider, ukf_P_consider : (11, 11) consider covariance of the frame chain
+        (:func:`chain_consider_covariance`) to add to the filter's P when the estimate is
+        compared with the truth in Σf,0; None (zero) before a re-established frame
     """
 
     t: float
@@ -175,6 +179,31 @@ class StepEstimate:
     ekf_nis: float
     ukf: RotState | None
     ukf_nis: float
+    ekf_P_consider: np.ndarray | None = None
+    ukf_P_consider: np.ndarray | None = None
+
+
+def chain_consider_covariance(x: np.ndarray, chain_cov: np.ndarray) -> np.ndarray:
+    """(11, 11) error-state covariance that a frozen frame-chain error δ ~ N(0, chain_cov)
+    (FrameDefinition.chain_cov, rad², feat0 axes) gives a state x (12,) that has converged
+    to the truth expressed in the frame feat0' with R_cam_from_feat0' = R_cam_from_feat0
+    exp([δ×]): v' = (I − [δ×]) v, so δθ = −δ, δω = −[ω×] δ (ω' = ω + [ω×]δ) and
+    δI = −D δ with D = ∂ratios((I − [δ×]) J (I − [δ×])ᵀ)/∂δ (forward differences).
+    No measurement reveals δ (it is the reference the measurements carry): a Schmidt
+    "consider" term — reported with the estimate, never fed back into the filter."""
+    w = x[4:7]
+    J = inertia_matrix(x[7:12])
+    r0 = ratios_from_inertia(J)
+    D = np.zeros((5, 3))
+    h = 1e-7
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = h
+        M = np.eye(3) - skew(d)
+        D[:, a] = (ratios_from_inertia(M @ J @ M.T) - r0) / h
+    Jc = -np.vstack([np.eye(3), skew(w), D])                      # rows δθ, δω, δI
+    P = Jc @ chain_cov @ Jc.T
+    return 0.5 * (P + P.T)
 
 
 class BackEnd:
@@ -318,7 +347,14 @@ class BackEnd:
             R_map = None if self.ukf is None else (
                 R_cam_from_chs @ chaser.R_chs_from_eci @ dcm_from_quat(self.ukf.q_eci_from_tgt))
             self.tracker.map_pending(R_map)
-        return StepEstimate(t=t, n_features=len(frame.ids),
+        Pc = {"ekf": None, "ukf": None}
+        fr = self.tracker.current
+        if fr is not None and fr.k > 0 and not rigid:
+            for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
+                if st is not None:
+                    Pc[name] = chain_consider_covariance(st.x, fr.chain_cov)
+        return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
+                            ukf_P_consider=Pc["ukf"],
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,

@@ -70,6 +70,11 @@ class FrameDefinition:
     """Σf,k: its three ids (origin, x point, plane point) and its frozen pose in feat0.
 
     R_featk_from_feat0 : (3, 3); origin_feat0 : (3,) — ρ_{f,0}^{f,k} [m]; t : build time [s]
+    chain_cov : (3, 3) [rad²] — covariance of the frozen error δ of this frame's chain to
+        Σf,0 (R_cam_from_feat0 measured = true · exp([δ×]), δ in feat0 axes): zero for Σf,0;
+        for a re-established frame the error of eq. (10) from its three points' averaged
+        coordinates (their scatter / n, a single sample counting as exact), plus the
+        previous frame's (its points were mapped under that frame: an upper bound)
     """
 
     k: int
@@ -77,6 +82,7 @@ class FrameDefinition:
     R_featk_from_feat0: np.ndarray
     origin_feat0: np.ndarray
     t: float
+    chain_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass(frozen=True)
@@ -198,12 +204,33 @@ class FeatureFrameTracker:
             n -= 1
         if ids is None:
             return False
-        Xo, Xx, Xp = self.coords(ids)[0]
-        R_feat0_from_featk = triad(Xo, Xx, Xp)                                  # eq. (10)
+        X, CX = self.coords(ids)
+        R_feat0_from_featk = triad(*X)                                          # eq. (10)
+        chain = self._reframe_error_cov(X, CX) + self.current.chain_cov
         self.frames.append(FrameDefinition(k=len(self.frames), ids=tuple(ids),
                                            R_featk_from_feat0=R_feat0_from_featk.T,
-                                           origin_feat0=Xo.copy(), t=t))
+                                           origin_feat0=X[0].copy(), t=t, chain_cov=chain))
         return True
+
+    @staticmethod
+    def _reframe_error_cov(X: np.ndarray, CX: np.ndarray) -> np.ndarray:
+        """(3, 3) [rad²] covariance of δ (FrameDefinition.chain_cov) from the three points'
+        averaged coordinates X (3, 3) [m] with covariances CX (3, 3, 3) [m²] (NaN = 0):
+        G Σ Gᵀ with G (3, 9) = ∂δ/∂X by forward differences through eq. (10)."""
+        pts = np.repeat(X[None], 10, axis=0)
+        for j in range(3):
+            for a in range(3):
+                pts[1 + 3 * j + a, j, a] += FD_STEP_M
+        R = triad(pts[:, 0], pts[:, 1], pts[:, 2])                 # R_feat0_from_featk (10,3,3)
+        # R_cam_from_feat0' = R_cam_from_feat0 exp([δ×])  ⇒  exp([δ×]) = R₀ R_kᵀ
+        dR = np.einsum("ij,klj->kil", R[0], R[1:])                        # R₀ R_kᵀ
+        g = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                      dR[:, 1, 0] - dR[:, 0, 1]], axis=0) / (2.0 * FD_STEP_M)  # (3, 9)
+        S = np.zeros((9, 9))
+        for j in range(3):
+            S[3 * j:3 * j + 3, 3 * j:3 * j + 3] = np.nan_to_num(CX[j], nan=0.0)
+        P = g @ S @ g.T
+        return 0.5 * (P + P.T)
 
     def bridge(self, ids, X_feat0: np.ndarray, t: float) -> None:
         """Map points across a gap in which no frame can be held (no three mapped points in

@@ -3,7 +3,10 @@
 Files (all atomic, via pipeline.io):
   estimates.csv     one row per frame, columns :data:`ESTIMATE_COLUMNS`
   covariances.npz   t (N,), P_kf (N, 9, 9), P_ekf (N, 11, 11), P_ukf (N, 11, 11) — error-state
-                    covariances, NaN where a filter is not running yet
+                    covariances, NaN where a filter is not running yet; P_ekf/P_ukf (and
+                    the *_sig_* columns) are the filter's P plus the frame chain's consider
+                    covariance (back_end.chain_consider_covariance): the error of a
+                    re-established frame that no measurement reveals
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
@@ -140,6 +143,15 @@ def _nan(n: int) -> list[float]:
     return [np.nan] * n
 
 
+def rot_covariance(e: StepEstimate, name: str) -> np.ndarray:
+    """(11, 11) reported covariance of filter ``name``: its P + the chain's consider term
+    (NaN before the filter runs)."""
+    s, Pc = (e.ekf, e.ekf_P_consider) if name == "ekf" else (e.ukf, e.ukf_P_consider)
+    if s is None:
+        return np.full((11, 11), np.nan)
+    return s.P if Pc is None else s.P + Pc
+
+
 def estimate_row(e: StepEstimate) -> list[float]:
     """One estimates.csv row (order of ESTIMATE_COLUMNS)."""
     row = [e.t, e.n_features, e.frame_k]
@@ -150,9 +162,10 @@ def estimate_row(e: StepEstimate) -> list[float]:
         row += list(e.kf.x) + list(np.sqrt(np.diag(e.kf.P))) + [e.kf_nis]
     else:
         row += _nan(19)
-    for s, nis in ((e.ekf, e.ekf_nis), (e.ukf, e.ukf_nis)):
+    for s, nis, P in ((e.ekf, e.ekf_nis, rot_covariance(e, "ekf")),
+                      (e.ukf, e.ukf_nis, rot_covariance(e, "ukf"))):
         if s is not None:
-            sig = np.sqrt(np.diag(s.P))
+            sig = np.sqrt(np.diag(P))
             row += (list(s.q_tgt_from_eci) + list(s.omega_tgt) + list(s.ratios)
                     + list(sig) + [nis])
         else:
@@ -174,8 +187,8 @@ def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
         e = be.step(f, c)
         rows.append(estimate_row(e))
         P_kf.append(e.kf.P if e.kf is not None else np.full((9, 9), np.nan))
-        P_ekf.append(e.ekf.P if e.ekf is not None else np.full((11, 11), np.nan))
-        P_ukf.append(e.ukf.P if e.ukf is not None else np.full((11, 11), np.nan))
+        P_ekf.append(rot_covariance(e, "ekf"))
+        P_ukf.append(rot_covariance(e, "ukf"))
     elapsed = time.perf_counter() - t0
     write_csv(run_dir / "estimates.csv", ESTIMATE_COLUMNS, np.array(rows))
     with atomic_path(run_dir / "covariances.npz") as tmp:

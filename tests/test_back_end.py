@@ -223,3 +223,42 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
     after = err[(t_all >= 5.5) & (t_all < 7.5)].mean(0)
     assert np.abs(before - after).max() < 0.3
     assert np.abs(err[t_all >= 3.0]).max() < 0.5
+
+
+def test_chain_consider_covariance_is_the_state_seen_from_a_turned_frame():
+    """A state re-expressed in feat0' (R_cam_from_feat0' = R_cam_from_feat0 exp([δ×]), exact
+    rotations) differs from the original by e = state_residual; with chain_cov = δ δᵀ the
+    consider covariance is e eᵀ to first order (signs and cross terms checked)."""
+    from estimators.back_end import chain_consider_covariance
+    from estimators.rotational import (inertia_matrix, qexp, qmul, ratios_from_inertia,
+                                       state_residual)
+    from scipy.spatial.transform import Rotation
+    x = np.concatenate([qexp(np.array([0.3, -0.1, 0.2])), np.deg2rad([3.0, -5.0, 2.0]),
+                        [1.3, 1.2, 0.3, 0.25, 0.15]])
+    delta = np.array([2e-5, -3e-5, 1e-5])                                # [rad]
+    E = Rotation.from_rotvec(delta).as_matrix()                          # exp([δ×])
+    J = E.T @ inertia_matrix(x[7:12]) @ E
+    x_turned = np.concatenate([qmul(x[0:4], qexp(delta)), E.T @ x[4:7],
+                               ratios_from_inertia(J)])
+    e = state_residual(x, x_turned)                                      # truth ⊖ estimate
+    Pc = chain_consider_covariance(x_turned, np.outer(delta, delta))
+    np.testing.assert_allclose(Pc, np.outer(e, e), atol=1e-3 * np.abs(np.outer(e, e)).max())
+
+
+def test_reframe_error_covariance_matches_monte_carlo():
+    """FeatureFrameTracker._reframe_error_cov (first order, eq. 10) against the scatter of δ
+    over 4000 draws of the three averaged coordinates: within 10 % per diagonal entry."""
+    from estimators.attitude import triad
+    from estimators.feature_frame import FeatureFrameTracker
+    rng = np.random.default_rng(5)
+    X = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.1]])    # [m], feat0
+    CX = np.stack([np.diag([4e-6, 9e-6, 2.5e-5])] * 3)                    # [m²]
+    P = FeatureFrameTracker._reframe_error_cov(X, CX)
+    R0 = triad(*X)
+    d = []
+    for _ in range(4000):
+        Xk = X + np.array([rng.multivariate_normal(np.zeros(3), C) for C in CX])
+        M = R0 @ triad(*Xk).T                                             # exp([δ×])
+        d.append([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    S = np.cov(np.array(d).T / 2.0)
+    np.testing.assert_allclose(np.diag(P), np.diag(S), rtol=0.1)
