@@ -416,11 +416,10 @@ class FeatureFrameTracker:
                 self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]))
             self.centroid0_feat0 = np.mean([m.mean for m in self.points.values()], axis=0)
             used = sorted(obs)
-        rigid = None
-        if not first and len(used) >= 3:
+        if self.method == "rigid" and not first:
             cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
             rigid = self._rigid_gated(obs, cov, used)
-        elif first:
+        else:                                  # first frame, or a diagnostic (TRIAD/QUEST)
             rigid = self._rigid(obs, used)
         if not (rigid is not None if self.method == "rigid" else chain):
             return None
