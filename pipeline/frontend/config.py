@@ -28,7 +28,15 @@ class FrontEndConfig:
                                          # corner error of 1.1 px, 3 px gave 0.38 px
                                          # (refine_corners converges with the scaled
                                          # window first, then settles with this one)
-    subpix_max_shift_px: float = 2.0     # a corner that cornerSubPix moves further is dropped
+    subpix_max_shift_px: float = 2.0     # a tracked corner that cornerSubPix moves further
+                                         # (from its KLT / map prediction) is not seen
+    detect_max_shift_px: float = 3.0     # the same for a fresh Shi-Tomasi detection: its peak
+                                         # lies 2-3 px inside an anti-aliased L-corner (blur,
+                                         # block size, shadow lines beside the bars); 60 s 512²
+                                         # run, left images: labelled lit corners found within
+                                         # 1.5 px 0.19 -> 0.38 (frames 20-100), 0.22 -> 0.44
+                                         # (speckled frames 245-295) with 3 instead of 2 px
+    detect_merge_px: float = 1.0         # refined detections closer than this are one corner
     edge_refine: bool = True             # then intersect the edges meeting at the corner
                                          # (detect.edge_junction); sizes at 512 px width,
                                          # capped at 1024 px width (best there and at 2048²)
@@ -41,7 +49,13 @@ class FrontEndConfig:
     refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
     roi_threshold: float = 0.02          # the target is where the image is brighter than this
                                          # (fraction of full scale) -> detect in its bounding box
-    saturation: float = 0.98             # corners with > 25 % saturated pixels are glints
+    saturation: float = 0.98             # corners with > 25 % glint pixels are dropped:
+    glint_max_area_px: float = 400.0     # saturated pixels of a connected saturated region of
+                                         # at most this area (px² at 512 px width) are glints;
+                                         # a larger one is a face driven into saturation, its
+                                         # corners are real (60 s 512² run, frames 200 / 380:
+                                         # 18 / 48 % of the image saturated in 6 / 5 regions
+                                         # > 1000 px², elsewhere 250-400 regions of 1-4 px)
     # Per-corner noise: sigma_px^2 = (k * sigma_foerstner)^2 + floor^2 (detect.py)
     sigma_gain: float = 1.5              # k: measured on synthetic images (tests)
     sigma_floor_px: float = 0.45         # model error of cornerSubPix (not scaled with the
@@ -69,13 +83,22 @@ class FrontEndConfig:
     fb_max_px: float = 0.5               # forward-backward disagreement allowed
     max_coast_frames: int = 10           # frames the pose is predicted without a fit
                                          # before a new map is anchored
+    klt_fallback_to_map: bool = True     # a mapped point that KLT loses is re-centred from
+                                         # the rigid map's predicted pixels (within
+                                         # reid_gate_px) instead of ending its track
     max_missed: int = 2                  # frames a track may coast without a detection
 
     # --- rigid-body map ----------------------------------------------------------------
     ransac_iterations: int = 60
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
-    n_confirm: int = 3                   # frames a new point must be an inlier before emission
+    n_confirm: int = 5                   # frames a new point must be an inlier before emission
+                                         # (was 3). Most false rows come from short tracks
+                                         # (occlusion T-junctions, shading corners): 60 s 512²
+                                         # run, rows of tracks < 20 frames 11-15 % false, >= 40
+                                         # frames 1.5 %. 5 with emit_gate 7.81 (3 px detection
+                                         # shift): first 101 frames 0.63 -> 0.00 % false rows,
+                                         # 29.7 -> 27.8 pts/frame; frames 240-300 2.1 -> 0.4 %
     n_confirm_startup: int = 1           # ...while the map itself has had fewer than n_confirm
                                          # fits (start-up, re-anchoring): inlier frames needed.
                                          # 1 keeps the start-up gap at 2 frames (issue 5); the
@@ -86,7 +109,10 @@ class FrontEndConfig:
                                          # frame) then ends after one frame, before the back end
                                          # has mapped a replacement: TRIAD/QUEST get 1 frame.
                                          # Kept at n_confirm until the back end re-picks Σf,0
-    emit_gate: float = 11.34             # χ²(3) 99 %: a point is emitted only when its map
+    emit_gate: float = 7.81              # χ²(3) 95 % (was 99 %, 11.34; see n_confirm: the
+                                         # rows of sliding tracks sit high in the gate: false
+                                         # rows' median χ² 3.7 vs 1.7 for true rows, frames
+                                         # 100-250 of the 60 s run): a point is emitted only when its map
                                          # residual (with map_floor_m) is below this, tighter
                                          # than chi2_gate that keeps it in the map; rejects
                                          # the rows of a track that has begun to slide

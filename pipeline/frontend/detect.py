@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.frontend.config import FrontEndConfig
+from pipeline.frontend.config import REFERENCE_WIDTH_PX, FrontEndConfig
 
 # Immerkær (1996) kernel: annihilates planes, sum of squares 36 -> |I*N| ~ 6 σ_n for noise.
 _IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
@@ -220,13 +220,30 @@ def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig) -> np.n
     return out
 
 
+def glint_mask(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """(H, W) bool: saturated pixels (>= ``cfg.saturation``) of connected saturated regions
+    smaller than ``cfg.glint_max_area_px`` (scaled with the image area): specular glints and
+    render fireflies, not a whole face driven into saturation."""
+    sat = (gray >= cfg.saturation).astype(np.uint8)
+    if not sat.any():
+        return sat.astype(bool)
+    W = gray.shape[1]
+    max_area = cfg.glint_max_area_px * (W / REFERENCE_WIDTH_PX) ** 2
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
+    small = stats[:, cv2.CC_STAT_AREA] <= max_area
+    small[0] = False                                      # background label
+    return small[lab]
+
+
 def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
-                   noise: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   noise: tuple[float, float], max_shift_px: float | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine (N, 2) start pixels to sub-pixel corners at full resolution.
 
     ``cv2.cornerSubPix`` on ``gray`` (H, W) float32 [0, 1], then (``cfg.edge_refine``) the
     intersection of the edges that meet there (:func:`edge_junction`); returns uv (N, 2) [px], ok (N,)
-    bool (stayed inside the image, moved at most ``subpix_max_shift_px``, not a glint) and
+    bool (stayed inside the image, moved at most ``max_shift_px`` at 512 px width, default
+    ``subpix_max_shift_px``, not a glint) and
     sigma (N,) [px] (:func:`corner_sigma_px`).  Used for fresh detections and to re-centre
     tracked points (KLT predictions) on their corner each frame.
     """
@@ -250,14 +267,18 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
             ref = cv2.cornerSubPix(gray, ref, (half, half), (-1, -1), crit)
         uv[inside] = ref.reshape(-1, 2)
         moved = np.linalg.norm(uv[inside] - uv0[inside], axis=1)
-        ok[inside] = moved <= cfg.px(cfg.subpix_max_shift_px, W)
+        shift = cfg.subpix_max_shift_px if max_shift_px is None else max_shift_px
+        ok[inside] = moved <= cfg.px(shift, W)
         if cfg.edge_refine:
             uv[ok] = _refine_edges(gray, uv[ok], cfg)
-    # Glints: corners of saturated blobs are not model corners.
-    for k in np.flatnonzero(ok):
-        u, v = np.clip(np.rint(uv[k]).astype(int), [half, half], [W - half - 1, H - half - 1])
-        if np.mean(gray[v - half:v + half + 1, u - half:u + half + 1] >= cfg.saturation) > 0.25:
-            ok[k] = False
+    # Glints: corners of small saturated blobs are not model corners (a saturated face is
+    # no glint: its corners are kept, see glint_mask)
+    if ok.any():
+        glint = glint_mask(gray, cfg)
+        for k in np.flatnonzero(ok):
+            u, v = np.clip(np.rint(uv[k]).astype(int), [half, half], [W - half - 1, H - half - 1])
+            if np.mean(glint[v - half:v + half + 1, u - half:u + half + 1]) > 0.25:
+                ok[k] = False
     sigma = np.full(n, np.inf)
     sigma[ok] = corner_sigma_px(gray, uv[ok], half, noise, cfg)
     return uv, ok, sigma
@@ -297,5 +318,11 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
     uv0 = pts.reshape(-1, 2).astype(np.float64) * s + (s - 1) / 2.0 + [x0, y0]
     g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.px(cfg.refine_blur_px, W))
              if cfg.refine_blur_px > 0 else gray)
-    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise)
-    return Corners(uv[ok], sigma[ok], noise, g_ref)
+    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px)
+    # two detections (strongest first) that refined onto one corner: keep the first
+    keep = np.flatnonzero(ok)
+    if len(keep) > 1:
+        D = np.linalg.norm(uv[keep, None, :] - uv[None, keep, :], axis=2)
+        dup = np.triu(D < cfg.px(cfg.detect_merge_px, W), 1).any(axis=0)
+        keep = keep[~dup]
+    return Corners(uv[keep], sigma[keep], noise, g_ref)

@@ -5,7 +5,8 @@ Per stereo pair (``FrontEnd.process``):
 1. detect sub-pixel corners in both images (detect.py);
 2. carry every track forward with KLT (forward-backward checked, started from the rigid
    map's constant-rate prediction) and re-centre it on its corner with ``cornerSubPix``
-   at full resolution; the pair must stay on its epipolar line;
+   at full resolution; the pair must stay on its epipolar line; a mapped point that KLT
+   loses (render speckle differs every frame) is re-centred from its predicted pixels;
 3. fit the pose of the target-fixed rigid map with RANSAC; tracks that fail the χ² gate
    repeatedly are dropped (and their point leaves the map when it was never confirmed),
    and so are points whose map residual's mean χ² over the last ``drift_window`` frames
@@ -84,7 +85,8 @@ class Timing:
     total_s: float = 0.0
     counters: dict = field(default_factory=lambda: {"reidentified": 0, "new_tracks": 0,
                                                     "dropped_outliers": 0, "map_resets": 0,
-                                                    "dropped_drifting": 0})
+                                                    "dropped_drifting": 0, "lost_klt": 0,
+                                                    "lost_refine": 0, "klt_fallback": 0})
 
     def per_frame(self) -> dict[str, float]:
         n = max(self.frames, 1)
@@ -221,6 +223,7 @@ class FrontEnd:
         pl = np.array([tr.uv_l for tr in self.tracks])
         pr = np.array([tr.uv_r for tr in self.tracks])
         guess_l = guess_r = None
+        inm = np.zeros(len(self.tracks), bool)
         pose = self._predicted_pose()
         if pose is not None:                           # KLT starts from the rigid prediction
             guess_l, guess_r = pl.copy(), pr.copy()
@@ -232,14 +235,30 @@ class FrontEnd:
                 guess_r[inm] = self.rig.project(P, "right")[0]
         ul, okl = klt_track(self._prev8[0], g8[0], pl, half, cfg.klt_levels, fb, guess_l)
         ur, okr = klt_track(self._prev8[1], g8[1], pr, half, cfg.klt_levels, fb, guess_r)
+        # KLT lost a mapped point (render speckle changes every frame): start the corner
+        # refinement from the rigid map's prediction instead; it must land near it
+        fall_l = ~okl & inm & cfg.klt_fallback_to_map
+        fall_r = ~okr & inm & cfg.klt_fallback_to_map
+        if fall_l.any() or fall_r.any():
+            ul[fall_l], ur[fall_r] = guess_l[fall_l], guess_r[fall_r]
+            okl, okr = okl | fall_l, okr | fall_r
         rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise)
         rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise)
         epi = self._epipolar_ok(rl, rr)
+        gate = cfg.px(cfg.reid_gate_px, W)
+        near = ((~fall_l | (np.linalg.norm(rl - ul, axis=1) <= gate))
+                & (~fall_r | (np.linalg.norm(rr - ur, axis=1) <= gate)))
         radius = cfg.px(cfg.min_distance_px, W)
         keep = []
         for k, tr in enumerate(self.tracks):
             if not (okl[k] and okr[k]):
+                self.timing.counters["lost_klt"] += 1
                 continue                                    # lost by KLT: track ends
+            if (fall_l[k] or fall_r[k]) and not (rokl[k] and rokr[k] and epi[k] and near[k]):
+                self.timing.counters["lost_klt"] += 1
+                continue                                    # ... and not found at the map's pixel
+            if fall_l[k] or fall_r[k]:
+                self.timing.counters["klt_fallback"] += 1
             if rokl[k] and rokr[k] and epi[k]:
                 tr.uv_l, tr.uv_r = rl[k], rr[k]
                 tr.sigma = float(max(sl[k], sr[k]))
@@ -249,6 +268,7 @@ class FrontEnd:
                 tr.missed += 1
                 tr.seen = False
                 if tr.missed > cfg.max_missed:
+                    self.timing.counters["lost_refine"] += 1
                     continue
             keep.append(tr)
         self.tracks = keep
