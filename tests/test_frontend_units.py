@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.frontend.config import FrontEndConfig
-from pipeline.frontend.detect import detect_corners, edge_junction, noise_model, to_gray
+from pipeline.frontend.detect import (detect_corners, edge_junction, glint_mask, noise_model,
+                                      refine_corners, to_gray)
 from pipeline.frontend.rigid_map import RigidMap, kabsch
 from pipeline.frontend.stereo import Rectifier, match_stereo
 from pipeline.frontend.synthetic_images import (BoxModel, digitise, render_view,
@@ -196,3 +197,29 @@ def test_edge_junction_removes_the_l_corner_bias_of_cornersubpix():
     _, ok = edge_junction(cv2.GaussianBlur(bar, (0, 0), 0.7), np.array([23.5, 24.0]),
                           half=10, band=4.0, hole=3.5)
     assert not ok
+
+
+def test_corners_of_a_saturated_face_are_kept_and_glint_corners_dropped():
+    """A face driven into saturation is no glint (60 s 512² run, frames 190-210 and
+    370-410: the lit panel saturates 18-48 % of the image); a small saturated blob is."""
+    cfg = FrontEndConfig()
+    g = np.full((512, 512), 0.05, np.float32)     # px sizes in the config are at 512 px
+    g[80:400, 80:400] = 1.0                        # saturated face, 102 400 px² ...
+    g[200:260, 200:260] = 0.4                      # ... with a grey bar end on it
+    g[430:446, 430:446] = 1.0                      # glint, 16 x 16 px ...
+    g[436:446, 436:446] = 0.4                      # ... notched: an L of 156 px²
+    g = cv2.GaussianBlur(g, (0, 0), 0.7)
+    assert 156 < cfg.glint_max_area_px < 320 * 320 - 60 * 60
+    mask = glint_mask(g, cfg)
+    assert mask[432, 432] and not mask[150, 150]
+    start = np.array([[200.5, 200.5], [259.0, 259.0], [436.5, 436.5]])   # concave corners
+    _, ok, _ = refine_corners(g, start, cfg, (1e-6, 0.0))
+    assert ok[0] and ok[1] and not ok[2], ok
+
+
+def test_detections_refined_onto_one_corner_are_merged(pair):
+    gl, _, _ = pair
+    cfg = FrontEndConfig()
+    c = detect_corners(gl, cfg)
+    D = np.linalg.norm(c.uv[:, None, :] - c.uv[None, :, :], axis=2) + np.eye(len(c.uv)) * 1e9
+    assert D.min() >= cfg.detect_merge_px
