@@ -51,6 +51,7 @@ from typing import Literal
 
 import numpy as np
 
+from estimators.covariance import CovarianceError
 from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
                                    inertia_matrix, inertia_process_noise, qconj, qexp, qlog,
@@ -228,6 +229,10 @@ class BackEnd:
         self.kf: KFState | None = None
         self.ekf: RotState | None = None
         self.ukf: RotState | None = None
+        self._rot_started = False
+        # a filter whose covariance stopped being PD stops (None from then on), the others
+        # go on: name -> {"t", "error"}; written to feature_map.json, shown in the report
+        self.failed: dict[str, dict] = {}
         self.assumed_com = (None if cfg.assumed_com_feat0_m is None
                             else np.asarray(cfg.assumed_com_feat0_m, float))
         self._att_buffer: list[tuple[float, np.ndarray]] = []
@@ -306,11 +311,14 @@ class BackEnd:
                 self._extent_prior(m)
         # time update
         if self.kf is not None:
-            self.kf = self.kf_filter.predict(self.kf, t - self.kf.t)
-        if self.ekf is not None:
-            dt = t - self.ekf.t
-            self.ekf = self.ekf_filter.predict(self.ekf, dt, self._q_rot(self.ekf, dt))
-            self.ukf = self.ukf_filter.predict(self.ukf, dt, self._q_rot(self.ukf, dt))
+            kf = self.kf
+            self.kf = self._guarded("kf", t, lambda: self.kf_filter.predict(kf, t - kf.t))
+        for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
+            st = getattr(self, name)
+            if st is not None:
+                dt = t - st.t
+                setattr(self, name, self._guarded(
+                    name, t, lambda: filt.predict(st, dt, self._q_rot(st, dt))))
         kf_nis = ekf_nis = ukf_nis = np.nan
         q_triad = q_quest = q_rigid = None
         R_cam_from_chs = cfg.rig.R_cam_from_chs
@@ -344,8 +352,9 @@ class BackEnd:
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending)
-            R_map = None if self.ukf is None else (
-                R_cam_from_chs @ chaser.R_chs_from_eci @ dcm_from_quat(self.ukf.q_eci_from_tgt))
+            ref = self._rot_reference()
+            R_map = None if ref is None else (
+                R_cam_from_chs @ chaser.R_chs_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
             self.tracker.map_pending(R_map)
         Pc = {"ekf": None, "ukf": None}
         fr = self.tracker.current
@@ -375,18 +384,32 @@ class BackEnd:
         combination the KF is measured on, so the best-known one), hence for each point
         r_i = Ĉᵀ (ẑ + ρ_i) and X_i = o_r + r_i.  Nothing happens before the filters run
         (start-up: the tracker waits for three mapped points as before)."""
-        if self.ukf is None or self.kf is None or self.assumed_com is None:
+        ref = self._rot_reference()
+        if ref is None or self.kf is None or self.assumed_com is None:
             return
         cfg = self.cfg
         R_cam_from_eci = cfg.rig.R_cam_from_chs @ chaser.R_chs_from_eci
         R_lvlh_from_cam = chaser.R_lvlh_from_chs @ cfg.rig.R_cam_from_chs.T
-        R_eci_from_tgt = dcm_from_quat(self.ukf.q_eci_from_tgt)
+        R_eci_from_tgt = dcm_from_quat(ref.q_eci_from_tgt)
         C = R_lvlh_from_cam @ R_cam_from_eci @ R_eci_from_tgt             # Ĉ, eq. (14)
         x = self.kf.x
         z_hat = x[0:3] - C @ x[6:9]                                       # H x̂, eq. (17)
         rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)
         X = self.assumed_com + (z_hat + rho_i) @ C                        # o_r + Ĉᵀ(ẑ + ρ_i)
         self.tracker.bridge(frame.ids, X, frame.t)
+
+    def _guarded(self, name: str, t: float, update):
+        """update() -> the filter's new state; on CovarianceError the filter stops (None)
+        and the failure is recorded in ``self.failed`` — the other filters go on."""
+        try:
+            return update()
+        except CovarianceError as exc:
+            self.failed[name] = {"t": float(t), "error": str(exc)}
+            return None
+
+    def _rot_reference(self) -> RotState | None:
+        """The rotational estimate that maps and bridges: the UKF, or the EKF if it failed."""
+        return self.ukf if self.ukf is not None else self.ekf
 
     def _q_rot(self, s: RotState, dt: float) -> np.ndarray | None:
         """Per-step rotational process noise (11, 11), or None for the filter's constant Q.
@@ -405,6 +428,8 @@ class BackEnd:
 
     def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
         """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof)."""
+        if "kf" in self.failed:
+            return np.nan
         if self.kf is None:
             s0 = self.cfg.initial_state
             P0 = self.cfg.kf.P0_diag * np.eye(9)
@@ -417,12 +442,14 @@ class BackEnd:
                 P0[6:, 6:] = 0.0
                 P0 = P0 + J @ self.P_bb @ J.T
             self.kf = KFState(t=t, x=x0, P=P0)
-        self.kf, inn = self.kf_filter.update(self.kf, z, C, R_kf)
-        return inn.nis
+        kf = self.kf
+        out = self._guarded("kf", t, lambda: self.kf_filter.update(kf, z, C, R_kf))
+        self.kf = None if out is None else out[0]
+        return np.nan if out is None else out[1].nis
 
     def _rot_step(self, t: float, q_meas: np.ndarray, R_rot) -> tuple[float, float]:
         cfg = self.cfg
-        if self.ekf is None:
+        if not self._rot_started:
             s0 = cfg.initial_state
             ratios0 = np.asarray(cfg.rotation.inertia_ratios0, float)
             if s0 is not None:
@@ -437,11 +464,18 @@ class BackEnd:
                 self.ekf = RotState.from_parts(t, qconj(q_end), omega, ratios0,
                                                self.P0_rot + P_fit)
                 self.ukf = self.ekf
+                self._rot_started = True
                 return np.nan, np.nan
             self.ukf = self.ekf
-        self.ekf, inn_e = self.ekf_filter.update(self.ekf, q_meas, R_rot)
-        self.ukf, inn_u = self.ukf_filter.update(self.ukf, q_meas, R_rot)
-        return inn_e.nis, inn_u.nis
+            self._rot_started = True
+        nis = []
+        for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
+            st = getattr(self, name)
+            out = None if st is None else self._guarded(
+                name, t, lambda: filt.update(st, q_meas, R_rot))
+            setattr(self, name, None if out is None else out[0])
+            nis.append(np.nan if out is None else out[1].nis)
+        return nis[0], nis[1]
 
     def _attitude_fit(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start-up of the rotational filters from the buffered attitudes (rendered mode).
@@ -478,8 +512,9 @@ class BackEnd:
         return q_end, omega, P_fit
 
     def feature_map(self) -> dict:
-        """feature_map.json content (ids, assumed CoM, averaged coordinates, reframes)."""
-        return self.tracker.to_json(self.assumed_com)
+        """feature_map.json content (ids, assumed CoM, averaged coordinates, reframes,
+        bridges, filter failures)."""
+        return {**self.tracker.to_json(self.assumed_com), "filter_failures": self.failed}
 
 
 __all__ = ["BackEnd", "BackEndConfig", "InitialState", "KFTuning", "RotationTuning",

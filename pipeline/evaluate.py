@@ -1004,6 +1004,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
                       np.isfinite(s.truth.R_feat0_from_body)) else None)},
+        # filters the back end stopped (covariance no longer PD): name -> {t, error}
+        "filter_failures": dict(run.fmap.get("filter_failures") or {}),
     }
     res = eq17_residual_at_truth(run, s)
     if res is not None and np.isfinite(res).any():

@@ -441,6 +441,9 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              f"{ev.convergence_s:g} s, rotation {ev.rotation_window_s[0]:g}-"
              f"{ev.rotation_window_s[1]:g} s, inertia {ev.inertia_window_s[0]:g}-"
              f"{ev.inertia_window_s[1]:g} s. Paper: Yu et al. 2014, section 6.\n",
+             *[f"**The {name.upper()} stopped at t = {f['t']:g} s** ({f['error']}); its "
+               f"rows after that are empty and its figures cover the time before.\n"
+               for name, f in sorted((m.get("filter_failures") or {}).items())],
              "## The paper's figures beside ours\n",
              "Maxima are of |error| per axis over the window; σ are sample standard "
              "deviations over all frames with a measurement.\n",

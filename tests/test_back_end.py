@@ -262,3 +262,32 @@ def test_reframe_error_covariance_matches_monte_carlo():
         d.append([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
     S = np.cov(np.array(d).T / 2.0)
     np.testing.assert_allclose(np.diag(P), np.diag(S), rtol=0.1)
+
+
+def test_a_filter_whose_covariance_breaks_stops_alone(paper, paper_truth, tmp_path):
+    """A UKF update that raises CovarianceError (forced here) stops the UKF only: the run
+    finishes, the UKF's rows after it are empty, the EKF and KF go on, and the failure
+    (time, message) is in feature_map.json and in the report's metrics."""
+    from estimators.covariance import CovarianceError
+    from estimators.rotational import RotationalUKF
+    rng = np.random.default_rng(1)
+    frames = paper_frames(paper, paper_truth, rng, t_end=3.0)
+    poses = chaser_poses(paper_truth)[:len(frames)]
+    orig = RotationalUKF.update
+
+    def update(self, s, q, R=None):
+        if s.t > 2.0:
+            raise CovarianceError(f"ukf update t={s.t:.3f}s: covariance is not PD (forced)")
+        return orig(self, s, q, R)
+    RotationalUKF.update = update
+    try:
+        run_estimation(paper, paper_truth, frames, poses, tmp_path, "synthetic")
+    finally:
+        RotationalUKF.update = orig
+    e = read_csv(tmp_path / "estimates.csv")
+    t = e["t"]
+    assert np.isfinite(e["ukf_q_w"][t <= 2.0 + 1e-9]).all() and np.isnan(e["ukf_q_w"][t > 2.05]).all()
+    assert np.isfinite(e["ekf_q_w"]).all() and np.isfinite(e["kf_rho_x"]).all()
+    fail = json.loads((tmp_path / "feature_map.json").read_text())["filter_failures"]
+    assert list(fail) == ["ukf"] and fail["ukf"]["t"] == pytest.approx(2.1)
+    assert "forced" in fail["ukf"]["error"]
