@@ -21,7 +21,9 @@ Measurement noise, ``noise_mode``:
       So J = −(1/n) C_o^c S − C [(r̄ + b0)×] G and
       R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
       coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
-      Not modelled: the frozen error of a re-established frame (eq. 10) — a constant
+      The frozen error of a re-established frame (eq. 10) is not in R: it is reported as a
+      consider covariance (:func:`chain_consider_covariance`).  Not modelled in the KF: that
+      frozen error's effect on b (through the lever arm r̄) — a constant
       attitude bias after each reframe — and CoM-model errors.
 
 The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
@@ -322,17 +324,17 @@ class BackEnd:
         kf_nis = ekf_nis = ukf_nis = np.nan
         q_triad = q_quest = q_rigid = None
         R_cam_from_chs = cfg.rig.R_cam_from_chs
+        R_cam_from_eci = R_cam_from_chs @ chaser.R_chs_from_eci
+        R_lvlh_from_cam = chaser.R_lvlh_from_chs @ R_cam_from_chs.T
         if m is None and len(frame.ids):
-            self._bridge(frame, chaser)
+            self._bridge(frame, chaser, R_cam_from_eci, R_lvlh_from_cam)
         if m is not None:
-            R_cam_from_eci = R_cam_from_chs @ chaser.R_chs_from_eci
             q_triad, q_quest, q_rigid = (
                 None if R is None else quat_from_dcm(R.T @ R_cam_from_eci)      # eq. (26)
                 for R in (m.R_cam_from_feat0_triad, m.R_cam_from_feat0_quest,
                           m.R_cam_from_feat0_rigid))
         R_att = None if m is None else m.R(cfg.attitude_method)
         if R_att is not None:
-            R_lvlh_from_cam = chaser.R_lvlh_from_chs @ R_cam_from_chs.T
             C = R_lvlh_from_cam @ R_att                                   # C_t^o, eq. (14)
             used = [i for i in m.used_ids]
             obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
@@ -353,9 +355,8 @@ class BackEnd:
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending)
             ref = self._rot_reference()
-            R_map = None if ref is None else (
-                R_cam_from_chs @ chaser.R_chs_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
-            self.tracker.map_pending(R_map)
+            self.tracker.map_pending(
+                None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
         Pc = {"ekf": None, "ukf": None}
         fr = self.tracker.current
         if fr is not None and fr.k > 0 and not rigid:
@@ -374,7 +375,8 @@ class BackEnd:
         rig = self.cfg.rig
         return (p_cam @ rig.R_cam_from_chs + rig.p_cam_chs) @ chaser.R_lvlh_from_chs.T
 
-    def _bridge(self, frame: StereoFrame, chaser: ChaserPose) -> None:
+    def _bridge(self, frame: StereoFrame, chaser: ChaserPose, R_cam_from_eci: np.ndarray,
+                R_lvlh_from_cam: np.ndarray) -> None:
         """No frame can be held this step (the points that map to Σf,0 are all out of view):
         give the tracker feat0 coordinates of this frame's points from the predicted state so
         that the next step re-establishes a frame on them (FeatureFrameTracker.bridge).
@@ -387,11 +389,7 @@ class BackEnd:
         ref = self._rot_reference()
         if ref is None or self.kf is None or self.assumed_com is None:
             return
-        cfg = self.cfg
-        R_cam_from_eci = cfg.rig.R_cam_from_chs @ chaser.R_chs_from_eci
-        R_lvlh_from_cam = chaser.R_lvlh_from_chs @ cfg.rig.R_cam_from_chs.T
-        R_eci_from_tgt = dcm_from_quat(ref.q_eci_from_tgt)
-        C = R_lvlh_from_cam @ R_cam_from_eci @ R_eci_from_tgt             # Ĉ, eq. (14)
+        C = R_lvlh_from_cam @ R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt)  # Ĉ, eq. 14
         x = self.kf.x
         z_hat = x[0:3] - C @ x[6:9]                                       # H x̂, eq. (17)
         rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)

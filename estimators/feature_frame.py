@@ -420,12 +420,14 @@ class FeatureFrameTracker:
             cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
             rigid = self._rigid_gated(obs, cov, used)
         else:                                  # first frame, or a diagnostic (TRIAD/QUEST)
-            rigid = self._rigid(obs, used)
-        if not (rigid is not None if self.method == "rigid" else chain):
+            fit = self._rigid(obs, used)
+            rigid = None if fit is None else (*fit, used)
+        held = rigid is not None if self.method == "rigid" else chain
+        if not held:
             return None
         outliers: set[int] = set()
-        if rigid is not None and self.method == "rigid":
-            outliers = set(used) - set(rigid[2]) if len(rigid) == 3 else set()
+        if self.method == "rigid":
+            outliers = set(used) - set(rigid[2])
             used = sorted(set(used) - outliers)
         R_triad = R_quest = None
         if chain:

@@ -101,14 +101,9 @@ class FrontEndConfig:
                                          # 29.7 -> 27.8 pts/frame; frames 240-300 2.1 -> 0.4 %
     n_confirm_startup: int = 1           # ...while the map itself has had fewer than n_confirm
                                          # fits (start-up, re-anchoring): inlier frames needed.
-                                         # 1 keeps the start-up gap at 2 frames (issue 5); the
-                                         # back end re-frames on young points if one drops.
-                                         # 1 emits from frame 2 (gap 2, was 4) and 2 from
-                                         # frame 3, but on the 512² 10 s run one of the back
-                                         # end's three Σf,0 points (picked in the first emitted
-                                         # frame) then ends after one frame, before the back end
-                                         # has mapped a replacement: TRIAD/QUEST get 1 frame.
-                                         # Kept at n_confirm until the back end re-picks Σf,0
+                                         # 1 emits from frame 2 (gap 2 frames, issue 5; it was
+                                         # 4 with n_confirm); the back end re-frames on young
+                                         # points when one of its Σf,0 points ends early
     emit_gate: float = 7.81              # χ²(3) 95 % (was 99 %, 11.34; see n_confirm: the
                                          # rows of sliding tracks sit high in the gate: false
                                          # rows' median χ² 3.7 vs 1.7 for true rows, frames

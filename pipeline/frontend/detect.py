@@ -33,6 +33,7 @@ class Corners:
     sigma_px: np.ndarray
     noise: tuple[float, float] = (0.0, 0.0)   # (a, b) of sigma_n^2 = a + b I (noise_model)
     ref_image: np.ndarray | None = None       # the (H, W) image the corners were refined on
+    glint: np.ndarray | None = None           # its glint_mask (H, W) bool, computed once
 
     def __len__(self) -> int:
         return len(self.uv)
@@ -236,7 +237,8 @@ def glint_mask(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
 
 
 def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
-                   noise: tuple[float, float], max_shift_px: float | None = None
+                   noise: tuple[float, float], max_shift_px: float | None = None,
+                   glint: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine (N, 2) start pixels to sub-pixel corners at full resolution.
 
@@ -245,7 +247,8 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     bool (stayed inside the image, moved at most ``max_shift_px`` at 512 px width, default
     ``subpix_max_shift_px``, not a glint) and
     sigma (N,) [px] (:func:`corner_sigma_px`).  Used for fresh detections and to re-centre
-    tracked points (KLT predictions) on their corner each frame.
+    tracked points (KLT predictions) on their corner each frame.  ``glint``: the image's
+    :func:`glint_mask` if already computed (``Corners.glint``), else computed here.
     """
     H, W = gray.shape
     n = len(uv0)
@@ -274,7 +277,7 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     # Glints: corners of small saturated blobs are not model corners (a saturated face is
     # no glint: its corners are kept, see glint_mask)
     if ok.any():
-        glint = glint_mask(gray, cfg)
+        glint = glint_mask(gray, cfg) if glint is None else glint
         for k in np.flatnonzero(ok):
             u, v = np.clip(np.rint(uv[k]).astype(int), [half, half], [W - half - 1, H - half - 1])
             if np.mean(glint[v - half:v + half + 1, u - half:u + half + 1]) > 0.25:
@@ -318,11 +321,12 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
     uv0 = pts.reshape(-1, 2).astype(np.float64) * s + (s - 1) / 2.0 + [x0, y0]
     g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.px(cfg.refine_blur_px, W))
              if cfg.refine_blur_px > 0 else gray)
-    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px)
+    glint = glint_mask(g_ref, cfg)
+    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px, glint)
     # two detections (strongest first) that refined onto one corner: keep the first
     keep = np.flatnonzero(ok)
     if len(keep) > 1:
         D = np.linalg.norm(uv[keep, None, :] - uv[None, keep, :], axis=2)
         dup = np.triu(D < cfg.px(cfg.detect_merge_px, W), 1).any(axis=0)
         keep = keep[~dup]
-    return Corners(uv[keep], sigma[keep], noise, g_ref)
+    return Corners(uv[keep], sigma[keep], noise, g_ref, glint)

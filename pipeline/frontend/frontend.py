@@ -242,8 +242,8 @@ class FrontEnd:
         if fall_l.any() or fall_r.any():
             ul[fall_l], ur[fall_r] = guess_l[fall_l], guess_r[fall_r]
             okl, okr = okl | fall_l, okr | fall_r
-        rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise)
-        rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise)
+        rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise, glint=cl.glint)
+        rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise, glint=cr.glint)
         epi = self._epipolar_ok(rl, rr)
         gate = cfg.px(cfg.reid_gate_px, W)
         near = ((~fall_l | (np.linalg.norm(rl - ul, axis=1) <= gate))
