@@ -109,115 +109,153 @@ def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[fl
     n = len(uv)
     if n == 0:
         return np.zeros(0)
-    size = 2 * half + 3
-    sig = np.empty(n)
+    P = _subpix_patches(gray, uv, 2 * half + 3)
+    gx = (P[:, 1:-1, 2:] - P[:, 1:-1, :-2]) * 0.5
+    gy = (P[:, 2:, 1:-1] - P[:, :-2, 1:-1]) * 0.5
+    sxx, sxy, syy = ((gx * gx).sum((1, 2)), (gx * gy).sum((1, 2)), (gy * gy).sum((1, 2)))
+    lam_min = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2)
     a, b = noise
-    for k in range(n):
-        patch = cv2.getRectSubPix(gray, (size, size), (float(uv[k, 0]), float(uv[k, 1])))
-        gx = (patch[1:-1, 2:] - patch[1:-1, :-2]) * 0.5
-        gy = (patch[2:, 1:-1] - patch[:-2, 1:-1]) * 0.5
-        M = np.array([[np.sum(gx * gx), np.sum(gx * gy)],
-                      [np.sum(gx * gy), np.sum(gy * gy)]], dtype=float)
-        lam_min = np.linalg.eigvalsh(M)[0]
-        var_n = a + b * float(patch.mean())
-        var_f = var_n / lam_min if lam_min > 1e-12 else 1e6
-        sig[k] = np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor_px**2)
-    return sig
+    var_n = a + b * P.mean(axis=(1, 2))
+    var_f = np.where(lam_min > 1e-12, var_n / np.maximum(lam_min, 1e-12), 1e6)
+    return np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor_px**2)
+
+
+def _subpix_patches(gray: np.ndarray, uv: np.ndarray, size: int) -> np.ndarray:
+    """(N, size, size) float64 patches of ``gray`` centred on the sub-pixel points ``uv``
+    (N, 2) [px]: bilinear, borders replicated (what ``cv2.getRectSubPix`` samples, in
+    double precision and for all points at once)."""
+    H, W = gray.shape
+    o = (size - 1) / 2.0
+    x = uv[:, 0] - o
+    y = uv[:, 1] - o
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None, None], (y - y0)[:, None, None]
+    r = np.arange(size + 1)
+    cols = np.clip(x0[:, None] + r, 0, W - 1)              # (N, size + 1)
+    rows = np.clip(y0[:, None] + r, 0, H - 1)
+    Q = gray[rows[:, :, None], cols[:, None, :]].astype(np.float64)   # (N, size+1, size+1)
+    return ((1 - fy) * ((1 - fx) * Q[:, :-1, :-1] + fx * Q[:, :-1, 1:])
+            + fy * ((1 - fx) * Q[:, 1:, :-1] + fx * Q[:, 1:, 1:]))
+
+
+_N_BINS = 36               # orientation histogram of _edge_lines: 5° bins
 
 
 def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: float,
-                hole: float, n_lines: int = 2,
-                ang_tol: float = np.radians(20.0)) -> list[tuple[np.ndarray, float, float]]:
-    """Straight edges through a junction near ``c`` in a patch.
+                hole: float, ang_tol: float = np.radians(20.0)
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The two straight edges through a junction near each of N points, in patches.
 
-    P : (2 half + 3, 2 half + 3) float — image patch, X : ((2 half + 1)², 2) — pixel
-    coordinates [px] of its inner pixels, c : (2,) — the junction estimate [px].  The
-    pixels of strong gradient outside a disc of radius ``hole`` around ``c`` (where the
-    edges blend) vote for their gradient orientation; each of the ``n_lines`` strongest
-    orientations (at least 20 % of the strongest) gives a line n·x = d from the gradient-weighted centroid of its pixels
-    within ``band`` px of the line (re-centred 3 times, so that the band does not clip the
-    edge profile on one side).  Returns (n (2,) unit normal, d [px], weight) per line.
+    P : (N, 2 half + 3, 2 half + 3) float — image patches, X : (N, (2 half + 1)², 2) —
+    pixel coordinates [px] of their inner pixels, c : (N, 2) — the junction estimates [px].
+    The pixels of strong gradient outside a disc of radius ``hole`` around ``c`` (where the
+    edges blend) vote for their gradient orientation; each of the two strongest
+    orientations (at least 20 % of the strongest, the second ≥ 20° from the first) gives a
+    line n·x = d from the gradient-weighted centroid of its pixels within ``band`` px of
+    the line (re-centred 3 times, so that the band does not clip the edge profile on one
+    side).  Returns n (N, 2, 2) unit normals, d (N, 2) [px], weights (N, 2) and
+    ok (N, 2) bool per line.
     """
-    gx = ((P[1:-1, 2:] - P[1:-1, :-2]) * 0.5).ravel()
-    gy = ((P[2:, 1:-1] - P[:-2, 1:-1]) * 0.5).ravel()
+    N = len(P)
+    gx = ((P[:, 1:-1, 2:] - P[:, 1:-1, :-2]) * 0.5).reshape(N, -1)
+    gy = ((P[:, 2:, 1:-1] - P[:, :-2, 1:-1]) * 0.5).reshape(N, -1)
     mag = np.hypot(gx, gy)
-    dist = np.hypot(X[:, 0] - c[0], X[:, 1] - c[1])
-    strong = (mag > 0.2 * mag.max()) & (dist > hole) & (dist <= half)
-    theta = np.mod(np.arctan2(gy, gx), np.pi)            # undirected edge normal
-    n_bins = 36
-    hist = np.bincount((theta[strong] * (n_bins / np.pi)).astype(int) % n_bins,
-                       weights=mag[strong], minlength=n_bins)
-    hist = hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
-    lines: list[tuple[np.ndarray, float, float]] = []
-    peak0 = float(hist.max())
-    for _ in range(n_lines):
-        k = int(np.argmax(hist))
-        if hist[k] <= 0.2 * peak0 or peak0 <= 0.0:      # a weaker edge is no junction arm
-            break
-        phi = (k + 0.5) * np.pi / n_bins
-        hist[[(k + j) % n_bins for j in range(-4, 5)]] = 0.0    # next line >= 20 deg away
-        n = np.array([np.cos(phi), np.sin(phi)])
-        d = float(n @ c)
-        sel = np.zeros(len(X), bool)
+    dist = np.hypot(X[..., 0] - c[:, :1], X[..., 1] - c[:, 1:])
+    strong = (mag > 0.2 * mag.max(axis=1, keepdims=True)) & (dist > hole) & (dist <= half)
+    theta = np.mod(np.arctan2(gy, gx), np.pi)             # undirected edge normal
+    cos2, sin2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
+    xu, xv = X[..., 0], X[..., 1]
+    bins = (theta * (_N_BINS / np.pi)).astype(int) % _N_BINS
+    hist = np.zeros((N, _N_BINS))
+    np.add.at(hist, (np.broadcast_to(np.arange(N)[:, None], bins.shape)[strong],
+                     bins[strong]), mag[strong])
+    hist = hist + 0.5 * (np.roll(hist, 1, axis=1) + np.roll(hist, -1, axis=1))
+    peak0 = hist.max(axis=1)
+    rows = np.arange(N)
+    n_out, d_out = np.zeros((N, 2, 2)), np.zeros((N, 2))
+    w_out, ok = np.zeros((N, 2)), np.zeros((N, 2), bool)
+    for line in range(2):
+        k = np.argmax(hist, axis=1)
+        alive = (hist[rows, k] > 0.2 * peak0) & (peak0 > 0.0)   # a weaker edge is no arm
+        phi = (k + 0.5) * np.pi / _N_BINS
+        hist[rows[:, None], (k[:, None] + np.arange(-4, 5)) % _N_BINS] = 0.0   # >= 20° away
+        n = np.column_stack([np.cos(phi), np.sin(phi)])
+        d = np.einsum("ni,ni->n", n, c)
+        w_sum = np.zeros(N)
         for _ in range(3):
-            dtheta = np.abs(np.angle(np.exp(2j * (theta - phi)))) / 2.0
-            sel = strong & (dtheta < ang_tol) & (np.abs(X @ n - d) < band)
-            if sel.sum() < 4:
-                break
-            w = mag[sel]
-            phi = float(np.angle(np.sum(w * np.exp(2j * theta[sel])))) / 2.0
-            n = np.array([np.cos(phi), np.sin(phi)])
-            d = float(n @ (w @ X[sel]) / w.sum())
-        if sel.sum() >= 4:
-            lines.append((n, d, float(mag[sel].sum())))
-    return lines
+            # undirected angle between orientations, in [0, pi/2]
+            dtheta = np.abs(np.mod(theta - phi[:, None] + np.pi / 2, np.pi) - np.pi / 2)
+            sel = (strong & (dtheta < ang_tol)
+                   & (np.abs(xu * n[:, :1] + xv * n[:, 1:] - d[:, None]) < band))
+            alive &= sel.sum(axis=1) >= 4
+            w = np.where(sel, mag, 0.0)
+            w_sum = w.sum(axis=1)
+            phi_new = 0.5 * np.arctan2((w * sin2).sum(axis=1), (w * cos2).sum(axis=1))
+            n_new = np.column_stack([np.cos(phi_new), np.sin(phi_new)])
+            ws = np.where(alive, w_sum, 1.0)
+            centroid = np.column_stack([(w * xu).sum(axis=1), (w * xv).sum(axis=1)]) / ws[:, None]
+            phi = np.where(alive, phi_new, phi)
+            d = np.where(alive, np.einsum("ni,ni->n", n_new, centroid), d)
+            n = np.where(alive[:, None], n_new, n)
+        n_out[:, line], d_out[:, line], w_out[:, line], ok[:, line] = n, d, w_sum, alive
+    return n_out, d_out, w_out, ok
+
+
+def edge_junctions(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole: float,
+                   min_angle: float = np.radians(20.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Junctions (L, T or X) of two straight edges near each of ``c`` (N, 2) [px] in
+    ``gray`` (H, W), all points at once.
+
+    Each corner is the intersection of the two edge lines of :func:`_edge_lines`, fitted
+    away from the vertex: unlike ``cv2.cornerSubPix`` it is not pulled by the rounded,
+    anti-aliased tip of an L-corner (on synthetic anti-aliased L-corners, blur σ 0.5-1 px:
+    RMS 0.09-0.13 px vs 0.20-0.33 px).  Two passes (the second centred on the first
+    result).  Returns (uv (N, 2) [px], ok (N,) bool); where ok is False (near the image
+    border, fewer than two edges, or edges closer than ``min_angle`` [rad] to parallel)
+    uv is the input point.
+    """
+    H, W = gray.shape
+    c = np.asarray(c, np.float64).reshape(-1, 2)
+    uv, ok = c.copy(), np.ones(len(c), bool)
+    g = np.arange(-half, half + 1)
+    grid = np.stack(np.broadcast_arrays(g[None, :], g[:, None]), axis=-1).reshape(-1, 2)
+    r = np.arange(-half - 1, half + 2)
+    for _ in range(2):
+        u0, v0 = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok &= (u0 - half - 1 >= 0) & (v0 - half - 1 >= 0) & (u0 + half + 2 <= W) & (v0 + half + 2 <= H)
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            break
+        u0, v0 = u0[idx], v0[idx]
+        P = gray[(v0[:, None] + r)[:, :, None], (u0[:, None] + r)[:, None, :]].astype(np.float64)
+        X = (grid[None, :, :] + np.column_stack([u0, v0])[:, None, :]).astype(np.float64)
+        n, d, _, lines_ok = _edge_lines(P, X, uv[idx], half, band, hole)
+        det = n[:, 0, 0] * n[:, 1, 1] - n[:, 0, 1] * n[:, 1, 0]
+        good = lines_ok.all(axis=1) & (np.abs(det) >= np.sin(min_angle))
+        ok[idx[~good]] = False
+        gi = idx[good]
+        # two lines, two unknowns: the weighted least-squares intersection is the exact one
+        uv[gi] = np.linalg.solve(n[good], d[good][..., None])[..., 0]
+    uv[~ok] = c[~ok]
+    return uv, ok
 
 
 def edge_junction(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole: float,
                   min_angle: float = np.radians(20.0)) -> tuple[np.ndarray, bool]:
-    """Junction (L, T or X) of two straight edges near ``c`` (2,) [px] in ``gray`` (H, W).
-
-    The corner is the weighted least-squares intersection of the two edge lines of
-    :func:`_edge_lines`, fitted away from the vertex: unlike ``cv2.cornerSubPix`` it is not
-    pulled by the rounded, anti-aliased tip of an L-corner (on synthetic anti-aliased
-    L-corners, blur σ 0.5-1 px: RMS 0.09-0.13 px vs 0.20-0.33 px).  Two passes (the
-    second centred on the first result).  Returns (uv (2,) [px], ok); ok is False (and uv
-    = c) near the image border, with fewer than two edges, or edges closer than
-    ``min_angle`` [rad] to parallel.
-    """
-    H, W = gray.shape
-    c = np.asarray(c, np.float64)
-    uv = c.copy()
-    for _ in range(2):
-        u0, v0 = int(round(uv[0])), int(round(uv[1]))
-        if u0 - half - 1 < 0 or v0 - half - 1 < 0 or u0 + half + 2 > W or v0 + half + 2 > H:
-            return c, False
-        P = gray[v0 - half - 1:v0 + half + 2, u0 - half - 1:u0 + half + 2].astype(np.float64)
-        yy, xx = np.mgrid[v0 - half:v0 + half + 1, u0 - half:u0 + half + 1]
-        X = np.column_stack([xx.ravel(), yy.ravel()]).astype(np.float64)
-        lines = _edge_lines(P, X, uv, half, band, hole)
-        if len(lines) < 2:
-            return c, False
-        A = np.array([ln[0] for ln in lines])
-        if abs(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) < np.sin(min_angle):
-            return c, False
-        b = np.array([ln[1] for ln in lines])
-        w = np.array([ln[2] for ln in lines])
-        uv = np.linalg.solve((A * w[:, None]).T @ A, (A * w[:, None]).T @ b)
-    return uv, True
+    """One point's :func:`edge_junctions`: (uv (2,) [px], ok)."""
+    uv, ok = edge_junctions(gray, np.asarray(c, np.float64)[None], half, band, hole, min_angle)
+    return uv[0], bool(ok[0])
 
 
 def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
-    """(N, 2) corners [px] moved to their edge junction (:func:`edge_junction`) where one is
-    found within ``edge_max_shift_px`` of the cornerSubPix result; the others are kept."""
+    """(N, 2) corners [px] moved to their edge junction (:func:`edge_junctions`) where one
+    is found within ``edge_max_shift_px`` of the cornerSubPix result; the others are kept."""
     W = gray.shape[1]
     half, band, hole = cfg.edge_windows(W)
-    max_shift = cfg.px(cfg.edge_max_shift_px, W)
+    e, found = edge_junctions(gray, uv, half, band, hole)
+    use = found & (np.hypot(*(e - uv).T) <= cfg.px(cfg.edge_max_shift_px, W))
     out = uv.copy()
-    for k in range(len(uv)):
-        e, found = edge_junction(gray, uv[k], half, band, hole)
-        if found and np.hypot(*(e - uv[k])) <= max_shift:
-            out[k] = e
+    out[use] = e[use]
     return out
 
 
