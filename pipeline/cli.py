@@ -222,5 +222,47 @@ def montecarlo(config, n_seeds, first_seed, duration, sets, out):
     click.echo(str(out / "consistency.json"))
 
 
+@main.command()
+@click.argument("sweep", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="cases run at once (worker processes); rendered cases get "
+                   "cores // workers drjit threads each")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              metavar="DIR", help="batch directory (default outputs/<sweep name>)")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+@_user_errors
+def batch(sweep, workers, out, quiet):
+    """Run every case of a SWEEP file (TOML: base scenario, [set], [grid], [[case]]).
+
+    Each case writes a run directory under DIR; DIR/summary.csv and summary.md hold every
+    case's status and headline metrics (updated as cases finish).  Resumable: finished
+    cases are not run again.  Exit code 1 when a case failed (the others still run).
+    See pipeline/batch.py for the file format."""
+    from pipeline.batch import load_sweep, run_batch
+    from tqdm import tqdm
+    sw = load_sweep(sweep)
+    if sw.mode == "rendered":
+        from pipeline.llvm_check import require_llvm
+        require_llvm()
+    out = out or Path("outputs") / sweep.stem
+    bar = tqdm(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
+
+    def on_case(name, st):
+        bar.update(1)
+        if st["status"] == "failed":
+            bar.write(f"satpose: case {name} failed: {st['error']}", file=sys.stderr)
+
+    try:
+        rows = run_batch(sw, out, workers=workers, on_case=on_case)
+    finally:
+        bar.close()
+    failed = [r["case"] for r in rows if r["status"] == "failed"]
+    click.echo(str(out / "summary.md"))
+    if failed:
+        _log(f"{len(failed)} of {len(rows)} cases failed: {', '.join(failed)} "
+             f"(errors in {out / 'summary.md'}; rerun the same command to retry them)")
+        sys.exit(1)
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,308 @@
+"""Batch studies: one sweep file -> many runs, in parallel worker processes, resumable.
+
+A sweep file (TOML) names a base scenario and the cases to run::
+
+    config = "../scenes/paper2014.toml"   # base scenario, relative to the sweep file
+    mode = "synthetic"                     # or "rendered"
+    outputs = "metrics"                    # per case: "metrics" (metrics.json) or "report"
+                                           # (metrics, figures and report.md)
+
+    [set]                                  # overrides applied to every case
+    "run.duration_s" = 60
+
+    [grid]                                 # every combination of these values
+    "run.seed" = [1, 2, 3]
+    "estimation.measurement_noise" = ["paper", "propagated"]
+
+    [[case]]                               # and/or explicit cases (name optional)
+    name = "dim-sensor"
+    "render.sensor.read_noise_e" = 20.0
+
+Cases are the grid's combinations (the first key varies slowest) followed by the explicit
+cases; each runs into ``OUT/<name>/`` (default name ``case-NNN``) with
+:func:`pipeline.run.run_scenario`.  ``OUT/cases.csv`` lists every case's overrides,
+``OUT/summary.csv`` and ``OUT/summary.md`` its status, wall time and headline metrics
+(:data:`SUMMARY_METRICS`).  Every case is validated before anything runs (a bad key names
+the sweep file, the case and the key).  A case whose directory already holds its
+metrics.json for the same scenario is not run again; an interrupted case starts again
+(a rendered one resumes its images frame by frame).  A case that fails is recorded with its
+error and the others go on.
+
+Workers: rendered cases render with Mitsuba's LLVM backend, which would use every core in
+every process, so each worker gets ``max(1, cores // workers)`` drjit threads
+(processes × threads ≤ cores).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import time
+import tomllib
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Literal
+
+from pipeline.io import write_text
+from pipeline.run import same_scenario
+from scenes.config import Scenario, ScenarioError, load_scenario
+
+SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
+
+# (column, dotted path in metrics.json, index into a list value or None)
+SUMMARY_METRICS: list[tuple[str, str, int | None]] = [
+    *[(f"com_err_final_{a}_mm", "translation.com_err_final_mm", i) for i, a in enumerate("xyz")],
+    ("converged_s", "translation.converged_s", None),
+    ("kf_nees_mean", "translation.nees_mean", None),
+    *[(f"{f}_att_err_max_{a}_deg", f"rotation.{f}.attitude_err_max_deg", i)
+      for f in ("ekf", "ukf") for i, a in enumerate("xyz")],
+    *[(f"{f}_omega_err_max_{a}_deg_s", f"rotation.{f}.omega_err_max_deg_s", i)
+      for f in ("ekf", "ukf") for i, a in enumerate("xyz")],
+    ("ekf_nees_mean", "rotation.ekf.nees_mean", None),
+    ("ukf_nees_mean", "rotation.ukf.nees_mean", None),
+    ("pixel_err_rms_px", "front_end.pixel_err_rms_px", None),
+    ("false_match_rate", "front_end.false_match_rate", None),
+    ("frames_fewer_than_3", "front_end.frames_with_fewer_than_3_features", None),
+]
+
+
+@dataclass(frozen=True)
+class Case:
+    """One run of a sweep: its directory name, overrides and validated scenario."""
+    name: str
+    overrides: dict
+    scenario: Scenario
+
+
+@dataclass(frozen=True)
+class Sweep:
+    path: Path
+    mode: Literal["synthetic", "rendered"]
+    outputs: Literal["metrics", "report"]
+    cases: list[Case]
+
+
+def _err(path: Path, where: str, msg: str) -> ScenarioError:
+    return ScenarioError(f"{path}: {where}: {msg}")
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file and every case's scenario (ScenarioError names the
+    file, the case and the key)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: sweep file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    unknown = set(data) - SWEEP_KEYS
+    if unknown:
+        raise _err(path, f"key '{sorted(unknown)[0]}'",
+                   f"unknown sweep key (expected {', '.join(sorted(SWEEP_KEYS))})")
+    if "config" not in data:
+        raise _err(path, "key 'config'", "missing: the base scenario file, e.g. "
+                   "config = \"scenes/paper2014.toml\" (relative to the sweep file)")
+    mode = data.get("mode", "synthetic")
+    if mode not in ("synthetic", "rendered"):
+        raise _err(path, "key 'mode'", f"must be \"synthetic\" or \"rendered\", got {mode!r}")
+    outputs = data.get("outputs", "metrics")
+    if outputs not in ("metrics", "report"):
+        raise _err(path, "key 'outputs'", f"must be \"metrics\" or \"report\", got {outputs!r}")
+    base_path = Path(data["config"])
+    if not base_path.is_absolute():
+        base_path = path.parent / base_path
+    base = load_scenario(base_path)
+    common = data.get("set", {})
+    grid = data.get("grid", {})
+    explicit = data.get("case", [])
+    for key, table in (("set", common), ("grid", grid)):
+        if not isinstance(table, dict):
+            raise _err(path, f"[{key}]", "must be a table of dotted scenario keys")
+    if not isinstance(explicit, list) or not all(isinstance(c, dict) for c in explicit):
+        raise _err(path, "[[case]]", "must be an array of tables")
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise _err(path, f"[grid] key '{key}'", "must be a non-empty list of values")
+    raw: list[tuple[str | None, str, dict]] = []
+    keys = list(grid)
+    if keys:
+        for combo in itertools.product(*(grid[k] for k in keys)):
+            raw.append((None, "grid " + ", ".join(f"{k}={v!r}" for k, v in zip(keys, combo)),
+                        dict(zip(keys, combo))))
+    for j, c in enumerate(explicit):
+        over = {k: v for k, v in c.items() if k != "name"}
+        raw.append((c.get("name"), f"[[case]] #{j + 1}", over))
+    if not raw:
+        raw.append((None, "the base scenario", {}))
+    cases, names = [], set()
+    for i, (name, where, over) in enumerate(raw):
+        name = str(name) if name is not None else f"case-{i:03d}"
+        if not name or "/" in name or name.startswith(".") or name in names:
+            raise _err(path, where, f"case name {name!r} must be unique, without '/' and "
+                       "not start with '.'")
+        names.add(name)
+        overrides = {**common, **over}
+        try:
+            scn = base.with_overrides(**overrides) if overrides else base
+        except ScenarioError as exc:
+            raise _err(path, where, str(exc)) from None
+        cases.append(Case(name, overrides, scn))
+    return Sweep(path, mode, outputs, cases)
+
+
+def _done(case: Case, mode: str, run_dir: Path) -> bool:
+    """Whether run_dir holds this case's finished run (its metrics.json, same scenario)."""
+    from pipeline.run import resolve
+    return ((run_dir / "metrics.json").is_file()
+            and same_scenario(run_dir, resolve(case.scenario, mode)))
+
+
+def _worker_init(threads: int, rendered: bool) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    if rendered:
+        import drjit as dr
+        dr.set_thread_count(threads)
+
+
+def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
+    """Run one case (in a worker process); returns its summary row's status fields."""
+    from pipeline.evaluate import compute_metrics, json_safe, run_series
+    from pipeline.io import write_json
+    from pipeline.report import build_report
+    from pipeline.run import run_scenario
+    t0 = time.perf_counter()
+    # a stale metrics.json (an earlier scenario of this case) must not mark a run that is
+    # interrupted from here on as done
+    (run_dir / "metrics.json").unlink(missing_ok=True)
+    try:
+        run_scenario(case.scenario, mode, run_dir, progress=False, report=False,
+                     source=f"batch case {case.name}")
+        if outputs == "report":
+            build_report(run_dir)
+        else:
+            run, s, assoc = run_series(run_dir)
+            write_json(run_dir / "metrics.json", json_safe(compute_metrics(run, s, assoc)))
+        return {"status": "done", "wall_s": time.perf_counter() - t0, "error": ""}
+    except Exception as exc:                       # recorded; the batch goes on
+        (run_dir / "metrics.json").unlink(missing_ok=True)
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return {"status": "failed", "wall_s": time.perf_counter() - t0, "error": last}
+
+
+def _metric(m: dict, path: str, index: int | None):
+    node = m
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    if index is not None:
+        node = node[index] if isinstance(node, list) and len(node) > index else None
+    return node
+
+
+def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[dict]:
+    """One row per case: name, status, wall time, error and :data:`SUMMARY_METRICS`."""
+    rows = []
+    for case in sweep.cases:
+        st = status.get(case.name, {"status": "pending", "wall_s": None, "error": ""})
+        row = {"case": case.name, "status": st["status"], "wall_s": st["wall_s"],
+               "error": st["error"]}
+        mpath = out_dir / case.name / "metrics.json"
+        m = json.loads(mpath.read_text()) if st["status"] == "done" and mpath.is_file() else {}
+        for col, path, idx in SUMMARY_METRICS:
+            row[col] = _metric(m, path, idx)
+        rows.append(row)
+    return rows
+
+
+def _csv(rows: list[dict]) -> str:
+    import csv
+    import io
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
+    return buf.getvalue()
+
+
+def _markdown(sweep: Sweep, rows: list[dict]) -> str:
+    cols = ["case", "status", "wall_s", "com_err_final_x_mm", "com_err_final_y_mm",
+            "com_err_final_z_mm", "ukf_att_err_max_x_deg", "ukf_att_err_max_y_deg",
+            "ukf_att_err_max_z_deg", "ukf_nees_mean", "kf_nees_mean"]
+    if sweep.mode == "rendered":
+        cols += ["pixel_err_rms_px", "false_match_rate"]
+
+    def fmt(v):
+        if v is None or v == "":
+            return "—"
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
+             "Attitude errors: max over the scenario's rotation window; metrics.json of each "
+             "case holds every figure.", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    failed = [r for r in rows if r["status"] == "failed"]
+    if failed:
+        lines += ["", "Failed cases:", ""] + [f"- {r['case']}: {r['error']}" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[dict]:
+    rows = summary_rows(sweep, out_dir, status)
+    write_text(out_dir / "summary.csv", _csv(rows))
+    write_text(out_dir / "summary.md", _markdown(sweep, rows))
+    return rows
+
+
+def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
+              on_case: Callable[[str, dict], None] = lambda name, st: None) -> list[dict]:
+    """Run every case of ``sweep`` not already done into ``out_dir``; returns the summary
+    rows (also written to summary.csv / summary.md after every finished case)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_text(out_dir / "cases.csv", _csv([{"case": c.name,
+                                             "overrides": json.dumps(c.overrides, sort_keys=True)}
+                                            for c in sweep.cases]))
+    status: dict[str, dict] = {}
+    todo = []
+    for case in sweep.cases:
+        run_dir = out_dir / case.name
+        if _done(case, sweep.mode, run_dir):
+            status[case.name] = {"status": "done", "wall_s": None, "error": ""}
+            on_case(case.name, {**status[case.name], "status": "skipped (done)"})
+        else:
+            if (run_dir / "images").is_dir():
+                from pipeline.run import check_resumable, resolve
+                check_resumable(resolve(case.scenario, sweep.mode), run_dir)
+            todo.append(case)
+    write_summary(sweep, out_dir, status)
+    if not todo:
+        return summary_rows(sweep, out_dir, status)
+    workers = max(1, min(workers, len(todo)))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    rendered = sweep.mode == "rendered"
+    if workers == 1:
+        if rendered:
+            _worker_init(threads, rendered)
+        for case in todo:
+            status[case.name] = run_case(case, sweep.mode, sweep.outputs, out_dir / case.name)
+            write_summary(sweep, out_dir, status)
+            on_case(case.name, status[case.name])
+    else:
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")            # no forked drjit / OpenCV thread pools
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(threads, rendered)) as pool:
+            futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name): c
+                       for c in todo}
+            for fut in as_completed(futures):
+                case = futures[fut]
+                status[case.name] = fut.result()
+                write_summary(sweep, out_dir, status)
+                on_case(case.name, status[case.name])
+    return summary_rows(sweep, out_dir, status)

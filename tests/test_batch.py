@@ -1,0 +1,119 @@
+"""satpose batch: sweep validation, case expansion, summary, resume and failures."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pipeline import batch
+from pipeline.batch import load_sweep, run_batch
+from pipeline.cli import main
+from scenes.config import PAPER_SCENARIO, ScenarioError
+
+SWEEP = f"""
+config = "{PAPER_SCENARIO}"
+mode = "synthetic"
+[set]
+"run.duration_s" = 2.0
+[grid]
+"run.seed" = [1, 2]
+"estimation.attitude_method" = ["triad", "quest"]
+[[case]]
+name = "noisy"
+"camera.pixel_noise_px" = 1.0
+"""
+
+
+def _write(tmp_path, text=SWEEP, name="sweep.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_cases_are_the_grid_then_the_explicit_ones(tmp_path):
+    sw = load_sweep(_write(tmp_path))
+    names = [c.name for c in sw.cases]
+    assert names == ["case-000", "case-001", "case-002", "case-003", "noisy"]
+    assert [c.overrides.get("run.seed") for c in sw.cases[:4]] == [1, 1, 2, 2]   # first key slowest
+    assert [c.scenario.estimation.attitude_method for c in sw.cases[:4]] == [
+        "triad", "quest", "triad", "quest"]
+    assert all(c.scenario.run.duration_s == 2.0 for c in sw.cases)              # [set] in all
+    assert sw.cases[4].scenario.camera.pixel_noise_px == 1.0
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('config = "x"\nbogus = 1\n', "key 'bogus'"),
+    ('mode = "synthetic"\n', "key 'config'"),
+    (f'config = "{PAPER_SCENARIO}"\nmode = "fast"\n', "key 'mode'"),
+    (f'config = "{PAPER_SCENARIO}"\n[grid]\n"run.seed" = 3\n', "[grid] key 'run.seed'"),
+    (f'config = "{PAPER_SCENARIO}"\n[[case]]\n"run.sede" = 3\n', "[[case]] #1"),
+    (f'config = "{PAPER_SCENARIO}"\n[[case]]\nname = "a"\n[[case]]\nname = "a"\n', "unique"),
+])
+def test_bad_sweeps_name_the_file_and_key(tmp_path, text, needle):
+    p = _write(tmp_path, text)
+    with pytest.raises(ScenarioError) as err:
+        load_sweep(p)
+    assert str(p) in str(err.value) and needle in str(err.value)
+
+
+def test_bad_sweep_is_one_message_and_exit_2(tmp_path):
+    p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[[case]]\n"run.sede" = 3\n')
+    res = CliRunner().invoke(main, ["batch", str(p), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert "run.sede" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "o").exists()                     # nothing ran
+
+
+def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
+    text = SWEEP.replace('"estimation.attitude_method" = ["triad", "quest"]\n', "")
+    sw = load_sweep(_write(tmp_path, text))                  # case-000, case-001, noisy
+    out = tmp_path / "out"
+    import pipeline.run
+    real_run = pipeline.run.run_scenario
+
+    def flaky(scn, mode, run_dir, **kw):
+        if run_dir.name == "noisy":
+            raise RuntimeError("disk full")
+        return real_run(scn, mode, run_dir, **kw)
+
+    monkeypatch.setattr(pipeline.run, "run_scenario", flaky)
+    rows = run_batch(sw, out, workers=1)
+    monkeypatch.undo()
+    by = {r["case"]: r for r in rows}
+    assert by["case-000"]["status"] == by["case-001"]["status"] == "done"
+    assert by["noisy"]["status"] == "failed" and "disk full" in by["noisy"]["error"]
+    assert not (out / "noisy" / "metrics.json").exists()
+    # the summary carries each case's own metrics
+    m = json.loads((out / "case-001" / "metrics.json").read_text())
+    with open(out / "summary.csv", newline="") as f:
+        table = {r["case"]: r for r in csv.DictReader(f)}
+    assert np.isclose(float(table["case-001"]["com_err_final_x_mm"]),
+                      m["translation"]["com_err_final_mm"][0])
+    assert table["noisy"]["status"] == "failed"
+    assert "disk full" in (out / "summary.md").read_text()
+    # resume: finished cases are not run again, the failed one is
+    stamp = (out / "case-000" / "metrics.json").stat().st_mtime_ns
+    ran = []
+    real = batch.run_case
+    monkeypatch.setattr(batch, "run_case",
+                        lambda case, *a: ran.append(case.name) or real(case, *a))
+    rows = run_batch(sw, out, workers=1)
+    assert ran == ["noisy"]
+    assert (out / "case-000" / "metrics.json").stat().st_mtime_ns == stamp
+    assert all(r["status"] == "done" for r in rows)
+    # a changed sweep reruns the case whose scenario changed
+    sw2 = load_sweep(_write(tmp_path, text.replace("[1, 2]", "[1, 3]"), "sweep2.toml"))
+    ran.clear()
+    run_batch(sw2, out, workers=1)
+    assert ran == ["case-001"]
+
+
+def test_the_example_sweep_is_valid():
+    from pathlib import Path
+    sw = load_sweep(Path(PAPER_SCENARIO).parent / "sweep_example.toml")
+    assert len(sw.cases) == 6 and sw.mode == "synthetic"
+    assert {c.scenario.estimation.measurement_noise for c in sw.cases} == {"paper", "propagated"}
