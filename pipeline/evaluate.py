@@ -685,6 +685,12 @@ def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray],
     missing = [i for i in ids if i not in body_pos]
     if frame is not None:
         R_fb, p1 = frame
+    elif len(ids) != 3:
+        # no Σf,0 was ever established (fewer than three features mapped): only ρ, ρ̇ and
+        # the front end can be evaluated
+        R_fb, p1 = np.full((3, 3), np.nan), np.full(3, np.nan)
+        run.warnings.append("feature_map.json: no feature frame Σf,0 was established; "
+                            "attitude, b and inertia metrics unavailable")
     elif not missing:
         p1, p2, p3 = (body_pos[i] for i in ids)
         R_fb = triad_R_frame_from_x(p1, p2, p3)                       # eq. (2), in body

@@ -70,7 +70,7 @@ def read_csv(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     with open(path) as fh:
         header = fh.readline().strip().split(",")
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    if data.size == 0:
-        data = np.zeros((0, len(header)))
+        has_rows = bool(fh.readline().strip())
+    data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
+            else np.zeros((0, len(header))))          # a header only: no rows (no warning)
     return {name: data[:, k] for k, name in enumerate(header)}

@@ -414,3 +414,21 @@ def test_rendered_without_body_fixed_map_still_evaluates_translation(tmp_path, s
                                    2e-3 * np.sin(0.3 * truth.t), 5e-3 * np.cos(0.2 * truth.t),
                                    -3e-3 * np.sin(0.1 * truth.t + 1)]))[win].max(0), atol=1e-6)
     assert any("unavailable" in w for w in m["warnings"])
+
+
+def test_rendered_run_without_any_feature_still_evaluates(tmp_path, small):
+    """The front end saw nothing (tiny images, target out of view): no Σf,0 was ever
+    established and measurements.csv holds only its header.  The report still builds:
+    ρ, ρ̇ metrics only, a warning, no crash."""
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    fm = json.loads((tmp_path / "feature_map.json").read_text())
+    fm.update(frame_ids=[], points_feat0_m={}, assumed_com_feat0_m=None)
+    write_json(tmp_path / "feature_map.json", fm)
+    from pipeline.io import read_csv
+    cols = list(read_csv(tmp_path / "measurements.csv"))
+    write_csv(tmp_path / "measurements.csv", cols, np.zeros((0, len(cols))))
+    m = evaluate_run(tmp_path)
+    assert m["rotation"]["ukf"]["attitude_err_max_deg"] is None
+    assert m["translation"]["position_err_max_mm"] is not None
+    assert any("no feature frame" in w for w in m["warnings"])
