@@ -22,9 +22,29 @@ Measurement noise, ``noise_mode``:
       R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
       coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
       The frozen error of a re-established frame (eq. 10) is not in R: it is reported as a
-      consider covariance (:func:`chain_consider_covariance`).  Not modelled in the KF: that
-      frozen error's effect on b (through the lever arm r̄) — a constant
-      attitude bias after each reframe — and CoM-model errors.
+      consider covariance, for the EKF/UKF (:func:`chain_consider_covariance`) and for the
+      KF, whose b absorbs it through the lever arm r̄ + b (the sensitivity S = ∂x̂/∂δ is
+      carried through every predict and update, :func:`kf_chain_sensitivity_update`,
+      :func:`kf_chain_consider_covariance`).  Not modelled: CoM-model errors.
+
+KF gain, ``kf_h_attitude`` (propagated mode; paper mode keeps eq. 17 as written):
+  "measured"  — H = [I, 0, −Ĉ] with this frame's measured attitude Ĉ = C (I + [θ×]) in the
+      innovation and in the gain.  The innovation's noise v = C [θ×](r̄ + b) and the gain
+      K(Ĉ) then share θ: E[K v] ≠ 0 (per update second order in θ, b row ≈
+      P_bb E[[θ×] Cᵀ S⁻¹ C [θ×]] (r̄ + b)) — an errors-in-variables bias that the KF pulls
+      back only as fast as b is observable, i.e. slowly along the mean spin axis (notes §2).
+      Paper scenario, propagated noise: b ends ≈ −4 / −4 / +5 mm (≈ 8 mm along the spin
+      axis, 20-seed mean) at σ_b ≈ 0.8 mm; gone with noise-free points and gone with the
+      true C in H (docs/estimation-notes.md §8).
+  "predicted" — the innovation keeps H = [I, 0, −Ĉ] (so its noise stays the white
+      C [θ×](r̄ + b) + point terms of R_kf above), but the gain and the covariance update use
+      H_p = [I, 0, −Ĉ_p], Ĉ_p = R_lvlh_from_cam R_cam_from_eci R̂_eci_from_tgt of the
+      rotational reference filter's *prediction* at t (UKF, or the EKF if it failed; before
+      this frame's update), which does not depend on this frame's θ: E[K_p v] = 0, and
+      K_p (Ĥ − H_p) e is second order.  (H_p in the innovation as well removed the bias too,
+      but its noise C [φ×] b follows the slowly varying prediction error φ.)  Before the
+      rotational filters run (the first frame; rendered start-up) the gain falls back to the
+      measured attitude.
 
 The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
 run on δθ, so their attitude blocks of P0, Q and R are multiplied by 4 (equivalent).
@@ -61,7 +81,7 @@ from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
 from estimators.rotational import quat_from_matrix as quat_from_dcm
 from estimators.rotations import dcm_from_quat, skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
-from estimators.translational import KFState, TranslationalKF
+from estimators.translational import KFState, TranslationalKF, measurement_matrix
 
 
 @dataclass(frozen=True)
@@ -142,6 +162,8 @@ class BackEndConfig:
     com_prior : "paper" (b0 = initial_state.b_tgt or 0, P1,0[b]) or "extent" (module doc:
         the CoM behind the visible surface, from the mapped points; rendered mode)
     com_depth_over_width : "extent" only: assumed body depth / visible width [-]
+    kf_h_attitude : "measured" or "predicted": the attitude of the KF's gain (module doc;
+        propagated noise mode only, paper mode always uses the measured one)
     """
 
     n_rad_s: float
@@ -158,6 +180,7 @@ class BackEndConfig:
     omega_init_frames: int = 5
     com_prior: Literal["paper", "extent"] = "paper"
     com_depth_over_width: float = 1.0
+    kf_h_attitude: Literal["measured", "predicted"] = "measured"
 
 
 @dataclass(frozen=True)
@@ -184,6 +207,32 @@ class StepEstimate:
     ukf_nis: float
     ekf_P_consider: np.ndarray | None = None
     ukf_P_consider: np.ndarray | None = None
+    kf_P_consider: np.ndarray | None = None
+
+
+def kf_chain_sensitivity_update(S: np.ndarray, K: np.ndarray, H: np.ndarray,
+                                M: np.ndarray) -> np.ndarray:
+    """S⁺ (9, 3) = (I − K H) S + K M: the sensitivity ∂x̂/∂δ of the KF estimate to a frozen
+    frame-chain error δ (rad, feat0 = tgt axes) after an update with gain K (9, 3) and
+    H (3, 9); between updates S ← Φ S (eq. 24).  M (3, 3) = ∂(z − H x)/∂δ at the true x.
+
+    With the chain's C' = C exp([δ×]) ≈ C (I + [δ×]) in z = C' r̄ − ρ̄_i (eq. 17) and in
+    H = [I, 0, −C'] (measured, or predicted by a rotational filter that converged to C'):
+    z − H x = C [δ×](r̄ + b), i.e. M = −C [(r̄ + b)×] (0 while the frame is Σf,0 itself).
+    Its fixed point H S = M is S = [0; 0; [(r̄ + b)×]]: b converges to b + [(r̄ + b)×] δ with
+    ρ untouched (a constant in tgt axes is what b is); before that — b along the spin axis
+    converges over minutes (notes §2) — part of the offset sits in ρ, which S tracks."""
+    return (np.eye(9) - K @ H) @ S + K @ M
+
+
+def kf_chain_consider_covariance(S: np.ndarray, chain_cov: np.ndarray) -> np.ndarray:
+    """(9, 9) KF consider covariance S chain_cov Sᵀ [m², (m/s)², m²] of a frozen frame-chain
+    error δ ~ N(0, chain_cov) (FrameDefinition.chain_cov, rad²) with the sensitivity S (9, 3)
+    of :func:`kf_chain_sensitivity_update`.  Schmidt consider term like
+    :func:`chain_consider_covariance`: reported with the estimate, never fed back (δ is a
+    bias that no measurement reveals, not white noise for R_kf)."""
+    P = S @ chain_cov @ S.T
+    return 0.5 * (P + P.T)
 
 
 def chain_consider_covariance(x: np.ndarray, chain_cov: np.ndarray) -> np.ndarray:
@@ -218,6 +267,9 @@ class BackEnd:
                              f"got {cfg.attitude_method!r}")
         if cfg.noise_mode not in ("paper", "propagated"):
             raise ValueError(f"noise_mode must be 'paper' or 'propagated', got {cfg.noise_mode!r}")
+        if cfg.kf_h_attitude not in ("measured", "predicted"):
+            raise ValueError(f"kf_h_attitude must be 'measured' or 'predicted', "
+                             f"got {cfg.kf_h_attitude!r}")
         self.cfg = cfg
         self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids,
                                            method=cfg.attitude_method)
@@ -238,6 +290,8 @@ class BackEnd:
         self.assumed_com = (None if cfg.assumed_com_feat0_m is None
                             else np.asarray(cfg.assumed_com_feat0_m, float))
         self._att_buffer: list[tuple[float, np.ndarray]] = []
+        # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
+        self._kf_S: np.ndarray | None = None
         if cfg.com_prior not in ("paper", "extent"):
             raise ValueError(f"com_prior must be 'paper' or 'extent', got {cfg.com_prior!r}")
         s0 = cfg.initial_state
@@ -264,8 +318,12 @@ class BackEnd:
     # --- measurement construction -----------------------------------------------------------
     def _noise(self, frame: StereoFrame, m: AttitudeMeasurement, C: np.ndarray,
                R_lvlh_from_cam: np.ndarray, r_bar: np.ndarray, used: list[int],
-               P_bb: np.ndarray | None = None):
-        """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²]) propagated from cov_cam (module doc)."""
+               P_bb: np.ndarray | None = None, b0: np.ndarray | None = None):
+        """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²]) propagated from cov_cam (module doc).
+
+        r_bar (3,) [m]: mean lever arm of the used points about the assumed CoM (tgt axes);
+        b0 (3,), P_bb (3, 3): the prior mean and spread of b [m, m²]; the measured attitude
+        error acts on the lever arm r̄ + b0, and through P_bb's spread."""
         obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
         cov = {int(i): c for i, c in zip(frame.ids, frame.cov_cam)}
         ids = sorted(obs)
@@ -285,7 +343,8 @@ class BackEnd:
                     j = ids.index(i)
                     Gj = G[:, 3 * j:3 * j + 3] @ R_fit
                     R_rot = R_rot + Gj @ CXi @ Gj.T
-        J = -C @ skew(r_bar) @ G
+        b0 = np.zeros(3) if b0 is None else np.asarray(b0, float)
+        J = -C @ skew(r_bar + b0) @ G
         n = len(used)
         for j, i in enumerate(ids):
             if i in used:
@@ -315,6 +374,8 @@ class BackEnd:
         if self.kf is not None:
             kf = self.kf
             self.kf = self._guarded("kf", t, lambda: self.kf_filter.predict(kf, t - kf.t))
+            if self._kf_S is not None:
+                self._kf_S = self.kf_filter.discretise(t - kf.t)[0] @ self._kf_S   # Φ S
         for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
             st = getattr(self, name)
             if st is not None:
@@ -343,28 +404,43 @@ class BackEnd:
             rho_i = self._rho_points(np.array([obs[i] for i in used]), chaser)  # eq. (16)
             z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
             R_kf = R_rot = None
+            C_gain = None
             if cfg.noise_mode == "propagated":
-                # z − H x carries C [δθ×](r̄ + b) (module doc): lever arm r̄ + b0 with b's
-                # prior spread P1,0[b] as noise — not the running b̂ (that feeds back:
-                # b̂ diverged to −0.8 m on the paper scenario)
-                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam,
-                                          r.mean(axis=0) + self.b0, used, self.P_bb)
+                if cfg.kf_h_attitude == "predicted":
+                    # gain from the rotational prediction at t, independent of this frame's
+                    # attitude noise (module doc, "KF gain")
+                    ref = self._rot_reference()
+                    if ref is not None and abs(ref.t - t) < 1e-9:
+                        C_gain = R_lvlh_from_cam @ R_cam_from_eci @ dcm_from_quat(
+                            ref.q_eci_from_tgt)
+                # z − H x carries C [δθ×](r̄ + b) with the measured C in H (module doc):
+                # lever arm r̄ + b0 with b's prior spread P1,0[b] as noise — not the running
+                # b̂ (that feeds back: b̂ diverged to −0.8 m on the paper scenario)
+                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam, r.mean(axis=0),
+                                          used, self.P_bb, b0=self.b0)
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
-            kf_nis = self._kf_step(t, z, C, R_kf)
+            M = None
+            if self.tracker.current is not None and self.tracker.current.k > 0 and not rigid:
+                # a re-established frame: z − H x = −C [(r̄ + b)×] δ (chain error δ)
+                b_hat = self.b0 if self.kf is None else self.kf.x[6:9]
+                M = -C @ skew(r.mean(axis=0) + b_hat)
+            kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending)
             ref = self._rot_reference()
             self.tracker.map_pending(
                 None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
-        Pc = {"ekf": None, "ukf": None}
+        Pc = {"ekf": None, "ukf": None, "kf": None}
         fr = self.tracker.current
         if fr is not None and fr.k > 0 and not rigid:
             for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, fr.chain_cov)
+            if self.kf is not None and self._kf_S is not None:
+                Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.chain_cov)
         return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
-                            ukf_P_consider=Pc["ukf"],
+                            ukf_P_consider=Pc["ukf"], kf_P_consider=Pc["kf"],
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,
@@ -424,8 +500,15 @@ class BackEnd:
         Q_inertia = inertia_process_noise(s.x, s.P[6:11, 6:11], dt)
         return self.ekf_filter.Q_proc + r.inertia_q_gain * Q_inertia
 
-    def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf) -> float:
-        """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof)."""
+    def _kf_step(self, t: float, z: np.ndarray, C: np.ndarray, R_kf,
+                 M: np.ndarray | None = None, C_gain: np.ndarray | None = None) -> float:
+        """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof).
+
+        C : the measured C_t^o of the innovation's H; C_gain : the C_t^o of the gain and
+        covariance update (the predicted attitude, ``kf_h_attitude``), None for C; M : (3, 3)
+        ∂(z − H x)/∂δ of the frame chain's error, or None (no re-established frame): carries
+        the sensitivity S (kf_chain_sensitivity_update).
+        """
         if "kf" in self.failed:
             return np.nan
         if self.kf is None:
@@ -440,8 +523,19 @@ class BackEnd:
                 P0[6:, 6:] = 0.0
                 P0 = P0 + J @ self.P_bb @ J.T
             self.kf = KFState(t=t, x=x0, P=P0)
+            self._kf_S = np.zeros((9, 3))
         kf = self.kf
-        out = self._guarded("kf", t, lambda: self.kf_filter.update(kf, z, C, R_kf))
+        H = measurement_matrix(C if C_gain is None else C_gain)
+        R = self.kf_filter.R_meas if R_kf is None else R_kf
+        try:
+            K = np.linalg.solve(H @ kf.P @ H.T + R, H @ kf.P).T            # P Hᵀ S⁻¹
+        except np.linalg.LinAlgError:
+            K = None                                 # the update below reports the failure
+        out = self._guarded("kf", t, lambda: self.kf_filter.update(
+            kf, z, C, R_kf, R_lvlh_from_tgt_gain=C_gain))
+        if out is not None and K is not None:
+            self._kf_S = kf_chain_sensitivity_update(
+                self._kf_S, K, H, np.zeros((3, 3)) if M is None else M)
         self.kf = None if out is None else out[0]
         return np.nan if out is None else out[1].nis
 
@@ -516,4 +610,5 @@ class BackEnd:
 
 
 __all__ = ["BackEnd", "BackEndConfig", "InitialState", "KFTuning", "RotationTuning",
-           "StepEstimate", "NE"]
+           "StepEstimate", "NE", "chain_consider_covariance", "kf_chain_consider_covariance",
+           "kf_chain_sensitivity_update"]

@@ -94,9 +94,16 @@ class TranslationalKF:
         return KFState(t=s.t + dt, x=Phi @ s.x, P=P)
 
     def update(self, s: KFState, z: np.ndarray, R_lvlh_from_tgt: np.ndarray,
-               R_meas: np.ndarray | None = None) -> tuple[KFState, Innovation]:
-        """Measurement update with z (3,) of eq. (17) [m] (Joseph form, eq. 25)."""
+               R_meas: np.ndarray | None = None,
+               R_lvlh_from_tgt_gain: np.ndarray | None = None) -> tuple[KFState, Innovation]:
+        """Measurement update with z (3,) of eq. (17) [m] (Joseph form, eq. 25).
+
+        R_lvlh_from_tgt : C_t^o of the innovation z − H x̂; R_lvlh_from_tgt_gain : C_t^o of
+        the gain and covariance update, if another one (e.g. a predicted attitude whose error
+        does not depend on this z's noise, estimators/back_end.py), else the same.
+        """
         H = measurement_matrix(R_lvlh_from_tgt)
+        H_gain = H if R_lvlh_from_tgt_gain is None else measurement_matrix(R_lvlh_from_tgt_gain)
         R = self.R_meas if R_meas is None else R_meas
-        dx, P, inn = linear_update(s.P, H, R, z - H @ s.x, f"kf update t={s.t:.3f}s")
+        dx, P, inn = linear_update(s.P, H_gain, R, z - H @ s.x, f"kf update t={s.t:.3f}s")
         return KFState(t=s.t, x=s.x + dx, P=P), inn

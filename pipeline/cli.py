@@ -105,6 +105,9 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
+    if mode == "rendered" and scn.montecarlo.initial_estimate == "drawn":
+        raise InputError("montecarlo.initial_estimate = 'drawn' draws the initial error "
+                         "around the truth: synthetic mode only")
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
@@ -185,18 +188,25 @@ def bench(config, resolution, spp, out):
 @click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
               help="number of seeded runs")
 @click.option("--first-seed", type=int, default=None, help="default: the scenario's run.seed")
+@click.option("--initial", "initial", type=click.Choice(["drawn", "paper"]), default="drawn",
+              show_default=True,
+              help="initial estimates: 'drawn' per seed from each filter's P0 around the truth "
+                   "(the textbook NEES test), or the paper's fixed initial errors "
+                   "(sets montecarlo.initial_estimate)")
 @duration_opt
 @set_opt
 @out_opt
 @_user_errors
-def montecarlo(config, n_seeds, first_seed, duration, sets, out):
+def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
     """Synthetic Monte Carlo: average NEES/NIS of KF, EKF, UKF against 95 % χ² bands.
 
-    Resumable: seeds whose run directory is complete are not run again."""
+    Each seed draws new measurement noise; with --initial drawn (default) also a new
+    initial estimation error e ~ N(0, P0) of every filter.  Resumable: seeds whose run
+    directory is complete are not run again."""
     from pipeline.montecarlo import monte_carlo
     from pipeline.run import run_scenario
     from tqdm import tqdm
-    scn = _load(config, duration, None, sets)
+    scn = _load(config, duration, None, sets + (f"montecarlo.initial_estimate={initial}",))
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run")
 

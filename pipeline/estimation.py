@@ -3,10 +3,11 @@
 Files (all atomic, via pipeline.io):
   estimates.csv     one row per frame, columns :data:`ESTIMATE_COLUMNS`
   covariances.npz   t (N,), P_kf (N, 9, 9), P_ekf (N, 11, 11), P_ukf (N, 11, 11) — error-state
-                    covariances, NaN where a filter is not running yet; P_ekf/P_ukf (and
-                    the *_sig_* columns) are the filter's P plus the frame chain's consider
-                    covariance (back_end.chain_consider_covariance): the error of a
-                    re-established frame that no measurement reveals
+                    covariances, NaN where a filter is not running yet; P_kf/P_ekf/P_ukf
+                    (and the *_sig_* columns) are the filter's P plus the frame chain's
+                    consider covariance (back_end.kf_chain_consider_covariance,
+                    chain_consider_covariance): the error of a re-established frame that no
+                    measurement reveals
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
@@ -29,6 +30,7 @@ from estimators.attitude import triad
 from estimators.back_end import (BackEnd, BackEndConfig, InitialState, KFTuning,
                                  RotationTuning, StepEstimate)
 from estimators.feature_frame import largest_triangle
+from estimators.rotational import ratios_from_inertia
 from estimators.rotations import dcm_from_quat, quat_from_dcm, quat_from_rotvec, quat_mul
 from estimators.stereo_frame import ChaserPose, StereoFrame
 from pipeline.io import atomic_path, write_csv, write_json
@@ -82,6 +84,49 @@ def synthetic_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.n
         inertia_ratios=np.asarray(rot.inertia_ratios0, float))
 
 
+# Stream id of the Monte Carlo initial-error draw: the draw uses its own generator,
+# default_rng([run.seed, DRAW_STREAM]), so the measurement noise of a seed (default_rng(seed))
+# is the same with fixed and with drawn initial estimates.
+DRAW_STREAM = 0x5EED_0E0
+
+
+def drawn_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarray,
+                        k0: int, rng: np.random.Generator) -> InitialState:
+    """Monte Carlo harness only (``montecarlo.initial_estimate = "drawn"``, synthetic mode):
+    the truth at frame k0 plus an initial estimation error drawn from each filter's own P0,
+    x̂0 = x0_true + e, e ~ N(0, P0) (Bar-Shalom §5.4.2: a NEES test needs the initial error
+    distributed as the filter's initial covariance says).
+
+    This is the evaluation harness constructing a statistically valid test, not an
+    estimator reading the truth: a normal run uses :func:`synthetic_initial_state` (the
+    paper's fixed errors), rendered mode neither.
+
+    KF, P1,0 = P0_diag I9 (section 6): ρ̂0 = ρ + e_ρ [m, target LVLH], ρ̂̇0 = ρ̇ + e_ρ̇ [m/s],
+    b̂0 = b + e_b [m, tgt axes], b = target.com_offset_b_mm (the truth the evaluator uses).
+    EKF/UKF, P2,0 on the δθ error state (RotationTuning.matrices: attitude block ×4 of the
+    paper's δq13 value): q̂ ⊗ exp(δθ) = q in q_eci_from_tgt (estimators/rotational.py), i.e.
+    q̂_tgt_from_eci = exp(e_θ) ⊗ q_tgt_from_eci with e_θ [rad, tgt axes] (sign immaterial for
+    the symmetric draw); ω̂0 = ω_tgt + e_ω [rad/s]; ratios0 = the true ratios in Σf,0 axes
+    (R J Rᵀ, eq. 31) + e_I.  Units: SI, errors in the filters' own error-state conventions.
+    """
+    kf, r = scn.estimation.kf, scn.estimation.rotation
+    P0_kf = kf.P0_diag * np.eye(9)
+    P0_rot = RotationTuning(P0_attitude_omega_diag=r.P0_attitude_omega_diag,
+                            P0_inertia_diag=r.P0_inertia_diag).matrices()[0]
+    e_kf = rng.multivariate_normal(np.zeros(9), P0_kf)
+    e_rot = rng.multivariate_normal(np.zeros(11), P0_rot)
+    q_true = quat_from_dcm(R_feat0_from_body @ dcm_from_quat(truth.q_body_from_eci[k0]))
+    J = R_feat0_from_body @ scn.target.inertia @ R_feat0_from_body.T
+    ratios_true = ratios_from_inertia(J)
+    return InitialState(
+        rho_lvlh=truth.rho_lvlh[k0] + e_kf[0:3],
+        rhodot_lvlh=truth.rhodot_lvlh[k0] + e_kf[3:6],
+        b_tgt=np.asarray(scn.target.com_offset_b_mm) * 1e-3 + e_kf[6:9],
+        q_tgt_from_eci=quat_mul(quat_from_rotvec(e_rot[0:3]), q_true),
+        omega_tgt=R_feat0_from_body @ truth.omega_body[k0] + e_rot[3:6],
+        inertia_ratios=ratios_true + e_rot[6:11])
+
+
 def attitude_and_noise(scn: Scenario, mode: str) -> tuple[str, str]:
     """(attitude method, measurement-noise mode) the back end uses in this mode: rendered
     mode has its own keys (``estimation.*_rendered``)."""
@@ -128,10 +173,18 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
         reframe_ids = est.reframe_ids
         R_f0_b, com_feat0 = true_feature_frame(scn, tuple(init_ids))
         assumed = com_feat0 + np.asarray(scn.target.com_offset_b_mm) * 1e-3   # o_r = o_t + b
-        s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
+        if scn.montecarlo.initial_estimate == "drawn":          # harness only (see there)
+            rng = np.random.default_rng([scn.run.seed, DRAW_STREAM])
+            s0 = drawn_initial_state(scn, truth, R_f0_b, k0, rng)
+        else:
+            s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
+    elif scn.montecarlo.initial_estimate == "drawn":
+        raise ValueError("montecarlo.initial_estimate = 'drawn' draws the initial error "
+                         "around the truth: synthetic mode only")
     method, noise = attitude_and_noise(scn, mode)
+    h_att = est.kf.h_attitude_rendered if mode == "rendered" else est.kf.h_attitude
     cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,
-                        attitude_method=method, noise_mode=noise,
+                        attitude_method=method, noise_mode=noise, kf_h_attitude=h_att,
                         kf=kf, rotation=rot, initial_frame_ids=init_ids,
                         reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
                         com_prior=com_prior, com_depth_over_width=depth,
@@ -152,6 +205,14 @@ def rot_covariance(e: StepEstimate, name: str) -> np.ndarray:
     return s.P if Pc is None else s.P + Pc
 
 
+def kf_covariance(e: StepEstimate) -> np.ndarray:
+    """(9, 9) reported KF covariance: its P + the chain's consider term (NaN before the KF
+    runs)."""
+    if e.kf is None:
+        return np.full((9, 9), np.nan)
+    return e.kf.P if e.kf_P_consider is None else e.kf.P + e.kf_P_consider
+
+
 def estimate_row(e: StepEstimate) -> list[float]:
     """One estimates.csv row (order of ESTIMATE_COLUMNS)."""
     row = [e.t, e.n_features, e.frame_k]
@@ -159,7 +220,7 @@ def estimate_row(e: StepEstimate) -> list[float]:
     row += list(e.q_quest) if e.q_quest is not None else _nan(4)
     row += list(e.q_rigid) if e.q_rigid is not None else _nan(4)
     if e.kf is not None:
-        row += list(e.kf.x) + list(np.sqrt(np.diag(e.kf.P))) + [e.kf_nis]
+        row += list(e.kf.x) + list(np.sqrt(np.diag(kf_covariance(e)))) + [e.kf_nis]
     else:
         row += _nan(19)
     for s, nis, P in ((e.ekf, e.ekf_nis, rot_covariance(e, "ekf")),
@@ -186,7 +247,7 @@ def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     for f, c in zip(frames, chaser_poses):
         e = be.step(f, c)
         rows.append(estimate_row(e))
-        P_kf.append(e.kf.P if e.kf is not None else np.full((9, 9), np.nan))
+        P_kf.append(kf_covariance(e))
         P_ekf.append(rot_covariance(e, "ekf"))
         P_ukf.append(rot_covariance(e, "ukf"))
     elapsed = time.perf_counter() - t0

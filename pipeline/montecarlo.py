@@ -5,8 +5,16 @@ For N runs and a statistic of d degrees of freedom, the run-average at each time
 95 % two-sided band is ``chi2.ppf([0.025, 0.975], N d) / N`` (Bar-Shalom, Li & Kirubarajan,
 "Estimation with Applications to Tracking and Navigation", §5.4.2).  We report, per filter,
 the fraction of time steps whose ε̄_k lies in that band (≈ 0.95 when consistent) and the
-window mean of ε̄_k against the same band ("inside").  Windows are the scenario's: the KF
-from ``evaluation.convergence_s``, the EKF/UKF over ``evaluation.rotation_window_s``.
+window mean of ε̄_k against the same band ("inside").
+
+Initial estimates (``montecarlo.initial_estimate``, ``satpose montecarlo --initial``):
+"drawn" draws each filter's initial error per seed from its own P0 around the truth
+(pipeline.estimation.drawn_initial_state) — the textbook test, where ε̄_k is χ²(Nd)/N from
+the first step; "paper" keeps the paper's fixed initial errors in every seed, so only the
+measurement noise varies and the band is a test of the steady state only.
+
+Windows are the scenario's: the KF from ``evaluation.convergence_s``, the EKF/UKF over
+``evaluation.rotation_window_s``.
 """
 
 from __future__ import annotations
@@ -102,6 +110,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     result = {"n_runs": len(seeds), "n_requested": n_seeds, "seeds": seeds,
               "failed_runs": failed,
               "measurement_noise": scn.estimation.measurement_noise,
+              "initial_estimate": scn.montecarlo.initial_estimate,
               "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
     for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:
         result["filters"][name] = {
@@ -137,7 +146,8 @@ def consistency_figure(result: dict, path: Path) -> Path:
         for ax in axes[-1]:
             ax.set_xlabel("time [s]")
         fig.suptitle(f"Monte Carlo consistency, {result['n_runs']} runs "
-                     f"(noise: {result['measurement_noise']})")
+                     f"(noise: {result['measurement_noise']}, initial estimates: "
+                     f"{result.get('initial_estimate', 'paper')})")
         with atomic_path(path) as tmp:
             fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
         plt.close(fig)

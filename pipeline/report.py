@@ -495,8 +495,12 @@ def consistency_section(c: Mapping) -> str:
                        else f"conservative ({cov} too large)")
             rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(avg),
                          f"{lo:.2f} – {hi:.2f}", _fmt(b["frac_steps_inside_band"]), verdict])
+    init = c.get("initial_estimate", "paper")
+    init_txt = ("initial estimation errors drawn per run from each filter's P0"
+                if init == "drawn" else "the paper's fixed initial errors in every run")
     return (f"## Monte Carlo consistency ({c.get('n_runs')} runs, measurement noise "
-            f"'{c.get('measurement_noise')}')\n\n"
+            f"'{c.get('measurement_noise')}', initial estimates '{init}')\n\n"
+            f"Initial estimates: {init_txt}.\n\n"
             f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "
             f"compared with chi2.ppf([0.025, 0.975], N·dof)/N; 'average' is its mean over "
             f"the window, 'inside' whether that mean lies in the band.\n\n"

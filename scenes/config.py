@@ -218,6 +218,10 @@ class KFConfig(_Model):
     b0_mm: Vec3 = (0.0, 0.0, 0.0)
     com_prior_rendered: Literal["paper", "extent"] = "extent"   # rendered mode's b prior
     com_depth_over_width: PosFloat = 1.0    # "extent": CoM depth behind the seen face / its width
+    # attitude of the KF's gain with propagated noise (back_end.py module doc): "measured"
+    # (eq. 17 as written) or "predicted" (the rotational filter's prediction)
+    h_attitude: Literal["measured", "predicted"] = "predicted"
+    h_attitude_rendered: Literal["measured", "predicted"] = "measured"
 
 
 class RotationConfig(_Model):
@@ -320,6 +324,20 @@ class EvaluationConfig(_Model):
         return self
 
 
+class MonteCarloConfig(_Model):
+    """Evaluation-harness switches of ``satpose montecarlo`` (synthetic mode only).
+
+    initial_estimate: "paper" — the filters start from the truth plus the paper's fixed
+    initial errors (estimation.kf.*_err0, estimation.rotation.*_err0, b0_mm, the spherical
+    inertia guess), the same in every seed; "drawn" — the harness draws the initial
+    estimation error per seed from each filter's own P0, x̂0 = x0_true + e, e ~ N(0, P0)
+    (pipeline/estimation.py ``drawn_initial_state``), the textbook NEES test (Bar-Shalom
+    §5.4.2).  Either way only the synthetic harness reads the truth for this; rendered mode
+    refuses "drawn".
+    """
+    initial_estimate: Literal["paper", "drawn"] = "paper"
+
+
 class MetaConfig(_Model):
     """Written by satpose into a run's resolved scenario.toml; ignored on input."""
     satpose_version: str = ""
@@ -339,6 +357,7 @@ class Scenario(_Model):
     estimation: EstimationConfig
     render: RenderConfig = RenderConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
+    montecarlo: MonteCarloConfig = MonteCarloConfig()
 
     @model_validator(mode="after")
     def _cross(self):

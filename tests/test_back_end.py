@@ -50,10 +50,9 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
 
     Figures measured on this seed (docs/estimation-notes.md): UKF attitude 0.41 deg, EKF
     0.52 deg max over 50-300 s; rates 0.075 / 0.105 deg/s; UKF inertia ratios 0.031 over
-    200-250 s; mass centre off by up to 119 mm at 300 s.  The attitude/rate excursions and
-    the mass-centre error are set by observability, not by a filter bug (see the notes):
-    the inertia ratios start from a sphere and are wrong by up to 0.6 for ~100 s, and b
-    along the spin axis is confounded with rho.
+    200-250 s; mass centre within 2 mm at 300 s.  The attitude/rate excursions are set by
+    the inertia ratios, not by a filter bug (see the notes): they start from a sphere and
+    are wrong by up to 0.6 for ~100 s.
     """
     paper = paper.with_overrides(**{"estimation.measurement_noise": "propagated"})
     rng = np.random.default_rng(2014)
@@ -83,11 +82,13 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     assert np.abs(I - r_true)[inertia].max() < 0.04
     b = np.column_stack([e[f"kf_b_{a}"] for a in "xyz"])
     b_true = np.asarray(paper.target.com_offset_b_mm) * 1e-3
-    # [mm] at 300 s; target 10 not reachable: b along the spin axis is unobservable apart
-    # from nutation and the LVLH rotation (notes); 119 mm measured
-    assert 1e3 * np.abs(b[-1] - b_true).max() < 150.0
-    # KF NIS (3 dof): 4.87 with the attitude lever arm r̄ + b0 and b's prior spread in R_kf
-    # (7.8 with r̄ alone); still above 3: see docs/estimation-notes.md section 4
+    # [mm] at 300 s, target 10: 1.1 / 1.9 / 0.7 mm with the UKF's predicted attitude in the
+    # KF's gain (estimation.kf.h_attitude, notes section 8); 3.9 / 4.0 / 7.9 mm with the
+    # measured one, whose noise biases b along the spin axis
+    assert 1e3 * np.abs(b[-1] - b_true).max() < 5.0
+    # KF NIS (3 dof): 4.75 (4.87 with the measured gain, 7.8 with the lever arm r̄ alone in
+    # R_kf); above 3 because the lever arm is taken at b0 = 0 with P1,0[b], which under-covers
+    # the true |b| = 0.37 m (notes sections 4 and 8; 2.84 with drawn initial estimates)
     assert 3.0 < np.nanmean(e["kf_nis"]) < 6.0
 
 

@@ -65,6 +65,9 @@ def test_monte_carlo_consistency(tmp_path, small):
     assert (tmp_path / "ok" / "consistency.json").exists()
     assert (tmp_path / "ok" / "consistency.md").read_text().count("| consistent |") == 6
     assert (tmp_path / "ok" / "consistency.png").stat().st_size > 10_000
+    # the initial-estimate mode of the runs is recorded and stated
+    assert c["initial_estimate"] == scn.montecarlo.initial_estimate == "paper"
+    assert "initial estimates 'paper'" in (tmp_path / "ok" / "consistency.md").read_text()
     for f, dof in (("kf", 9), ("ekf", 11), ("ukf", 11)):
         b = c["filters"][f]["nees"]
         assert b["band"] == pytest.approx(list(chi2_band(dof, n)), abs=1e-12)
