@@ -91,13 +91,16 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
 
 
 def test_emission_gates_reject_points(sequence):
-    """The emission gates act: an NCC gate above 1 and an emission χ² gate of 0 emit
-    nothing; one rigid check at start-up (n_confirm_startup = 1) emits from frame 2 on."""
+    """The emission gates act: an NCC gate above 1, an emission χ² gate of 0 and negative
+    bounds on the mean epipolar patch offset and row difference emit nothing; one rigid
+    check at start-up (n_confirm_startup = 1) emits from frame 2 on."""
     rig, frames = sequence
     fe = FrontEnd(rig.to_json(), replace(FrontEndConfig(), n_confirm_startup=1))
     emitted = [len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]]
     assert emitted[0] == emitted[1] == 0 and all(e >= 3 for e in emitted[2:]), emitted
-    for cfg in (replace(FrontEndConfig(), emit_ncc_min=1.01), replace(FrontEndConfig(), emit_gate=0.0)):
+    base = FrontEndConfig()
+    for cfg in (replace(base, emit_ncc_min=1.01), replace(base, emit_gate=0.0),
+                replace(base, emit_offset_max_px=-1.0), replace(base, emit_dv_max_px=-1.0)):
         fe = FrontEnd(rig.to_json(), cfg)
         assert sum(len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]) == 0
 

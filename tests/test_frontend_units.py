@@ -12,7 +12,7 @@ from pipeline.frontend.config import FrontEndConfig
 from pipeline.frontend.detect import (detect_corners, edge_junction, glint_mask, noise_model,
                                       refine_corners, to_gray)
 from pipeline.frontend.rigid_map import RigidMap, kabsch
-from pipeline.frontend.stereo import Rectifier, match_stereo
+from pipeline.frontend.stereo import Rectifier, epipolar_offset, match_stereo
 from pipeline.frontend.synthetic_images import (BoxModel, digitise, render_view,
                                                 true_corner_pixels)
 from pipeline.rig import StereoRig
@@ -223,3 +223,83 @@ def test_detections_refined_onto_one_corner_are_merged(pair):
     c = detect_corners(gl, cfg)
     D = np.linalg.norm(c.uv[:, None, :] - c.uv[None, :, :], axis=2) + np.eye(len(c.uv)) * 1e9
     assert D.min() >= cfg.detect_merge_px
+
+
+def _two_layer_pair(rig, z_front_m: float, z_back_m: float, ss: int = 3):
+    """Left and right images [0, 1] of a front plate (plane z = z_front_m, cam) occupying
+    x > -0.1 m and y < x, in front of a back wall (z = z_back_m) that is bright for
+    x > 0.1 m: the plate's corner (-0.1, -0.1) is an L-corner of one plane; the wall's edge
+    x = 0.1 ends at the plate's oblique edge, an occlusion T-junction.  Supersampled
+    ss x ss per pixel.  Also returns the analytic pixels of both vertices per camera."""
+    W, H = rig.width, rig.height
+    K = np.asarray(rig.K, float)
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    u = (np.arange(W)[None, :, None, None] + offs[None, None, None, :])
+    v = (np.arange(H)[:, None, None, None] + offs[None, None, :, None])
+    u, v = np.broadcast_arrays(u, v)
+    out, vert = {}, {}
+    for cam, cx_m in (("left", 0.0), ("right", 0.5)):         # right centre at x = +0.5 m
+        rx, ry = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+        xf, yf = cx_m + rx * z_front_m, ry * z_front_m
+        xb = cx_m + rx * z_back_m
+        plate = (xf > -0.1) & (yf < xf)
+        img = np.where(plate, 0.8, np.where(xb > 0.1, 0.45, 0.05))
+        out[cam] = img.mean(axis=(2, 3))
+        proj = lambda X, Y, Z: np.array([K[0, 0] * (X - cx_m) / Z + K[0, 2],
+                                         K[1, 1] * Y / Z + K[1, 2]])
+        # T-junction: the wall edge's ray x_b = 0.1 meets the plate edge y_f = x_f
+        u_t = K[0, 0] * (0.1 - cx_m) / z_back_m + K[0, 2]
+        x_f = cx_m + (u_t - K[0, 2]) / K[0, 0] * z_front_m
+        vert[cam] = {"L": proj(-0.1, -0.1, z_front_m), "T": proj(x_f, x_f, z_front_m)}
+    return out["left"], out["right"], vert
+
+
+def test_occlusion_t_junction_is_off_the_epipolar_line_and_l_corner_is_not(rig):
+    """The emission gate emit_dv_max_px: a wall edge 8 cm behind an oblique plate edge
+    (disparity difference 0.78 px at 10 m) meets it at a different image row in the two
+    views (Δv = −slope·Δd, slope 1 here); the plate's own L-corner has Δv ≈ 0.  Both
+    vertices refined by the front end's tracking refinement (refine_corners) from 1 px off."""
+    cfg = FrontEndConfig()
+    gl, gr, vert = _two_layer_pair(rig, 10.0, 10.08)
+    gl, gr = to_gray(gl), to_gray(gr)
+    rect = Rectifier.from_camera_json(rig.to_json())
+    f_b = rig.focal_px * 0.5
+    dv_expected = -(f_b / 10.0 - f_b / 10.08)                      # px, slope 1
+    assert vert["left"]["T"][1] - vert["right"]["T"][1] == pytest.approx(dv_expected, abs=1e-9)
+    dv = {}
+    for name in ("L", "T"):
+        uv = {}
+        for side, g in (("left", gl), ("right", gr)):
+            uv0 = vert[side][name] + np.array([0.7, -0.6])
+            r, ok, _ = refine_corners(g, uv0[None], cfg, noise_model(g))
+            assert ok[0] and np.linalg.norm(r[0] - vert[side][name]) < 0.75    # px
+            uv[side] = r
+        dv[name] = float(rect.rectify(uv["left"], "left")[0, 1]
+                         - rect.rectify(uv["right"], "right")[0, 1])
+    assert abs(dv["L"]) < 0.1                                           # px
+    assert dv["T"] == pytest.approx(dv_expected, abs=0.25)             # refined: -0.61
+    assert abs(dv["T"]) > cfg.emit_dv_max_px
+
+
+def test_epipolar_offset_finds_a_biased_right_vertex(rig):
+    """stereo.epipolar_offset: with the right pixel of a textured pair placed 0.5 px too
+    far right along the epipolar line the best shift is −0.5 px; placed right, ≈ 0."""
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.random((512, 512)).astype(np.float32), (0, 0), 2.0)
+    d = 97.3                                            # disparity [px]
+    M = np.float32([[1, 0, -d], [0, 1, 0]])            # right(u) = left(u + d)
+    gl, gr = tex, cv2.warpAffine(tex, M, (512, 512), flags=cv2.INTER_CUBIC)
+    uv_l = np.array([[300.0, 250.0], [320.3, 200.7]])
+    uv_r = uv_l - [d, 0.0]
+    e = np.tile([1.0, 0.0], (2, 1))
+    cfg = FrontEndConfig()
+    s0, peak = epipolar_offset(gl, gr, uv_l, uv_r, e, 4, cfg.offset_search_px, cfg.offset_step_px)
+    s1, _ = epipolar_offset(gl, gr, uv_l, uv_r + [0.5, 0.0], e, 4, cfg.offset_search_px,
+                            cfg.offset_step_px)
+    np.testing.assert_allclose(s0, 0.0, atol=0.1)        # px (bilinear patch sampling: 0.05)
+    np.testing.assert_allclose(s1, -0.5, atol=0.1)
+    assert np.all(peak > 0.99)
+    rect = Rectifier.from_camera_json(rig.to_json())
+    dirs, gain = rect.epipolar_direction(uv_r, "right")
+    np.testing.assert_allclose(dirs, e, atol=1e-6)                      # parallel rig
+    np.testing.assert_allclose(gain, 1.0, atol=1e-6)

@@ -119,8 +119,51 @@ class FrontEndConfig:
                                          # on an edge): a rigid but biased disparity, 3-8 cm
                                          # off the surface. 512² 10 s run: true tracks' rows
                                          # median 0.97, the three off-surface tracks 0.71-0.85
+    # Occlusion T-junctions (edges at different depths meeting in the image): the two
+    # views see different points of the edges, the vertex pair triangulates 3-8 cm off the
+    # surface, rigid and inside the NCC, σ and χ² gates.  Two signs of it, each a mean over
+    # the frames a track was seen (the noise averages out, the bias does not); in
+    # full-resolution px, NOT scaled with the width (the bound is set by the corner noise,
+    # which is not; scaled to 0.15 px, the 256² rendered test had frames with < 3 points):
+    emit_dv_max_px: float = 0.3          # |mean rectified v_left - v_right| [px]: the vertex
+                                         # slides along the front edge between the views,
+                                         # Δv = -slope·Δd off the epipolar line (Δd: the
+                                         # edges' disparity difference, 0.78 px for 8 cm at
+                                         # 10 m; tests/test_frontend_units.py)
+    emit_offset_max_px: float = 0.3      # |mean epipolar patch offset| [rectified px]
+                                         # (frontend._epipolar_offsets): the shift along the
+                                         # epipolar line that best aligns the right patch with
+                                         # the left one is ~0 where the pair's disparity is
+                                         # its patch's (edges, texture); 0.4-1.3 px per row at
+                                         # the off-surface tracks of the render (an ideal
+                                         # synthetic T-junction gives ~0: there the row test
+                                         # acts; on the render this one removes the most).
+                                         # 512² paper render, frames 0-1200 (truth in the
+                                         # evaluation only; emission gates, so the same
+                                         # tracks): with drift_window 10, false rows 2.98 ->
+                                         # 1.81 % (0.5 / 0.5) -> 1.68 % (0.4 / 0.4), rows of
+                                         # off-surface tracks 428 (73 tracks) -> 116 (16) ->
+                                         # 83 (11), not-rigid rows 372 -> 336 -> 315; with
+                                         # drift_window 5: 2.65 % -> 1.48 / 1.19 / 0.98 %
+                                         # (0.5 / 0.4 / 0.3), 20.3 -> 18.8 / 17.9 / 16.7
+                                         # pts/frame, gap 2 frames, pixel RMS 0.84 -> 0.80 px.
+                                         # Both changes against the old defaults (drift_window
+                                         # 10, no gates), frames 0-1500: 3.60 -> 1.42 %
+                                         # (off-surface rows 589 in 96 tracks -> 96 in 16,
+                                         # not rigid 635 -> 257), 21.5 -> 16.3 pts/frame,
+                                         # gap 2, 2 -> 5 frames < 3 points; the speckled
+                                         # 1200-1500: 5.62 -> 3.40 %, not yet 1 %
+    offset_search_px: float = 1.5        # that offset is searched in +-this [px] ...
+    offset_step_px: float = 0.25         # ... on this grid, then a parabola through the peak
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped
-    drift_window: int = 10               # frames of map residual history per point
+    drift_window: int = 5                # frames of map residual history per point (was
+                                         # 10): the rest of the false rows are sliding
+                                         # (shadow) corners' first and last rows, rigid-fit
+                                         # inliers until the mean over the window grows;
+                                         # frames 0-600, emission gates off: not-rigid rows
+                                         # 167 -> 100, all false rows 2.78 -> 2.72 % (off-
+                                         # surface rows 202 -> 243: other tracks), 21.9 ->
+                                         # 20.5 pts/frame; with the gates (0.3): 0-1200 0.98 %
     drift_gate: float = 4.0              # mean χ²(3) of a point's map residual over the
                                          # window above which it is not body-fixed (a shadow
                                          # corner slides as the target turns to the sun):

@@ -19,8 +19,14 @@ Per stereo pair (``FrontEnd.process``):
    tracks with new ids;
 6. triangulate with a per-point σ (``StereoRig.triangulate``) and emit the points whose map
    point has been a rigid-fit inlier for ``n_confirm`` frames (``n_confirm_startup`` while
-   the map is young), whose map residual is inside ``emit_gate`` this frame and whose
-   mean left-right NCC over the track is at least ``emit_ncc_min``.
+   the map is young), whose map residual is inside ``emit_gate`` this frame, whose
+   mean left-right NCC over the track is at least ``emit_ncc_min``, and whose means over
+   the track of the epipolar patch offset (the shift of the right patch along the
+   epipolar line that best matches the left one) and of the rectified row difference
+   v_left − v_right are at most ``emit_offset_max_px`` and ``emit_dv_max_px``: at an
+   occlusion T-junction the two views see different points of edges at different
+   depths, the vertex pair is off the epipolar line (Δv = −slope·Δd) and its disparity is
+   not that of the patch around it.
 
 Nothing here reads truth: the inputs are the images and camera.json only.
 """
@@ -37,7 +43,8 @@ from estimators.stereo_frame import StereoFrame
 from pipeline.frontend.config import FrontEndConfig
 from pipeline.frontend.detect import Corners, detect_corners, refine_corners, to_gray
 from pipeline.frontend.rigid_map import RigidMap
-from pipeline.frontend.stereo import Rectifier, match_stereo, ncc_pairs, patches
+from pipeline.frontend.stereo import (Rectifier, epipolar_offset, match_stereo, ncc_pairs,
+                                      patches)
 from pipeline.frontend.track import klt_track, stretch, to_uint8
 from pipeline.rig import StereoRig
 
@@ -70,7 +77,9 @@ class _Track:
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
     ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
-    ncc_n: int = 0
+    ncc_n: int = 0             # ... and those frames
+    offset_sum: float = 0.0    # epipolar patch offset [rectified px] summed over those frames
+    dv_sum: float = 0.0        # rectified v_left - v_right [px] summed over those frames
 
 
 @dataclass
@@ -404,26 +413,52 @@ class FrontEnd:
             self.next_id += 1
             self.timing.counters["new_tracks"] += 1
 
+    def _epipolar_offsets(self, gl: np.ndarray, gr: np.ndarray, tracks: list[_Track]
+                          ) -> np.ndarray:
+        """(N,) shift [rectified px] of each track's right patch along the epipolar line
+        that maximises its NCC with the left patch (``stereo.epipolar_offset``): the
+        disparity of the structure around the corner minus the corner's, with the sign
+        flipped; ≈ 0 when both views see the same corner."""
+        cfg, W = self.cfg, self.rig.width
+        uv_l = np.array([tr.uv_l for tr in tracks])
+        uv_r = np.array([tr.uv_r for tr in tracks])
+        d_r, gain = self.rect.epipolar_direction(uv_r, "right")
+        s, _ = epipolar_offset(gl, gr, uv_l, uv_r, d_r, cfg.win(cfg.ncc_half_window_px, W),
+                               cfg.offset_search_px, cfg.offset_step_px)
+        return s * gain
+
     def _emit(self, t: float, gl: np.ndarray, gr: np.ndarray
               ) -> tuple[StereoFrame, FrameObservations]:
         """Points seen this frame, rigid-fit inliers for ``n_confirm`` frames (for
         ``n_confirm_startup`` while the map has had fewer than ``n_confirm`` fits), with
-        a map residual χ² below ``emit_gate`` now and a mean left-right NCC over the
-        track's frames (gl, gr: this pair's gray images) of at least ``emit_ncc_min``."""
+        a map residual χ² below ``emit_gate`` now, a mean left-right NCC over the
+        track's frames (gl, gr: this pair's gray images) of at least ``emit_ncc_min``, a
+        mean epipolar patch offset (:meth:`_epipolar_offsets`) of at most
+        ``emit_offset_max_px`` and a mean rectified row difference v_left − v_right of at
+        most ``emit_dv_max_px`` in magnitude [full-resolution px, not scaled with the
+        width: the bound is set by the corner noise, which is not]."""
         cfg = self.cfg
         seen = [tr for tr in self.tracks if tr.seen]
         if seen:
             half = cfg.win(cfg.ncc_half_window_px, self.rig.width)
             s = ncc_pairs(patches(gl, np.array([tr.uv_l for tr in seen]), half),
                           patches(gr, np.array([tr.uv_r for tr in seen]), half))
-            for tr, s_k in zip(seen, s):
+            off = self._epipolar_offsets(gl, gr, seen)
+            dv = (self.rect.rectify(np.array([tr.uv_l for tr in seen]), "left")[:, 1]
+                  - self.rect.rectify(np.array([tr.uv_r for tr in seen]), "right")[:, 1])
+            for tr, s_k, o_k, dv_k in zip(seen, s, off, dv):
                 tr.ncc_sum += float(s_k)
+                tr.offset_sum += float(o_k)
+                tr.dv_sum += float(dv_k)
                 tr.ncc_n += 1
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
+        off_max, dv_max = cfg.emit_offset_max_px, cfg.emit_dv_max_px    # not scaled (noise)
         out = [tr for tr in self.tracks
                if tr.seen and tr.id in self._inlier_now and tr.id in self.map
                and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate
-               and tr.ncc_sum >= cfg.emit_ncc_min * tr.ncc_n]
+               and tr.ncc_sum >= cfg.emit_ncc_min * tr.ncc_n
+               and abs(tr.offset_sum) <= off_max * tr.ncc_n
+               and abs(tr.dv_sum) <= dv_max * tr.ncc_n]
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)

@@ -5,7 +5,9 @@ rig still works); corner pixels are mapped into the rectified pair with
 ``cv2.undistortPoints``, where a match has |v_l - v_r| small and a disparity
 d = u_l - u_r inside [f B / Z_max, f B / Z_min] for the expected range [Z_min, Z_max].
 Among those candidates the patch NCC decides, with a ratio test and a left-right
-(mutual best) consistency check.
+(mutual best) consistency check.  ``epipolar_offset`` measures how far along the epipolar
+line the right patch of a matched pair must move to best match the left one (the
+front end's test for occlusion T-junctions).
 """
 
 from __future__ import annotations
@@ -63,6 +65,22 @@ class Rectifier:
                       else (self.K_r, self.D_r, self.R2, self.P2))
         out = cv2.undistortPoints(np.asarray(uv, np.float64).reshape(-1, 1, 2), K, D, R=R, P=P)
         return out.reshape(-1, 2)
+
+    def epipolar_direction(self, uv: np.ndarray, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """Direction of the epipolar line through image pixels uv (N, 2) [px] of ``camera``:
+        (N, 2) unit vectors [image px] along which the rectified u grows at constant
+        rectified v, and (N,) rectified px per image px along them (finite differences of
+        :meth:`rectify`; (1, 0) and 1 for a parallel rig)."""
+        if len(uv) == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        uv = np.asarray(uv, np.float64)
+        eps = 0.5
+        r0 = self.rectify(uv, camera)
+        J = np.stack([(self.rectify(uv + [eps, 0.0], camera) - r0) / eps,
+                      (self.rectify(uv + [0.0, eps], camera) - r0) / eps], axis=2)
+        d = np.linalg.solve(J, np.tile([1.0, 0.0], (len(uv), 1))[..., None])[..., 0]
+        norm = np.linalg.norm(d, axis=1)
+        return d / norm[:, None], 1.0 / norm
 
     def disparity_range_px(self, range_min_m: float, range_max_m: float) -> tuple[float, float]:
         """(d_min, d_max) [px] of points between the two ranges."""
@@ -122,3 +140,47 @@ def match_stereo(rect: Rectifier, gray_l: np.ndarray, gray_r: np.ndarray,
             continue
         pairs.append((i, j))
     return np.asarray(pairs, dtype=int).reshape(-1, 2)
+
+
+def epipolar_offset(gray_l: np.ndarray, gray_r: np.ndarray, uv_l: np.ndarray,
+                    uv_r: np.ndarray, dir_r: np.ndarray, half: int, max_shift_px: float,
+                    step_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Shift of the right patch along its epipolar line that best matches the left patch.
+
+    uv_l, uv_r : (N, 2) [px] the pair's corner pixels in the left / right image;
+    dir_r : (N, 2) unit direction of the epipolar line in the right image at uv_r (the
+    direction of increasing rectified u).  The NCC of the left patch at uv_l with the
+    right patch at uv_r + s·dir_r is evaluated for s on a grid of ``step_px`` in
+    [-max_shift_px, max_shift_px] and its peak located by a parabola through the best
+    grid point and its neighbours.  Returns s* (N,) [px, right image] and the peak NCC
+    (N,).  The disparity of the patch (its edges and texture) is the pair's minus s*: ≈ 0
+    for a corner of one surface located alike in both views; a vertex pair whose
+    disparity is not its surroundings' (measured on renders: the occlusion T-junctions
+    of edges at different depths, off the surface) has a mean s* away from 0.
+    """
+    n = len(uv_l)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    shifts = np.arange(-max_shift_px, max_shift_px + 1e-9, step_px)
+    pl = patches(gray_l, uv_l, half)
+    # every shifted right patch in one bilinear remap (as getRectSubPix samples)
+    g = np.arange(-half, half + 1, dtype=np.float64)
+    size = len(g)
+    c = uv_r[:, None, :] + shifts[None, :, None] * dir_r[:, None, :]       # (N, S, 2)
+    mx = c[..., 0][..., None, None] + g[None, None, None, :]               # (N, S, size, size)
+    my = c[..., 1][..., None, None] + g[None, None, :, None]
+    mx, my = np.broadcast_arrays(mx, my)
+    pr = cv2.remap(np.ascontiguousarray(gray_r, np.float32),
+                   mx.reshape(-1, size).astype(np.float32), my.reshape(-1, size).astype(np.float32),
+                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    pr = pr.reshape(n, len(shifts), size * size).astype(np.float64)
+    pr -= pr.mean(axis=2, keepdims=True)
+    norm = np.linalg.norm(pr, axis=2, keepdims=True)
+    pr = np.where(norm > 1e-12, pr / np.maximum(norm, 1e-12), 0.0)
+    S = np.einsum("nk,nsk->ns", pl, pr)                                    # (N, n_shifts)
+    j = np.clip(np.argmax(S, axis=1), 1, len(shifts) - 2)
+    rows = np.arange(n)
+    a, b, c = S[rows, j - 1], S[rows, j], S[rows, j + 1]
+    curv = a - 2.0 * b + c
+    frac = np.where(curv < 0, 0.5 * (a - c) / np.where(curv < 0, curv, -1.0), 0.0)
+    return shifts[j] + step_px * np.clip(frac, -1.0, 1.0), b
