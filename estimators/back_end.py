@@ -525,17 +525,12 @@ class BackEnd:
             self.kf = KFState(t=t, x=x0, P=P0)
             self._kf_S = np.zeros((9, 3))
         kf = self.kf
-        H = measurement_matrix(C if C_gain is None else C_gain)
-        R = self.kf_filter.R_meas if R_kf is None else R_kf
-        try:
-            K = np.linalg.solve(H @ kf.P @ H.T + R, H @ kf.P).T            # P Hᵀ S⁻¹
-        except np.linalg.LinAlgError:
-            K = None                                 # the update below reports the failure
         out = self._guarded("kf", t, lambda: self.kf_filter.update(
             kf, z, C, R_kf, R_lvlh_from_tgt_gain=C_gain))
-        if out is not None and K is not None:
+        if out is not None:
+            H = measurement_matrix(C if C_gain is None else C_gain)      # the gain's H
             self._kf_S = kf_chain_sensitivity_update(
-                self._kf_S, K, H, np.zeros((3, 3)) if M is None else M)
+                self._kf_S, out[1].K, H, np.zeros((3, 3)) if M is None else M)
         self.kf = None if out is None else out[0]
         return np.nan if out is None else out[1].nis
 

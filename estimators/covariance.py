@@ -18,11 +18,13 @@ class Innovation:
     y : (m,) — innovation (measurement residual before the update)
     S : (m, m) — its predicted covariance
     nis : float — yᵀ S⁻¹ y (χ² with m degrees of freedom when the filter is consistent)
+    K : (n, m) — the gain applied, where the update is linear (:func:`linear_update`)
     """
 
     y: np.ndarray
     S: np.ndarray
     nis: float
+    K: np.ndarray | None = None
 
 
 def symmetrize(P: np.ndarray) -> np.ndarray:
@@ -67,4 +69,4 @@ def linear_update(P: np.ndarray, H: np.ndarray, R_meas: np.ndarray, y: np.ndarra
     w = np.linalg.solve(L, y)
     dx = K @ y
     P_new = check_pd(joseph_update(P, K, H, R_meas), where)
-    return dx, P_new, Innovation(y=y, S=S, nis=float(w @ w))
+    return dx, P_new, Innovation(y=y, S=S, nis=float(w @ w), K=K)

@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import write_text
-from pipeline.run import same_scenario
+from pipeline.run import check_resumable, resolve, same_scenario
 from scenes.config import Scenario, ScenarioError, load_scenario
 
 SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
@@ -156,13 +156,11 @@ def load_sweep(path: str | Path) -> Sweep:
 
 def _done(case: Case, mode: str, run_dir: Path) -> bool:
     """Whether run_dir holds this case's finished run (its metrics.json, same scenario)."""
-    from pipeline.run import resolve
     return ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode)))
 
 
 def _worker_init(threads: int, rendered: bool) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     if rendered:
         import drjit as dr
         dr.set_thread_count(threads)
@@ -277,12 +275,11 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:
             if (run_dir / "images").is_dir():
-                from pipeline.run import check_resumable, resolve
                 check_resumable(resolve(case.scenario, sweep.mode), run_dir)
             todo.append(case)
-    write_summary(sweep, out_dir, status)
+    rows = write_summary(sweep, out_dir, status)
     if not todo:
-        return summary_rows(sweep, out_dir, status)
+        return rows
     workers = max(1, min(workers, len(todo)))
     threads = max(1, (os.cpu_count() or 1) // workers)
     rendered = sweep.mode == "rendered"
@@ -291,7 +288,7 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
             _worker_init(threads, rendered)
         for case in todo:
             status[case.name] = run_case(case, sweep.mode, sweep.outputs, out_dir / case.name)
-            write_summary(sweep, out_dir, status)
+            rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
     else:
         import multiprocessing as mp
@@ -303,6 +300,6 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
             for fut in as_completed(futures):
                 case = futures[fut]
                 status[case.name] = fut.result()
-                write_summary(sweep, out_dir, status)
+                rows = write_summary(sweep, out_dir, status)
                 on_case(case.name, status[case.name])
-    return summary_rows(sweep, out_dir, status)
+    return rows

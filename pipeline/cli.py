@@ -105,9 +105,6 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
-    if mode == "rendered" and scn.montecarlo.initial_estimate == "drawn":
-        raise InputError("montecarlo.initial_estimate = 'drawn' draws the initial error "
-                         "around the truth: synthetic mode only")
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.frontend.detect import _subpix_patches, edge_junction, edge_junctions
+from pipeline.frontend.detect import subpix_patches, edge_junction, edge_junctions
 
 
 def _wedges(rng: np.random.Generator, n_side: int = 4, cell: int = 32, ss: int = 8
@@ -49,11 +49,29 @@ def test_edge_junctions_batched_equals_one_point_at_a_time():
     assert np.sqrt(np.mean(np.sum((uv[:len(c)] - c) ** 2, axis=1))) < 0.2   # px
 
 
-def test_subpix_patches_match_opencv_get_rect_sub_pix():
+def testsubpix_patches_match_opencv_get_rect_sub_pix():
     rng = np.random.default_rng(5)
     img = rng.uniform(0.0, 1.0, (40, 50)).astype(np.float32)
     uv = np.column_stack([rng.uniform(-2.0, 52.0, 30), rng.uniform(-2.0, 42.0, 30)])
-    P = _subpix_patches(img, uv, 9)
+    P = subpix_patches(img, uv, 9)
     for k in range(len(uv)):
         ref = cv2.getRectSubPix(img, (9, 9), (float(uv[k, 0]), float(uv[k, 1])))
         np.testing.assert_allclose(P[k], ref, atol=1e-5)     # OpenCV samples in float32
+
+
+def test_stereo_patches_and_epipolar_offset_use_the_batched_sampler():
+    """stereo.patches equals OpenCV-sampled, normalised patches; epipolar_offset finds a
+    known shift for many points at once (the cv2.remap version failed past 32767 rows)."""
+    from pipeline.frontend.stereo import epipolar_offset, patches
+    rng = np.random.default_rng(9)
+    img = cv2.GaussianBlur(rng.uniform(0.0, 1.0, (120, 160)).astype(np.float32), (0, 0), 1.5)
+    uv = np.column_stack([rng.uniform(20.0, 140.0, 400), rng.uniform(20.0, 100.0, 400)])
+    P = patches(img, uv, 4)
+    for k in range(0, 400, 40):
+        ref = cv2.getRectSubPix(img, (9, 9), (float(uv[k, 0]), float(uv[k, 1]))).ravel()
+        ref = (ref - ref.mean()) / np.linalg.norm(ref - ref.mean())
+        np.testing.assert_allclose(P[k], ref, atol=1e-5)
+    shifted = cv2.warpAffine(img, np.float32([[1, 0, 0.5], [0, 1, 0]]), (160, 120),
+                             flags=cv2.INTER_LINEAR)          # right image content +0.5 px in u
+    s, peak = epipolar_offset(img, shifted, uv, uv, np.tile([1.0, 0.0], (400, 1)), 4, 1.5, 0.25)
+    assert np.median(np.abs(s - 0.5)) < 0.05 and np.all(peak > 0.9)

@@ -109,7 +109,7 @@ def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[fl
     n = len(uv)
     if n == 0:
         return np.zeros(0)
-    P = _subpix_patches(gray, uv, 2 * half + 3)
+    P = subpix_patches(gray, uv, 2 * half + 3)
     gx = (P[:, 1:-1, 2:] - P[:, 1:-1, :-2]) * 0.5
     gy = (P[:, 2:, 1:-1] - P[:, :-2, 1:-1]) * 0.5
     sxx, sxy, syy = ((gx * gx).sum((1, 2)), (gx * gy).sum((1, 2)), (gy * gy).sum((1, 2)))
@@ -120,7 +120,7 @@ def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[fl
     return np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor_px**2)
 
 
-def _subpix_patches(gray: np.ndarray, uv: np.ndarray, size: int) -> np.ndarray:
+def subpix_patches(gray: np.ndarray, uv: np.ndarray, size: int) -> np.ndarray:
     """(N, size, size) float64 patches of ``gray`` centred on the sub-pixel points ``uv``
     (N, 2) [px]: bilinear, borders replicated (what ``cv2.getRectSubPix`` samples, in
     double precision and for all points at once)."""
@@ -143,7 +143,7 @@ _N_BINS = 36               # orientation histogram of _edge_lines: 5° bins
 
 def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: float,
                 hole: float, ang_tol: float = np.radians(20.0)
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The two straight edges through a junction near each of N points, in patches.
 
     P : (N, 2 half + 3, 2 half + 3) float — image patches, X : (N, (2 half + 1)², 2) —
@@ -153,8 +153,7 @@ def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: fl
     orientations (at least 20 % of the strongest, the second ≥ 20° from the first) gives a
     line n·x = d from the gradient-weighted centroid of its pixels within ``band`` px of
     the line (re-centred 3 times, so that the band does not clip the edge profile on one
-    side).  Returns n (N, 2, 2) unit normals, d (N, 2) [px], weights (N, 2) and
-    ok (N, 2) bool per line.
+    side).  Returns n (N, 2, 2) unit normals, d (N, 2) [px] and ok (N, 2) bool per line.
     """
     N = len(P)
     gx = ((P[:, 1:-1, 2:] - P[:, 1:-1, :-2]) * 0.5).reshape(N, -1)
@@ -173,7 +172,7 @@ def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: fl
     peak0 = hist.max(axis=1)
     rows = np.arange(N)
     n_out, d_out = np.zeros((N, 2, 2)), np.zeros((N, 2))
-    w_out, ok = np.zeros((N, 2)), np.zeros((N, 2), bool)
+    ok = np.zeros((N, 2), bool)
     for line in range(2):
         k = np.argmax(hist, axis=1)
         alive = (hist[rows, k] > 0.2 * peak0) & (peak0 > 0.0)   # a weaker edge is no arm
@@ -181,7 +180,6 @@ def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: fl
         hist[rows[:, None], (k[:, None] + np.arange(-4, 5)) % _N_BINS] = 0.0   # >= 20° away
         n = np.column_stack([np.cos(phi), np.sin(phi)])
         d = np.einsum("ni,ni->n", n, c)
-        w_sum = np.zeros(N)
         for _ in range(3):
             # undirected angle between orientations, in [0, pi/2]
             dtheta = np.abs(np.mod(theta - phi[:, None] + np.pi / 2, np.pi) - np.pi / 2)
@@ -189,16 +187,15 @@ def _edge_lines(P: np.ndarray, X: np.ndarray, c: np.ndarray, half: int, band: fl
                    & (np.abs(xu * n[:, :1] + xv * n[:, 1:] - d[:, None]) < band))
             alive &= sel.sum(axis=1) >= 4
             w = np.where(sel, mag, 0.0)
-            w_sum = w.sum(axis=1)
             phi_new = 0.5 * np.arctan2((w * sin2).sum(axis=1), (w * cos2).sum(axis=1))
             n_new = np.column_stack([np.cos(phi_new), np.sin(phi_new)])
-            ws = np.where(alive, w_sum, 1.0)
+            ws = np.where(alive, w.sum(axis=1), 1.0)
             centroid = np.column_stack([(w * xu).sum(axis=1), (w * xv).sum(axis=1)]) / ws[:, None]
             phi = np.where(alive, phi_new, phi)
             d = np.where(alive, np.einsum("ni,ni->n", n_new, centroid), d)
             n = np.where(alive[:, None], n_new, n)
-        n_out[:, line], d_out[:, line], w_out[:, line], ok[:, line] = n, d, w_sum, alive
-    return n_out, d_out, w_out, ok
+        n_out[:, line], d_out[:, line], ok[:, line] = n, d, alive
+    return n_out, d_out, ok
 
 
 def edge_junctions(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole: float,
@@ -229,12 +226,12 @@ def edge_junctions(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole
         u0, v0 = u0[idx], v0[idx]
         P = gray[(v0[:, None] + r)[:, :, None], (u0[:, None] + r)[:, None, :]].astype(np.float64)
         X = (grid[None, :, :] + np.column_stack([u0, v0])[:, None, :]).astype(np.float64)
-        n, d, _, lines_ok = _edge_lines(P, X, uv[idx], half, band, hole)
+        n, d, lines_ok = _edge_lines(P, X, uv[idx], half, band, hole)
         det = n[:, 0, 0] * n[:, 1, 1] - n[:, 0, 1] * n[:, 1, 0]
         good = lines_ok.all(axis=1) & (np.abs(det) >= np.sin(min_angle))
         ok[idx[~good]] = False
         gi = idx[good]
-        # two lines, two unknowns: the weighted least-squares intersection is the exact one
+        # two lines, two unknowns: their intersection
         uv[gi] = np.linalg.solve(n[good], d[good][..., None])[..., 0]
     uv[~ok] = c[~ok]
     return uv, ok

@@ -413,15 +413,13 @@ class FrontEnd:
             self.next_id += 1
             self.timing.counters["new_tracks"] += 1
 
-    def _epipolar_offsets(self, gl: np.ndarray, gr: np.ndarray, tracks: list[_Track]
-                          ) -> np.ndarray:
-        """(N,) shift [rectified px] of each track's right patch along the epipolar line
-        that maximises its NCC with the left patch (``stereo.epipolar_offset``): the
-        disparity of the structure around the corner minus the corner's, with the sign
-        flipped; ≈ 0 when both views see the same corner."""
+    def _epipolar_offsets(self, gl: np.ndarray, gr: np.ndarray, uv_l: np.ndarray,
+                          uv_r: np.ndarray) -> np.ndarray:
+        """(N,) shift [rectified px] of each pair's right patch (uv_r (N, 2) [px]) along the
+        epipolar line that maximises its NCC with the left patch (uv_l) —
+        ``stereo.epipolar_offset``: the disparity of the structure around the corner minus
+        the corner's, with the sign flipped; ≈ 0 when both views see the same corner."""
         cfg, W = self.cfg, self.rig.width
-        uv_l = np.array([tr.uv_l for tr in tracks])
-        uv_r = np.array([tr.uv_r for tr in tracks])
         d_r, gain = self.rect.epipolar_direction(uv_r, "right")
         s, _ = epipolar_offset(gl, gr, uv_l, uv_r, d_r, cfg.win(cfg.ncc_half_window_px, W),
                                cfg.offset_search_px, cfg.offset_step_px)
@@ -441,11 +439,11 @@ class FrontEnd:
         seen = [tr for tr in self.tracks if tr.seen]
         if seen:
             half = cfg.win(cfg.ncc_half_window_px, self.rig.width)
-            s = ncc_pairs(patches(gl, np.array([tr.uv_l for tr in seen]), half),
-                          patches(gr, np.array([tr.uv_r for tr in seen]), half))
-            off = self._epipolar_offsets(gl, gr, seen)
-            dv = (self.rect.rectify(np.array([tr.uv_l for tr in seen]), "left")[:, 1]
-                  - self.rect.rectify(np.array([tr.uv_r for tr in seen]), "right")[:, 1])
+            uv_l = np.array([tr.uv_l for tr in seen])
+            uv_r = np.array([tr.uv_r for tr in seen])
+            s = ncc_pairs(patches(gl, uv_l, half), patches(gr, uv_r, half))
+            off = self._epipolar_offsets(gl, gr, uv_l, uv_r)
+            dv = self.rect.rectify(uv_l, "left")[:, 1] - self.rect.rectify(uv_r, "right")[:, 1]
             for tr, s_k, o_k, dv_k in zip(seen, s, off, dv):
                 tr.ncc_sum += float(s_k)
                 tr.offset_sum += float(o_k)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from pipeline.frontend.config import FrontEndConfig
+from pipeline.frontend.detect import subpix_patches
 
 
 @dataclass(frozen=True)
@@ -89,15 +90,13 @@ class Rectifier:
 
 
 def patches(gray: np.ndarray, uv: np.ndarray, half: int) -> np.ndarray:
-    """(N, (2h+1)²) zero-mean, unit-norm patches centred (sub-pixel) on ``uv``."""
+    """(N, (2h+1)²) zero-mean, unit-norm patches centred (sub-pixel) on ``uv`` (N, 2) [px]
+    (:func:`~pipeline.frontend.detect.subpix_patches`)."""
     size = 2 * half + 1
-    out = np.empty((len(uv), size * size), dtype=np.float64)
-    for k, (u, v) in enumerate(uv):
-        p = cv2.getRectSubPix(gray, (size, size), (float(u), float(v))).astype(np.float64).ravel()
-        p -= p.mean()
-        n = np.linalg.norm(p)
-        out[k] = p / n if n > 1e-12 else 0.0
-    return out
+    p = subpix_patches(gray, np.asarray(uv, np.float64).reshape(-1, 2), size).reshape(-1, size * size)
+    p -= p.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(p, axis=1, keepdims=True)
+    return np.where(norm > 1e-12, p / np.maximum(norm, 1e-12), 0.0)
 
 
 def ncc_pairs(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
@@ -163,20 +162,8 @@ def epipolar_offset(gray_l: np.ndarray, gray_r: np.ndarray, uv_l: np.ndarray,
         return np.zeros(0), np.zeros(0)
     shifts = np.arange(-max_shift_px, max_shift_px + 1e-9, step_px)
     pl = patches(gray_l, uv_l, half)
-    # every shifted right patch in one bilinear remap (as getRectSubPix samples)
-    g = np.arange(-half, half + 1, dtype=np.float64)
-    size = len(g)
     c = uv_r[:, None, :] + shifts[None, :, None] * dir_r[:, None, :]       # (N, S, 2)
-    mx = c[..., 0][..., None, None] + g[None, None, None, :]               # (N, S, size, size)
-    my = c[..., 1][..., None, None] + g[None, None, :, None]
-    mx, my = np.broadcast_arrays(mx, my)
-    pr = cv2.remap(np.ascontiguousarray(gray_r, np.float32),
-                   mx.reshape(-1, size).astype(np.float32), my.reshape(-1, size).astype(np.float32),
-                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    pr = pr.reshape(n, len(shifts), size * size).astype(np.float64)
-    pr -= pr.mean(axis=2, keepdims=True)
-    norm = np.linalg.norm(pr, axis=2, keepdims=True)
-    pr = np.where(norm > 1e-12, pr / np.maximum(norm, 1e-12), 0.0)
+    pr = patches(gray_r, c.reshape(-1, 2), half).reshape(n, len(shifts), -1)
     S = np.einsum("nk,nsk->ns", pl, pr)                                    # (N, n_shifts)
     j = np.clip(np.argmax(S, axis=1), 1, len(shifts) - 2)
     rows = np.arange(n)
