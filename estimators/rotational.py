@@ -97,6 +97,14 @@ def inertia_matrix(ratios: np.ndarray) -> np.ndarray:
                      np.stack([Ixz, Iyz, Izz], -1)], -2)
 
 
+def is_rigid_body_inertia(ratios: np.ndarray) -> bool:
+    """Whether inertia ratios [Iyy, Izz, Ixy, Ixz, Iyz] (5,) (eq. 31) are those of a rigid
+    body: the principal moments of ``inertia_matrix`` positive and each at most the sum of
+    the other two (the triangle inequality of a mass distribution)."""
+    lam = np.linalg.eigvalsh(inertia_matrix(ratios))
+    return bool(lam[0] > 0.0 and lam[2] <= lam[0] + lam[1])
+
+
 def ratios_from_inertia(J: np.ndarray) -> np.ndarray:
     """[Iyy, Izz, Ixy, Ixz, Iyz] / Ixx (5,) of an inertia matrix J (3, 3) (eq. 31)."""
     return np.array([J[i, j] for i, j in _INERTIA_IDX]) / J[0, 0]

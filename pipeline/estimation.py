@@ -30,7 +30,7 @@ from estimators.attitude import triad
 from estimators.back_end import (BackEnd, BackEndConfig, InitialState, KFTuning,
                                  RotationTuning, StepEstimate)
 from estimators.feature_frame import largest_triangle
-from estimators.rotational import ratios_from_inertia
+from estimators.rotational import is_rigid_body_inertia, ratios_from_inertia
 from estimators.rotations import dcm_from_quat, quat_from_dcm, quat_from_rotvec, quat_mul
 from estimators.stereo_frame import ChaserPose, StereoFrame
 from pipeline.io import atomic_path, write_csv, write_json
@@ -88,6 +88,7 @@ def synthetic_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.n
 # default_rng([run.seed, DRAW_STREAM]), so the measurement noise of a seed (default_rng(seed))
 # is the same with fixed and with drawn initial estimates.
 DRAW_STREAM = 0x5EED_0E0
+MAX_INERTIA_DRAWS = 1000      # draws of the inertia-ratio error before the prior is refused
 
 
 def drawn_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarray,
@@ -118,6 +119,17 @@ def drawn_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarr
     q_true = quat_from_dcm(R_feat0_from_body @ dcm_from_quat(truth.q_body_from_eci[k0]))
     J = R_feat0_from_body @ scn.target.inertia @ R_feat0_from_body.T
     ratios_true = ratios_from_inertia(J)
+    # the ratios' error is drawn again until the start is a rigid body (P0's σ 0.2 leaves
+    # most draws non-physical, e.g. 14 of 20 seeds: no body tumbles like that): e_I from
+    # N(0, P_II) conditioned on that — P2,0 is block diagonal, so δθ, δω are untouched
+    C_II = P0_rot[6:11, 6:11]
+    for _ in range(MAX_INERTIA_DRAWS):
+        if is_rigid_body_inertia(ratios_true + e_rot[6:11]):
+            break
+        e_rot[6:11] = rng.multivariate_normal(np.zeros(5), C_II)
+    else:
+        raise ValueError(f"estimation.rotation.P0_inertia_diag: no rigid-body start in "
+                         f"{MAX_INERTIA_DRAWS} draws; the prior is far wider than any body")
     return InitialState(
         rho_lvlh=truth.rho_lvlh[k0] + e_kf[0:3],
         rhodot_lvlh=truth.rhodot_lvlh[k0] + e_kf[3:6],

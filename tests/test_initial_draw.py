@@ -8,7 +8,7 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 from estimators.back_end import BackEnd, RotationTuning, kf_chain_consider_covariance
-from estimators.rotational import ratios_from_inertia
+from estimators.rotational import is_rigid_body_inertia, ratios_from_inertia
 from estimators.rotations import attitude_error, dcm_from_quat, quat_from_dcm, skew
 from estimators.translational import TranslationalKF
 from pipeline.cli import main
@@ -32,8 +32,9 @@ def _errors(scn, truth, s, R_fb, k0=0):
 
 def test_drawn_initial_errors_follow_each_filters_P0_and_leave_the_truth_alone(paper,
                                                                                 paper_truth):
-    """800 draws: the whitened errors L⁻¹ e (P0 = L Lᵀ) have mean 0 and covariance I
-    (tolerance ~5σ of the sample statistics), mean NEES = dof; the truth is not modified."""
+    """800 draws: the whitened errors L⁻¹ e (P0 = L Lᵀ) of the KF and of δθ, δω have mean 0
+    and covariance I (tolerance ~5σ of the sample statistics), mean NEES = dof; the inertia
+    ratios start as a rigid body; the truth is not modified."""
     R_fb, _ = true_feature_frame(paper, (1, 2, 3))
     before = {k: getattr(paper_truth, k).copy() for k in
               ("rho_lvlh", "rhodot_lvlh", "q_body_from_eci", "omega_body")}
@@ -44,13 +45,21 @@ def test_drawn_initial_errors_follow_each_filters_P0_and_leave_the_truth_alone(p
     r = paper.estimation.rotation
     P0_rot = RotationTuning(P0_attitude_omega_diag=r.P0_attitude_omega_diag,
                             P0_inertia_diag=r.P0_inertia_diag).matrices()[0]
+    E_rot = np.array(E_rot)
     for E, P0 in ((np.array(E_kf), paper.estimation.kf.P0_diag * np.eye(9)),
-                  (np.array(E_rot), P0_rot)):
+                  (E_rot[:, :6], P0_rot[:6, :6])):
         n, d = E.shape
         U = np.linalg.solve(np.linalg.cholesky(P0), E.T).T
         assert np.abs(U.mean(axis=0)).max() < 5 / np.sqrt(n)
         assert np.abs(np.cov(U.T) - np.eye(d)).max() < 5 * np.sqrt(2 / n)
         assert np.mean(np.sum(U**2, axis=1)) == pytest.approx(d, abs=5 * np.sqrt(2 * d / n))
+    # the ratios: N(0, P_II) conditioned on a rigid body — every start is one, and the
+    # condition narrows the draw (mean whitened square below 5, the unconditioned value)
+    J = R_fb @ paper.target.inertia @ R_fb.T
+    ratios_true = ratios_from_inertia(J)
+    assert all(is_rigid_body_inertia(ratios_true + e) for e in E_rot[:, 6:])
+    U_I = E_rot[:, 6:] / np.sqrt(P0_rot[6, 6])
+    assert 0.5 < np.mean(np.sum(U_I**2, axis=1)) < 5 - 5 * np.sqrt(10 / len(U_I))
     for k, v in before.items():
         np.testing.assert_array_equal(getattr(paper_truth, k), v)
     assert paper.model_dump() == scn_before
