@@ -164,6 +164,8 @@ class BackEndConfig:
     com_depth_over_width : "extent" only: assumed body depth / visible width [-]
     kf_h_attitude : "measured" or "predicted": the attitude of the KF's gain (module doc;
         propagated noise mode only, paper mode always uses the measured one)
+    reidentify : attitude method "rigid" only: a new feature id that lands on one lost
+        mapped point takes that point's id (``FeatureFrameTracker.canonical``)
     """
 
     n_rad_s: float
@@ -181,6 +183,7 @@ class BackEndConfig:
     com_prior: Literal["paper", "extent"] = "paper"
     com_depth_over_width: float = 1.0
     kf_h_attitude: Literal["measured", "predicted"] = "measured"
+    reidentify: bool = False
 
 
 @dataclass(frozen=True)
@@ -272,7 +275,8 @@ class BackEnd:
                              f"got {cfg.kf_h_attitude!r}")
         self.cfg = cfg
         self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids,
-                                           method=cfg.attitude_method)
+                                           method=cfg.attitude_method,
+                                           reidentify=cfg.reidentify)
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
         r = cfg.rotation
@@ -365,6 +369,7 @@ class BackEnd:
         cfg = self.cfg
         t = float(frame.t)
         rigid = cfg.attitude_method == "rigid"
+        frame = self.tracker.canonical(frame)       # re-identified ids (reidentify)
         m = self.tracker.process(frame, defer_mapping=rigid)
         if m is not None and self.assumed_com is None:
             self.assumed_com = self.tracker.centroid0_feat0.copy()

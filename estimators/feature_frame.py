@@ -16,7 +16,10 @@ centroids, solved by the same QUEST (eq. 8, weights |W||V| so that Σ a W Vᵀ i
 unnormalised cross-covariance).  It needs no three particular points: no reframe chain
 (the TRIAD frames are still kept, as a diagnostic), and new points are mapped with the
 fit.  When fewer than three mapped points are in view, ``bridge`` maps the new ones from
-the back end's prediction.
+the back end's prediction.  With ``reidentify`` a new id that lands on one lost mapped
+point is taken for it (``canonical``, ``_reidentify_new``): an image front end re-detects
+a corner under a new id each time its track breaks, and every generation of new ids,
+mapped afresh, would add its own error to the map.
 
 Feature choice: explicit ids (synthetic/paper mode) or, when None, the three tracked points
 spanning the largest triangle, with the vertex whose angle is closest to 90° as origin
@@ -42,6 +45,10 @@ MIN_TRIANGLE_SHAPE = 0.05
 # what neither covariance holds (the bias of a corner seen from another side).
 RIGID_GATE = 16.27
 RIGID_FLOOR_M = 0.005
+# Re-identification (method "rigid"): a new id is compared with the lost mapped points when
+# it has this many samples, within this χ²(3) gate
+REID_SAMPLES = 5
+REID_GATE = RIGID_GATE
 
 
 @dataclass
@@ -144,9 +151,12 @@ class FeatureFrameTracker:
 
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
                  reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
-                 method: str = "triad"):
+                 method: str = "triad", reidentify: bool = False):
         if method not in ("triad", "quest", "rigid"):
             raise ValueError(f"method must be 'triad', 'quest' or 'rigid', got {method!r}")
+        if reidentify and method != "rigid":
+            # TRIAD/QUEST map inside process(), before the caller has read the coordinates
+            raise ValueError("reidentify needs method 'rigid'")
         self.method = method        # "rigid": the rigid fit maps points (else TRIAD does)
         self.initial_ids = None if initial_ids is None else tuple(int(i) for i in initial_ids)
         self.reframe_ids = None if reframe_ids is None else tuple(int(i) for i in reframe_ids)
@@ -157,6 +167,8 @@ class FeatureFrameTracker:
         self.bridged: set[int] = set()      # ids whose coordinates came from ``bridge``
         self._pending = None                # the last frame's samples until map_pending
         self.bridges: list[dict] = []       # one entry per gap: t, ids
+        self.reidentify = reidentify        # a new id on a lost mapped point takes its id
+        self.alias: dict[int, int] = {}     # new id -> the mapped id it was found to be
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -171,6 +183,61 @@ class FeatureFrameTracker:
 
     def mapped(self, min_n: int = 1) -> set[int]:
         return {i for i, m in self.points.items() if m.n >= min_n}
+
+    # --- re-identification ------------------------------------------------------------------
+    def canonical(self, frame: StereoFrame) -> StereoFrame:
+        """The frame with every aliased id replaced by the mapped id it stands for
+        (:meth:`_reidentify_new`).  An alias whose mapped id is observed in the same frame
+        was wrong (two points at once): it is dropped and the new id starts afresh."""
+        if not self.alias:
+            return frame
+        raw = [int(i) for i in frame.ids]
+        for j in raw:
+            if j in self.alias and self.alias[j] in raw:
+                del self.alias[j]
+        ids = [self.alias.get(i, i) for i in raw]
+        keep = np.ones(len(ids), bool)
+        seen: set[int] = set()
+        for k, i in enumerate(ids):          # two aliases of one id in a frame: first kept
+            keep[k] = i not in seen
+            seen.add(i)
+        return StereoFrame(t=frame.t, ids=np.array(ids, dtype=int)[keep],
+                           p_cam=np.asarray(frame.p_cam)[keep],
+                           cov_cam=np.asarray(frame.cov_cam)[keep])
+
+    def _reidentify_new(self, observed: set[int]) -> None:
+        """A front end loses a corner's track and starts a new id on the same corner a few
+        frames later (512² render: median 11 frames between two ids of one corner, 12.7 mm
+        between their averaged coordinates); mapped afresh, every such generation of ids
+        adds its own attitude error and the map drifts.  When a new id has
+        ``min_samples`` samples, the mapped point it coincides with is taken for the same
+        feature: Mahalanobis² of the two averaged coordinates (both sample covariances of
+        the mean, ``RIGID_FLOOR_M``) within ``RIGID_GATE``, for exactly one mapped point
+        with ``min_samples`` samples that is not observed now, and no observed one (the
+        new id might be a second track on a visible point).  The new id's samples are
+        dropped; from the next frame on its observations are that point's (eqs. 4-5)."""
+        new = [j for j in observed if j in self.points and self.points[j].n == REID_SAMPLES
+               and j not in self.bridged and j not in self.alias.values()]
+        if not new:
+            return
+        cand = [i for i, m in self.points.items() if m.n >= self.min_samples and i not in new]
+        if not cand:
+            return
+        Xc, Cc = self.coords(cand)
+        Cc = np.nan_to_num(Cc, nan=0.0)
+        is_obs = np.array([i in observed for i in cand])
+        floor = RIGID_FLOOR_M**2 * np.eye(3)
+        for j in new:
+            xj, Cj = self.coords([j])
+            r = Xc - xj[0]
+            S = Cc + np.nan_to_num(Cj[0], nan=0.0) + floor
+            d2 = np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+            inside = d2 <= REID_GATE
+            if inside.sum() != 1 or (inside & is_obs).any():
+                continue
+            i = cand[int(np.flatnonzero(inside)[0])]
+            self.alias[j] = i
+            del self.points[j]
 
     # --- frame management -------------------------------------------------------------------
     def _build_feat0(self, obs: dict[int, np.ndarray], t: float) -> bool:
@@ -470,6 +537,8 @@ class FeatureFrameTracker:
         self.bridged -= set(obs)          # measured from here on
         if self.bridges:
             self.bridges[-1]["closed"] = True
+        if self.reidentify:
+            self._reidentify_new(set(obs) - outliers)
 
     def to_json(self, assumed_com_feat0: np.ndarray | None) -> dict:
         """feature_map.json content."""
@@ -481,4 +550,5 @@ class FeatureFrameTracker:
                                for i, m in sorted(self.points.items())},
             "reframes": [{"t": f.t, "ids": list(f.ids)} for f in self.frames[1:]],
             "bridges": [{"t": b["t"], "ids": list(b["ids"])} for b in self.bridges],
+            "aliases": {str(j): i for j, i in sorted(self.alias.items())},
         }

@@ -200,7 +200,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         kf=kf, rotation=rot, initial_frame_ids=init_ids,
                         reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
                         com_prior=com_prior, com_depth_over_width=depth,
-                        omega_init_frames=n_omega)
+                        omega_init_frames=n_omega,
+                        reidentify=method == "rigid" and est.reidentify_mapped)
     return BackEnd(cfg)
 
 

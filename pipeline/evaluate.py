@@ -977,7 +977,8 @@ def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
     frame_of_t = {round(float(t), 6): k for k, t in enumerate(s.t)}
     out = np.full((len(s.t), 3), np.nan)
     t_m = np.round(run.meas["t"], 6)
-    ids = run.meas["id"].astype(int)
+    alias = {int(j): int(i) for j, i in (run.fmap.get("aliases") or {}).items()}
+    ids = np.array([alias.get(i, i) for i in run.meas["id"].astype(int)], dtype=int)
     p_cam = np.column_stack([run.meas[f"{c}_cam"] for c in AXES])
     rho_i = p_cam @ R_cam_from_chs + p_cam_chs                       # eq. (16), chs ≈ lvlh
     for t in np.unique(t_m):
@@ -1008,6 +1009,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                    ("wall_s", "render_s", "front_end_s", "estimation_s")},
         "paper": PAPER,
         "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
+                  # new track ids the back end took for a lost mapped point (re-identified)
+                  "n_reidentified_ids": len(run.fmap.get("aliases") or {}),
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
                       np.isfinite(s.truth.R_feat0_from_body)) else None)},
         # filters the back end stopped (covariance no longer PD): name -> {t, error}

@@ -247,6 +247,9 @@ class EstimationConfig(_Model):
     # rendered mode's own choices (image-derived points: short tracks, noise per frame)
     attitude_method_rendered: Literal["triad", "quest", "rigid"] = "rigid"
     measurement_noise_rendered: Literal["paper", "propagated"] = "propagated"
+    # "rigid" attitude only: a new feature id whose averaged coordinates coincide with a
+    # lost mapped point is taken for that point (estimators/feature_frame.py)
+    reidentify_mapped: bool = True
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None
     kf: KFConfig

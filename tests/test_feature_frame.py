@@ -169,3 +169,55 @@ def test_rigid_method_needs_no_three_particular_points():
     e = np.rad2deg(np.array(errs))
     assert np.abs(e).max() < 0.25
     assert np.abs(e[:10].mean(0) - e[-10:].mean(0)).max() < 0.08
+
+
+def test_reidentify_gives_a_new_id_on_a_lost_mapped_point_that_points_id():
+    """Method "rigid" with reidentify: point 5 leaves for 5 frames and comes back as id 100
+    (a front end that lost its track); once id 100 has REID_SAMPLES samples it is taken for
+    point 5 (alias, its own samples dropped) and later frames measure with 5's averaged
+    coordinates.  A point at a new place (id 200) keeps its id; two lost points both
+    inside the gate make it ambiguous; an alias whose point is seen in the same frame is
+    dropped."""
+    from scipy.spatial.transform import Rotation
+    from estimators.feature_frame import REID_SAMPLES
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-1.0, 1.0, (14, 3))
+    X[12] = [1.4, 1.4, 0.0]                                      # id 200's point: new
+    c = np.array([0.0, 0.0, 10.0])
+    w = np.deg2rad([3.0, 2.0, 1.0])
+    R = lambda t: Rotation.from_rotvec(w * t).as_matrix()        # noqa: E731
+
+    def run(X, lost, n_frames):
+        tr = FeatureFrameTracker(method="rigid", reidentify=True)
+        for k in range(n_frames):
+            t = 0.1 * k
+            ids = [i for i in range(12) if k < 10 or i not in lost]
+            raw = list(ids)
+            if k >= 15:
+                ids = ids + [5, 12]
+                raw = raw + [100, 200]
+            f = _cloud_frame(t, np.array(ids), X, R(t), c, 0.001, rng)
+            f = StereoFrame(t=t, ids=np.array(raw), p_cam=f.p_cam, cov_cam=f.cov_cam)
+            assert tr.process(tr.canonical(f)) is not None
+        return tr
+
+    tr = run(X, {5}, 15 + REID_SAMPLES)
+    assert tr.alias == {100: 5} and 100 not in tr.points and 200 in tr.points
+    n5 = tr.points[5].n
+    f = tr.canonical(StereoFrame(t=9.0, ids=np.array([1, 100]), p_cam=np.zeros((2, 3)),
+                                 cov_cam=np.tile(np.eye(3), (2, 1, 1))))
+    assert list(f.ids) == [1, 5]
+    assert tr.to_json(None)["aliases"] == {"100": 5}
+    t = 1.5 + 0.1 * REID_SAMPLES
+    tr.process(tr.canonical(StereoFrame(t=t, ids=np.array([0, 1, 2, 3, 100]),
+                                        p_cam=X[[0, 1, 2, 3, 5]] @ R(t).T + c,
+                                        cov_cam=np.tile(1e-6 * np.eye(3), (5, 1, 1)))))
+    assert tr.points[5].n == n5 + 1                              # 100's sample went to 5
+    both = StereoFrame(t=9.0, ids=np.array([5, 100]), p_cam=np.zeros((2, 3)),
+                       cov_cam=np.tile(np.eye(3), (2, 1, 1)))
+    assert sorted(tr.canonical(both).ids) == [5, 100] and tr.alias == {}
+    # a second lost point 4 mm from point 5: two candidates, no alias
+    X2 = X.copy()
+    X2[6] = X2[5] + [0.004, 0.0, 0.0]
+    tr = run(X2, {5, 6}, 15 + REID_SAMPLES)
+    assert tr.alias == {} and 100 in tr.points
