@@ -303,3 +303,34 @@ def test_epipolar_offset_finds_a_biased_right_vertex(rig):
     dirs, gain = rect.epipolar_direction(uv_r, "right")
     np.testing.assert_allclose(dirs, e, atol=1e-6)                      # parallel rig
     np.testing.assert_allclose(gain, 1.0, atol=1e-6)
+
+
+def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig):
+    from dataclasses import replace
+
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    rng = np.random.default_rng(3)
+    g = rng.uniform(0.2, 0.8, (512, 512)).astype(np.float32)
+    pts = {i: [0.1 * i, 0.05 * i, 10.0] for i in range(4)}
+
+    def setup(cfg):
+        fe = FrontEnd(rig.to_json(), cfg)
+        for i, p in pts.items():
+            fe.map.add_or_update(i, np.array(p), np.eye(3) * 1e-6, np.eye(3), np.zeros(3))
+        n = 10_000                            # long histories: this frame's sample is noise
+        dv = {0: 0.0, 1: 0.0, 2: 0.5, 3: 0.9}  # mean rectified row difference [px]
+        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
+                            uv_r=np.array([180.0 + 20 * i, 250.0]), inlier_frames=9,
+                            m2_now=1.0, ncc_sum=0.99 * n, ncc_n=n, dv_sum=dv[i] * n)
+                     for i in range(4)]
+        fe._inlier_now = set(range(4))
+        fe._n_fits = 10
+        return fe
+
+    fe = setup(FrontEndConfig())
+    frame, _ = fe._emit(0.0, g, g)
+    assert list(frame.ids) == [0, 1, 2] and fe.timing.counters["emit_fallback"] == 1
+    fe = setup(replace(FrontEndConfig(), emit_min_points=0))
+    frame, _ = fe._emit(0.0, g, g)
+    assert list(frame.ids) == [0, 1] and fe.timing.counters["emit_fallback"] == 0

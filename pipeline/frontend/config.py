@@ -153,6 +153,10 @@ class FrontEndConfig:
                                          # not rigid 635 -> 257), 21.5 -> 16.3 pts/frame,
                                          # gap 2, 2 -> 5 frames < 3 points; the speckled
                                          # 1200-1500: 5.62 -> 3.40 %, not yet 1 %
+    emit_min_points: int = 3             # when fewer pass the NCC, offset and row gates, the
+                                         # rigid-fit inliers nearest to passing them make up
+                                         # this many (a gap is worse for the filters than a
+                                         # frame with one doubtful point; 0: never)
     offset_search_px: float = 1.5        # that offset is searched in +-this [px] ...
     offset_step_px: float = 0.25         # ... on this grid, then a parabola through the peak
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped

@@ -95,7 +95,8 @@ class Timing:
     counters: dict = field(default_factory=lambda: {"reidentified": 0, "new_tracks": 0,
                                                     "dropped_outliers": 0, "map_resets": 0,
                                                     "dropped_drifting": 0, "lost_klt": 0,
-                                                    "lost_refine": 0, "klt_fallback": 0})
+                                                    "lost_refine": 0, "klt_fallback": 0,
+                                                    "emit_fallback": 0})
 
     def per_frame(self) -> dict[str, float]:
         n = max(self.frames, 1)
@@ -451,12 +452,24 @@ class FrontEnd:
                 tr.ncc_n += 1
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
         off_max, dv_max = cfg.emit_offset_max_px, cfg.emit_dv_max_px    # not scaled (noise)
-        out = [tr for tr in self.tracks
-               if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-               and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate
-               and tr.ncc_sum >= cfg.emit_ncc_min * tr.ncc_n
-               and abs(tr.offset_sum) <= off_max * tr.ncc_n
-               and abs(tr.dv_sum) <= dv_max * tr.ncc_n]
+        rigid = [tr for tr in self.tracks
+                 if tr.seen and tr.id in self._inlier_now and tr.id in self.map
+                 and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate]
+
+        def excess(tr: _Track) -> float:
+            """How far the track's means miss the appearance gates [-, px] (0: passes)."""
+            n = tr.ncc_n
+            return max(0.0, cfg.emit_ncc_min - tr.ncc_sum / n,
+                       abs(tr.offset_sum) / n - off_max, abs(tr.dv_sum) / n - dv_max)
+
+        out = [tr for tr in rigid if excess(tr) == 0.0]
+        if len(out) < cfg.emit_min_points <= len(rigid):
+            # too few for an attitude: rather than a gap, make up emit_min_points with the
+            # rigid-fit inliers nearest to passing the appearance gates (the back end's
+            # rigid gate still tests them against its map)
+            rest = sorted((tr for tr in rigid if excess(tr) > 0.0), key=excess)
+            out += rest[:cfg.emit_min_points - len(out)]
+            self.timing.counters["emit_fallback"] += 1
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)
