@@ -334,3 +334,33 @@ def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig
     fe = setup(replace(FrontEndConfig(), emit_min_points=0))
     frame, _ = fe._emit(0.0, g, g)
     assert list(frame.ids) == [0, 1] and fe.timing.counters["emit_fallback"] == 0
+
+
+def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detections(rig):
+    """FrontEnd._reidentify with 2000 lost mapped points out of the image and three in it:
+    the detection pair at a lost point's predicted pixels gets its id back; a point with two
+    detections within two gates, or one predicted within two gates of another, does not."""
+    from dataclasses import replace
+
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.detect import Corners
+    fe = FrontEnd(rig.to_json(), replace(FrontEndConfig(), reid_ncc_min=-1.0))
+    far = np.column_stack([np.linspace(-30, 30, 2000), np.full(2000, 30.0), np.full(2000, 10.0)])
+    pts = {**{1000 + i: p for i, p in enumerate(far)},              # out of view
+           1: [0.3, 0.2, 10.0], 2: [-0.4, -0.3, 10.0],
+           3: [0.1, -0.5, 10.0], 4: [0.1 + 0.002, -0.5, 10.0]}       # 3, 4: 1 px apart
+    for i, p in pts.items():
+        fe.map.add_or_update(i, np.asarray(p, float), np.eye(3) * 1e-6, np.eye(3), np.zeros(3))
+    fe._pose = (np.eye(3), np.zeros(3))
+    P = np.array([pts[1], pts[2], pts[3]])
+    uvl, uvr = rig.project(P, "left")[0], rig.project(P, "right")[0]
+    uvl = np.vstack([uvl, uvl[1] + [1.0, 0.0]])                      # point 2: two detections
+    uvr = np.vstack([uvr, uvr[1] + [1.0, 0.0]])
+    g = np.full((rig.height, rig.width), 0.5, np.float32)
+    cl = Corners(uv=uvl, sigma_px=np.full(len(uvl), 0.3))
+    cr = Corners(uv=uvr, sigma_px=np.full(len(uvr), 0.3))
+    claimed_l, claimed_r = np.zeros(len(uvl), bool), np.zeros(len(uvr), bool)
+    fe._reidentify(g, g, cl, cr, claimed_l, claimed_r)
+    assert [tr.id for tr in fe.tracks] == [1]
+    np.testing.assert_allclose(fe.tracks[0].uv_l, uvl[0])
+    assert claimed_l.tolist() == [True, False, False, False]

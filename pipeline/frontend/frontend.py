@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from estimators.stereo_frame import StereoFrame
 from pipeline.frontend.config import FrontEndConfig
@@ -377,7 +378,21 @@ class FrontEnd:
         vis = self.rig.in_image(uvl, zl, 2.0) & self.rig.in_image(uvr, zr, 2.0)
         gate = cfg.px(cfg.reid_gate_px, W)
         half = cfg.win(cfg.ncc_half_window_px, W)
-        for k in np.flatnonzero(vis):
+        # the map keeps every point it ever learnt (thousands late in a 300 s run): a k-d
+        # tree pre-selects the predictions that can pass the tests below (unique, and an
+        # unclaimed detection within the gate in both images — claims made in the loop only
+        # remove detections), with a 1e-9 margin so that it never drops one the loop's own
+        # exact tests would keep; the loop then runs for those only
+        kv = np.flatnonzero(vis)
+        free_l, free_r = cl.uv[~claimed_l], cr.uv[~claimed_r]
+        if len(kv) == 0 or len(free_l) == 0 or len(free_r) == 0:
+            return
+        n_near = cKDTree(uvl[kv]).query_ball_point(uvl[kv], 2 * gate * (1 - 1e-9),
+                                                   return_length=True)
+        kv = kv[n_near <= 1]
+        kv = kv[(cKDTree(free_l).query(uvl[kv])[0] <= gate * (1 + 1e-9))
+                & (cKDTree(free_r).query(uvr[kv])[0] <= gate * (1 + 1e-9))]
+        for k in kv:
             # unique: no other mapped point predicted within two gates
             others = np.linalg.norm(uvl[vis] - uvl[k], axis=1)
             if np.sum(others < 2 * gate) > 1:
