@@ -92,17 +92,23 @@ def test_ids_matches_and_points_agree_with_truth(sequence):
 
 def test_emission_gates_reject_points(sequence):
     """The emission gates act: an NCC gate above 1, an emission χ² gate of 0 and negative
-    bounds on the mean epipolar patch offset and row difference emit nothing; one rigid
+    bounds on the mean epipolar patch offset and row difference emit nothing without the
+    fallback (emit_min_points = 0); with it the appearance gates leave exactly three points
+    in a frame that has them (the χ² gate, a rigid-fit test, still nothing); one rigid
     check at start-up (n_confirm_startup = 1) emits from frame 2 on."""
     rig, frames = sequence
     fe = FrontEnd(rig.to_json(), replace(FrontEndConfig(), n_confirm_startup=1))
     emitted = [len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]]
     assert emitted[0] == emitted[1] == 0 and all(e >= 3 for e in emitted[2:]), emitted
-    base = FrontEndConfig()
-    for cfg in (replace(base, emit_ncc_min=1.01), replace(base, emit_gate=0.0),
-                replace(base, emit_offset_max_px=-1.0), replace(base, emit_dv_max_px=-1.0)):
-        fe = FrontEnd(rig.to_json(), cfg)
-        assert sum(len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]) == 0
+    for fallback in (0, 3):
+        base = replace(FrontEndConfig(), emit_min_points=fallback)
+        for cfg, most in ((replace(base, emit_ncc_min=1.01), fallback),
+                          (replace(base, emit_gate=0.0), 0),
+                          (replace(base, emit_offset_max_px=-1.0), fallback),
+                          (replace(base, emit_dv_max_px=-1.0), fallback)):
+            fe = FrontEnd(rig.to_json(), cfg)
+            n = [len(fe.process(t, L, R)[0].ids) for t, L, R, _ in frames[:5]]
+            assert all(k in (0, most) for k in n) and (most == 0 or most in n), (cfg, n)
 
 
 def test_front_end_is_built_without_truth(sequence, tmp_path, monkeypatch):
