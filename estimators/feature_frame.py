@@ -210,12 +210,13 @@ class FeatureFrameTracker:
         frames later (512² render: median 11 frames between two ids of one corner, 12.7 mm
         between their averaged coordinates); mapped afresh, every such generation of ids
         adds its own attitude error and the map drifts.  When a new id has
-        ``min_samples`` samples, the mapped point it coincides with is taken for the same
+        ``REID_SAMPLES`` samples, the mapped point it coincides with is taken for the same
         feature: Mahalanobis² of the two averaged coordinates (both sample covariances of
-        the mean, ``RIGID_FLOOR_M``) within ``RIGID_GATE``, for exactly one mapped point
+        the mean, ``RIGID_FLOOR_M``) within ``REID_GATE``, for exactly one mapped point
         with ``min_samples`` samples that is not observed now, and no observed one (the
         new id might be a second track on a visible point).  The new id's samples are
-        dropped; from the next frame on its observations are that point's (eqs. 4-5)."""
+        dropped; from the next frame on its observations are that point's (eqs. 4-5).
+        observed : the ids of this frame that were mapped (rigid-fit inliers)."""
         new = [j for j in observed if j in self.points and self.points[j].n == REID_SAMPLES
                and j not in self.bridged and j not in self.alias.values()]
         if not new:
