@@ -1034,6 +1034,9 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                             "point_err_rms_mm": float(1e3 * np.sqrt(np.mean(d ** 2)))}
     if run.mode == "rendered" and run.labels is not None and run.meas is not None:
         m["front_end"] = front_end_metrics(run, assoc)
+        fe_file = Path(run.run_dir) / "front_end.json"
+        if fe_file.exists():             # the front end's own bookkeeping (pipeline/rendered.py)
+            m["front_end"]["bookkeeping"] = json.loads(fe_file.read_text())
     if run.warnings:
         m["warnings"] = sorted(set(run.warnings))
     return m

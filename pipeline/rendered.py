@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import sensor as snr
+from pipeline.io import write_json
 from pipeline.frontend import FrontEnd
 from pipeline.render_run import iter_render
 from pipeline.synthetic import FrameRecord
@@ -59,6 +60,12 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
         frames.close()
         bar.close()
     log(f"front end: {np.mean([len(r.frame.ids) for r in records]):.1f} points per frame")
+    if front_end is not None:
+        # the front end's bookkeeping (tracks started, lost, re-identified, dropped, emission
+        # fallbacks) and its time per stage: evaluate.compute_metrics puts them in metrics.json
+        write_json(run_dir / "front_end.json",
+                   {"counters": dict(front_end.timing.counters),
+                    "per_pair_s": front_end.timing.per_frame()})
     steady = [f.render_s for f in rendered[1:]]
     timing = {"render_s": float(sum(f.render_s for f in rendered)), "front_end_s": t_front,
               "front_end_s_per_pair": t_front / max(len(records), 1),

@@ -400,6 +400,11 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             "(self-shadow or eclipse; lit only by Earthshine) and frames in eclipse.\n\n"
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
             if lrows else "")
+    bk = (fe.get("bookkeeping") or {}).get("counters") or {}
+    btext = ("\nFront-end bookkeeping (front_end.json): " + ", ".join(
+        f"{k.replace('_', ' ')} {v}" for k, v in bk.items())
+        + f"; ids the back end took for a lost mapped point: "
+        f"{_get(m, 'frame.n_reidentified_ids')}.\n" if bk else "")
     return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
             f"Pixel error, match rate and triangulation error: detections associated with "
             f"labelled model corners within {fe.get('association_tol_px')} px.  False "
@@ -410,7 +415,7 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
             f"{fe.get('n_points', '—')}).\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
-            + ltab + "\n")
+            + ltab + btext + "\n")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,
