@@ -217,8 +217,9 @@ class FeatureFrameTracker:
         new id might be a second track on a visible point).  The new id's samples are
         dropped; from the next frame on its observations are that point's (eqs. 4-5).
         observed : the ids of this frame that were mapped (rigid-fit inliers)."""
+        targets = set(self.alias.values())
         new = [j for j in observed if j in self.points and self.points[j].n == REID_SAMPLES
-               and j not in self.bridged and j not in self.alias.values()]
+               and j not in self.bridged and j not in targets]
         if not new:
             return
         cand = [i for i, m in self.points.items() if m.n >= self.min_samples and i not in new]

@@ -198,8 +198,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
     """Synthetic Monte Carlo: average NEES/NIS of KF, EKF, UKF against 95 % χ² bands.
 
     Each seed draws new measurement noise; with --initial drawn (default) also a new
-    initial estimation error e ~ N(0, P0) of every filter.  Resumable: seeds whose run
-    directory is complete are not run again."""
+    initial estimation error e ~ N(0, P0) of every filter (the inertia ratios conditioned
+    on a rigid body).  Resumable: seeds whose run directory is complete are not run again."""
     from pipeline.montecarlo import monte_carlo
     from pipeline.run import run_scenario
     from tqdm import tqdm

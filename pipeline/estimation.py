@@ -36,7 +36,7 @@ from estimators.stereo_frame import ChaserPose, StereoFrame
 from pipeline.io import atomic_path, write_csv, write_json
 from pipeline.rig import StereoRig
 from pipeline.truth import Truth
-from scenes.config import Scenario
+from scenes.config import Scenario, ScenarioError
 
 _AX = "xyz"
 _RATIOS = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
@@ -96,7 +96,8 @@ def drawn_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarr
     """Monte Carlo harness only (``montecarlo.initial_estimate = "drawn"``, synthetic mode):
     the truth at frame k0 plus an initial estimation error drawn from each filter's own P0,
     x̂0 = x0_true + e, e ~ N(0, P0) (Bar-Shalom §5.4.2: a NEES test needs the initial error
-    distributed as the filter's initial covariance says).
+    distributed as the filter's initial covariance says) — except the inertia ratios' e_I,
+    drawn from N(0, P_II) conditioned on a rigid body (see below).
 
     This is the evaluation harness constructing a statistically valid test, not an
     estimator reading the truth: a normal run uses :func:`synthetic_initial_state` (the
@@ -137,6 +138,14 @@ def drawn_initial_state(scn: Scenario, truth: Truth, R_feat0_from_body: np.ndarr
         q_tgt_from_eci=quat_mul(quat_from_rotvec(e_rot[0:3]), q_true),
         omega_tgt=R_feat0_from_body @ truth.omega_body[k0] + e_rot[3:6],
         inertia_ratios=ratios_true + e_rot[6:11])
+
+
+def refuse_drawn_outside_synthetic(scn: Scenario, mode: str) -> None:
+    """ScenarioError unless the Monte Carlo "drawn" start is asked for in synthetic mode
+    only: it draws the initial error around the truth, which rendered mode never sees."""
+    if mode != "synthetic" and scn.montecarlo.initial_estimate == "drawn":
+        raise ScenarioError("montecarlo.initial_estimate = 'drawn' draws the initial error "
+                            "around the truth: synthetic mode only")
 
 
 def attitude_and_noise(scn: Scenario, mode: str) -> tuple[str, str]:
@@ -190,9 +199,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
             s0 = drawn_initial_state(scn, truth, R_f0_b, k0, rng)
         else:
             s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
-    elif scn.montecarlo.initial_estimate == "drawn":
-        raise ValueError("montecarlo.initial_estimate = 'drawn' draws the initial error "
-                         "around the truth: synthetic mode only")
+    else:
+        refuse_drawn_outside_synthetic(scn, mode)
     method, noise = attitude_and_noise(scn, mode)
     h_att = est.kf.h_attitude_rendered if mode == "rendered" else est.kf.h_attitude
     cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,

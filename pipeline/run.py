@@ -74,10 +74,8 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     run_dir = Path(run_dir)
     t_start = time.perf_counter()
     scn = resolve(scn, mode, source)
-    if mode == "rendered" and scn.montecarlo.initial_estimate == "drawn":
-        # refused before anything is rendered or written (build_back_end refuses it too)
-        raise ScenarioError("montecarlo.initial_estimate = 'drawn' draws the initial error "
-                            "around the truth: synthetic mode only")
+    from pipeline.estimation import refuse_drawn_outside_synthetic
+    refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     check_resumable(scn, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, run_dir)

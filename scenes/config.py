@@ -334,8 +334,8 @@ class MonteCarloConfig(_Model):
     initial errors (estimation.kf.*_err0, estimation.rotation.*_err0, b0_mm, the spherical
     inertia guess), the same in every seed; "drawn" — the harness draws the initial
     estimation error per seed from each filter's own P0, x̂0 = x0_true + e, e ~ N(0, P0)
-    (pipeline/estimation.py ``drawn_initial_state``), the textbook NEES test (Bar-Shalom
-    §5.4.2).  Either way only the synthetic harness reads the truth for this; rendered mode
+    (pipeline/estimation.py ``drawn_initial_state``; the inertia ratios conditioned on a
+    rigid body), the textbook NEES test (Bar-Shalom §5.4.2).  Either way only the synthetic harness reads the truth for this; rendered mode
     refuses "drawn".
     """
     initial_estimate: Literal["paper", "drawn"] = "paper"
