@@ -22,10 +22,13 @@ Measurement noise, ``noise_mode``:
       R_z = J Σ_p Jᵀ + C (Σ_i Cov(X̂_i)) Cᵀ / n², the last term the scatter of the averaged
       coordinates (eq. 5) treated as white — it is in fact a slowly varying bias.
       The frozen error of a re-established frame (eq. 10) is not in R: it is reported as a
-      consider covariance, for the EKF/UKF (:func:`chain_consider_covariance`) and for the
-      KF, whose b absorbs it through the lever arm r̄ + b (the sensitivity S = ∂x̂/∂δ is
-      carried through every predict and update, :func:`kf_chain_sensitivity_update`,
-      :func:`kf_chain_consider_covariance`).  Not modelled: CoM-model errors.
+      consider covariance, for the EKF/UKF (:func:`chain_consider_covariance`: its rotation
+      δ) and for the KF, whose b absorbs δ and the frozen origin's error η_o (the map
+      restarts in the chain's frame, ``remap_after_reframe``, so z − H x = C [η_o +
+      δ × (X_o − o_r + b)]; the sensitivity S = ∂x̂/∂(δ, η_o) is carried through every
+      predict and update, :func:`kf_chain_residual_jacobian`,
+      :func:`kf_chain_sensitivity_update`, :func:`kf_chain_consider_covariance`).
+      Not modelled: CoM-model errors.
 
 KF gain, ``kf_h_attitude`` (propagated mode; paper mode keeps eq. 17 as written):
   "measured"  — H = [I, 0, −Ĉ] with this frame's measured attitude Ĉ = C (I + [θ×]) in the
@@ -166,6 +169,9 @@ class BackEndConfig:
         propagated noise mode only, paper mode always uses the measured one)
     reidentify : attitude method "rigid" only: a new feature id that lands on one lost
         mapped point takes that point's id (``FeatureFrameTracker.canonical``)
+    remap_after_reframe : methods "triad"/"quest": a reframe restarts the averaged
+        coordinates in the new chain's frame (``FeatureFrameTracker._restart_map``); the
+        KF's chain sensitivity follows (:func:`kf_chain_residual_jacobian`)
     """
 
     n_rad_s: float
@@ -184,6 +190,7 @@ class BackEndConfig:
     com_depth_over_width: float = 1.0
     kf_h_attitude: Literal["measured", "predicted"] = "measured"
     reidentify: bool = False
+    remap_after_reframe: bool = True
 
 
 @dataclass(frozen=True)
@@ -215,26 +222,44 @@ class StepEstimate:
 
 def kf_chain_sensitivity_update(S: np.ndarray, K: np.ndarray, H: np.ndarray,
                                 M: np.ndarray) -> np.ndarray:
-    """S⁺ (9, 3) = (I − K H) S + K M: the sensitivity ∂x̂/∂δ of the KF estimate to a frozen
-    frame-chain error δ (rad, feat0 = tgt axes) after an update with gain K (9, 3) and
-    H (3, 9); between updates S ← Φ S (eq. 24).  M (3, 3) = ∂(z − H x)/∂δ at the true x.
-
-    With the chain's C' = C exp([δ×]) ≈ C (I + [δ×]) in z = C' r̄ − ρ̄_i (eq. 17) and in
-    H = [I, 0, −C'] (measured, or predicted by a rotational filter that converged to C'):
-    z − H x = C [δ×](r̄ + b), i.e. M = −C [(r̄ + b)×] (0 while the frame is Σf,0 itself).
-    Its fixed point H S = M is S = [0; 0; [(r̄ + b)×]]: b converges to b + [(r̄ + b)×] δ with
-    ρ untouched (a constant in tgt axes is what b is); before that — b along the spin axis
-    converges over minutes (notes §2) — part of the offset sits in ρ, which S tracks."""
+    """S⁺ (9, p) = (I − K H) S + K M: the sensitivity ∂x̂/∂φ of the KF estimate to a frozen
+    frame-chain error φ after an update with gain K (9, 3) and H (3, 9); between updates
+    S ← Φ S (eq. 24).  M (3, p) = ∂(z − H x)/∂φ at the true x
+    (:func:`kf_chain_residual_jacobian`: φ = (δ, η_o), p = 6).  Example, δ alone (rad,
+    feat0 = tgt axes), a map in the true frame: with the chain's C' = C exp([δ×]) in
+    z = C' r̄ − ρ̄_i (eq. 17) and in H = [I, 0, −C'] (measured, or predicted by a rotational
+    filter that converged to C'), z − H x = C [δ×](r̄ + b), i.e. M = −C [(r̄ + b)×] (0 while
+    the frame is Σf,0 itself).  Its fixed point H S = M is S = [0; 0; [(r̄ + b)×]]: b
+    converges to b + [(r̄ + b)×] δ with ρ untouched (a constant in tgt axes is what b is);
+    before that — b along the spin axis converges over minutes (notes §2) — part of the
+    offset sits in ρ, which S tracks."""
     return (np.eye(9) - K @ H) @ S + K @ M
 
 
-def kf_chain_consider_covariance(S: np.ndarray, chain_cov: np.ndarray) -> np.ndarray:
-    """(9, 9) KF consider covariance S chain_cov Sᵀ [m², (m/s)², m²] of a frozen frame-chain
-    error δ ~ N(0, chain_cov) (FrameDefinition.chain_cov, rad²) with the sensitivity S (9, 3)
-    of :func:`kf_chain_sensitivity_update`.  Schmidt consider term like
-    :func:`chain_consider_covariance`: reported with the estimate, never fed back (δ is a
+def kf_chain_residual_jacobian(C: np.ndarray, lever_m: np.ndarray,
+                               remapped: bool) -> np.ndarray:
+    """M (3, 6) = ∂(z − H x)/∂(δ, η_o) of eq. (17) on a re-established frame whose frozen
+    pose has the rotation error δ [rad] (FrameDefinition.chain_cov) and the origin error η_o
+    [m] (its ``origin_cov``), tgt = feat0 axes, C = C_t^o.
+
+    remapped (``FeatureFrameTracker._restart_map``): the points are mapped through the
+    chain, X' = exp(−[δ×])(X − X_o) + X_o + η_o, so C' X' = C (X − X_o + exp([δ×])(X_o +
+    η_o)) and, with C' in H as well, z − H x = C [η_o + δ × (X_o − o_r + b)]:
+    M = [−C [lever×], C] with lever = X_o − o_r + b (``lever_m``) — the same for every
+    point, a constant in tgt axes that b absorbs.
+    Not remapped (averages kept from before the reframe, in the true frame): z − H x =
+    C [δ × (r̄ + b)], M = [−C [lever×], 0] with lever = r̄ + b — exact only while the old
+    samples dominate (the mixture drifts: notes §12)."""
+    return np.hstack([-C @ skew(lever_m), C if remapped else np.zeros((3, 3))])
+
+
+def kf_chain_consider_covariance(S: np.ndarray, phi_cov: np.ndarray) -> np.ndarray:
+    """(9, 9) KF consider covariance S Σ_φ Sᵀ [m², (m/s)², m²] of a frozen frame-chain error
+    φ ~ N(0, Σ_φ) (``FrameDefinition.consider_cov``: δ [rad], η_o [m]) with the sensitivity
+    S (9, 6) of :func:`kf_chain_sensitivity_update`.  Schmidt consider term like
+    :func:`chain_consider_covariance`: reported with the estimate, never fed back (φ is a
     bias that no measurement reveals, not white noise for R_kf)."""
-    P = S @ chain_cov @ S.T
+    P = S @ phi_cov @ S.T
     return 0.5 * (P + P.T)
 
 
@@ -276,7 +301,8 @@ class BackEnd:
         self.cfg = cfg
         self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids,
                                            method=cfg.attitude_method,
-                                           reidentify=cfg.reidentify)
+                                           reidentify=cfg.reidentify,
+                                           remap_after_reframe=cfg.remap_after_reframe)
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
         r = cfg.rotation
@@ -425,10 +451,13 @@ class BackEnd:
                                           used, self.P_bb, b0=self.b0)
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
             M = None
-            if self.tracker.current is not None and self.tracker.current.k > 0 and not rigid:
-                # a re-established frame: z − H x = −C [(r̄ + b)×] δ (chain error δ)
+            fr = self.tracker.current
+            if fr is not None and fr.k > 0 and not rigid:
+                # a re-established frame: z − H x = M (δ, η_o), its frozen pose error
                 b_hat = self.b0 if self.kf is None else self.kf.x[6:9]
-                M = -C @ skew(r.mean(axis=0) + b_hat)
+                remapped = self.tracker.remap_after_reframe
+                arm = fr.origin_feat0 - self.assumed_com if remapped else r.mean(axis=0)
+                M = kf_chain_residual_jacobian(C, arm + b_hat, remapped)
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
@@ -443,7 +472,7 @@ class BackEnd:
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, fr.chain_cov)
             if self.kf is not None and self._kf_S is not None:
-                Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.chain_cov)
+                Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.consider_cov())
         return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
                             ukf_P_consider=Pc["ukf"], kf_P_consider=Pc["kf"],
                             frame_k=-1 if m is None else m.frame_k,
@@ -510,9 +539,9 @@ class BackEnd:
         """KF update on eq. (17); initialises on the first call.  Returns NIS (3 dof).
 
         C : the measured C_t^o of the innovation's H; C_gain : the C_t^o of the gain and
-        covariance update (the predicted attitude, ``kf_h_attitude``), None for C; M : (3, 3)
-        ∂(z − H x)/∂δ of the frame chain's error, or None (no re-established frame): carries
-        the sensitivity S (kf_chain_sensitivity_update).
+        covariance update (the predicted attitude, ``kf_h_attitude``), None for C; M : (3, 6)
+        ∂(z − H x)/∂(δ, η_o) of the frame chain's error, or None (no re-established frame):
+        carries the sensitivity S (kf_chain_sensitivity_update).
         """
         if "kf" in self.failed:
             return np.nan
@@ -528,14 +557,14 @@ class BackEnd:
                 P0[6:, 6:] = 0.0
                 P0 = P0 + J @ self.P_bb @ J.T
             self.kf = KFState(t=t, x=x0, P=P0)
-            self._kf_S = np.zeros((9, 3))
+            self._kf_S = np.zeros((9, 6))
         kf = self.kf
         out = self._guarded("kf", t, lambda: self.kf_filter.update(
             kf, z, C, R_kf, R_lvlh_from_tgt_gain=C_gain))
         if out is not None:
             H = measurement_matrix(C if C_gain is None else C_gain)      # the gain's H
             self._kf_S = kf_chain_sensitivity_update(
-                self._kf_S, out[1].K, H, np.zeros((3, 3)) if M is None else M)
+                self._kf_S, out[1].K, H, np.zeros((3, 6)) if M is None else M)
         self.kf = None if out is None else out[0]
         return np.nan if out is None else out[1].nis
 
@@ -611,4 +640,4 @@ class BackEnd:
 
 __all__ = ["BackEnd", "BackEndConfig", "InitialState", "KFTuning", "RotationTuning",
            "StepEstimate", "NE", "chain_consider_covariance", "kf_chain_consider_covariance",
-           "kf_chain_sensitivity_update"]
+           "kf_chain_residual_jacobian", "kf_chain_sensitivity_update"]

@@ -58,8 +58,11 @@ class _Mapped:
     n: int = 0
     mean: np.ndarray = field(default_factory=lambda: np.zeros(3))
     m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    restart: bool = False      # the next sample starts the average again (_restart_map)
 
     def add(self, x: np.ndarray) -> None:
+        if self.restart:
+            self.n, self.mean, self.m2, self.restart = 0, np.zeros(3), np.zeros((3, 3)), False
         self.n += 1
         d = x - self.mean
         self.mean = self.mean + d / self.n
@@ -82,6 +85,11 @@ class FrameDefinition:
         for a re-established frame the error of eq. (10) from its three points' averaged
         coordinates (their scatter / n, a single sample counting as exact), plus the
         previous frame's (its points were mapped under that frame: an upper bound)
+    origin_cov : (3, 3) [m²] — covariance of the frozen origin's error η_o (the averaged
+        coordinates of the origin point when the frame was built, eq. 15), plus the
+        previous frame's; zero for Σf,0
+    chain_origin_cov : (3, 3) [rad·m] — Cov(δ, η_o) (δ depends on the origin point too),
+        plus the previous frame's
     """
 
     k: int
@@ -90,6 +98,13 @@ class FrameDefinition:
     origin_feat0: np.ndarray
     t: float
     chain_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    origin_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    chain_origin_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+    def consider_cov(self) -> np.ndarray:
+        """(6, 6) covariance of the frame's frozen pose error (δ [rad], η_o [m])."""
+        return np.block([[self.chain_cov, self.chain_origin_cov],
+                         [self.chain_origin_cov.T, self.origin_cov]])
 
 
 @dataclass(frozen=True)
@@ -147,11 +162,14 @@ class FeatureFrameTracker:
     initial_ids : (origin, x, plane) ids for Σf,0 or None (largest triangle)
     reframe_ids : ids for the first re-established frame or None (largest triangle)
     min_samples : how many averaged samples a point needs to help define a new frame
+    remap_after_reframe : methods "triad"/"quest": restart the averages at a reframe
+        (:meth:`_restart_map`)
     """
 
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
                  reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
-                 method: str = "triad", reidentify: bool = False):
+                 method: str = "triad", reidentify: bool = False,
+                 remap_after_reframe: bool = True):
         if method not in ("triad", "quest", "rigid"):
             raise ValueError(f"method must be 'triad', 'quest' or 'rigid', got {method!r}")
         if reidentify and method != "rigid":
@@ -169,6 +187,9 @@ class FeatureFrameTracker:
         self.bridges: list[dict] = []       # one entry per gap: t, ids
         self.reidentify = reidentify        # a new id on a lost mapped point takes its id
         self.alias: dict[int, int] = {}     # new id -> the mapped id it was found to be
+        # TRIAD/QUEST: a reframe restarts the averages in the new chain's frame
+        # (:meth:`_restart_map`); False averages across reframes (eq. 5 over all frames)
+        self.remap_after_reframe = remap_after_reframe
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -275,17 +296,39 @@ class FeatureFrameTracker:
             return False
         X, CX = self.coords(ids)
         R_feat0_from_featk = triad(*X)                                          # eq. (10)
-        chain = self._reframe_error_cov(X, CX) + self.current.chain_cov
-        self.frames.append(FrameDefinition(k=len(self.frames), ids=tuple(ids),
-                                           R_featk_from_feat0=R_feat0_from_featk.T,
-                                           origin_feat0=X[0].copy(), t=t, chain_cov=chain))
+        g = self._reframe_error_jacobian(X)
+        C_o = np.nan_to_num(CX[0], nan=0.0)
+        prev = self.current
+        self.frames.append(FrameDefinition(
+            k=len(self.frames), ids=tuple(ids), R_featk_from_feat0=R_feat0_from_featk.T,
+            origin_feat0=X[0].copy(), t=t,
+            chain_cov=self._reframe_error_cov(X, CX, g) + prev.chain_cov,
+            origin_cov=C_o + prev.origin_cov,
+            chain_origin_cov=g[:, 0:3] @ C_o + prev.chain_origin_cov))
+        if self.remap_after_reframe and self.method != "rigid":
+            self._restart_map()
         return True
 
+    def _restart_map(self) -> None:
+        """After a reframe, every point's average starts again with its next sample; until
+        then (the reframe's own frame, or a point out of view) the old average stands in.
+
+        Samples mapped from here on go through the new chain, i.e. into the frame
+        R_cam_from_feat0 = true · exp([δ×]) with the origin at the frozen ρ_{f,0}^{f,k}:
+        X' = exp(−[δ×]) (X − X_o) + X_o + η_o.  Averaged with the samples taken before
+        (true frame) the map would be a mixture whose share of old samples decays as 1/t —
+        a drifting offset of eq. (17) that the KF reads as ρ̇ and b (docs/estimation-notes
+        §12).  Restarted, the map lies in the chain's frame, the
+        residual of eq. (17) is the constant C [η_o + δ × (X_o − o_r + b)] from the next
+        frame on (the KF's sensitivity, BackEnd), and the frame is still held by the
+        coordinates it was built from (frozen in its FrameDefinition)."""
+        for m in self.points.values():
+            m.restart = True
+
     @staticmethod
-    def _reframe_error_cov(X: np.ndarray, CX: np.ndarray) -> np.ndarray:
-        """(3, 3) [rad²] covariance of δ (FrameDefinition.chain_cov) from the three points'
-        averaged coordinates X (3, 3) [m] with covariances CX (3, 3, 3) [m²] (NaN = 0):
-        G Σ Gᵀ with G (3, 9) = ∂δ/∂X by forward differences through eq. (10)."""
+    def _reframe_error_jacobian(X: np.ndarray) -> np.ndarray:
+        """G (3, 9) = ∂δ/∂X of eq. (10)'s frame error δ with respect to the three points'
+        feat0 coordinates X (3, 3) [m] (origin, x, plane), by forward differences [rad/m]."""
         pts = np.repeat(X[None], 10, axis=0)
         for j in range(3):
             for a in range(3):
@@ -293,8 +336,16 @@ class FeatureFrameTracker:
         R = triad(pts[:, 0], pts[:, 1], pts[:, 2])                 # R_feat0_from_featk (10,3,3)
         # R_cam_from_feat0' = R_cam_from_feat0 exp([δ×])  ⇒  exp([δ×]) = R₀ R_kᵀ
         dR = np.einsum("ij,klj->kil", R[0], R[1:])                        # R₀ R_kᵀ
-        g = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
-                      dR[:, 1, 0] - dR[:, 0, 1]], axis=0) / (2.0 * FD_STEP_M)  # (3, 9)
+        return np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                         dR[:, 1, 0] - dR[:, 0, 1]], axis=0) / (2.0 * FD_STEP_M)  # (3, 9)
+
+    @classmethod
+    def _reframe_error_cov(cls, X: np.ndarray, CX: np.ndarray,
+                           g: np.ndarray | None = None) -> np.ndarray:
+        """(3, 3) [rad²] covariance of δ (FrameDefinition.chain_cov) from the three points'
+        averaged coordinates X (3, 3) [m] with covariances CX (3, 3, 3) [m²] (NaN = 0):
+        G Σ Gᵀ with G (3, 9) = ∂δ/∂X (:meth:`_reframe_error_jacobian`, or ``g``)."""
+        g = cls._reframe_error_jacobian(X) if g is None else g
         S = np.zeros((9, 9))
         for j in range(3):
             S[3 * j:3 * j + 3, 3 * j:3 * j + 3] = np.nan_to_num(CX[j], nan=0.0)

@@ -173,7 +173,11 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                          ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta,
                          propagated_q_model=r.propagated_q_model,
                          inertia_q_gain=r.inertia_q_gain)
-    kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=est.kf.Q_diag, R_diag_m2=est.kf.R_diag_m2)
+    method, noise = attitude_and_noise(scn, mode)
+    Q_kf = est.kf.Q_diag
+    if mode == "synthetic" and noise == "propagated" and est.kf.Q_diag_propagated is not None:
+        Q_kf = est.kf.Q_diag_propagated
+    kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=Q_kf, R_diag_m2=est.kf.R_diag_m2)
     init_ids = reframe_ids = assumed = s0 = None
     # rendered mode: b prior from the extent of the mapped points (BackEnd module doc);
     # synthetic mode keeps the paper's P1,0.
@@ -201,7 +205,6 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
             s0 = synthetic_initial_state(scn, truth, R_f0_b, k0)
     else:
         refuse_drawn_outside_synthetic(scn, mode)
-    method, noise = attitude_and_noise(scn, mode)
     h_att = est.kf.h_attitude_rendered if mode == "rendered" else est.kf.h_attitude
     cfg = BackEndConfig(n_rad_s=mean_motion(scn), dt_s=scn.run.dt_s, rig=rig,
                         attitude_method=method, noise_mode=noise, kf_h_attitude=h_att,
@@ -209,7 +212,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         reframe_ids=reframe_ids, assumed_com_feat0_m=assumed, initial_state=s0,
                         com_prior=com_prior, com_depth_over_width=depth,
                         omega_init_frames=n_omega,
-                        reidentify=method == "rigid" and est.reidentify_mapped)
+                        reidentify=method == "rigid" and est.reidentify_mapped,
+                        remap_after_reframe=est.remap_after_reframe)
     return BackEnd(cfg)
 
 

@@ -212,6 +212,9 @@ class SyntheticConfig(_Model):
 class KFConfig(_Model):
     P0_diag: PosFloat
     Q_diag: NonNegFloat
+    # synthetic mode with propagated noise: Q1 in its place (None: Q_diag); rendered mode
+    # keeps Q_diag (docs/estimation-notes.md §12)
+    Q_diag_propagated: NonNegFloat | None = None
     R_diag_m2: PosFloat
     position_err0_mm: Vec3
     velocity_err0_mm_s: Vec3
@@ -250,6 +253,9 @@ class EstimationConfig(_Model):
     # "rigid" attitude only: a new feature id whose averaged coordinates coincide with a
     # lost mapped point is taken for that point (estimators/feature_frame.py)
     reidentify_mapped: bool = True
+    # "triad"/"quest": a re-established frame restarts the averaged coordinates, so that the
+    # map is learned in the frame the new chain measures in (estimators/feature_frame.py)
+    remap_after_reframe: bool = True
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None
     kf: KFConfig

@@ -128,6 +128,77 @@ def test_kf_chain_sensitivity_tracks_the_error_of_a_turned_frame():
     np.testing.assert_allclose(Pc, np.outer(e, e), atol=5e-3 * np.abs(np.outer(e, e)).max())
 
 
+def _run_with_injected_map_error(scn, truth, frames, eta):
+    """Back end over ``frames``; just before the reframe at 10 s the averaged coordinates of
+    points 2-6 are moved by eta {id: (3,)} [m] on the frame that triggers it.  Returns
+    ({t: KF x}, {t: KF chain sensitivity S}, frame Σf,1)."""
+    be = build_back_end(scn, truth, frames, "synthetic")
+    poses = chaser_poses(truth)
+    xs, Ss = {}, {}
+    for k, f in enumerate(frames):
+        if abs(f.t - 10.0) < 1e-9:        # the first frame without point 1
+            for i, d in eta.items():
+                be.tracker.points[i].mean = be.tracker.points[i].mean + d
+        be.step(f, poses[k])
+        xs[round(f.t, 1)], Ss[round(f.t, 1)] = be.kf.x.copy(), be._kf_S.copy()
+    return xs, Ss, be.tracker.frames[1]
+
+
+@pytest.mark.parametrize("remap", [True, False])
+def test_kf_error_from_a_frozen_frame_pose_is_its_consider_sensitivity(paper, paper_truth,
+                                                                       remap):
+    """Noise-free frames, the paper's frame loss at 10 s; the averaged coordinates of points
+    2-6 are displaced by ~1 mm just before it, so Σf,1 is frozen with a rotation error δ and
+    an origin error η_o, and points 5-6 are off too.  The KF estimate then differs from the
+    undisturbed run's by S (δ, η_o) (BackEnd._kf_S, kf_chain_residual_jacobian) when the map
+    restarts at the reframe (remap_after_reframe, the default).  Without the restart the
+    averages mix both frames and the first-order model misses (notes §12)."""
+    # the KF starts at the truth: with the paper's 0.3 m start the gain's O(δ) change acting
+    # on the start-up residual is as large as S φ itself
+    scn = paper.with_overrides(**{"estimation.remap_after_reframe": remap,
+                                  "estimation.kf.position_err0_mm": [0.0, 0.0, 0.0],
+                                  "estimation.kf.velocity_err0_mm_s": [0.0, 0.0, 0.0],
+                                  "estimation.kf.b0_mm": list(paper.target.com_offset_b_mm)})
+    frames = paper_frames(scn, paper_truth, np.random.default_rng(0), t_end=40.0,
+                          sigma_px=0.0)
+    rng = np.random.default_rng(5)
+    eta = {i: rng.normal(0.0, 1e-3, 3) for i in (2, 3, 4, 5, 6)}
+    x0, _, f0 = _run_with_injected_map_error(scn, paper_truth, frames, {})
+    x1, S1, f1 = _run_with_injected_map_error(scn, paper_truth, frames, eta)
+    dR = f0.R_featk_from_feat0.T @ f1.R_featk_from_feat0        # exp([δ×]) = R_trueᵀ R_meas
+    delta = Rotation.from_matrix(dR).as_rotvec()
+    eta_o = f1.origin_feat0 - f0.origin_feat0
+    np.testing.assert_allclose(eta_o, eta[4], atol=1e-12)        # point 4 is Σf,1's origin
+    phi = np.r_[delta, eta_o]
+    misses = []
+    for t in (15.0, 25.0, 40.0):
+        dx = x1[t] - x0[t]
+        misses.append(np.abs(dx - S1[t] @ phi).max() / np.abs(dx).max())
+    if remap:
+        # 5 % at 12 s: the restarted averages still hold 1/n of the old mean (the seed)
+        assert max(misses) < 0.03         # 1 % here: the reframe frame itself reads the old map
+        # and the consider covariance is S Σ_φ Sᵀ with Σ_φ from the frame's averages
+        assert np.allclose(f1.consider_cov()[3:, 3:], f1.origin_cov)
+    else:
+        assert max(misses) > 0.1
+
+
+def test_kf_process_noise_of_the_propagated_mode_is_its_own_key(paper, paper_truth):
+    """estimation.kf.Q_diag_propagated replaces Q1 in synthetic mode with propagated noise
+    only; paper noise keeps the paper's Q1, and rendered mode keeps Q_diag (notes §12)."""
+    frames = paper_frames(paper, paper_truth, np.random.default_rng(1), t_end=0.5)
+    scn = paper.with_overrides(**{"estimation.kf.Q_diag_propagated": 2e-10})
+    prop = scn.with_overrides(**{"estimation.measurement_noise": "propagated"})
+
+    def q(s, mode, truth):
+        return build_back_end(s, truth, frames, mode).kf_filter.Q_proc[0, 0]
+    assert q(prop, "synthetic", paper_truth) == 2e-10
+    assert q(scn, "synthetic", paper_truth) == paper.estimation.kf.Q_diag == 1e-8
+    assert q(scn, "rendered", None) == 1e-8                   # rendered: propagated, Q_diag
+    unset = prop.with_overrides(**{"estimation.kf.Q_diag_propagated": None})
+    assert q(unset, "synthetic", paper_truth) == 1e-8
+
+
 @pytest.mark.parametrize("h_attitude", ["measured", "predicted"])
 def test_kf_gain_takes_the_rotational_prediction(paper, paper_truth, h_attitude):
     """Propagated mode.  The innovation always uses this frame's measured attitude (eq. 17).
