@@ -15,6 +15,12 @@ measurement noise varies and the band is a test of the steady state only.
 
 Windows are the scenario's: the KF from ``evaluation.convergence_s``, the EKF/UKF over
 ``evaluation.rotation_window_s``.
+
+Where an excess sits: the same test on each block of the state (``BLOCKS``: the block's
+error against its own diagonal block of P) and every run's window-mean NEES (``per_run``) —
+a few runs far above the rest (a hard start) read differently from every run a little high
+(a missing noise term), and consistent blocks with an inconsistent whole point at the
+cross-covariances.
 """
 
 from __future__ import annotations
@@ -28,13 +34,36 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline.evaluate import FILTERS, chi2_band, run_series  # noqa: E402
+from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
 from pipeline.io import atomic_path, write_json, write_text  # noqa: E402
 from pipeline.run import same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
 NIS_DOF = 3
+# (name, first, last + 1) of each filter's error state: KF [ρ, ρ̇, b]; EKF/UKF [δθ, δω, δI]
+BLOCKS = {"kf": (("position", 0, 3), ("velocity", 3, 6), ("mass_centre", 6, 9)),
+          "rot": (("attitude", 0, 3), ("rate", 3, 6), ("inertia", 6, 11))}
+
+
+def _error_states(run, s) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{filter: (error (K, d), covariance (K, d, d))} of one run, in the filters' error
+    states (pipeline.evaluate.error_series); filters without a covariance are left out."""
+    cov = run.cov or {}
+    out = {}
+    if "P_kf" in cov:
+        out["kf"] = (np.hstack([s.pos_err, s.vel_err, s.b_err]), np.asarray(cov["P_kf"]))
+    for f in FILTERS:
+        if f"P_{f}" in cov:
+            r = s.rot[f]
+            e = np.hstack([r["att_err"], -r["omega_err"], -(r["ratios"] - s.truth.ratios_tgt)])
+            out[f] = (e, np.asarray(cov[f"P_{f}"]))
+    return out
+
+
+def _block_nees(e: np.ndarray, P: np.ndarray, blocks) -> dict[str, np.ndarray]:
+    """{block: (K,) NEES of that block against its diagonal block of P}."""
+    return {name: nees(e[:, a:b], P[:, a:b, a:b]) for name, a, b in blocks}
 
 
 def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
@@ -69,8 +98,10 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
     out_dir = Path(out_dir)
     seed0 = scn.run.seed if first_seed is None else first_seed
-    nees = {"kf": [], **{f: [] for f in FILTERS}}
-    nis = {"kf": [], **{f: [] for f in FILTERS}}
+    names = ["kf", *FILTERS]
+    nees_all = {f: [] for f in names}
+    nis = {f: [] for f in names}
+    blocks = {f: {b[0]: [] for b in BLOCKS["kf" if f == "kf" else "rot"]} for f in names}
     t = None
     run_dirs, seeds, failed = [], [], []
     for seed in range(seed0, seed0 + n_seeds):
@@ -95,11 +126,18 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
             t = s.t
         elif len(s.t) != len(t) or np.max(np.abs(s.t - t)) > 1e-6:
             raise ValueError(f"{run_dir}: its frame times differ from the first run's")
-        nees["kf"].append(s.kf_nees)
+        nees_all["kf"].append(s.kf_nees)
         nis["kf"].append(np.asarray(s.kf_nis, float))
         for f in FILTERS:
-            nees[f].append(s.rot[f]["nees"])
+            nees_all[f].append(s.rot[f]["nees"])
             nis[f].append(np.asarray(s.rot[f]["nis"], float))
+        states = _error_states(run, s)
+        for f in names:
+            k = len(s.t)
+            per = (_block_nees(*states[f], BLOCKS["kf" if f == "kf" else "rot"])
+                   if f in states else {})
+            for b in blocks[f]:
+                blocks[f][b].append(per.get(b, np.full(k, np.nan)))
         run_dirs.append(run_dir.name)
         seeds.append(seed)
     if not seeds:
@@ -113,16 +151,33 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
               "initial_estimate": scn.montecarlo.initial_estimate,
               "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
     for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:
+        spec = BLOCKS["kf" if name == "kf" else "rot"]
         result["filters"][name] = {
-            "nees": _stats(np.array(nees[name]), win, dof),
+            "nees": _stats(np.array(nees_all[name]), win, dof),
             "nis": _stats(np.array(nis[name]), win, NIS_DOF),
+            "blocks": {b: _stats(np.array(blocks[name][b]), win, hi - lo)
+                       for b, lo, hi in spec},
             "window_s": [float(t[win][0]), float(t[win][-1])] if win.any() else None}
+        for b in result["filters"][name]["blocks"].values():
+            del b["per_step"]                            # the figure shows the whole state
+    result["per_run"] = [
+        {"seed": seed, "run": rd, **{
+            name: _nanmean_window(nees_all[name][i], kf_win if name == "kf" else rot_win)
+            for name in names}}
+        for i, (seed, rd) in enumerate(zip(seeds, run_dirs))]
     write_json(out_dir / "consistency.json", result)
     consistency_figure(result, out_dir / "consistency.png")
     from pipeline.report import consistency_section
     write_text(out_dir / "consistency.md", consistency_section(result)
                + "\n![ANEES and ANIS](consistency.png)\n")
     return result
+
+
+def _nanmean_window(values: np.ndarray, window: np.ndarray) -> float | None:
+    """One run's mean NEES over the window (None when no finite value)."""
+    v = np.asarray(values, float)[window]
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else None
 
 
 def consistency_figure(result: dict, path: Path) -> Path:

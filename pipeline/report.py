@@ -500,6 +500,33 @@ def consistency_section(c: Mapping) -> str:
                        else f"conservative ({cov} too large)")
             rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(avg),
                          f"{lo:.2f} – {hi:.2f}", _fmt(b["frac_steps_inside_band"]), verdict])
+    block_rows = []
+    for name, blk in c.get("filters", {}).items():
+        for b, st in (blk.get("blocks") or {}).items():
+            avg, (lo, hi) = st["average"], st["band"]
+            verdict = ("—" if avg is None else "consistent" if lo <= avg <= hi else
+                       "overconfident" if avg > hi else "conservative")
+            block_rows.append([name.upper(), b.replace("_", " "), str(st["dof"]), _fmt(avg),
+                               f"{lo:.2f} – {hi:.2f}", verdict])
+    per_run = c.get("per_run") or []
+    run_names = [f for f in c.get("filters", {}) if any(r.get(f) is not None for r in per_run)]
+    run_rows = [[str(r["seed"])] + [_fmt(r.get(f)) for f in run_names] for r in per_run]
+    if run_rows:
+        med = [np.median([r[f] for r in per_run if r.get(f) is not None]) for f in run_names]
+        run_rows.append(["median"] + [_fmt(v) for v in med])
+    dofs = {f: c["filters"][f]["nees"]["dof"] for f in run_names}
+    extra = ""
+    if block_rows:
+        extra += ("\nBy block (each block's error against its own diagonal block of P; "
+                  "consistent blocks with an inconsistent whole point at the "
+                  "cross-covariances):\n\n"
+                  + _table(["filter", "block", "dof", "average NEES", "95 % band (N runs)",
+                            "verdict"], block_rows) + "\n")
+    if run_rows:
+        extra += ("\nEach run's mean NEES over the window (a few runs far above the rest "
+                  "point at hard starts, all runs a little high at a missing noise term):\n\n"
+                  + _table(["seed"] + [f"{f.upper()} ({dofs[f]} dof)" for f in run_names],
+                           run_rows) + "\n")
     init = c.get("initial_estimate", "paper")
     init_txt = ("initial estimation errors drawn per run from each filter's P0"
                 if init == "drawn" else "the paper's fixed initial errors in every run")
@@ -514,7 +541,7 @@ def consistency_section(c: Mapping) -> str:
                                          for f in c["failed_runs"]) + "\n\n"
                if c.get("failed_runs") else "")
             + _table(["filter", "statistic", "dof", "average", "95 % band (N runs)",
-                      "fraction of steps inside", "verdict"], rows) + "\n")
+                      "fraction of steps inside", "verdict"], rows) + "\n" + extra)
 
 
 def build_report(run_dir: str | Path, compare_to=None,

@@ -63,7 +63,19 @@ def test_monte_carlo_consistency(tmp_path, small):
     n = 20
     c = monte_carlo(scn, n, tmp_path / "ok", run_fn)
     assert (tmp_path / "ok" / "consistency.json").exists()
-    assert (tmp_path / "ok" / "consistency.md").read_text().count("| consistent |") == 6
+    md = (tmp_path / "ok" / "consistency.md").read_text()
+    # 3 filters × (NEES, NIS) and 3 × 3 blocks, all consistent; one row per run + median
+    assert md.count("| consistent |") == 6 + 9
+    runs_table = md.split("Each run's mean NEES")[1].split("\n\n")[1].splitlines()
+    assert len(runs_table) == 2 + n + 1 and runs_table[-1].startswith("| median |")
+    for f, names in (("kf", ("position", "velocity", "mass_centre")),
+                     ("ukf", ("attitude", "rate", "inertia"))):
+        blocks = c["filters"][f]["blocks"]
+        assert list(blocks) == list(names)
+        assert all(b["inside"] for b in blocks.values()), (f, blocks)
+    assert c["filters"]["ukf"]["blocks"]["inertia"]["dof"] == 5
+    assert [r["seed"] for r in c["per_run"]] == c["seeds"]
+    assert np.mean([r["kf"] for r in c["per_run"]]) == pytest.approx(9.0, rel=0.15)
     assert (tmp_path / "ok" / "consistency.png").stat().st_size > 10_000
     # the initial-estimate mode of the runs is recorded and stated
     assert c["initial_estimate"] == scn.montecarlo.initial_estimate == "paper"
@@ -85,6 +97,7 @@ def test_monte_carlo_consistency(tmp_path, small):
     # errors 1.5x the stated σ: NEES ≈ 2.25 dof, outside the band
     bad = monte_carlo(scn, n, tmp_path / "bad", lambda s, d: run_fn(s, d, 1.5))
     assert not bad["filters"]["ukf"]["nees"]["inside"]
+    assert all(b["average"] > b["band"][1] for b in bad["filters"]["kf"]["blocks"].values())
     assert bad["filters"]["kf"]["nees"]["frac_steps_inside_band"] < 0.2
 
 
