@@ -48,11 +48,11 @@ def test_short_run_writes_the_contract_files(paper, paper_truth, tmp_path):
 def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     """Propagated measurement noise (the consistent mode), TRIAD, seed 2014.
 
-    Figures measured on this seed (docs/estimation-notes.md): UKF attitude 0.41 deg, EKF
-    0.52 deg max over 50-300 s; rates 0.075 / 0.105 deg/s; UKF inertia ratios 0.031 over
-    200-250 s; mass centre within 2 mm at 300 s.  The attitude/rate excursions are set by
-    the inertia ratios, not by a filter bug (see the notes): they start from a sphere and
-    are wrong by up to 0.6 for ~100 s.
+    Figures measured on this seed (docs/estimation-notes.md §13, inertia-driven process
+    noise on q and ω): UKF attitude 0.40 deg, EKF 0.47 deg max over 50-300 s; rates 0.071 /
+    0.095 deg/s; UKF inertia ratios 0.026 over 200-250 s; mass centre within 3 mm at 300 s.
+    The attitude/rate excursions are set by the inertia ratios, not by a filter bug (see the
+    notes): they start from a sphere and are wrong by up to 0.6 for ~100 s.
     """
     paper = paper.with_overrides(**{"estimation.measurement_noise": "propagated"})
     rng = np.random.default_rng(2014)
@@ -65,9 +65,9 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     q_true, w_true, r_true = _truth_in_feat0(paper, paper_truth)
     win = (t >= 50) & (t <= 300)
     inertia = (t >= 200) & (t <= 250)
-    # [deg], [deg/s]: issue targets 0.5 and 0.1; the UKF reaches them, the EKF's first-order
-    # handling of the early inertia error leaves it at 0.52 deg / 0.105 deg/s on this seed
-    limits = {"ukf": (0.5, 0.1), "ekf": (0.6, 0.12)}
+    # [deg], [deg/s]: issue targets 0.5 and 0.1, met by both filters on this seed (the EKF
+    # with the constant q/ω process noise: 0.52 deg / 0.105 deg/s)
+    limits = {"ukf": (0.5, 0.1), "ekf": (0.5, 0.1)}
     for f, (att_max, rate_max) in limits.items():
         q = np.column_stack([e[f"{f}_q_{a}"] for a in "wxyz"])
         att = np.rad2deg(np.array([attitude_error(a, b) for a, b in zip(q, q_true)]))
@@ -78,8 +78,8 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
         assert 2.5 < np.nanmean(e[f"{f}_nis"]) < 3.5
     I = np.column_stack([e[f"ukf_{r}"] for r in ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")])
     # target 0.02 (met in paper noise mode, 0.010); the attitude/rate process noise of the
-    # propagated mode slows the inertia convergence to 0.031 here
-    assert np.abs(I - r_true)[inertia].max() < 0.04
+    # propagated mode slows the inertia convergence to 0.026 here (0.031 with a constant one)
+    assert np.abs(I - r_true)[inertia].max() < 0.03
     b = np.column_stack([e[f"kf_b_{a}"] for a in "xyz"])
     b_true = np.asarray(paper.target.com_offset_b_mm) * 1e-3
     # [mm] at 300 s, target 10: 1.1 / 1.9 / 0.7 mm with the UKF's predicted attitude in the
