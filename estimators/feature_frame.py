@@ -318,10 +318,10 @@ class FeatureFrameTracker:
         X' = exp(−[δ×]) (X − X_o) + X_o + η_o.  Averaged with the samples taken before
         (true frame) the map would be a mixture whose share of old samples decays as 1/t —
         a drifting offset of eq. (17) that the KF reads as ρ̇ and b (docs/estimation-notes
-        §12).  Restarted, the map lies in the chain's frame, the
-        residual of eq. (17) is the constant C [η_o + δ × (X_o − o_r + b)] from the next
-        frame on (the KF's sensitivity, BackEnd), and the frame is still held by the
-        coordinates it was built from (frozen in its FrameDefinition)."""
+        §12).  Restarted, the map lies in the chain's frame and the residual of eq. (17) is
+        the constant C [η_o + δ × (X_o − o_r + b)] from the next frame on (the KF's
+        sensitivity, BackEnd); the frame itself is held by the coordinates it was built
+        from (frozen in its FrameDefinition)."""
         for m in self.points.values():
             m.restart = True
 

@@ -762,7 +762,8 @@ class Series:
     written before the column existed); pos_err, vel_err, b_err : (N, 3)
     [m], [m/s], [m]; b_est : (N, 3) [m]; *_sig : (N, 3) 1σ from the filter; kf_nees : (N,);
     rot[f] for f in ekf, ukf: dict att_err, att_sig, omega_err, omega_sig (N, 3), ratios,
-    ratios_sig (N, 5) in tgt axes, nees (N,), nis (N,).
+    ratios_sig (N, 5) in tgt axes, nees (N,), nis (N,), err_state (N, 11) the error in the
+    filter's own error state [δθ, δω, δI] (what nees tests).
     """
 
     t: np.ndarray
@@ -802,12 +803,14 @@ def error_series(run: RunData, tt: TargetTruth) -> Series:
         ratios = _cols(E, [f"{f}_{r}" for r in RATIO_NAMES], w, "estimates.csv")
         nees_f = np.full(n, np.nan)
         key = f"P_{f}"
+        # the filters' error state (estimators/rotational.py): q_true = q̂ ⊗ exp(δθ) on
+        # q_eci_from_tgt, i.e. δθ = attitude_error(q̂_tgt_from_eci, q_tgt_from_eci), with
+        # δω = ω − ω̂ and δI = I − Î: truth minus estimate for the rate and the ratios
+        err_state = np.hstack([att_err, -om_err, -(ratios - tt.ratios_tgt)])
         if key in cov and len(cov[key]) == n:
-            # the filters' error state (estimators/rotational.py): q_true = q̂ ⊗ exp(δθ) on
-            # q_eci_from_tgt, i.e. δθ = attitude_error(q̂_tgt_from_eci, q_tgt_from_eci), with
-            # δω = ω − ω̂ and δI = I − Î: truth minus estimate for the rate and the ratios
-            nees_f = nees(np.hstack([att_err, -om_err, -(ratios - tt.ratios_tgt)]), cov[key])
+            nees_f = nees(err_state, cov[key])
         rot[f] = {"att_err": att_err, "att_sig": c3(f"{f}_sig_att"), "omega_err": om_err,
+                  "err_state": err_state,
                   "omega_sig": c3(f"{f}_sig_omega"), "ratios": ratios,
                   "ratios_sig": _cols(E, [f"{f}_sig_{r}" for r in RATIO_NAMES], w,
                                       "estimates.csv"),

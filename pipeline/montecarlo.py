@@ -55,9 +55,7 @@ def _error_states(run, s) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         out["kf"] = (np.hstack([s.pos_err, s.vel_err, s.b_err]), np.asarray(cov["P_kf"]))
     for f in FILTERS:
         if f"P_{f}" in cov:
-            r = s.rot[f]
-            e = np.hstack([r["att_err"], -r["omega_err"], -(r["ratios"] - s.truth.ratios_tgt)])
-            out[f] = (e, np.asarray(cov[f"P_{f}"]))
+            out[f] = (s.rot[f]["err_state"], np.asarray(cov[f"P_{f}"]))
     return out
 
 
