@@ -87,7 +87,8 @@ class FrameDefinition:
         previous frame's (its points were mapped under that frame: an upper bound)
     origin_cov : (3, 3) [m²] — covariance of the frozen origin's error η_o (the averaged
         coordinates of the origin point when the frame was built, eq. 15), plus the
-        previous frame's; zero for Σf,0
+        previous frame's (an approximation from the second reframe on: the previous
+        rotation error's lever arm on the new origin is left out); zero for Σf,0
     chain_origin_cov : (3, 3) [rad·m] — Cov(δ, η_o) (δ depends on the origin point too),
         plus the previous frame's
     """
