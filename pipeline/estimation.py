@@ -171,8 +171,7 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                          Q_attitude_omega_propagated_diag=r.Q_attitude_omega_propagated_diag,
                          inertia_ratios0=tuple(r.inertia_ratios0), ukf_kappa=r.ukf_kappa,
                          ukf_alpha=r.ukf_alpha, ukf_beta=r.ukf_beta,
-                         propagated_q_model=(r.propagated_q_model_rendered
-                                             if mode == "rendered" else r.propagated_q_model),
+                         propagated_q_model=r.propagated_q_model,
                          inertia_q_gain=r.inertia_q_gain)
     method, noise = attitude_and_noise(scn, mode)
     Q_kf = est.kf.Q_diag

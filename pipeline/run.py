@@ -30,25 +30,33 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
                                  "meta.source": source})
 
 
-def same_scenario(run_dir: Path, scn: Scenario) -> bool:
-    """Whether run_dir/scenario.toml is this scenario (the [meta] block aside)."""
-    keep = {"meta.satpose_version": "", "meta.mode": "", "meta.source": ""}
+# what the images of a rendered run do not depend on: a run whose scenario differs only
+# here resumes its images and estimates afresh
+NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo")
+
+
+def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta",)) -> bool:
+    """Whether run_dir/scenario.toml is this scenario, the top-level sections ``ignore``
+    (default: the [meta] block) aside."""
     try:
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
         return False
-    return old.with_overrides(**keep) == scn.with_overrides(**keep)
+    a, b = old.model_dump(), scn.model_dump()
+    return all(a[k] == b[k] for k in a if k not in ignore)
 
 
 def check_resumable(scn: Scenario, run_dir: Path) -> None:
     """Refuse to resume rendered frames that another scenario produced.
 
     A directory that already holds images is resumed frame by frame; that is only right
-    when its scenario.toml is this scenario (meta aside).  Raises ScenarioError otherwise.
+    when its scenario.toml renders the same images: the same scenario, the sections
+    ``NOT_IN_IMAGES`` aside (estimation settings may change between runs: the front end
+    and the estimators run again on the images).  Raises ScenarioError otherwise.
     """
     if not (run_dir / "images").is_dir() or not (run_dir / "scenario.toml").is_file():
         return
-    if not same_scenario(run_dir, scn):
+    if not same_scenario(run_dir, scn, ignore=NOT_IN_IMAGES):
         raise ScenarioError(f"{run_dir}: holds images of another scenario (see its "
                             f"scenario.toml); choose another --out or remove that directory")
 

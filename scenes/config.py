@@ -234,8 +234,6 @@ class RotationConfig(_Model):
     Q_attitude_omega_propagated_diag: NonNegFloat = 1e-9   # propagated mode only (δq13 units)
     propagated_q_model: Literal["constant", "inertia"] = "inertia"  # "inertia": floor + gain x
     inertia_q_gain: NonNegFloat = 1.0       # one-step effect of P_II (docs/estimation-notes §6, §13)
-    # rendered mode's own choice (not evaluated there with "inertia": notes §13)
-    propagated_q_model_rendered: Literal["constant", "inertia"] = "constant"
     R_diag: PosFloat
     attitude_err0_deg: Vec3
     omega_err0_deg_s: Vec3

@@ -135,3 +135,17 @@ def test_rendered_dir_of_another_scenario_is_not_resumed(paper, tmp_path):
     (tmp_path / "images").mkdir()
     res = CliRunner().invoke(main, ["render", "--seed", "2", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "another scenario" in res.output, res.output
+
+
+def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
+    """The images do not depend on the estimation, evaluation or Monte Carlo settings: a run
+    that changes only those reuses them (and estimates afresh); a render key still refuses."""
+    from pipeline.run import check_resumable, resolve, write_scenario
+    write_scenario(resolve(paper, "rendered"), tmp_path)
+    (tmp_path / "images").mkdir()
+    check_resumable(resolve(paper.with_overrides(**{
+        "estimation.remap_after_reframe": False, "estimation.rotation.inertia_q_gain": 3.0,
+        "evaluation.convergence_s": 5.0}), "rendered"), tmp_path)
+    with pytest.raises(ScenarioError, match="another scenario"):
+        check_resumable(resolve(paper.with_overrides(**{"render.spp": 4}), "rendered"),
+                        tmp_path)
