@@ -121,7 +121,7 @@ class RotationTuning:
     # "propagated" mode: "constant" = the value above on q and ω every step; "inertia" = that
     # value as a floor plus inertia_q_gain × the first-order effect of the inertia
     # uncertainty P_II over one step (rotational.inertia_process_noise, estimation notes)
-    propagated_q_model: Literal["constant", "inertia"] = "constant"
+    propagated_q_model: Literal["constant", "inertia"] = "inertia"
     inertia_q_gain: float = 1.0
 
     def matrices(self, noise_mode: str = "paper") -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ from itertools import combinations
 import numpy as np
 
 from estimators.attitude import quest, quest_weights, triad
+from estimators.rotations import skew
 from estimators.stereo_frame import StereoFrame
 
 FD_STEP_M = 1e-6          # finite-difference step for attitude sensitivities [m]
@@ -86,11 +87,10 @@ class FrameDefinition:
         coordinates (their scatter / n, a single sample counting as exact), plus the
         previous frame's (its points were mapped under that frame: an upper bound)
     origin_cov : (3, 3) [m²] — covariance of the frozen origin's error η_o (the averaged
-        coordinates of the origin point when the frame was built, eq. 15), plus the
-        previous frame's (an approximation from the second reframe on: the previous
-        rotation error's lever arm on the new origin is left out); zero for Σf,0
-    chain_origin_cov : (3, 3) [rad·m] — Cov(δ, η_o) (δ depends on the origin point too),
-        plus the previous frame's
+        coordinates of the origin point when the frame was built, eq. 15), plus what the
+        previous frame's pose error (δ, η_o) gives it through its lever arm; zero for Σf,0
+    chain_origin_cov : (3, 3) [rad·m] — Cov(δ, η_o) (δ depends on the origin point too;
+        both carry the previous frame's error)
     """
 
     k: int
@@ -191,6 +191,7 @@ class FeatureFrameTracker:
         # TRIAD/QUEST: a reframe restarts the averages in the new chain's frame
         # (:meth:`_restart_map`); False averages across reframes (eq. 5 over all frames)
         self.remap_after_reframe = remap_after_reframe
+        self._restarted_now = False         # _restart_map ran on the frame being processed
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -205,6 +206,12 @@ class FeatureFrameTracker:
 
     def mapped(self, min_n: int = 1) -> set[int]:
         return {i for i, m in self.points.items() if m.n >= min_n}
+
+    def _stale(self, i: int) -> bool:
+        """A point out of view when the map restarted (:meth:`_restart_map`): its average
+        is still in the previous chain's frame until its next sample, so it neither helps
+        define a frame nor gives QUEST a reference vector until then."""
+        return self.points[i].restart and not self._restarted_now
 
     # --- re-identification ------------------------------------------------------------------
     def canonical(self, frame: StereoFrame) -> StereoFrame:
@@ -278,7 +285,8 @@ class FeatureFrameTracker:
         return True
 
     def _reframe(self, obs: dict[int, np.ndarray], t: float) -> bool:
-        cand = sorted(set(obs) & self.mapped(self.min_samples))
+        fresh = {i for i in obs if i in self.points and not self._stale(i)}
+        cand = sorted(fresh & self.mapped(self.min_samples))
         ids = None
         if self.reframe_ids is not None and len(self.frames) == 1 and \
                 all(i in cand for i in self.reframe_ids):
@@ -288,7 +296,7 @@ class FeatureFrameTracker:
         # no frame held means no samples are added, so the tracker would never recover
         n = self.min_samples
         while ids is None and n >= 1:
-            cand = sorted(set(obs) & self.mapped(n))
+            cand = sorted(fresh & self.mapped(n))
             if len(cand) >= 3:
                 X, _ = self.coords(cand)
                 ids = largest_triangle(np.array(cand), X)
@@ -300,19 +308,28 @@ class FeatureFrameTracker:
         g = self._reframe_error_jacobian(X)
         C_o = np.nan_to_num(CX[0], nan=0.0)
         prev = self.current
+        # the new origin was mapped under the previous chain: its error is its averaging
+        # error plus [L×] δ_prev + η_o,prev, L = X_o − X_o,prev (the previous frame's pose
+        # error carried to it); δ of the new frame adds the previous δ (chain_cov above)
+        L = skew(X[0] - prev.origin_feat0)
+        origin_cov = (C_o + L @ prev.chain_cov @ L.T + prev.origin_cov
+                      + L @ prev.chain_origin_cov + prev.chain_origin_cov.T @ L.T)
         self.frames.append(FrameDefinition(
             k=len(self.frames), ids=tuple(ids), R_featk_from_feat0=R_feat0_from_featk.T,
             origin_feat0=X[0].copy(), t=t,
             chain_cov=self._reframe_error_cov(X, CX, g) + prev.chain_cov,
-            origin_cov=C_o + prev.origin_cov,
-            chain_origin_cov=g[:, 0:3] @ C_o + prev.chain_origin_cov))
+            origin_cov=0.5 * (origin_cov + origin_cov.T),
+            chain_origin_cov=(g[:, 0:3] @ C_o + prev.chain_cov @ L.T
+                              + prev.chain_origin_cov)))
         if self.remap_after_reframe and self.method != "rigid":
             self._restart_map()
         return True
 
     def _restart_map(self) -> None:
-        """After a reframe, every point's average starts again with its next sample; until
-        then (the reframe's own frame, or a point out of view) the old average stands in.
+        """After a reframe, every point's average starts again with its next sample.  On the
+        reframe's own frame QUEST still reads the old averages; a point out of view keeps
+        its old one until it is seen again, but is left out of new frames and QUEST
+        meanwhile (:meth:`_stale`).
 
         Samples mapped from here on go through the new chain, i.e. into the frame
         R_cam_from_feat0 = true · exp([δ×]) with the origin at the frozen ρ_{f,0}^{f,k}:
@@ -325,6 +342,7 @@ class FeatureFrameTracker:
         from (frozen in its FrameDefinition)."""
         for m in self.points.values():
             m.restart = True
+        self._restarted_now = True
 
     @staticmethod
     def _reframe_error_jacobian(X: np.ndarray) -> np.ndarray:
@@ -382,7 +400,7 @@ class FeatureFrameTracker:
     def _quest_vectors(self, used: list[int]) -> tuple[list[int], np.ndarray | None]:
         """(ids, v_feat0 (m, 3)) of QUEST's reference vectors (eq. 6), or None if degenerate."""
         fr = self.current
-        others = [i for i in used if i != fr.ids[0]]
+        others = [i for i in used if i != fr.ids[0] and not self._stale(i)]
         if len(others) < 2:
             return others, None
         X, _ = self.coords(others)
@@ -521,6 +539,7 @@ class FeatureFrameTracker:
         """
         obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
         t = float(frame.t)
+        self._restarted_now = False
         if self.current is None:
             if not self._build_feat0(obs, t):
                 return None
@@ -588,6 +607,7 @@ class FeatureFrameTracker:
         for i in obs:                                                           # eqs. (4)-(5)
             if i not in outliers:
                 self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam))
+        self._restarted_now = False       # a point still waiting for a sample is stale now
         self.bridged -= set(obs)          # measured from here on
         if self.bridges:
             self.bridges[-1]["closed"] = True

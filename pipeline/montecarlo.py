@@ -50,11 +50,12 @@ def _error_states(run, s) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{filter: (error (K, d), covariance (K, d, d))} of one run, in the filters' error
     states (pipeline.evaluate.error_series); filters without a covariance are left out."""
     cov = run.cov or {}
+    n = len(s.t)
     out = {}
-    if "P_kf" in cov:
+    if "P_kf" in cov and len(cov["P_kf"]) == n:
         out["kf"] = (np.hstack([s.pos_err, s.vel_err, s.b_err]), np.asarray(cov["P_kf"]))
     for f in FILTERS:
-        if f"P_{f}" in cov:
+        if f"P_{f}" in cov and len(cov[f"P_{f}"]) == n:
             out[f] = (s.rot[f]["err_state"], np.asarray(cov[f"P_{f}"]))
     return out
 

@@ -509,8 +509,11 @@ def consistency_section(c: Mapping) -> str:
             block_rows.append([name.upper(), b.replace("_", " "), str(st["dof"]), _fmt(avg),
                                f"{lo:.2f} – {hi:.2f}", verdict])
     per_run = c.get("per_run") or []
-    run_names = [f for f in c.get("filters", {}) if any(r.get(f) is not None for r in per_run)]
+    run_names = [f for f, blk in c.get("filters", {}).items()
+                 if blk.get("nees") and any(r.get(f) is not None for r in per_run)]
     run_rows = [[str(r["seed"])] + [_fmt(r.get(f)) for f in run_names] for r in per_run]
+    if not run_names:
+        run_rows = []
     if run_rows:
         med = [np.median([r[f] for r in per_run if r.get(f) is not None]) for f in run_names]
         run_rows.append(["median"] + [_fmt(v) for v in med])

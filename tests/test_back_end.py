@@ -82,9 +82,9 @@ def test_paper_scenario_300s(paper, paper_truth, tmp_path):
     assert np.abs(I - r_true)[inertia].max() < 0.03
     b = np.column_stack([e[f"kf_b_{a}"] for a in "xyz"])
     b_true = np.asarray(paper.target.com_offset_b_mm) * 1e-3
-    # [mm] at 300 s, target 10: 1.1 / 1.9 / 0.7 mm with the UKF's predicted attitude in the
-    # KF's gain (estimation.kf.h_attitude, notes section 8); 3.9 / 4.0 / 7.9 mm with the
-    # measured one, whose noise biases b along the spin axis
+    # [mm] at 300 s, target 10: ~1.5 / 2.4 / 0.1 mm (satpose run, notes §12) with the UKF's
+    # predicted attitude in the KF's gain (estimation.kf.h_attitude, notes section 8);
+    # 3.9 / 4.0 / 7.9 mm with the measured one, whose noise biases b along the spin axis
     assert 1e3 * np.abs(b[-1] - b_true).max() < 5.0
     # KF NIS (3 dof): 4.75 (4.87 with the measured gain, 7.8 with the lever arm r̄ alone in
     # R_kf); above 3 because the lever arm is taken at b0 = 0 with P1,0[b], which under-covers

@@ -104,6 +104,44 @@ def test_young_map_reframes_instead_of_stalling():
         assert np.abs(m.R_cam_from_feat0_triad - m0.R_cam_from_feat0_triad).max() < 1e-9
 
 
+@pytest.mark.parametrize("method", ["triad", "rigid"])
+def test_reframe_restarts_the_averages_and_a_point_out_of_view_waits(method):
+    """TRIAD/QUEST (remap_after_reframe): at the reframe the averages restart with their
+    next sample; a point out of view then is stale — left out of QUEST and of new frames —
+    until it is seen again, when its average restarts too.  "rigid" never restarts."""
+    rng = np.random.default_rng(4)
+    P = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [0.0, 1.0, 10.0], [1.0, 1.0, 10.2],
+                  [0.5, -0.6, 10.1], [-0.4, 0.7, 9.9]])                   # [m], cam
+    tr = FeatureFrameTracker(initial_ids=(1, 2, 3), reframe_ids=(4, 2, 3), method=method)
+
+    def frame(t, ids):
+        ids = np.array(ids)
+        return StereoFrame(t=t, ids=ids, p_cam=P[ids - 1] + rng.normal(0, 1e-3, (len(ids), 3)),
+                           cov_cam=np.tile(1e-6 * np.eye(3), (len(ids), 1, 1)))
+
+    for k in range(10):                                    # all six, Σf,0 from 1-3
+        tr.process(frame(0.1 * k, [1, 2, 3, 4, 5, 6]))
+        tr.map_pending()
+    n_before = tr.points[6].n
+    tr.process(frame(1.0, [2, 3, 4, 5]))                   # 1 lost: reframe; 6 out of view
+    tr.map_pending()
+    if method == "rigid":
+        assert tr.points[2].n == 11 and not tr.points[6].restart
+        return
+    assert len(tr.frames) == 2 and tr.frames[1].ids == (4, 2, 3)
+    assert all(tr.points[i].n == 1 for i in (2, 3, 4, 5))  # restarted with this frame
+    assert tr.points[6].restart and tr.points[6].n == n_before and tr._stale(6)
+    others, _ = tr._quest_vectors([2, 3, 4, 5, 6])
+    assert 6 not in others
+    f = frame(1.1, [2, 3, 4, 5, 6])                        # 6 comes back
+    tr.process(f)
+    assert not tr.points[6].restart and tr.points[6].n == 1
+    R, o = tr.frames[1].R_featk_from_feat0, tr.frames[1].origin_feat0
+    R_cam = triad(*(f.p_cam[[2, 0, 1]])) @ R                # frame 4, 2, 3 in this frame
+    sample = R_cam.T @ (f.p_cam[4] - (f.p_cam[2] - R_cam @ o))
+    np.testing.assert_allclose(tr.points[6].mean, sample, atol=1e-12)
+
+
 def _cloud_frame(t, ids, X_body, R_cam_from_body, p_com_cam, sigma_m=0.0, rng=None):
     p = X_body[ids] @ R_cam_from_body.T + p_com_cam
     if sigma_m:

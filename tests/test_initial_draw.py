@@ -176,9 +176,7 @@ def test_kf_error_from_a_frozen_frame_pose_is_its_consider_sensitivity(paper, pa
         misses.append(np.abs(dx - S1[t] @ phi).max() / np.abs(dx).max())
     if remap:
         # 5 % at 12 s: the restarted averages still hold 1/n of the old mean (the seed)
-        assert max(misses) < 0.03         # 1 % here: the reframe frame itself reads the old map
-        # and the consider covariance is S Σ_φ Sᵀ with Σ_φ from the frame's averages
-        assert np.allclose(f1.consider_cov()[3:, 3:], f1.origin_cov)
+        assert max(misses) < 0.03         # 1 % here: second order in φ
     else:
         assert max(misses) > 0.1
 
