@@ -66,14 +66,23 @@ def _block_nees(e: np.ndarray, P: np.ndarray, blocks) -> dict[str, np.ndarray]:
 
 
 def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
-    """Consistency block of an (N_runs, K) array of per-step NEES or NIS values."""
-    n_runs = values.shape[0]
-    lo, hi = chi2_band(dof, n_runs)
-    avg = np.nanmean(values, axis=0)                     # ε̄_k over the runs
-    w = window & np.isfinite(avg)
-    inside = (avg >= lo) & (avg <= hi)
+    """Consistency block of an (N_runs, K) array of per-step NEES or NIS values.
+
+    A run without a value at a step (a filter that stopped: NaN) is left out of that step's
+    average, and the step's band is that of the runs that have one; the window average is
+    tested against the band of the fewest runs that contribute in the window
+    (``n_runs_min``: the wider band)."""
+    n_k = np.sum(np.isfinite(values), axis=0)            # runs with a value, per step
+    with np.errstate(invalid="ignore"):
+        avg = np.nanmean(values, axis=0) if len(values) else np.full(values.shape[1], np.nan)
+    w = window & (n_k > 0)
+    n_min = int(n_k[w].min()) if w.any() else values.shape[0]
+    lo, hi = chi2_band(dof, max(n_min, 1))
+    bands = {n: chi2_band(dof, int(n)) for n in np.unique(n_k[w])}
+    inside = np.array([bands[n][0] <= a <= bands[n][1] if n in bands else False
+                       for a, n in zip(avg, n_k)])
     mean = float(np.mean(avg[w])) if w.any() else None
-    return {"dof": dof, "band": [lo, hi], "average": mean,
+    return {"dof": dof, "band": [lo, hi], "average": mean, "n_runs_min": n_min,
             "inside": bool(mean is not None and lo <= mean <= hi),
             "frac_steps_inside_band": float(np.mean(inside[w])) if w.any() else None,
             "n_steps": int(w.sum()), "per_step": avg.tolist()}
@@ -89,7 +98,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
     holds estimates.csv and covariances.npz is not run again.  A run_fn that raises (e.g. a
     filter whose covariance stops being positive definite) is listed in ``failed_runs``
-    and left out of the averages; N is the number of runs that finished.
+    and left out of the averages; N is the number of runs that finished (per step, of those
+    with a value there: a filter that stopped leaves NaN, :func:`_stats`).
     Writes ``out_dir/consistency.json``, ``consistency.png`` and ``consistency.md``; returns
     the dict.  Example run_fn: ``lambda s, d: run_scenario(s, "synthetic", d, report=False)``.
     """

@@ -101,6 +101,20 @@ def test_monte_carlo_consistency(tmp_path, small):
     assert bad["filters"]["kf"]["nees"]["frac_steps_inside_band"] < 0.2
 
 
+def test_monte_carlo_band_counts_only_the_runs_with_a_value():
+    """A filter that stopped in one run leaves NaN from then on: each step is averaged and
+    banded over the runs that have a value, the window mean against the fewest runs' band."""
+    from pipeline.montecarlo import _stats
+    rng = np.random.default_rng(0)
+    v = rng.chisquare(11, size=(20, 400))
+    v[3, 200:] = np.nan
+    st = _stats(v, np.ones(400, bool), 11)
+    assert st["n_runs_min"] == 19
+    assert st["band"] == pytest.approx(list(chi2_band(11, 19)), abs=1e-12)
+    assert st["inside"] and st["frac_steps_inside_band"] > 0.85
+    assert st["per_step"][300] == pytest.approx(np.mean(np.delete(v[:, 300], 3)))
+
+
 def test_detections_figure_over_image(tmp_path, small):
     import cv2
     scn, truth = small
