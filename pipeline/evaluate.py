@@ -783,6 +783,11 @@ class Series:
     rot: dict[str, dict[str, np.ndarray]]
     n_features: np.ndarray
 
+    @property
+    def kf_err_state(self) -> np.ndarray:
+        """(N, 9) the KF's error state [ρ̂ − ρ, ρ̂̇ − ρ̇, b̂ − b] (what kf_nees tests)."""
+        return np.hstack([self.pos_err, self.vel_err, self.b_err])
+
 
 def error_series(run: RunData, tt: TargetTruth) -> Series:
     """Every estimate of estimates.csv minus the truth in the same frame."""
@@ -887,7 +892,7 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
     conv = converged_time(s.t, [s.pos_err, s.vel_err, s.b_err],
                           [CONVERGED_POS_MM * 1e-3, CONVERGED_VEL_MM_S * 1e-3,
                            CONVERGED_COM_MM * 1e-3])
-    e = np.hstack([s.pos_err, s.vel_err, s.b_err])[win]
+    e = s.kf_err_state[win]
     sig = np.hstack([s.pos_sig, s.vel_sig, s.b_sig])[win]
     ok = np.isfinite(e) & np.isfinite(sig)
     def scale(x, k):

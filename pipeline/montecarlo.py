@@ -25,6 +25,7 @@ cross-covariances.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -53,7 +54,7 @@ def _error_states(run, s) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     n = len(s.t)
     out = {}
     if "P_kf" in cov and len(cov["P_kf"]) == n:
-        out["kf"] = (np.hstack([s.pos_err, s.vel_err, s.b_err]), np.asarray(cov["P_kf"]))
+        out["kf"] = (s.kf_err_state, np.asarray(cov["P_kf"]))
     for f in FILTERS:
         if f"P_{f}" in cov and len(cov[f"P_{f}"]) == n:
             out[f] = (s.rot[f]["err_state"], np.asarray(cov[f"P_{f}"]))
@@ -73,14 +74,16 @@ def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
     tested against the band of the fewest runs that contribute in the window
     (``n_runs_min``: the wider band)."""
     n_k = np.sum(np.isfinite(values), axis=0)            # runs with a value, per step
-    with np.errstate(invalid="ignore"):
-        avg = np.nanmean(values, axis=0) if len(values) else np.full(values.shape[1], np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # steps where no run has a value
+        avg = np.nanmean(values, axis=0)                 # ε̄_k over those runs
     w = window & (n_k > 0)
     n_min = int(n_k[w].min()) if w.any() else values.shape[0]
     lo, hi = chi2_band(dof, max(n_min, 1))
-    bands = {n: chi2_band(dof, int(n)) for n in np.unique(n_k[w])}
-    inside = np.array([bands[n][0] <= a <= bands[n][1] if n in bands else False
-                       for a, n in zip(avg, n_k)])
+    band_k = np.full((2, len(n_k)), np.nan)              # each step's band, its own N
+    for n in np.unique(n_k[n_k > 0]):
+        band_k[:, n_k == n] = np.array(chi2_band(dof, int(n)))[:, None]
+    inside = (avg >= band_k[0]) & (avg <= band_k[1])
     mean = float(np.mean(avg[w])) if w.any() else None
     return {"dof": dof, "band": [lo, hi], "average": mean, "n_runs_min": n_min,
             "inside": bool(mean is not None and lo <= mean <= hi),

@@ -511,9 +511,8 @@ def consistency_section(c: Mapping) -> str:
     per_run = c.get("per_run") or []
     run_names = [f for f, blk in c.get("filters", {}).items()
                  if blk.get("nees") and any(r.get(f) is not None for r in per_run)]
-    run_rows = [[str(r["seed"])] + [_fmt(r.get(f)) for f in run_names] for r in per_run]
-    if not run_names:
-        run_rows = []
+    run_rows = ([[str(r["seed"])] + [_fmt(r.get(f)) for f in run_names] for r in per_run]
+                if run_names else [])
     if run_rows:
         med = [np.median([r[f] for r in per_run if r.get(f) is not None]) for f in run_names]
         run_rows.append(["median"] + [_fmt(v) for v in med])
