@@ -77,7 +77,7 @@ from typing import Literal
 import numpy as np
 
 from estimators.covariance import CovarianceError
-from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker
+from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker, LoopClosure
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
                                    inertia_matrix, inertia_process_noise, qconj, qexp, qlog,
                                    qmul, ratios_from_inertia)
@@ -85,6 +85,9 @@ from estimators.rotational import quat_from_matrix as quat_from_dcm
 from estimators.rotations import dcm_from_quat, skew
 from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
 from estimators.translational import KFState, TranslationalKF, measurement_matrix
+
+
+FD_RATIO = 1e-6       # forward-difference step of the inertia ratios (_follow_closure)
 
 
 @dataclass(frozen=True)
@@ -172,6 +175,9 @@ class BackEndConfig:
     remap_after_reframe : methods "triad"/"quest": a reframe restarts the averaged
         coordinates in the new chain's frame (``FeatureFrameTracker._restart_map``); the
         KF's chain sensitivity follows (:func:`kf_chain_residual_jacobian`)
+    loop_closure : attitude method "rigid" only: register the points in view to the old
+        part of the map and move the recent part onto it (``FeatureFrameTracker.close_loop``);
+        the filters' states follow (``BackEnd._follow_closure``)
     """
 
     n_rad_s: float
@@ -191,6 +197,7 @@ class BackEndConfig:
     kf_h_attitude: Literal["measured", "predicted"] = "measured"
     reidentify: bool = False
     remap_after_reframe: bool = True
+    loop_closure: bool = False
 
 
 @dataclass(frozen=True)
@@ -465,6 +472,10 @@ class BackEnd:
             ref = self._rot_reference()
             self.tracker.map_pending(
                 None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
+            if cfg.loop_closure and ref is not None:
+                lc = self.tracker.close_loop()
+                if lc is not None:
+                    self._follow_closure(lc)
         Pc = {"ekf": None, "ukf": None, "kf": None}
         fr = self.tracker.current
         if fr is not None and fr.k > 0 and not rigid:
@@ -479,6 +490,59 @@ class BackEnd:
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _follow_closure(self, lc: LoopClosure) -> None:
+        """The recent part of the map moved by X -> D X + d (``close_loop``): Σf,0 as the
+        filters knew it is replaced by the old map's.  The states are expressed in the new
+        axes (no information is added or lost; the measurements of the next frames see the
+        same target, so nothing jumps):
+          attitude  R_eci_from_tgt' = R_eci_from_tgt Dᵀ, so q' = q ⊗ q(Dᵀ) and δθ' = D δθ
+                    (q̂ ⊗ exp(δθ) = q, rotational module);
+          rate      ω' = D ω;  inertia J' = D J Dᵀ, ratios' = ratios(J'), δI' = (∂I'/∂I) δI
+                    (forward differences);
+          KF        ρ, ρ̇ unchanged (LVLH); the CoM is a point of the moved map,
+                    o_t' = D o_t + d, and o_r stays, so b' = o_r − o_t' = D b + (I − D) o_r − d,
+                    δb' = D δb; the prior b0 and P_bb (lever arm of R_kf) likewise.
+        The registration's own error (its residual scatter: ``cov_theta`` about the matched
+        points' centroid c, ``cov_t``) is added to the attitude block and, through the lever
+        arm o_t − c, to b's."""
+        D, d = lc.R, lc.t
+        o_r = self.assumed_com
+        q_DT = quat_from_dcm(D.T)
+        for name in ("ekf", "ukf"):
+            st = getattr(self, name)
+            if st is None:
+                continue
+            x = st.x.copy()
+            x[0:4] = qmul(st.x[0:4], q_DT)
+            x[4:7] = D @ st.x[4:7]
+            J = inertia_matrix(st.x[7:12])
+            x[7:12] = ratios_from_inertia(D @ J @ D.T)
+            T_I = np.zeros((5, 5))
+            for k in range(5):
+                r = st.x[7:12].copy()
+                r[k] += FD_RATIO
+                T_I[:, k] = (ratios_from_inertia(D @ inertia_matrix(r) @ D.T) - x[7:12]) / FD_RATIO
+            T = np.zeros((11, 11))
+            T[0:3, 0:3] = T[3:6, 3:6] = D
+            T[6:11, 6:11] = T_I
+            P = T @ st.P @ T.T
+            P[0:3, 0:3] += lc.cov_theta
+            setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))
+        if self.kf is not None and o_r is not None:
+            x = self.kf.x.copy()
+            x[6:9] = D @ x[6:9] + (np.eye(3) - D) @ o_r - d
+            T = np.eye(9)
+            T[6:9, 6:9] = D
+            P = T @ self.kf.P @ T.T
+            L = skew(o_r - self.kf.x[6:9] - lc.centroid)       # o_t about the matched points
+            P[6:9, 6:9] += lc.cov_t + L @ lc.cov_theta @ L.T
+            self.kf = KFState(t=self.kf.t, x=x, P=0.5 * (P + P.T))
+            if self._kf_S is not None:
+                self._kf_S = T @ self._kf_S
+        if o_r is not None:
+            self.b0 = D @ self.b0 + (np.eye(3) - D) @ o_r - d
+            self.P_bb = D @ self.P_bb @ D.T
 
     def _rho_points(self, p_cam: np.ndarray, chaser: ChaserPose) -> np.ndarray:
         """ρ_i (N, 3) [m, LVLH] of points p_cam (N, 3) [m, cam], eq. (16)."""

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from estimators.attitude import quest, quest_weights, triad
 from estimators.rotations import skew
@@ -50,6 +52,52 @@ RIGID_FLOOR_M = 0.005
 # it has this many samples, within this χ²(3) gate
 REID_SAMPLES = 5
 REID_GATE = RIGID_GATE
+# Loop closure (method "rigid", :meth:`FeatureFrameTracker.close_loop`).  A point is old when
+# unseen for CLOSURE_GAP_S; every CLOSURE_EVERY frames the points in view (≥ REID_SAMPLES
+# samples) are registered to the old ones: RANSAC over CLOSURE_TRIALS triplets of candidate
+# pairs within CLOSURE_SEARCH_M, a young point an inlier when its transformed coordinates lie
+# within CLOSURE_TOL_M of an old point.  Accepted: ≥ CLOSURE_MIN_INLIERS inliers and
+# ≥ CLOSURE_MIN_SHARE of the points in view, a rotation ≤ CLOSURE_MAX_DEG, no rival
+# transform within CLOSURE_RIVAL inliers of it, and a correction of ≥ CLOSURE_MIN_MOVE_M RMS
+# on the points in view (below it the per-point re-identification suffices); CLOSURE_GAIN of
+# the correction is applied.  Values from the 300 s 512² run (notes §15): after the best
+# transform the true pairs' residuals are 2–9 mm (median), the drift 1–4° and 20–100 mm; the
+# gain is the one of 0.15 / 0.3 / 0.5 / 1 with the lowest attitude RMS there.
+CLOSURE_GAP_S = 10.0
+CLOSURE_EVERY = 10
+CLOSURE_TRIALS = 200
+CLOSURE_SEARCH_M = 0.15
+CLOSURE_TOL_M = 0.012
+CLOSURE_MIN_INLIERS = 6
+CLOSURE_MIN_SHARE = 0.5
+CLOSURE_MAX_DEG = 5.0
+CLOSURE_RIVAL = 3
+CLOSURE_MIN_MOVE_M = 0.01
+CLOSURE_GAIN = 0.3
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t) of the least-squares rigid fit R A + t ≈ B of two (N, 3) point sets: Wahba's
+    problem on the vectors from the two centroids, solved by QUEST (eq. 8, weights |V||W|
+    so that Σ a W Vᵀ is the unnormalised cross-covariance), or None when A is nearly
+    collinear (the rotation about the line is free) or B collapses onto one point."""
+    w = np.ones(len(A)) if w is None else np.asarray(w, float)
+    cA, cB = w @ A / w.sum(), w @ B / w.sum()
+    V, W = A - cA, B - cB
+    sv = np.linalg.svd(V, compute_uv=False)
+    if not sv[1] > 0.05 * sv[0]:
+        return None
+    a = w * np.linalg.norm(V, axis=1) * np.linalg.norm(W, axis=1)
+    keep = a > 0.0
+    if keep.sum() < 2:                     # B collapsed onto one point
+        return None
+    R = quest(W[keep], V[keep], a[keep])
+    return R, cB - R @ cA
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 @dataclass
@@ -60,8 +108,11 @@ class _Mapped:
     mean: np.ndarray = field(default_factory=lambda: np.zeros(3))
     m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     restart: bool = False      # the next sample starts the average again (_restart_map)
+    t_last: float = -np.inf    # time of the last sample [s]
 
-    def add(self, x: np.ndarray) -> None:
+    def add(self, x: np.ndarray, t: float | None = None) -> None:
+        if t is not None:
+            self.t_last = float(t)
         if self.restart:
             self.n, self.mean, self.m2, self.restart = 0, np.zeros(3), np.zeros((3, 3)), False
         self.n += 1
@@ -74,6 +125,38 @@ class _Mapped:
         if self.n < 2:
             return np.full((3, 3), np.nan)
         return self.m2 / (self.n - 1) / self.n
+
+    def move(self, R: np.ndarray, t: np.ndarray) -> None:
+        """Apply the rigid transform X -> R X + t to the mean and its scatter."""
+        self.mean = R @ self.mean + t
+        self.m2 = R @ self.m2 @ R.T
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    """A loop closed by :meth:`FeatureFrameTracker.close_loop`: the recently seen part of
+    the map moved by X -> R X + t (R (3, 3), t (3,) [m]) onto the old part; n_inliers of
+    n_young points in view matched; cov_theta (3, 3) [rad²] and cov_t (3, 3) [m²] the
+    registration's first-order covariance (residual scatter) about ``centroid`` (3,) [m],
+    the matched points' centroid before the move; moved: the ids moved."""
+
+    t_s: float
+    R: np.ndarray
+    t: np.ndarray
+    n_inliers: int
+    n_young: int
+    n_old: int
+    cov_theta: np.ndarray
+    cov_t: np.ndarray
+    centroid: np.ndarray
+    moved: tuple[int, ...]
+
+    def to_json(self) -> dict:
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(self.R) - 1.0) / 2.0, -1.0, 1.0))))
+        return {"t": self.t_s, "angle_deg": ang, "shift_m": [float(v) for v in self.t],
+                "inliers": self.n_inliers, "in_view": self.n_young, "old": self.n_old,
+                "moved": len(self.moved),
+                "sigma_deg": float(np.degrees(np.sqrt(np.trace(self.cov_theta) / 3.0)))}
 
 
 @dataclass(frozen=True)
@@ -192,6 +275,13 @@ class FeatureFrameTracker:
         # (:meth:`_restart_map`); False averages across reframes (eq. 5 over all frames)
         self.remap_after_reframe = remap_after_reframe
         self._restarted_now = False         # _restart_map ran on the frame being processed
+        self.closures: list[LoopClosure] = []   # close_loop's accepted closures
+        self._frames_since_closure_try = 0
+        self._rng = np.random.default_rng(0)    # RANSAC draws: a run is reproducible
+        self._last_mapped: tuple[set[int], float] | None = None   # map_pending's inliers, t
+        # the weights of the last gated rigid fit (_rigid_gated), read by _rigid for the same
+        # frame (the fit's refits and ``sensitivity``)
+        self._fit_w: dict[int, float] | None = None
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -269,6 +359,144 @@ class FeatureFrameTracker:
             i = cand[int(np.flatnonzero(inside)[0])]
             self.alias[j] = i
             del self.points[j]
+
+    # --- loop closure -----------------------------------------------------------------------
+    def close_loop(self) -> LoopClosure | None:
+        """Register the points just mapped (:meth:`map_pending`) to the old part of the map
+        and, when the registration is unambiguous, move the recently seen part onto it.
+
+        Why: a corner that returns after the target has turned (a revolution: ~600 frames)
+        comes back under a new id, mapped afresh with the attitude of its mapping time; the
+        map has drifted by then (512², 300 s: two ids of one corner a revolution apart lie
+        ~80 mm apart, against 22–62 mm to the nearest other corner), so no per-point gate
+        (:meth:`_reidentify_new`) can join them.  The drift of the points in view is,
+        however, nearly one rigid transform of the whole constellation: after it, the true
+        pairs lie 2–9 mm apart (notes §15).  So: young = the points in view with
+        ``REID_SAMPLES`` samples; old = points with as many, unseen for ``CLOSURE_GAP_S``.
+        RANSAC (module constants): a triplet of young points, each paired with a random old
+        point within ``CLOSURE_SEARCH_M`` that keeps its distances to the earlier pairs'
+        old points (within 2 ``CLOSURE_TOL_M``), gives a rigid transform (Kabsch / the same QUEST
+        as the rigid fit); its inliers are the young points whose transformed coordinates
+        lie within ``CLOSURE_TOL_M`` of an old point; the best is refitted on its inliers.
+        Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered
+        correction: fully every point seen within ``CLOSURE_GAP_S`` (the part of the map
+        that shares the current drift), and a point last seen between the previous
+        closure and then by the share of the drift it had grown by (linear in time, as a
+        pose graph spreads a loop's error).  The gain is below one because one
+        registration of 10–20 points whose coordinates each carry 5–13 mm is itself
+        uncertain by ~1° (corrections in a row disagreed by that much at gain 1, notes
+        §15): successive closures average.  The caller moves its state with the map
+        (``BackEnd._follow_closure``).  Tried every ``CLOSURE_EVERY`` frames; method
+        "rigid" only.  The old map is the reference: it was built first, nearer Σf,0 as
+        the first frame defined it."""
+        if self.method != "rigid" or self._last_mapped is None:
+            return None
+        self._frames_since_closure_try += 1
+        if self._frames_since_closure_try < CLOSURE_EVERY:
+            return None
+        self._frames_since_closure_try = 0
+        observed, t = self._last_mapped
+        young = sorted(i for i in observed if i in self.points
+                       and self.points[i].n >= REID_SAMPLES)
+        old = [i for i, m in self.points.items()
+               if m.n >= REID_SAMPLES and m.t_last < t - CLOSURE_GAP_S]
+        if len(young) < CLOSURE_MIN_INLIERS or len(old) < 3:
+            return None
+        Y, _ = self.coords(young)
+        O, _ = self.coords(old)
+        tree = cKDTree(O)
+        cand = tree.query_ball_point(Y, CLOSURE_SEARCH_M)
+        pool = [k for k, c in enumerate(cand) if c]
+        if len(pool) < 3:
+            return None
+        hyps = []                                  # (inliers, R, t) of every scored trial
+        for _ in range(CLOSURE_TRIALS):
+            tri = self._rng.choice(pool, 3, replace=False)
+            A = Y[tri]
+            picks: list[int] = []
+            for k in tri:                          # each pick keeps the distances to the
+                c = np.asarray(cand[k])            # earlier picks (a rigid motion does)
+                for a, o in zip(A, picks):
+                    dy = np.linalg.norm(Y[k] - a)
+                    c = c[np.abs(np.linalg.norm(O[c] - O[o], axis=1) - dy)
+                          <= 2.0 * CLOSURE_TOL_M]
+                if not len(c):
+                    break
+                picks.append(int(c[self._rng.integers(len(c))]))
+            if len(picks) < 3:
+                continue
+            B = O[picks]
+            fit = _kabsch(A, B)
+            if fit is None:
+                continue
+            R, tv = fit
+            if (_angle_deg(R) > CLOSURE_MAX_DEG
+                    or np.abs(A @ R.T + tv - B).max() > 2.0 * CLOSURE_TOL_M):
+                continue
+            d, _ = tree.query(Y @ R.T + tv)
+            hyps.append((int(np.sum(d <= CLOSURE_TOL_M)), R, tv))
+        if not hyps:
+            return None
+        hyps.sort(key=lambda h: -h[0])
+        R, tv = hyps[0][1], hyps[0][2]
+        for _ in range(3):                         # refit on the inliers
+            d, j = tree.query(Y @ R.T + tv)
+            inl = d <= CLOSURE_TOL_M
+            fit = _kabsch(Y[inl], O[j[inl]]) if inl.sum() >= 3 else None
+            if fit is None:
+                return None
+            R, tv = fit
+        d, j = tree.query(Y @ R.T + tv)
+        inl = d <= CLOSURE_TOL_M
+        n_in = int(inl.sum())
+        if n_in < max(CLOSURE_MIN_INLIERS, CLOSURE_MIN_SHARE * len(young)):
+            return None
+        if _angle_deg(R) > CLOSURE_MAX_DEG:
+            return None
+        moved_rms = float(np.sqrt(np.mean(np.sum((Y @ R.T + tv - Y) ** 2, axis=1))))
+        if moved_rms < CLOSURE_MIN_MOVE_M:
+            return None
+        # a rival: a trial whose transform puts the young points elsewhere (> tol RMS from
+        # the accepted one) with nearly as many inliers — repeated structure, refuse
+        for n_h, Rh, th in hyps[1:]:
+            if n_h < n_in - CLOSURE_RIVAL + 1:
+                break
+            sep = np.sqrt(np.mean(np.sum((Y @ Rh.T + th - (Y @ R.T + tv)) ** 2, axis=1)))
+            if sep > CLOSURE_TOL_M:
+                return None
+        # registration covariance, first order: residual scatter σ² per axis over the
+        # inliers; rotation about their centroid (Σ [v×]ᵀ[v×])⁻¹ σ², translation σ²/n
+        res = (Y[inl] @ R.T + tv) - O[j[inl]]
+        s2 = float(np.sum(res**2)) / max(1, 3 * n_in - 6)
+        V = Y[inl] - Y[inl].mean(axis=0)
+        A_rot = sum(skew(v).T @ skew(v) for v in V)
+        cov_theta = CLOSURE_GAIN**2 * s2 * np.linalg.pinv(A_rot)     # of the applied share
+        cov_t = CLOSURE_GAIN**2 * s2 / n_in * np.eye(3)
+        # the applied correction, about the matched points' centroid c: rotation
+        # exp(g log D), shift g (D c + d − c); a point last seen at t_i between the last
+        # closure (or the first frame) and t − gap carries the share
+        # f = (t_i − t_prev) / (t − t_prev) of the drift and moves by f of that
+        c = Y[inl].mean(axis=0)
+        shift = CLOSURE_GAIN * (R @ c + tv - c)
+        rv = CLOSURE_GAIN * Rotation.from_matrix(R).as_rotvec()
+        R = Rotation.from_rotvec(rv).as_matrix()
+        tv = c + shift - R @ c
+        t_prev = (self.closures[-1].t_s if self.closures
+                  else self.frames[0].t if self.frames else 0.0)
+        moved = []
+        for i, m in self.points.items():
+            f = 1.0 if m.t_last >= t - CLOSURE_GAP_S else (m.t_last - t_prev) / (t - t_prev)
+            if f <= 0.0:
+                continue
+            Rf = R if f >= 1.0 else Rotation.from_rotvec(f * rv).as_matrix()
+            m.move(Rf, c + f * shift - Rf @ c)
+            moved.append(i)
+        moved = tuple(sorted(moved))
+        lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=n_in, n_young=len(young),
+                         n_old=len(old), cov_theta=cov_theta, cov_t=cov_t,
+                         centroid=c, moved=moved)
+        self.closures.append(lc)
+        return lc
 
     # --- frame management -------------------------------------------------------------------
     def _build_feat0(self, obs: dict[int, np.ndarray], t: float) -> bool:
@@ -385,7 +613,7 @@ class FeatureFrameTracker:
             i = int(i)
             if i in self.points and i not in self.bridged:
                 continue
-            self.points.setdefault(i, _Mapped()).add(x)
+            self.points.setdefault(i, _Mapped()).add(x, t)
             self.bridged.add(i)
             if i not in self.bridges[-1]["ids"]:
                 self.bridges[-1]["ids"].append(i)
@@ -422,20 +650,21 @@ class FeatureFrameTracker:
                ) -> tuple[np.ndarray, np.ndarray] | None:
         """(R_cam_from_feat0 (3, 3), feat0 origin in cam (3,) [m]) of the rigid fit of the
         mapped points ``used`` (module doc), or None with fewer than three that span a plane.
-        Equal weights: the points lie at nearly one range, so their covariances are alike."""
+
+        Weights (once :meth:`_rigid_gated` has set them for this frame, ``_fit_w``): the
+        information 1 / tr(cov_cam + R Cov(X) Rᵀ + floor² I) of each point's residual, so
+        that a point mapped from three samples counts less than one averaged over a hundred
+        (the points lie at nearly one range, so cov_cam alone is alike for all; the map's
+        own scatter is not).  Equal weights before (the first fit of the frame, which the
+        weights need).  300 s at 512², two front ends' measurements: UKF attitude RMS over
+        50–300 s 1.44 → 1.05° and 2.34 → 2.03° (notes §15)."""
         if len(used) < 3:
             return None
         X, _ = self.coords(used)
-        P = np.array([obs[i] for i in used])
-        cX, cP = X.mean(axis=0), P.mean(axis=0)
-        V, W = X - cX, P - cP
-        sv = np.linalg.svd(V, compute_uv=False)
-        if sv[1] < 0.05 * sv[0]:                 # nearly collinear: rotation about the line free
-            return None
-        a = np.linalg.norm(V, axis=1) * np.linalg.norm(W, axis=1)
-        keep = a > 0.0
-        R = quest(W[keep], V[keep], a[keep])      # R_cam_from_feat0: feat0 vectors -> cam
-        return R, cP - R @ cX
+        w = None
+        if self._fit_w is not None and all(i in self._fit_w for i in used):
+            w = np.array([self._fit_w[i] for i in used])
+        return _kabsch(X, np.array([obs[i] for i in used]), w)   # R_cam_from_feat0, origin
 
     def _rigid_gated(self, obs: dict[int, np.ndarray], cov: dict[int, np.ndarray],
                      used: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
@@ -450,6 +679,7 @@ class FeatureFrameTracker:
         fit."""
         mature = [i for i in used if self.points[i].n >= self.min_samples]
         cand = mature if len(mature) >= 4 else list(used)
+        self._fit_w = None
         fit = self._rigid(obs, cand)
         if fit is None:
             return None
@@ -460,6 +690,7 @@ class FeatureFrameTracker:
             R, t = fit
             CXc = np.where(np.isfinite(CX), R @ CX @ R.T, C)
             S = C + CXc + RIGID_FLOOR_M**2 * np.eye(3)
+            self._fit_w = {i: 1.0 / float(np.trace(Si)) for i, Si in zip(used, S)}
             r = P - (X @ R.T + t)
             d2 = np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
             inl = [i for i, ok in zip(used, d2 <= RIGID_GATE) if ok]
@@ -553,7 +784,7 @@ class FeatureFrameTracker:
             # feat0 just built: eq. (4) in the frame itself defines the first coordinates
             R0 = triad(*(obs[i] for i in fr.ids))
             for i in obs:
-                self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]))
+                self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]), t)
             self.centroid0_feat0 = np.mean([m.mean for m in self.points.values()], axis=0)
             used = sorted(obs)
         if self.method == "rigid" and not first:
@@ -582,7 +813,7 @@ class FeatureFrameTracker:
                                    R_cam_from_feat0_rigid=None if rigid is None else rigid[0])
         self._pending = None
         if not first:
-            self._pending = (obs, outliers, used, R_map, origin_cam)
+            self._pending = (obs, outliers, used, R_map, origin_cam, t)
             if not defer_mapping:
                 self.map_pending()
         return meas
@@ -598,7 +829,7 @@ class FeatureFrameTracker:
         """
         if self._pending is None:
             return
-        obs, outliers, used, R_map, origin_cam = self._pending
+        obs, outliers, used, R_map, origin_cam, t = self._pending
         self._pending = None
         if R_cam_from_feat0 is not None and used:
             X, _ = self.coords(used)
@@ -606,11 +837,12 @@ class FeatureFrameTracker:
             origin_cam = np.mean([obs[i] for i in used], axis=0) - R_map @ X.mean(axis=0)
         for i in obs:                                                           # eqs. (4)-(5)
             if i not in outliers:
-                self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam))
+                self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam), t)
         self._restarted_now = False       # a point still waiting for a sample is stale now
         self.bridged -= set(obs)          # measured from here on
         if self.bridges:
             self.bridges[-1]["closed"] = True
+        self._last_mapped = (set(obs) - outliers, t)
         if self.reidentify:
             self._reidentify_new(set(obs) - outliers)
 
@@ -625,4 +857,5 @@ class FeatureFrameTracker:
             "reframes": [{"t": f.t, "ids": list(f.ids)} for f in self.frames[1:]],
             "bridges": [{"t": b["t"], "ids": list(b["ids"])} for b in self.bridges],
             "aliases": {str(j): i for j, i in sorted(self.alias.items())},
+            "loop_closures": [c.to_json() for c in self.closures],
         }

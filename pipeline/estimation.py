@@ -213,7 +213,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         com_prior=com_prior, com_depth_over_width=depth,
                         omega_init_frames=n_omega,
                         reidentify=method == "rigid" and est.reidentify_mapped,
-                        remap_after_reframe=est.remap_after_reframe)
+                        remap_after_reframe=est.remap_after_reframe,
+                        loop_closure=method == "rigid" and est.loop_closure)
     return BackEnd(cfg)
 
 

@@ -256,6 +256,9 @@ class EstimationConfig(_Model):
     # "triad"/"quest": a re-established frame restarts the averaged coordinates, so that the
     # map is learned in the frame the new chain measures in (estimators/feature_frame.py)
     remap_after_reframe: bool = True
+    # "rigid" attitude only: register the points in view to the part of the map unseen for
+    # a while and move the recent part onto it — loop closure (estimators/feature_frame.py)
+    loop_closure: bool = True
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None
     kf: KFConfig

@@ -292,3 +292,57 @@ def test_a_filter_whose_covariance_breaks_stops_alone(paper, paper_truth, tmp_pa
     fail = json.loads((tmp_path / "feature_map.json").read_text())["filter_failures"]
     assert list(fail) == ["ukf"] and fail["ukf"]["t"] == pytest.approx(2.1)
     assert "forced" in fail["ukf"]["error"]
+
+
+def test_filters_follow_a_loop_closure_without_a_jump(paper):
+    """BackEnd._follow_closure after the map moved by X -> D X + d: the attitude becomes
+    R_eci_from_tgt Dᵀ, ω and the inertia rotate with the axes, so that the state propagated
+    10 s in the new axes is the old state's propagation seen in them (the ratios' transform
+    is right for the dynamics); the KF's eq. (17) residual C (r̄ + b) is unchanged for
+    points that moved with the map (C' = C Dᵀ); the covariances rotate (D P Dᵀ)."""
+    from scipy.spatial.transform import Rotation
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.feature_frame import LoopClosure
+    from estimators.rotational import RotState, fx, inertia_matrix
+    from estimators.translational import KFState
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(8)
+    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1,
+                               rig=StereoRig.from_config(paper.camera).geometry(),
+                               attitude_method="rigid", noise_mode="propagated",
+                               loop_closure=True))
+    ratios = np.array([1.3, 0.9, 0.05, -0.03, 0.08])
+    q = Rotation.random(random_state=1).as_quat(scalar_first=True)
+    w = np.deg2rad([3.0, -2.0, 5.0])
+    A = rng.normal(size=(11, 11))
+    P = 1e-4 * A @ A.T
+    be.ukf = be.ekf = RotState.from_parts(0.0, q, w, ratios, P)
+    x_kf = np.concatenate([[0.1, -20.0, 0.3], [0.0, 0.01, 0.0], [0.05, -0.1, 0.2]])
+    B = rng.normal(size=(9, 9))
+    be.kf = KFState(t=0.0, x=x_kf, P=1e-4 * B @ B.T)
+    be.assumed_com = np.array([0.2, 0.4, -0.1])
+    D = Rotation.from_rotvec(np.deg2rad([1.0, -2.0, 1.5])).as_matrix()
+    d = np.array([0.03, -0.02, 0.05])
+    be._follow_closure(LoopClosure(t_s=0.0, R=D, t=d, n_inliers=10, n_young=12, n_old=50,
+                                   cov_theta=np.zeros((3, 3)), cov_t=np.zeros((3, 3)),
+                                   centroid=np.zeros(3), moved=()))
+    new, old = be.ukf, RotState.from_parts(0.0, q, w, ratios, P)
+    R_et = lambda s: dcm_from_quat(s.q_eci_from_tgt)                       # noqa: E731
+    assert np.allclose(R_et(new), R_et(old) @ D.T, atol=1e-12)
+    assert np.allclose(new.omega_tgt, D @ w, atol=1e-15)
+    J_new = inertia_matrix(new.ratios)
+    assert np.allclose(J_new / J_new[0, 0], (D @ inertia_matrix(ratios) @ D.T)
+                       / (D @ inertia_matrix(ratios) @ D.T)[0, 0], atol=1e-12)
+    assert np.allclose(new.P[0:3, 0:3], D @ P[0:3, 0:3] @ D.T, atol=1e-15)
+    xo, xn = fx(old.x, 10.0, substeps=200), fx(new.x, 10.0, substeps=200)
+    assert np.allclose(dcm_from_quat(xn[0:4]), dcm_from_quat(xo[0:4]) @ D.T, atol=1e-9)
+    assert np.allclose(xn[4:7], D @ xo[4:7], atol=1e-12)
+    # eq. (17): points X moved with the map, C_t^o seen through the moved map = C Dᵀ
+    C = Rotation.random(random_state=2).as_matrix()
+    X = rng.uniform(-0.5, 0.5, (6, 3))
+    o_r = be.assumed_com
+    before = C @ (X.mean(axis=0) - o_r + x_kf[6:9])
+    after = C @ D.T @ ((X @ D.T + d).mean(axis=0) - o_r + be.kf.x[6:9])
+    assert np.allclose(after, before, atol=1e-12)
+    assert np.allclose(be.kf.x[0:6], x_kf[0:6])

@@ -259,3 +259,74 @@ def test_reidentify_gives_a_new_id_on_a_lost_mapped_point_that_points_id():
     X2[6] = X2[5] + [0.004, 0.0, 0.0]
     tr = run(X2, {5, 6}, 15 + REID_SAMPLES)
     assert tr.alias == {} and 100 in tr.points
+
+
+def _closure_tracker(old: np.ndarray, young: np.ndarray, t_old: float = 0.0,
+                     t_now: float = 30.0, rng=None, sigma_m: float = 0.002):
+    """A rigid tracker whose map holds ``old`` (ids 0..) last seen at t_old and ``young``
+    (ids 1000..) just mapped at t_now, each averaged from 10 samples with σ = sigma_m."""
+    from estimators.feature_frame import CLOSURE_EVERY, _Mapped
+    rng = np.random.default_rng(0) if rng is None else rng
+    tr = FeatureFrameTracker(method="rigid", reidentify=True)
+    for base, pts, t in ((0, old, t_old), (1000, young, t_now)):
+        for k, x in enumerate(pts):
+            m = _Mapped()
+            for _ in range(10):
+                m.add(x + rng.normal(0.0, sigma_m, 3), t)
+            tr.points[base + k] = m
+    tr._last_mapped = (set(range(1000, 1000 + len(young))), t_now)
+    tr._frames_since_closure_try = CLOSURE_EVERY - 1
+    return tr
+
+
+def test_loop_closure_moves_the_drifted_recent_map_onto_the_old_one():
+    """18 corners seen again under new ids, their coordinates drifted by a 2° rotation and
+    a 3.7 cm shift (beyond any per-point gate): close_loop registers them to the old map
+    and moves the recent map CLOSURE_GAIN of the way back (each point within 2 mm of
+    x + g (x_old − x)); the old points, last seen at the first frame, stay; a point last
+    seen between then and t − CLOSURE_GAP_S moves by its share of the drift.  The closure is in
+    feature_map.json."""
+    from scipy.spatial.transform import Rotation
+    from estimators.feature_frame import CLOSURE_GAIN, _Mapped
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-0.6, -0.6, -0.2], [0.6, 0.6, 0.2], (60, 3))
+    D = Rotation.from_rotvec(np.deg2rad(2.0) * np.array([0.3, 0.5, 0.8]) / np.linalg.norm(
+        [0.3, 0.5, 0.8]))
+    c = X[10:28].mean(axis=0)
+    drift = lambda x: D.apply(x - c) + c + np.array([0.02, -0.03, 0.01])   # noqa: E731
+    tr = _closure_tracker(X, drift(X[10:28]), rng=rng)
+    mid = _Mapped()
+    mid.add(drift(X[[40]])[0], 10.5)                  # f = 10.5 / 30 of the drift
+    mid.n = 10
+    tr.points[500] = mid
+    old_before = {i: tr.points[i].mean.copy() for i in range(60)}
+    young_before = np.array([tr.points[1000 + k].mean for k in range(18)])
+    mid_before = mid.mean.copy()
+    lc = tr.close_loop()
+    assert lc is not None and lc.n_inliers == 18 and lc.n_young == 18
+    assert np.degrees(Rotation.from_matrix(lc.R).magnitude()) == pytest.approx(
+        2.0 * CLOSURE_GAIN, abs=0.05)
+    young_after = np.array([tr.points[1000 + k].mean for k in range(18)])
+    target = young_before + CLOSURE_GAIN * (X[10:28] - young_before)
+    assert np.abs(young_after - target).max() < 0.002
+    assert all(np.array_equal(tr.points[i].mean, old_before[i]) for i in range(60))
+    f = 10.5 / 30.0
+    assert np.linalg.norm(mid.mean - (mid_before + f * CLOSURE_GAIN * (X[40] - mid_before))) \
+        < 0.002
+    assert tr.to_json(None)["loop_closures"][0]["inliers"] == 18
+
+
+def test_loop_closure_refuses_repeated_structure_and_needless_moves():
+    """A lattice (5 cm) seen again half a cell off fits two transforms equally well: no
+    closure, nothing moved.  A constellation that has not drifted needs none either."""
+    g = np.arange(8) * 0.05
+    lattice = np.array([[x, y, 0.0] for x in g for y in g])
+    inner = np.array([[x, y, 0.0] for x in g[2:6] for y in g[2:6]]) + [0.025, 0.0, 0.0]
+    tr = _closure_tracker(lattice, inner, sigma_m=0.0005)
+    before = {i: m.mean.copy() for i, m in tr.points.items()}
+    assert tr.close_loop() is None
+    assert all(np.array_equal(m.mean, before[i]) for i, m in tr.points.items())
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.6, 0.6, (40, 3))
+    tr = _closure_tracker(X, X[:15], rng=rng)
+    assert tr.close_loop() is None and not tr.closures
