@@ -87,9 +87,6 @@ from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
 from estimators.translational import KFState, TranslationalKF, measurement_matrix
 
 
-FD_RATIO = 1e-6       # forward-difference step of the inertia ratios (_follow_closure)
-
-
 @dataclass(frozen=True)
 class KFTuning:
     """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²]."""
@@ -492,14 +489,17 @@ class BackEnd:
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
 
     def _follow_closure(self, lc: LoopClosure) -> None:
-        """The recent part of the map moved by X -> D X + d (``close_loop``): Σf,0 as the
-        filters knew it is replaced by the old map's.  The states are expressed in the new
-        axes (no information is added or lost; the measurements of the next frames see the
-        same target, so nothing jumps):
+        """The recent part of the map moved by X -> D X + d (``close_loop``): the axes the
+        filters measure in turn by D.  Their instantaneous states are expressed in the new
+        axes (the measurements of the next frames see the same target, so nothing jumps):
           attitude  R_eci_from_tgt' = R_eci_from_tgt Dᵀ, so q' = q ⊗ q(Dᵀ) and δθ' = D δθ
                     (q̂ ⊗ exp(δθ) = q, rotational module);
-          rate      ω' = D ω;  inertia J' = D J Dᵀ, ratios' = ratios(J'), δI' = (∂I'/∂I) δI
-                    (forward differences);
+          rate      ω' = D ω, δω' = D δω;
+          inertia   kept.  The ratios are learnt from the whole record, in the axes the map
+                    had over it, which the closures pull back towards the first ones; D
+                    undoes only the current drift.  Rotating them by D as well (J' = D J Dᵀ)
+                    gave inertia errors of 0.122 / 0.070 against 0.023 / 0.041 kept, on two
+                    300 s measurement sets (notes §15);
           KF        ρ, ρ̇ unchanged (LVLH); the CoM is a point of the moved map,
                     o_t' = D o_t + d, and o_r stays, so b' = o_r − o_t' = D b + (I − D) o_r − d,
                     δb' = D δb; the prior b0 and P_bb (lever arm of R_kf) likewise.
@@ -516,16 +516,8 @@ class BackEnd:
             x = st.x.copy()
             x[0:4] = qmul(st.x[0:4], q_DT)
             x[4:7] = D @ st.x[4:7]
-            J = inertia_matrix(st.x[7:12])
-            x[7:12] = ratios_from_inertia(D @ J @ D.T)
-            T_I = np.zeros((5, 5))
-            for k in range(5):
-                r = st.x[7:12].copy()
-                r[k] += FD_RATIO
-                T_I[:, k] = (ratios_from_inertia(D @ inertia_matrix(r) @ D.T) - x[7:12]) / FD_RATIO
-            T = np.zeros((11, 11))
+            T = np.eye(11)
             T[0:3, 0:3] = T[3:6, 3:6] = D
-            T[6:11, 6:11] = T_I
             P = T @ st.P @ T.T
             P[0:3, 0:3] += lc.cov_theta
             setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))

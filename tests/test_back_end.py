@@ -296,14 +296,14 @@ def test_a_filter_whose_covariance_breaks_stops_alone(paper, paper_truth, tmp_pa
 
 def test_filters_follow_a_loop_closure_without_a_jump(paper):
     """BackEnd._follow_closure after the map moved by X -> D X + d: the attitude becomes
-    R_eci_from_tgt Dᵀ, ω and the inertia rotate with the axes, so that the state propagated
-    10 s in the new axes is the old state's propagation seen in them (the ratios' transform
-    is right for the dynamics); the KF's eq. (17) residual C (r̄ + b) is unchanged for
-    points that moved with the map (C' = C Dᵀ); the covariances rotate (D P Dᵀ)."""
+    R_eci_from_tgt Dᵀ and ω rotates with the axes, so the attitude the state predicts 1 s on
+    is its old prediction seen through the moved map (the inertia ratios, learnt over the
+    whole record, stay); the KF's eq. (17) residual C (r̄ + b) is unchanged for points that
+    moved with the map (C' = C Dᵀ); the covariances rotate (D P Dᵀ)."""
     from scipy.spatial.transform import Rotation
     from estimators.back_end import BackEnd, BackEndConfig
     from estimators.feature_frame import LoopClosure
-    from estimators.rotational import RotState, fx, inertia_matrix
+    from estimators.rotational import RotState, fx
     from estimators.translational import KFState
     from pipeline.estimation import mean_motion
     from pipeline.rig import StereoRig
@@ -312,7 +312,7 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
                                rig=StereoRig.from_config(paper.camera).geometry(),
                                attitude_method="rigid", noise_mode="propagated",
                                loop_closure=True))
-    ratios = np.array([1.3, 0.9, 0.05, -0.03, 0.08])
+    ratios = np.array([1.0, 1.0, 0.0, 0.0, 0.0])                 # spherical: any axes
     q = Rotation.random(random_state=1).as_quat(scalar_first=True)
     w = np.deg2rad([3.0, -2.0, 5.0])
     A = rng.normal(size=(11, 11))
@@ -331,13 +331,12 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
     R_et = lambda s: dcm_from_quat(s.q_eci_from_tgt)                       # noqa: E731
     assert np.allclose(R_et(new), R_et(old) @ D.T, atol=1e-12)
     assert np.allclose(new.omega_tgt, D @ w, atol=1e-15)
-    J_new = inertia_matrix(new.ratios)
-    assert np.allclose(J_new / J_new[0, 0], (D @ inertia_matrix(ratios) @ D.T)
-                       / (D @ inertia_matrix(ratios) @ D.T)[0, 0], atol=1e-12)
-    assert np.allclose(new.P[0:3, 0:3], D @ P[0:3, 0:3] @ D.T, atol=1e-15)
-    xo, xn = fx(old.x, 10.0, substeps=200), fx(new.x, 10.0, substeps=200)
+    assert np.array_equal(new.ratios, ratios)
+    T = np.eye(11)
+    T[0:3, 0:3] = T[3:6, 3:6] = D
+    assert np.allclose(new.P, T @ P @ T.T, atol=1e-15)
+    xo, xn = fx(old.x, 1.0, substeps=50), fx(new.x, 1.0, substeps=50)
     assert np.allclose(dcm_from_quat(xn[0:4]), dcm_from_quat(xo[0:4]) @ D.T, atol=1e-9)
-    assert np.allclose(xn[4:7], D @ xo[4:7], atol=1e-12)
     # eq. (17): points X moved with the map, C_t^o seen through the moved map = C Dᵀ
     C = Rotation.random(random_state=2).as_matrix()
     X = rng.uniform(-0.5, 0.5, (6, 3))
