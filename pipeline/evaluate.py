@@ -1019,6 +1019,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         "frame": {"frame_ids": [int(i) for i in run.fmap["frame_ids"]],
                   # new track ids the back end took for a lost mapped point (re-identified)
                   "n_reidentified_ids": len(run.fmap.get("aliases") or {}),
+                  # closures of the map onto its old part (FeatureFrameTracker.close_loop)
+                  "n_loop_closures": len(run.fmap.get("loop_closures") or []),
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
                       np.isfinite(s.truth.R_feat0_from_body)) else None)},
         # filters the back end stopped (covariance no longer PD): name -> {t, error}
