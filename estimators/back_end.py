@@ -503,9 +503,12 @@ class BackEnd:
           KF        ρ, ρ̇ unchanged (LVLH); the CoM is a point of the moved map,
                     o_t' = D o_t + d, and o_r stays, so b' = o_r − o_t' = D b + (I − D) o_r − d,
                     δb' = D δb; the prior b0 and P_bb (lever arm of R_kf) likewise.
-        The registration's own error (its residual scatter: ``cov_theta`` about the matched
-        points' centroid c, ``cov_t``) is added to the attitude block and, through the lever
-        arm o_t − c, to b's."""
+        (D, d) itself is known exactly; what the filters' P cannot know is that the moved
+        map is itself uncertain: the registration's residual scatter (``cov_theta`` about the
+        matched points' centroid c, ``cov_t``) is added to the attitude block and, through
+        the lever arm o_t − c, to b's (small at the gain applied; a heuristic inflation).
+        The TRIAD/QUEST diagnostic frames of the rigid method are not moved: their attitude
+        (estimates.csv triad_q / quest_q) is off by the corrections applied."""
         D, d = lc.R, lc.t
         o_r = self.assumed_com
         q_DT = quat_from_dcm(D.T)

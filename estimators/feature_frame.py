@@ -456,13 +456,21 @@ class FeatureFrameTracker:
         moved_rms = float(np.sqrt(np.mean(np.sum((Y @ R.T + tv - Y) ** 2, axis=1))))
         if moved_rms < CLOSURE_MIN_MOVE_M:
             return None
-        # a rival: a trial whose transform puts the young points elsewhere (> tol RMS from
-        # the accepted one) with nearly as many inliers — repeated structure, refuse
+        # a rival: a trial with nearly as many inliers that puts the young points elsewhere
+        # (> tol RMS from the accepted fit) on mostly other pairs — repeated structure,
+        # refuse.  Both tests: a trial is an unrefined three-point fit, so an imprecise copy
+        # of the right transform (1–2° off, the same pairs) is no rival, and neither is a fit
+        # onto other ids of the same corners (the old map holds several per corner).
+        pairs = {(k, int(j[k])) for k in np.flatnonzero(inl)}
         for n_h, Rh, th in hyps[1:]:
             if n_h < n_in - CLOSURE_RIVAL + 1:
                 break
-            sep = np.sqrt(np.mean(np.sum((Y @ Rh.T + th - (Y @ R.T + tv)) ** 2, axis=1)))
-            if sep > CLOSURE_TOL_M:
+            Yh = Y @ Rh.T + th
+            if np.sqrt(np.mean(np.sum((Yh - (Y @ R.T + tv)) ** 2, axis=1))) <= CLOSURE_TOL_M:
+                continue
+            dh, jh = tree.query(Yh)
+            own = [(k, int(jh[k])) for k in np.flatnonzero(dh <= CLOSURE_TOL_M)]
+            if sum(pr in pairs for pr in own) < 0.5 * len(own):
                 return None
         # registration covariance, first order: residual scatter σ² per axis over the
         # inliers; rotation about their centroid (Σ [v×]ᵀ[v×])⁻¹ σ², translation σ²/n
@@ -485,7 +493,10 @@ class FeatureFrameTracker:
                   else self.frames[0].t if self.frames else 0.0)
         moved = []
         for i, m in self.points.items():
-            f = 1.0 if m.t_last >= t - CLOSURE_GAP_S else (m.t_last - t_prev) / (t - t_prev)
+            if m.t_last >= t - CLOSURE_GAP_S:
+                f = 1.0
+            else:                                  # t − t_prev > gap here: t_last ≥ t_prev
+                f = (m.t_last - t_prev) / max(t - t_prev, 1e-9)
             if f <= 0.0:
                 continue
             Rf = R if f >= 1.0 else Rotation.from_rotvec(f * rv).as_matrix()
@@ -655,8 +666,8 @@ class FeatureFrameTracker:
         information 1 / tr(cov_cam + R Cov(X) Rᵀ + floor² I) of each point's residual, so
         that a point mapped from three samples counts less than one averaged over a hundred
         (the points lie at nearly one range, so cov_cam alone is alike for all; the map's
-        own scatter is not).  Equal weights before (the first fit of the frame, which the
-        weights need).  300 s at 512², two front ends' measurements: UKF attitude RMS over
+        own scatter is not).  Equal weights in the frame's first fit, the one the outlier
+        gate starts from.  300 s at 512², two front ends' measurements: UKF attitude RMS over
         50–300 s 1.44 → 1.05° and 2.34 → 2.03° (notes §15)."""
         if len(used) < 3:
             return None
@@ -825,7 +836,8 @@ class FeatureFrameTracker:
         end passes its filter's updated attitude in "rigid" mode: it fuses the dynamics with
         the measurement, so new points inherit less of one frame's fit error and the map
         drifts less over a revolution.  The translation then follows from the inliers'
-        centroids (t = p̄ − R X̄), so the points still agree with the fit on average.
+        centroids (t = p̄ − R X̄, weighted as the fit was), so the points still agree with
+        the fit on average.
         """
         if self._pending is None:
             return
@@ -834,7 +846,11 @@ class FeatureFrameTracker:
         if R_cam_from_feat0 is not None and used:
             X, _ = self.coords(used)
             R_map = R_cam_from_feat0
-            origin_cam = np.mean([obs[i] for i in used], axis=0) - R_map @ X.mean(axis=0)
+            w = np.ones(len(used))                 # the fit's weights (_rigid), if any
+            if self._fit_w is not None and all(i in self._fit_w for i in used):
+                w = np.array([self._fit_w[i] for i in used])
+            P = np.array([obs[i] for i in used])
+            origin_cam = (w @ P - R_map @ (w @ X)) / w.sum()
         for i in obs:                                                           # eqs. (4)-(5)
             if i not in outliers:
                 self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam), t)

@@ -317,26 +317,35 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
     w = np.deg2rad([3.0, -2.0, 5.0])
     A = rng.normal(size=(11, 11))
     P = 1e-4 * A @ A.T
-    be.ukf = be.ekf = RotState.from_parts(0.0, q, w, ratios, P)
+    be.ukf = RotState.from_parts(0.0, q, w, ratios, P)
+    be.ekf = RotState.from_parts(0.0, q, w, ratios, P)
     x_kf = np.concatenate([[0.1, -20.0, 0.3], [0.0, 0.01, 0.0], [0.05, -0.1, 0.2]])
     B = rng.normal(size=(9, 9))
     be.kf = KFState(t=0.0, x=x_kf, P=1e-4 * B @ B.T)
     be.assumed_com = np.array([0.2, 0.4, -0.1])
+    P_kf, b0, P_bb = be.kf.P.copy(), np.array([0.0, 0.1, -0.2]), np.diag([1e-2, 4e-2, 9e-2])
+    be.b0, be.P_bb = b0.copy(), P_bb.copy()
     D = Rotation.from_rotvec(np.deg2rad([1.0, -2.0, 1.5])).as_matrix()
     d = np.array([0.03, -0.02, 0.05])
     be._follow_closure(LoopClosure(t_s=0.0, R=D, t=d, n_inliers=10, n_young=12, n_old=50,
                                    cov_theta=np.zeros((3, 3)), cov_t=np.zeros((3, 3)),
                                    centroid=np.zeros(3), moved=()))
-    new, old = be.ukf, RotState.from_parts(0.0, q, w, ratios, P)
+    old = RotState.from_parts(0.0, q, w, ratios, P)
     R_et = lambda s: dcm_from_quat(s.q_eci_from_tgt)                       # noqa: E731
-    assert np.allclose(R_et(new), R_et(old) @ D.T, atol=1e-12)
-    assert np.allclose(new.omega_tgt, D @ w, atol=1e-15)
-    assert np.array_equal(new.ratios, ratios)
     T = np.eye(11)
     T[0:3, 0:3] = T[3:6, 3:6] = D
-    assert np.allclose(new.P, T @ P @ T.T, atol=1e-15)
-    xo, xn = fx(old.x, 1.0, substeps=50), fx(new.x, 1.0, substeps=50)
-    assert np.allclose(dcm_from_quat(xn[0:4]), dcm_from_quat(xo[0:4]) @ D.T, atol=1e-9)
+    for new in (be.ekf, be.ukf):
+        assert np.allclose(R_et(new), R_et(old) @ D.T, atol=1e-12)
+        assert np.allclose(new.omega_tgt, D @ w, atol=1e-15)
+        assert np.array_equal(new.ratios, ratios)
+        assert np.allclose(new.P, T @ P @ T.T, atol=1e-15)
+        xo, xn = fx(old.x, 1.0, substeps=50), fx(new.x, 1.0, substeps=50)
+        assert np.allclose(dcm_from_quat(xn[0:4]), dcm_from_quat(xo[0:4]) @ D.T, atol=1e-9)
+    T9 = np.eye(9)
+    T9[6:9, 6:9] = D
+    assert np.allclose(be.kf.P, T9 @ P_kf @ T9.T, atol=1e-15)
+    assert np.allclose(be.P_bb, D @ P_bb @ D.T, atol=1e-15)
+    assert np.allclose(be.b0, D @ b0 + (np.eye(3) - D) @ be.assumed_com - d, atol=1e-15)
     # eq. (17): points X moved with the map, C_t^o seen through the moved map = C Dᵀ
     C = Rotation.random(random_state=2).as_matrix()
     X = rng.uniform(-0.5, 0.5, (6, 3))
@@ -345,3 +354,14 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
     after = C @ D.T @ ((X @ D.T + d).mean(axis=0) - o_r + be.kf.x[6:9])
     assert np.allclose(after, before, atol=1e-12)
     assert np.allclose(be.kf.x[0:6], x_kf[0:6])
+
+
+def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper):
+    """estimation.loop_closure: on in rendered mode (rigid fit) by default, off with the
+    key, and never for TRIAD/QUEST (their reframe chain has no map to move)."""
+    from pipeline.estimation import build_back_end
+    assert build_back_end(paper, None, [], "rendered").cfg.loop_closure
+    off = paper.with_overrides(**{"estimation.loop_closure": False})
+    assert not build_back_end(off, None, [], "rendered").cfg.loop_closure
+    quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered").cfg.loop_closure

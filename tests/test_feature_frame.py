@@ -285,7 +285,7 @@ def test_loop_closure_moves_the_drifted_recent_map_onto_the_old_one():
     and moves the recent map CLOSURE_GAIN of the way back (each point within 2 mm of
     x + g (x_old − x)); the old points, last seen at the first frame, stay; a point last
     seen between then and t − CLOSURE_GAP_S moves by its share of the drift.  The closure is in
-    feature_map.json."""
+    feature_map.json.  With 5 mm noise on every averaged coordinate it still closes."""
     from scipy.spatial.transform import Rotation
     from estimators.feature_frame import CLOSURE_GAIN, _Mapped
     rng = np.random.default_rng(3)
@@ -314,6 +314,19 @@ def test_loop_closure_moves_the_drifted_recent_map_onto_the_old_one():
     assert np.linalg.norm(mid.mean - (mid_before + f * CLOSURE_GAIN * (X[40] - mid_before))) \
         < 0.002
     assert tr.to_json(None)["loop_closures"][0]["inliers"] == 18
+    # map-like noise: each averaged coordinate 5 mm off per axis (the rendered run's
+    # 5–13 mm): the unrefined RANSAC trials lie 1–2° off the refined fit on the same pairs
+    # and are no rivals (a transform-only rival test refused 2 of these 5)
+    closed = []
+    for seed in range(5):
+        tr = _closure_tracker(X, drift(X[10:28]), rng=np.random.default_rng(100 + seed),
+                              sigma_m=0.016)
+        lc = tr.close_loop()
+        if lc is not None:
+            closed.append(np.degrees(Rotation.from_matrix(lc.R).magnitude()))
+            assert lc.n_inliers >= 9
+    assert len(closed) >= 4
+    assert np.allclose(closed, 2.0 * CLOSURE_GAIN, atol=0.2)
 
 
 def test_loop_closure_refuses_repeated_structure_and_needless_moves():
