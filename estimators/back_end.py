@@ -499,7 +499,8 @@ class BackEnd:
                     had over it, which the closures pull back towards the first ones; D
                     undoes only the current drift.  Rotating them by D as well (J' = D J Dᵀ)
                     gave inertia errors of 0.122 / 0.070 against 0.023 / 0.041 kept, on two
-                    300 s measurement sets (notes §15);
+                    300 s measurement sets (notes §15, the earlier rival test; 0.035 /
+                    0.051 now, 0.046 / 0.053 without closures);
           KF        ρ, ρ̇ unchanged (LVLH); the CoM is a point of the moved map,
                     o_t' = D o_t + d, and o_r stays, so b' = o_r − o_t' = D b + (I − D) o_r − d,
                     δb' = D δb; the prior b0 and P_bb (lever arm of R_kf) likewise.

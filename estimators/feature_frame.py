@@ -57,12 +57,13 @@ REID_GATE = RIGID_GATE
 # samples) are registered to the old ones: RANSAC over CLOSURE_TRIALS triplets of candidate
 # pairs within CLOSURE_SEARCH_M, a young point an inlier when its transformed coordinates lie
 # within CLOSURE_TOL_M of an old point.  Accepted: ≥ CLOSURE_MIN_INLIERS inliers and
-# ≥ CLOSURE_MIN_SHARE of the points in view, a rotation ≤ CLOSURE_MAX_DEG, no rival
-# transform within CLOSURE_RIVAL inliers of it, and a correction of ≥ CLOSURE_MIN_MOVE_M RMS
-# on the points in view (below it the per-point re-identification suffices); CLOSURE_GAIN of
-# the correction is applied.  Values from the 300 s 512² run (notes §15): after the best
-# transform the true pairs' residuals are 2–9 mm (median), the drift 1–4° and 20–100 mm; the
-# gain is the one of 0.15 / 0.3 / 0.5 / 1 with the lowest attitude RMS there.
+# ≥ CLOSURE_MIN_SHARE of the points in view, a rotation ≤ CLOSURE_MAX_DEG, no rival trial
+# (elsewhere, on other pairs) within CLOSURE_RIVAL inliers of it, and a correction of
+# ≥ CLOSURE_MIN_MOVE_M RMS on the points in view (below it the per-point re-identification
+# suffices); CLOSURE_GAIN of the correction is applied.  Values from the 300 s 512² run
+# (notes §15): after the best transform the true pairs' residuals are 2–16 mm (median), the
+# drift 1–4° and 20–100 mm; the gain is the one of 0.15 / 0.3 / 0.5 / 1 with the lowest
+# attitude RMS there.
 CLOSURE_GAP_S = 10.0
 CLOSURE_EVERY = 10
 CLOSURE_TRIALS = 200
@@ -152,8 +153,8 @@ class LoopClosure:
     moved: tuple[int, ...]
 
     def to_json(self) -> dict:
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(self.R) - 1.0) / 2.0, -1.0, 1.0))))
-        return {"t": self.t_s, "angle_deg": ang, "shift_m": [float(v) for v in self.t],
+        return {"t": self.t_s, "angle_deg": _angle_deg(self.R),
+                "shift_m": [float(v) for v in self.t],
                 "inliers": self.n_inliers, "in_view": self.n_young, "old": self.n_old,
                 "moved": len(self.moved),
                 "sigma_deg": float(np.degrees(np.sqrt(np.trace(self.cov_theta) / 3.0)))}
@@ -371,12 +372,12 @@ class FeatureFrameTracker:
         ~80 mm apart, against 22–62 mm to the nearest other corner), so no per-point gate
         (:meth:`_reidentify_new`) can join them.  The drift of the points in view is,
         however, nearly one rigid transform of the whole constellation: after it, the true
-        pairs lie 2–9 mm apart (notes §15).  So: young = the points in view with
+        pairs lie 2–16 mm apart (median per snapshot, notes §15).  So: young = the points in view with
         ``REID_SAMPLES`` samples; old = points with as many, unseen for ``CLOSURE_GAP_S``.
         RANSAC (module constants): a triplet of young points, each paired with a random old
         point within ``CLOSURE_SEARCH_M`` that keeps its distances to the earlier pairs'
-        old points (within 2 ``CLOSURE_TOL_M``), gives a rigid transform (Kabsch / the same QUEST
-        as the rigid fit); its inliers are the young points whose transformed coordinates
+        old points (within 2 ``CLOSURE_TOL_M``), gives a rigid transform (``_kabsch``, the
+        rigid fit's QUEST); its inliers are the young points whose transformed coordinates
         lie within ``CLOSURE_TOL_M`` of an old point; the best is refitted on its inliers.
         Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered
         correction: fully every point seen within ``CLOSURE_GAP_S`` (the part of the map
