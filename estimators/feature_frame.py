@@ -101,6 +101,83 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The RANSAC registration of :meth:`FeatureFrameTracker.close_loop`: young points
+    Y (N, 3) onto old points O (M, 3) [m].  Returns (R, t, inlier mask (N,), the old index
+    of every young point's nearest neighbour (N,)) of the accepted fit, or None when a test
+    of the module constants refuses it."""
+    tree = cKDTree(O)
+    cand = tree.query_ball_point(Y, CLOSURE_SEARCH_M)
+    pool = [k for k, c in enumerate(cand) if c]
+    if len(pool) < 3:
+        return None
+    hyps = []                                  # (inliers, R, t) of every scored trial
+    for _ in range(CLOSURE_TRIALS):
+        tri = rng.choice(pool, 3, replace=False)
+        A = Y[tri]
+        picks: list[int] = []
+        for k in tri:                          # each pick keeps the distances to the
+            c = np.asarray(cand[k])            # earlier picks (a rigid motion does)
+            for a, o in zip(A, picks):
+                dy = np.linalg.norm(Y[k] - a)
+                c = c[np.abs(np.linalg.norm(O[c] - O[o], axis=1) - dy)
+                      <= 2.0 * CLOSURE_TOL_M]
+            if not len(c):
+                break
+            picks.append(int(c[rng.integers(len(c))]))
+        if len(picks) < 3:
+            continue
+        B = O[picks]
+        fit = _kabsch(A, B)
+        if fit is None:
+            continue
+        R, tv = fit
+        if (_angle_deg(R) > CLOSURE_MAX_DEG
+                or np.abs(A @ R.T + tv - B).max() > 2.0 * CLOSURE_TOL_M):
+            continue
+        d, _ = tree.query(Y @ R.T + tv)
+        hyps.append((int(np.sum(d <= CLOSURE_TOL_M)), R, tv))
+    if not hyps:
+        return None
+    hyps.sort(key=lambda h: -h[0])
+    R, tv = hyps[0][1], hyps[0][2]
+    for _ in range(3):                         # refit on the inliers
+        d, j = tree.query(Y @ R.T + tv)
+        inl = d <= CLOSURE_TOL_M
+        fit = _kabsch(Y[inl], O[j[inl]]) if inl.sum() >= 3 else None
+        if fit is None:
+            return None
+        R, tv = fit
+    d, j = tree.query(Y @ R.T + tv)
+    inl = d <= CLOSURE_TOL_M
+    n_in = int(inl.sum())
+    if n_in < max(CLOSURE_MIN_INLIERS, CLOSURE_MIN_SHARE * len(Y)):
+        return None
+    if _angle_deg(R) > CLOSURE_MAX_DEG:
+        return None
+    moved_rms = float(np.sqrt(np.mean(np.sum((Y @ R.T + tv - Y) ** 2, axis=1))))
+    if moved_rms < CLOSURE_MIN_MOVE_M:
+        return None
+    # a rival: a trial with nearly as many inliers that puts the young points elsewhere
+    # (> tol RMS from the accepted fit) on mostly other pairs — repeated structure,
+    # refuse.  Both tests: a trial is an unrefined three-point fit, so an imprecise copy
+    # of the right transform (1–2° off, the same pairs) is no rival, and neither is a fit
+    # onto other ids of the same corners (the old map holds several per corner).
+    pairs = {(k, int(j[k])) for k in np.flatnonzero(inl)}
+    for n_h, Rh, th in hyps[1:]:
+        if n_h < n_in - CLOSURE_RIVAL + 1:
+            break
+        Yh = Y @ Rh.T + th
+        if np.sqrt(np.mean(np.sum((Yh - (Y @ R.T + tv)) ** 2, axis=1))) <= CLOSURE_TOL_M:
+            continue
+        dh, jh = tree.query(Yh)
+        own = [(k, int(jh[k])) for k in np.flatnonzero(dh <= CLOSURE_TOL_M)]
+        if sum(pr in pairs for pr in own) < 0.5 * len(own):
+            return None
+    return R, tv, inl, j
+
+
 @dataclass
 class _Mapped:
     """Running mean and scatter (Welford) of one point's feat0 coordinates [m]."""
@@ -139,7 +216,7 @@ class LoopClosure:
     the map moved by X -> R X + t (R (3, 3), t (3,) [m]) onto the old part; n_inliers of
     n_young points in view matched; cov_theta (3, 3) [rad²] and cov_t (3, 3) [m²] the
     registration's first-order covariance (residual scatter) about ``centroid`` (3,) [m],
-    the matched points' centroid before the move; moved: the ids moved."""
+    the matched points' centroid before the move; n_moved: how many points moved."""
 
     t_s: float
     R: np.ndarray
@@ -150,13 +227,13 @@ class LoopClosure:
     cov_theta: np.ndarray
     cov_t: np.ndarray
     centroid: np.ndarray
-    moved: tuple[int, ...]
+    n_moved: int
 
     def to_json(self) -> dict:
         return {"t": self.t_s, "angle_deg": _angle_deg(self.R),
                 "shift_m": [float(v) for v in self.t],
                 "inliers": self.n_inliers, "in_view": self.n_young, "old": self.n_old,
-                "moved": len(self.moved),
+                "moved": self.n_moved,
                 "sigma_deg": float(np.degrees(np.sqrt(np.trace(self.cov_theta) / 3.0)))}
 
 
@@ -372,12 +449,12 @@ class FeatureFrameTracker:
         ~80 mm apart, against 22–62 mm to the nearest other corner), so no per-point gate
         (:meth:`_reidentify_new`) can join them.  The drift of the points in view is,
         however, nearly one rigid transform of the whole constellation: after it, the true
-        pairs lie 2–16 mm apart (median per snapshot, notes §15).  So: young = the points in view with
-        ``REID_SAMPLES`` samples; old = points with as many, unseen for ``CLOSURE_GAP_S``.
-        RANSAC (module constants): a triplet of young points, each paired with a random old
-        point within ``CLOSURE_SEARCH_M`` that keeps its distances to the earlier pairs'
-        old points (within 2 ``CLOSURE_TOL_M``), gives a rigid transform (``_kabsch``, the
-        rigid fit's QUEST); its inliers are the young points whose transformed coordinates
+        pairs lie 2–16 mm apart (median per snapshot, notes §15).  So: young = the points in
+        view with ``REID_SAMPLES`` samples; old = points with as many, unseen for
+        ``CLOSURE_GAP_S``.  RANSAC (:func:`_register`, module constants): a triplet of
+        young points, each paired with a random old point within ``CLOSURE_SEARCH_M`` that
+        keeps its distances to the earlier pairs' old points (within 2 ``CLOSURE_TOL_M``),
+        gives a rigid transform (``_kabsch``, the rigid fit's QUEST); its inliers are the young points whose transformed coordinates
         lie within ``CLOSURE_TOL_M`` of an old point; the best is refitted on its inliers.
         Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered
         correction: fully every point seen within ``CLOSURE_GAP_S`` (the part of the map
@@ -405,79 +482,17 @@ class FeatureFrameTracker:
             return None
         Y, _ = self.coords(young)
         O, _ = self.coords(old)
-        tree = cKDTree(O)
-        cand = tree.query_ball_point(Y, CLOSURE_SEARCH_M)
-        pool = [k for k, c in enumerate(cand) if c]
-        if len(pool) < 3:
+        reg = _register(Y, O, self._rng)
+        if reg is None:
             return None
-        hyps = []                                  # (inliers, R, t) of every scored trial
-        for _ in range(CLOSURE_TRIALS):
-            tri = self._rng.choice(pool, 3, replace=False)
-            A = Y[tri]
-            picks: list[int] = []
-            for k in tri:                          # each pick keeps the distances to the
-                c = np.asarray(cand[k])            # earlier picks (a rigid motion does)
-                for a, o in zip(A, picks):
-                    dy = np.linalg.norm(Y[k] - a)
-                    c = c[np.abs(np.linalg.norm(O[c] - O[o], axis=1) - dy)
-                          <= 2.0 * CLOSURE_TOL_M]
-                if not len(c):
-                    break
-                picks.append(int(c[self._rng.integers(len(c))]))
-            if len(picks) < 3:
-                continue
-            B = O[picks]
-            fit = _kabsch(A, B)
-            if fit is None:
-                continue
-            R, tv = fit
-            if (_angle_deg(R) > CLOSURE_MAX_DEG
-                    or np.abs(A @ R.T + tv - B).max() > 2.0 * CLOSURE_TOL_M):
-                continue
-            d, _ = tree.query(Y @ R.T + tv)
-            hyps.append((int(np.sum(d <= CLOSURE_TOL_M)), R, tv))
-        if not hyps:
-            return None
-        hyps.sort(key=lambda h: -h[0])
-        R, tv = hyps[0][1], hyps[0][2]
-        for _ in range(3):                         # refit on the inliers
-            d, j = tree.query(Y @ R.T + tv)
-            inl = d <= CLOSURE_TOL_M
-            fit = _kabsch(Y[inl], O[j[inl]]) if inl.sum() >= 3 else None
-            if fit is None:
-                return None
-            R, tv = fit
-        d, j = tree.query(Y @ R.T + tv)
-        inl = d <= CLOSURE_TOL_M
+        R, tv, inl, j = reg
         n_in = int(inl.sum())
-        if n_in < max(CLOSURE_MIN_INLIERS, CLOSURE_MIN_SHARE * len(young)):
-            return None
-        if _angle_deg(R) > CLOSURE_MAX_DEG:
-            return None
-        moved_rms = float(np.sqrt(np.mean(np.sum((Y @ R.T + tv - Y) ** 2, axis=1))))
-        if moved_rms < CLOSURE_MIN_MOVE_M:
-            return None
-        # a rival: a trial with nearly as many inliers that puts the young points elsewhere
-        # (> tol RMS from the accepted fit) on mostly other pairs — repeated structure,
-        # refuse.  Both tests: a trial is an unrefined three-point fit, so an imprecise copy
-        # of the right transform (1–2° off, the same pairs) is no rival, and neither is a fit
-        # onto other ids of the same corners (the old map holds several per corner).
-        pairs = {(k, int(j[k])) for k in np.flatnonzero(inl)}
-        for n_h, Rh, th in hyps[1:]:
-            if n_h < n_in - CLOSURE_RIVAL + 1:
-                break
-            Yh = Y @ Rh.T + th
-            if np.sqrt(np.mean(np.sum((Yh - (Y @ R.T + tv)) ** 2, axis=1))) <= CLOSURE_TOL_M:
-                continue
-            dh, jh = tree.query(Yh)
-            own = [(k, int(jh[k])) for k in np.flatnonzero(dh <= CLOSURE_TOL_M)]
-            if sum(pr in pairs for pr in own) < 0.5 * len(own):
-                return None
         # registration covariance, first order: residual scatter σ² per axis over the
         # inliers; rotation about their centroid (Σ [v×]ᵀ[v×])⁻¹ σ², translation σ²/n
+        c = Y[inl].mean(axis=0)
         res = (Y[inl] @ R.T + tv) - O[j[inl]]
         s2 = float(np.sum(res**2)) / max(1, 3 * n_in - 6)
-        V = Y[inl] - Y[inl].mean(axis=0)
+        V = Y[inl] - c
         A_rot = sum(skew(v).T @ skew(v) for v in V)
         cov_theta = CLOSURE_GAIN**2 * s2 * np.linalg.pinv(A_rot)     # of the applied share
         cov_t = CLOSURE_GAIN**2 * s2 / n_in * np.eye(3)
@@ -485,15 +500,14 @@ class FeatureFrameTracker:
         # exp(g log D), shift g (D c + d − c); a point last seen at t_i between the last
         # closure (or the first frame) and t − gap carries the share
         # f = (t_i − t_prev) / (t − t_prev) of the drift and moves by f of that
-        c = Y[inl].mean(axis=0)
         shift = CLOSURE_GAIN * (R @ c + tv - c)
         rv = CLOSURE_GAIN * Rotation.from_matrix(R).as_rotvec()
         R = Rotation.from_rotvec(rv).as_matrix()
         tv = c + shift - R @ c
         t_prev = (self.closures[-1].t_s if self.closures
                   else self.frames[0].t if self.frames else 0.0)
-        moved = []
-        for i, m in self.points.items():
+        n_moved = 0
+        for m in self.points.values():
             if m.t_last >= t - CLOSURE_GAP_S:
                 f = 1.0
             else:                                  # t − t_prev > gap here: t_last ≥ t_prev
@@ -502,11 +516,10 @@ class FeatureFrameTracker:
                 continue
             Rf = R if f >= 1.0 else Rotation.from_rotvec(f * rv).as_matrix()
             m.move(Rf, c + f * shift - Rf @ c)
-            moved.append(i)
-        moved = tuple(sorted(moved))
+            n_moved += 1
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=n_in, n_young=len(young),
                          n_old=len(old), cov_theta=cov_theta, cov_t=cov_t,
-                         centroid=c, moved=moved)
+                         centroid=c, n_moved=n_moved)
         self.closures.append(lc)
         return lc
 
@@ -673,10 +686,15 @@ class FeatureFrameTracker:
         if len(used) < 3:
             return None
         X, _ = self.coords(used)
-        w = None
-        if self._fit_w is not None and all(i in self._fit_w for i in used):
-            w = np.array([self._fit_w[i] for i in used])
-        return _kabsch(X, np.array([obs[i] for i in used]), w)   # R_cam_from_feat0, origin
+        return _kabsch(X, np.array([obs[i] for i in used]),     # R_cam_from_feat0, origin
+                       self._weights(used))
+
+    def _weights(self, used: list[int]) -> np.ndarray | None:
+        """The rigid-fit weights of ``used`` set by the last :meth:`_rigid_gated` (this
+        frame's), or None (equal weights) when some point has none."""
+        if self._fit_w is None or not all(i in self._fit_w for i in used):
+            return None
+        return np.array([self._fit_w[i] for i in used])
 
     def _rigid_gated(self, obs: dict[int, np.ndarray], cov: dict[int, np.ndarray],
                      used: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
@@ -847,9 +865,8 @@ class FeatureFrameTracker:
         if R_cam_from_feat0 is not None and used:
             X, _ = self.coords(used)
             R_map = R_cam_from_feat0
-            w = np.ones(len(used))                 # the fit's weights (_rigid), if any
-            if self._fit_w is not None and all(i in self._fit_w for i in used):
-                w = np.array([self._fit_w[i] for i in used])
+            w = self._weights(used)                # as the fit weighed them (_rigid)
+            w = np.ones(len(used)) if w is None else w
             P = np.array([obs[i] for i in used])
             origin_cam = (w @ P - R_map @ (w @ X)) / w.sum()
         for i in obs:                                                           # eqs. (4)-(5)

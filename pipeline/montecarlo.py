@@ -47,6 +47,11 @@ BLOCKS = {"kf": (("position", 0, 3), ("velocity", 3, 6), ("mass_centre", 6, 9)),
           "rot": (("attitude", 0, 3), ("rate", 3, 6), ("inertia", 6, 11))}
 
 
+def _blocks(name: str):
+    """The ``BLOCKS`` of filter ``name`` ("kf", or a rotational filter)."""
+    return BLOCKS["kf" if name == "kf" else "rot"]
+
+
 def _error_states(run, s) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{filter: (error (K, d), covariance (K, d, d))} of one run, in the filters' error
     states (pipeline.evaluate.error_series); filters without a covariance are left out."""
@@ -113,7 +118,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     names = ["kf", *FILTERS]
     nees_all = {f: [] for f in names}
     nis = {f: [] for f in names}
-    blocks = {f: {b[0]: [] for b in BLOCKS["kf" if f == "kf" else "rot"]} for f in names}
+    blocks = {f: {b[0]: [] for b in _blocks(f)} for f in names}
     t = None
     run_dirs, seeds, failed = [], [], []
     for seed in range(seed0, seed0 + n_seeds):
@@ -146,7 +151,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         states = _error_states(run, s)
         for f in names:
             k = len(s.t)
-            per = (_block_nees(*states[f], BLOCKS["kf" if f == "kf" else "rot"])
+            per = (_block_nees(*states[f], _blocks(f))
                    if f in states else {})
             for b in blocks[f]:
                 blocks[f][b].append(per.get(b, np.full(k, np.nan)))
@@ -163,7 +168,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
               "initial_estimate": scn.montecarlo.initial_estimate,
               "level": 0.95, "t": t.tolist(), "runs": run_dirs, "filters": {}}
     for name, dof, win in [("kf", 9, kf_win)] + [(f, 11, rot_win) for f in FILTERS]:
-        spec = BLOCKS["kf" if name == "kf" else "rot"]
+        spec = _blocks(name)
         result["filters"][name] = {
             "nees": _stats(np.array(nees_all[name]), win, dof),
             "nis": _stats(np.array(nis[name]), win, NIS_DOF),

@@ -329,7 +329,7 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
     d = np.array([0.03, -0.02, 0.05])
     be._follow_closure(LoopClosure(t_s=0.0, R=D, t=d, n_inliers=10, n_young=12, n_old=50,
                                    cov_theta=np.zeros((3, 3)), cov_t=np.zeros((3, 3)),
-                                   centroid=np.zeros(3), moved=()))
+                                   centroid=np.zeros(3), n_moved=0))
     old = RotState.from_parts(0.0, q, w, ratios, P)
     R_et = lambda s: dcm_from_quat(s.q_eci_from_tgt)                       # noqa: E731
     T = np.eye(11)
