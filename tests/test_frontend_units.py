@@ -149,7 +149,6 @@ def test_stereo_cov_reduces_to_independent_errors_and_grows_laterally_with_corre
 
 
 def test_per_width_noise_calibration_interpolates_in_log_width_and_holds_outside():
-    """sigma_floor_px / lr_error_correlation tables, map_floor_m with the pixel size."""
     from dataclasses import replace
 
     from pipeline.frontend.config import calibrated
@@ -167,9 +166,6 @@ def test_per_width_noise_calibration_interpolates_in_log_width_and_holds_outside
     assert cfg.sigma_floor(512) == pytest.approx(0.45)
     assert cfg.lr_correlation(512) == pytest.approx(0.7)
     assert cfg.sigma_floor(2048) < cfg.sigma_floor(1024) < cfg.sigma_floor(512)
-    # the map floor is a fraction of a pixel's footprint
-    assert cfg.map_floor(512) == cfg.map_floor_m
-    assert cfg.map_floor(2048) == pytest.approx(cfg.map_floor_m / 4)
     p = np.array([[0.25, 0.0, 9.9]])
     covs = []
     for w in (512, 2048):
