@@ -113,9 +113,6 @@ class FrontEndConfig:
     ransac_iterations: int = 60
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
-                                         # at 512 px width, scaled with the pixel size
-                                         # (:meth:`map_floor`): both errors are a fraction
-                                         # of a pixel's footprint (3 mm ≈ 0.7 px at 8.5 m)
     n_confirm: int = 5                   # frames a new point must be an inlier before emission
                                          # (was 3). Most false rows come from short tracks
                                          # (occlusion T-junctions, shading corners): 60 s 512²
@@ -211,10 +208,6 @@ class FrontEndConfig:
     def lr_correlation(self, width_px: int) -> float:
         """``lr_error_correlation`` at this image width."""
         return calibrated(self.lr_error_correlation, width_px)
-
-    def map_floor(self, width_px: int) -> float:
-        """``map_floor_m`` at this image width [m]."""
-        return self.map_floor_m * REFERENCE_WIDTH_PX / width_px
 
     def subpix_half(self, width_px: int) -> int:
         """cornerSubPix half window [full-resolution px] at this image width."""

@@ -180,9 +180,9 @@ class FrontEnd:
         """(N, 3, 3) covariance [m²] of triangulated points p_cam (N, 3) [m, cam].
 
         The pixel errors (u_l, v_l, u_r, v_r) have σ² [[I, ρI], [ρI, I]] (σ = sigma_px (N,)
-        [px], ρ = ``lr_error_correlation`` at this width: the corner bias is shared by both
-        views); the linear triangulation is the least-squares solution p = A⁺ uv of the
-        stacked projection Jacobian A (4, 3), so cov = A⁺ Σ A⁺ᵀ.  With ρ = 0 this is
+        [px], ρ = ``lr_error_correlation`` at this width: the corner bias is shared by both views); the
+        linear triangulation is the least-squares solution p = A⁺ uv of the stacked
+        projection Jacobian A (4, 3), so cov = A⁺ Σ A⁺ᵀ.  With ρ = 0 this is
         ``StereoRig.triangulate``'s (Σ J_cᵀ J_c / σ²)⁻¹."""
         rho = self.cfg.lr_correlation(self.rig.width)
         A = np.concatenate([self.rig.projection_jacobian(p_cam, "left"),
@@ -307,7 +307,7 @@ class FrontEnd:
         if len(in_map) >= 3:
             ids = np.array([seen[k].id for k in in_map])
             fit = self.map.fit(ids, p[in_map], C[in_map], self.rng, cfg.ransac_iterations,
-                               cfg.chi2_gate, cfg.map_floor(self.rig.width))
+                               cfg.chi2_gate, cfg.map_floor_m)
         inlier = np.zeros(len(seen), bool)
         if fit is not None:
             R, tvec, inl = fit
@@ -333,8 +333,7 @@ class FrontEnd:
         drop = set()
         m2 = np.full(len(seen), np.inf)
         if fit is not None:
-            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose,
-                                              cfg.map_floor(self.rig.width))
+            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m)
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             if tr.id not in self.map:
