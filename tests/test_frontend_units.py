@@ -147,37 +147,6 @@ def test_stereo_cov_reduces_to_independent_errors_and_grows_laterally_with_corre
                                np.diagonal(C0, axis1=1, axis2=2) * [1.7, 1.7, 0.3], rtol=1e-6)
 
 
-
-def test_per_width_noise_calibration_interpolates_in_log_width_and_holds_outside():
-    from dataclasses import replace
-
-    from pipeline.frontend.config import calibrated
-    from pipeline.frontend.frontend import FrontEnd
-
-    cfg = FrontEndConfig()
-    table = ((512, 0.45), (2048, 0.27))
-    assert calibrated(table, 512) == pytest.approx(0.45)
-    assert calibrated(table, 2048) == pytest.approx(0.27)
-    assert calibrated(table, 1024) == pytest.approx(0.36)          # halfway in log(width)
-    assert calibrated(table, 128) == pytest.approx(0.45)           # held below ...
-    assert calibrated(table, 4096) == pytest.approx(0.27)          # ... and above
-    assert calibrated(0.3, 2048) == 0.3                            # a plain number
-    # the defaults at the two calibrated widths, and the covariance follows the width
-    assert cfg.sigma_floor(512) == pytest.approx(0.45)
-    assert cfg.lr_correlation(512) == pytest.approx(0.7)
-    assert cfg.sigma_floor(2048) < cfg.sigma_floor(1024) < cfg.sigma_floor(512)
-    p = np.array([[0.25, 0.0, 9.9]])
-    covs = []
-    for w in (512, 2048):
-        rig_w = StereoRig.from_config(load_scenario(PAPER_SCENARIO).camera, resolution_px=(w, w))
-        covs.append(FrontEnd(rig_w.to_json())._stereo_cov(p, np.array([1.0]))[0])
-        ref = FrontEnd(rig_w.to_json(), replace(cfg, lr_error_correlation=cfg.lr_correlation(w)))
-        np.testing.assert_allclose(ref._stereo_cov(p, np.array([1.0]))[0], covs[-1], rtol=1e-12)
-    # on the axis of symmetry: lateral variance x (1 + ρ), depth x (1 - ρ), per pixel² and
-    # pixel pitch² (4x smaller pixels at 2048)
-    ratio = np.diag(covs[1]) / np.diag(covs[0]) * 16
-    np.testing.assert_allclose(ratio, [1.38 / 1.7] * 2 + [0.62 / 0.3], rtol=1e-6)
-
 def test_residual_m2_is_chi2_for_fixed_points_and_large_for_a_sliding_one():
     rng = np.random.default_rng(4)
     A = rng.uniform(-1, 1, (40, 3))

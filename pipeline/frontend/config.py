@@ -9,18 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 REFERENCE_WIDTH_PX = 512
-
-
-def calibrated(value: float | tuple[tuple[float, float], ...], width_px: int) -> float:
-    """A per-width calibration at this image width: ``value`` itself when a number, else
-    (width, value) pairs interpolated linearly in log(width), held constant outside."""
-    if isinstance(value, (int, float)):
-        return float(value)
-    w, v = np.array(sorted(value), float).T
-    return float(np.interp(np.log(width_px), np.log(w), v))
 
 
 @dataclass(frozen=True)
@@ -69,25 +58,15 @@ class FrontEndConfig:
                                          # > 1000 px², elsewhere 250-400 regions of 1-4 px)
     # Per-corner noise: sigma_px^2 = (k * sigma_foerstner)^2 + floor^2 (detect.py)
     sigma_gain: float = 1.5              # k: measured on synthetic images (tests)
-    # The next two are calibrated per image width on labelled renders (per-image error RMS
-    # of every labelled row, left and right, and ρ = 1 − E[(e_u,l − e_u,r)²] / (2 σ²)), as
-    # (width, value) pairs, log-linear in the width between them and constant outside
-    # (:func:`calibrated`); a plain float is used at every width.
-    sigma_floor_px: float | tuple[tuple[float, float], ...] = ((512, 0.45), (2048, 0.27))
-                                         # model error of cornerSubPix: it pulls
-                                         # anti-aliased L-corners toward their inside.
-                                         # 512²: 31 frames, 390 labelled points, RMS 0.31 px
-                                         # (u), 0.43 px (v) per image; with the correlation
-                                         # below chi²(3) mean 2.3, 4.6 % > 7.81.  2048²
-                                         # (first 3 s, 409 points): 0.29 (u), 0.26 (v) px;
-                                         # with 0.45 there the triangulation NEES was 1.47
-                                         # (the lateral variance 3.5x too large)
-    lr_error_correlation: float | tuple[tuple[float, float], ...] = ((512, 0.7), (2048, 0.38))
-                                         # that bias is nearly the same in both images (same
-                                         # view, 0.5 m apart): disparity error 0.32 px RMS
-                                         # vs 0.45 px per image at 512² -> ρ ≈ 0.7; at 2048²
-                                         # 0.32 px vs 0.29 px -> 0.38 (the junction's
-                                         # sub-pixel detail differs between the views);
+    sigma_floor_px: float = 0.45         # model error of cornerSubPix (not scaled with the
+                                         # width): it pulls anti-aliased L-corners toward
+                                         # their inside; measured on real 512² renders
+                                         # (31 frames, 390 labelled points): RMS 0.31 px (u),
+                                         # 0.43 px (v) per image; with lr_error_correlation
+                                         # this gives chi²(3) mean 2.3, 4.6 % > 7.81 there
+    lr_error_correlation: float = 0.7    # that bias is nearly the same in both images (same
+                                         # view, 0.5 m apart): measured disparity error
+                                         # 0.32 px RMS vs 0.45 px per image -> rho ~ 0.7;
                                          # enters the triangulated covariance (frontend.py)
 
     # --- stereo matching -----------------------------------------------------------------
@@ -200,14 +179,6 @@ class FrontEndConfig:
     def px(self, value_px: float, width_px: int) -> float:
         """A ``*_px`` value at this image width."""
         return value_px * width_px / REFERENCE_WIDTH_PX
-
-    def sigma_floor(self, width_px: int) -> float:
-        """``sigma_floor_px`` at this image width [px]."""
-        return calibrated(self.sigma_floor_px, width_px)
-
-    def lr_correlation(self, width_px: int) -> float:
-        """``lr_error_correlation`` at this image width."""
-        return calibrated(self.lr_error_correlation, width_px)
 
     def subpix_half(self, width_px: int) -> int:
         """cornerSubPix half window [full-resolution px] at this image width."""

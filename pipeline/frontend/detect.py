@@ -117,7 +117,7 @@ def corner_sigma_px(gray: np.ndarray, uv: np.ndarray, half: int, noise: tuple[fl
     a, b = noise
     var_n = a + b * P.mean(axis=(1, 2))
     var_f = np.where(lam_min > 1e-12, var_n / np.maximum(lam_min, 1e-12), 1e6)
-    return np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor(gray.shape[1])**2)
+    return np.sqrt(cfg.sigma_gain**2 * var_f + cfg.sigma_floor_px**2)
 
 
 def subpix_patches(gray: np.ndarray, uv: np.ndarray, size: int) -> np.ndarray:

@@ -180,11 +180,11 @@ class FrontEnd:
         """(N, 3, 3) covariance [m²] of triangulated points p_cam (N, 3) [m, cam].
 
         The pixel errors (u_l, v_l, u_r, v_r) have σ² [[I, ρI], [ρI, I]] (σ = sigma_px (N,)
-        [px], ρ = ``lr_error_correlation`` at this width: the corner bias is shared by both views); the
+        [px], ρ = ``lr_error_correlation``: the corner bias is shared by both views); the
         linear triangulation is the least-squares solution p = A⁺ uv of the stacked
         projection Jacobian A (4, 3), so cov = A⁺ Σ A⁺ᵀ.  With ρ = 0 this is
         ``StereoRig.triangulate``'s (Σ J_cᵀ J_c / σ²)⁻¹."""
-        rho = self.cfg.lr_correlation(self.rig.width)
+        rho = self.cfg.lr_error_correlation
         A = np.concatenate([self.rig.projection_jacobian(p_cam, "left"),
                             self.rig.projection_jacobian(p_cam, "right")], axis=1)  # (N, 4, 3)
         A_pinv = np.linalg.solve(np.einsum("nki,nkj->nij", A, A), np.swapaxes(A, 1, 2))
