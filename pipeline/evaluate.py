@@ -58,6 +58,8 @@ ASSOCIATION_TOL_PX = 3.0     # detection ↔ labelled corner association radius 
 RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mahalanobis² gate
 RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
 SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
+FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows: the shortest giving …
+FE_MAX_WINDOWS = 12                     # … at most this many over the run [s]
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
 
 RATIO_NAMES = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
@@ -417,6 +419,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     ids = meas["id"].astype(int)
     pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
+    windows = _front_end_windows(run.truth["t"], frames, good, false, n_feat, assoc)
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
@@ -463,7 +466,38 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
                           "median": float(np.median(lengths)) if len(lengths) else 0.0,
                           "max": int(lengths.max()) if len(lengths) else 0},
         "association_tol_px": ASSOCIATION_TOL_PX,
+        "windows": windows,
     }
+
+
+def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
+                       n_feat: np.ndarray, assoc: dict) -> list[dict]:
+    """The front end's figures per phase of the run (where it loses points or matches):
+    windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS."""
+    t = np.asarray(t, float)
+    if not len(t):
+        return []
+    span = float(t[-1] - t[0])
+    w = next((x for x in FE_WINDOWS_S if span / x <= FE_MAX_WINDOWS), FE_WINDOWS_S[-1])
+    n_win = max(1, int(np.ceil(span / w - 1e-9)))
+    out = []
+    for i in range(n_win):
+        t0 = float(t[0] + i * w)
+        in_f = (t >= t0 - 1e-9) & ((t < t0 + w - 1e-9) | (i == n_win - 1))   # last: to the end
+        k = np.flatnonzero(in_f)
+        if not len(k):
+            continue
+        rows = np.isin(frames, k)
+        g = good & rows
+        d2 = np.concatenate([assoc["dist_left"][g] ** 2, assoc["dist_right"][g] ** 2])
+        n = len(k)
+        out.append({"t0_s": t0, "t1_s": float(min(t0 + w, t[-1])), "n_frames": int(n),
+                    "points_per_frame": float(rows.sum() / n),
+                    "labelled_per_frame": float(g.sum() / n),
+                    "false_match_rate": float(false[rows].mean()) if rows.any() else None,
+                    "pixel_err_rms_px": float(np.sqrt(d2.mean())) if len(d2) else None,
+                    "frames_with_fewer_than_3_features": int((np.asarray(n_feat)[k] < 3).sum())})
+    return out
 
 
 def _cov_from_meas(meas: dict) -> np.ndarray:

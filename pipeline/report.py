@@ -400,6 +400,14 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             "(self-shadow or eclipse; lit only by Earthshine) and frames in eclipse.\n\n"
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
             if lrows else "")
+    win = fe.get("windows") or []
+    wrows = [[f"{_fmt(w['t0_s'])}–{_fmt(w['t1_s'])}", _fmt(w["points_per_frame"]),
+              _fmt(w["labelled_per_frame"]), _fmt(w["false_match_rate"]),
+              _fmt(w["pixel_err_rms_px"]), str(w["frames_with_fewer_than_3_features"])]
+             for w in win]
+    wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.\n\n"
+            + _table(["window [s]", "points / frame", "labelled / frame", "false-match rate",
+                      "pixel error RMS [px]", "frames with < 3"], wrows) if wrows else "")
     bk = (fe.get("bookkeeping") or {}).get("counters") or {}
     btext = ("\nFront-end bookkeeping (front_end.json): " + ", ".join(
         f"{k.replace('_', ' ')} {v}" for k, v in bk.items())
@@ -416,7 +424,7 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
             f"{fe.get('n_points', '—')}).\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
-            + ltab + btext + "\n")
+            + ltab + wtab + btext + "\n")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,

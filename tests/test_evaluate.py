@@ -327,6 +327,15 @@ def test_front_end_metrics_and_association(tmp_path, small):
     assert fe["lighting"]["unlit"]["n_correct_points"] == n          # corner 6
     assert fe["lighting"]["lit"]["n_correct_points"] == 5 * n - 1
     assert fe["lighting"]["unlit"]["match_rate"] == pytest.approx(1.0, abs=1e-12)
+    # by phase: the windows tile the run, and their rows and false rows add up
+    win = fe["windows"]
+    assert 1 <= len(win) <= 12 and win[0]["t0_s"] == pytest.approx(truth.t[0])
+    assert sum(w["n_frames"] for w in win) == n
+    rows = np.array([w["points_per_frame"] * w["n_frames"] for w in win])
+    assert rows.sum() == pytest.approx(n_rows)
+    assert sum(r * w["false_match_rate"] for r, w in zip(rows, win)) == pytest.approx(2 * n + 1)
+    assert all(w["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6) for w in win)
+    assert all(w["frames_with_fewer_than_3_features"] == 0 for w in win)
     # Σf,0 from the tracks' body points (no labels): the same as synthetic; the ±e errors
     # average out to ≲ 0.3 mm over a track, i.e. ≲ 3e-4 rad over the 1 m baseline
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
@@ -457,3 +466,7 @@ def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp
     text = write_report(tmp_path, metrics=m).read_text()
     assert "new tracks 12, emit fallback 3" in text
     assert "ids the back end took for a lost mapped point: 1; loop closures of the map: 2" in text
+    # the phase table: one row per window, the first from 0 s
+    assert "By phase of the run" in text
+    w0 = m["front_end"]["windows"][0]
+    assert f"| 0–{w0['t1_s']:g} | {w0['points_per_frame']:g} |" in text
