@@ -58,9 +58,9 @@ ASSOCIATION_TOL_PX = 3.0     # detection ↔ labelled corner association radius 
 RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mahalanobis² gate
 RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
 SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
-FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows: the shortest giving …
-FE_MAX_WINDOWS = 12                     # … at most this many over the run [s]
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
+FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows [s]: the shortest that gives
+FE_MAX_WINDOWS = 12                     # at most this many over the run
 
 RATIO_NAMES = ("Iyy", "Izz", "Ixy", "Ixz", "Iyz")
 FILTERS = ("ekf", "ukf")
@@ -381,6 +381,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
       off the target's mesh (``n_not_rigid``, ``n_off_surface`` rows of each kind);
     surface_distance_rms_mm: RMS distance of every row's body point to the mesh;
     frames_with_fewer_than_3_features and the longest such gap, track lengths in frames.
+    windows: points per frame, false-match rate, pixel error and short frames per phase of
+      the run (:func:`_front_end_windows`).
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
