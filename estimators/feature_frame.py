@@ -33,10 +33,10 @@ from itertools import combinations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from estimators.attitude import quest, quest_weights, triad
-from estimators.rotations import skew
+from estimators.rotations import (dcm_from_quat, quat_from_dcm, quat_from_rotvec,
+                                  rotvec_from_quat, skew)
 from estimators.stereo_frame import StereoFrame
 
 FD_STEP_M = 1e-6          # finite-difference step for attitude sensitivities [m]
@@ -188,9 +188,8 @@ class _Mapped:
     restart: bool = False      # the next sample starts the average again (_restart_map)
     t_last: float = -np.inf    # time of the last sample [s]
 
-    def add(self, x: np.ndarray, t: float | None = None) -> None:
-        if t is not None:
-            self.t_last = float(t)
+    def add(self, x: np.ndarray, t: float) -> None:
+        self.t_last = float(t)
         if self.restart:
             self.n, self.mean, self.m2, self.restart = 0, np.zeros(3), np.zeros((3, 3)), False
         self.n += 1
@@ -454,8 +453,9 @@ class FeatureFrameTracker:
         ``CLOSURE_GAP_S``.  RANSAC (:func:`_register`, module constants): a triplet of
         young points, each paired with a random old point within ``CLOSURE_SEARCH_M`` that
         keeps its distances to the earlier pairs' old points (within 2 ``CLOSURE_TOL_M``),
-        gives a rigid transform (``_kabsch``, the rigid fit's QUEST); its inliers are the young points whose transformed coordinates
-        lie within ``CLOSURE_TOL_M`` of an old point; the best is refitted on its inliers.
+        gives a rigid transform (``_kabsch``, the rigid fit's QUEST); its inliers are the
+        young points whose transformed coordinates lie within ``CLOSURE_TOL_M`` of an old
+        point; the best is refitted on its inliers.
         Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered
         correction: fully every point seen within ``CLOSURE_GAP_S`` (the part of the map
         that shares the current drift), and a point last seen between the previous
@@ -501,8 +501,8 @@ class FeatureFrameTracker:
         # closure (or the first frame) and t − gap carries the share
         # f = (t_i − t_prev) / (t − t_prev) of the drift and moves by f of that
         shift = CLOSURE_GAIN * (R @ c + tv - c)
-        rv = CLOSURE_GAIN * Rotation.from_matrix(R).as_rotvec()
-        R = Rotation.from_rotvec(rv).as_matrix()
+        rv = CLOSURE_GAIN * rotvec_from_quat(quat_from_dcm(R))
+        R = dcm_from_quat(quat_from_rotvec(rv))
         tv = c + shift - R @ c
         t_prev = (self.closures[-1].t_s if self.closures
                   else self.frames[0].t if self.frames else 0.0)
@@ -514,7 +514,7 @@ class FeatureFrameTracker:
                 f = (m.t_last - t_prev) / max(t - t_prev, 1e-9)
             if f <= 0.0:
                 continue
-            Rf = R if f >= 1.0 else Rotation.from_rotvec(f * rv).as_matrix()
+            Rf = R if f >= 1.0 else dcm_from_quat(quat_from_rotvec(f * rv))
             m.move(Rf, c + f * shift - Rf @ c)
             n_moved += 1
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=n_in, n_young=len(young),

@@ -392,7 +392,6 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     tp = track_points(run)
     false = ~tp.true_row
     off_surface = ~tp.valid_track[tp.track]
-    e2 = np.concatenate([assoc["dist_left"][good] ** 2, assoc["dist_right"][good] ** 2])
     both = labels.vis_left & labels.vis_right
     n_visible = int(both.sum())
     matched = {(int(f), int(c)) for f, c in zip(meas["frame"][good], cl[good])}
@@ -433,15 +432,14 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
             ("eclipse_frames", eclipse[np.clip(frames, 0, n_frames - 1)],
              eclipse[np.clip(labels.frame, 0, n_frames - 1)])]:
         g = good & row_sel
-        d2 = np.concatenate([assoc["dist_left"][g] ** 2, assoc["dist_right"][g] ** 2])
         vp = {(int(f), int(c)) for f, c in zip(labels.frame[both & lab_sel],
                                                labels.corner[both & lab_sel])}
         lighting[name] = {"n_correct_points": int(g.sum()),
-                          "pixel_err_rms_px": float(np.sqrt(d2.mean())) if len(d2) else None,
+                          "pixel_err_rms_px": _pixel_err_rms(assoc, g),
                           "match_rate": len(matched & vp) / len(vp) if vp else None}
     return {
         "lighting": lighting,
-        "pixel_err_rms_px": float(np.sqrt(e2.mean())) if len(e2) else None,
+        "pixel_err_rms_px": _pixel_err_rms(assoc, good),
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
         "false_match_rate": float(false.mean()) if len(false) else None,
         "n_false_matches": int(false.sum()),
@@ -472,6 +470,13 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     }
 
 
+def _pixel_err_rms(assoc: dict, rows: np.ndarray) -> float | None:
+    """RMS [px] of the distance to the labelled corner over ``rows`` (mask), left and right
+    images together; None without rows."""
+    d2 = np.concatenate([assoc["dist_left"][rows] ** 2, assoc["dist_right"][rows] ** 2])
+    return float(np.sqrt(d2.mean())) if len(d2) else None
+
+
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
                        n_feat: np.ndarray, assoc: dict) -> list[dict]:
     """The front end's figures per phase of the run (where it loses points or matches):
@@ -491,13 +496,12 @@ def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, fals
             continue
         rows = np.isin(frames, k)
         g = good & rows
-        d2 = np.concatenate([assoc["dist_left"][g] ** 2, assoc["dist_right"][g] ** 2])
         n = len(k)
         out.append({"t0_s": t0, "t1_s": float(min(t0 + w, t[-1])), "n_frames": int(n),
                     "points_per_frame": float(rows.sum() / n),
                     "labelled_per_frame": float(g.sum() / n),
                     "false_match_rate": float(false[rows].mean()) if rows.any() else None,
-                    "pixel_err_rms_px": float(np.sqrt(d2.mean())) if len(d2) else None,
+                    "pixel_err_rms_px": _pixel_err_rms(assoc, g),
                     "frames_with_fewer_than_3_features": int((np.asarray(n_feat)[k] < 3).sum())})
     return out
 
