@@ -161,6 +161,51 @@ def test_residual_m2_is_chi2_for_fixed_points_and_large_for_a_sliding_one():
     assert m2[0] > 50.0
 
 
+def test_map_floor_is_split_along_and_across_the_line_of_sight():
+    from pipeline.frontend.rigid_map import floor_cov
+
+    p = np.array([[0.0, 0.0, 10.0], [3.0, 0.0, 4.0]])
+    F = floor_cov(p, along_m=0.003, across_m=0.001)
+    los = p / np.linalg.norm(p, axis=1, keepdims=True)
+    perp = np.cross(los, [0.0, 1.0, 0.0])
+    for k in range(2):
+        assert np.isclose(los[k] @ F[k] @ los[k], 0.003**2)
+        assert np.isclose(perp[k] @ F[k] @ perp[k], 0.001**2)
+        np.testing.assert_allclose(F[k], F[k].T)
+    np.testing.assert_allclose(floor_cov(p, 0.003, 0.003), np.tile(np.eye(3) * 9e-6, (2, 1, 1)))
+    # at 2048 px width the across part is a quarter of the 512 px one
+    cfg = FrontEndConfig()
+    assert cfg.map_floor_across(512) == cfg.map_floor_across_m
+    assert np.isclose(cfg.map_floor_across(2048), cfg.map_floor_across_m / 4)
+
+
+def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floor():
+    """A tracked corner that steps onto the next vertex, 3 mm across the line of sight
+    (2.3 px at 2048² and 10 m), with the stereo noise of that resolution (0.5 mm across,
+    6 mm in depth), over 40 frames: a 3 mm floor across hides it, the pixel-scaled one
+    flags it in most frames (E χ² ≈ 12 against the 7.81 gate)."""
+    rng = np.random.default_rng(6)
+    A = rng.uniform(-1, 1, (30, 3)) + [0.0, 0.0, 10.0]
+    C = np.tile(np.diag([0.5e-3, 0.5e-3, 6e-3]) ** 2, (30, 1, 1))
+    m = RigidMap()
+    for i in range(30):
+        m.add_or_update(i, A[i], C[i] / 100.0, np.eye(3), np.zeros(3))
+    cfg = FrontEndConfig()
+    across = cfg.map_floor_across(2048)
+    flagged_iso, flagged_px, others_px = [], [], []
+    for _ in range(40):
+        obs = A + rng.normal(size=A.shape) * [0.5e-3, 0.5e-3, 6e-3]
+        obs[0] += [0.0, 0.003, 0.0]
+        m2_iso = m.residual_m2(np.arange(30), obs, C, np.eye(3), np.zeros(3), 0.003)
+        m2_px = m.residual_m2(np.arange(30), obs, C, np.eye(3), np.zeros(3), 0.003, across)
+        flagged_iso.append(m2_iso[0] > cfg.emit_gate)
+        flagged_px.append(m2_px[0] > cfg.emit_gate)
+        others_px.append(np.mean(m2_px[1:] > cfg.emit_gate))
+    assert np.mean(flagged_iso) < 0.1
+    assert np.mean(flagged_px) > 0.6
+    assert np.mean(others_px) < 0.08                           # 5 % expected: χ²(3) 95 %
+
+
 def _wedge(c: np.ndarray, a1: float, a2: float, size: int = 48, ss: int = 8,
            blur_px: float = 0.7) -> np.ndarray:
     """(size, size) float32 image of a bright wedge from vertex ``c`` [px] between the

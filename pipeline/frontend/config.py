@@ -92,6 +92,18 @@ class FrontEndConfig:
     ransac_iterations: int = 60
     chi2_gate: float = 16.27             # chi^2(3) 99.9 %: rigid-fit residual gate
     map_floor_m: float = 0.003           # added to the residual covariance (map + pose error)
+                                         # along each point's line of sight, and ...
+    map_floor_across_m: float = 0.003    # ... across it, at 512 px width, scaled with the
+                                         # pixel size (map_floor_across; 512²: 3 mm both
+                                         # ways, as before): a corner's jump to the next
+                                         # physical junction shows as pixels.  2048² render,
+                                         # 3-35 s: most of the corner error is labelled tracks
+                                         # whose detection steps 2-3 px (~3 mm across) onto a
+                                         # neighbouring junction, for good or flipping, inside
+                                         # a 3 mm floor (2.3 px there).  With 0.75 mm across,
+                                         # 0-35 s, RANSAC seeds 0 / 1: false rows 3.26 / 2.63
+                                         # -> 0.85 / 0.79 %, corner RMS 0.57 / 0.56 -> 0.51 /
+                                         # 0.45 px, 11.8 / 11.5 -> 10.3 / 9.7 pts/frame
     n_confirm: int = 5                   # frames a new point must be an inlier before emission
                                          # (was 3). Most false rows come from short tracks
                                          # (occlusion T-junctions, shading corners): 60 s 512²
@@ -191,6 +203,10 @@ class FrontEndConfig:
         w = min(width_px, 2 * REFERENCE_WIDTH_PX)
         return (self.win(self.edge_half_window_px, w), self.px(self.edge_band_px, w) + 1.0,
                 self.px(self.edge_hole_px, w) + 0.5)
+
+    def map_floor_across(self, width_px: int) -> float:
+        """The rigid map's floor across the line of sight [m] at this image width."""
+        return self.map_floor_across_m * REFERENCE_WIDTH_PX / width_px
 
     def win(self, half_px: float, width_px: int) -> int:
         """Integer half window (>= 1) at this image width."""

@@ -301,13 +301,13 @@ class FrontEnd:
     def _fit_map(self, seen: list[_Track], p: np.ndarray, C: np.ndarray) -> None:
         """RANSAC pose of the map; the map is target-fixed and never re-anchored while a
         pose can be fitted or predicted (``max_coast_frames``)."""
-        cfg = self.cfg
+        cfg, W = self.cfg, self.rig.width
         in_map = [k for k, tr in enumerate(seen) if tr.id in self.map]
         fit = None
         if len(in_map) >= 3:
             ids = np.array([seen[k].id for k in in_map])
             fit = self.map.fit(ids, p[in_map], C[in_map], self.rng, cfg.ransac_iterations,
-                               cfg.chi2_gate, cfg.map_floor_m)
+                               cfg.chi2_gate, cfg.map_floor_m, cfg.map_floor_across(W))
         inlier = np.zeros(len(seen), bool)
         if fit is not None:
             R, tvec, inl = fit
@@ -333,7 +333,8 @@ class FrontEnd:
         drop = set()
         m2 = np.full(len(seen), np.inf)
         if fit is not None:
-            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m)
+            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m,
+                                              cfg.map_floor_across(W))
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             if tr.id not in self.map:
