@@ -179,6 +179,13 @@ def test_map_floor_is_split_along_and_across_the_line_of_sight():
     assert np.isclose(cfg.map_floor_across(2048), cfg.map_floor_across_m / 4)
 
 
+def test_appearance_bounds_are_pixels_up_to_1024_and_scale_above():
+    cfg = FrontEndConfig()
+    for w in (256, 512, 1024):
+        assert cfg.appearance_bound_px(cfg.emit_offset_max_px, w) == cfg.emit_offset_max_px
+    assert np.isclose(cfg.appearance_bound_px(cfg.emit_dv_max_px, 2048), 2 * cfg.emit_dv_max_px)
+
+
 def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floor():
     """A tracked corner that steps onto the next vertex, 3 mm across the line of sight
     (2.3 px at 2048² and 10 m), with the stereo noise of that resolution (0.5 mm across,

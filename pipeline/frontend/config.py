@@ -135,8 +135,16 @@ class FrontEndConfig:
     # views see different points of the edges, the vertex pair triangulates 3-8 cm off the
     # surface, rigid and inside the NCC, σ and χ² gates.  Two signs of it, each a mean over
     # the frames a track was seen (the noise averages out, the bias does not); in
-    # full-resolution px, NOT scaled with the width (the bound is set by the corner noise,
-    # which is not; scaled to 0.15 px, the 256² rendered test had frames with < 3 points):
+    # full-resolution px, NOT scaled with the width up to 1024 px (the bound is set by the
+    # corner noise, which is not; scaled to 0.15 px, the 256² rendered test had frames with
+    # < 3 points), scaled above (appearance_bound_px: the disparity of a 1.5 cm depth
+    # mismatch at 10 m, 0.3 px at 1024², is then the larger bound; 0.6 px at 2048²).
+    # 2048² render, 0-35 s, RANSAC seeds 0 / 1, 0.3 -> 0.6 px: 10.3 / 9.7 -> 14.3 / 13.7
+    # pts/frame (20-30 s: 3.9 / 4.4 -> 6.4 / 7.7), false rows 0.85 / 0.79 -> 1.27 / 1.12 %,
+    # no off-surface track (seed 0; 3 rows on seed 1), corner RMS 0.51 / 0.45 -> 0.55 /
+    # 0.49 px; 0.45 px: 12.7 pts/frame, 1.15 %; 1.2 px: 17.5, 2.15 % (61 off-surface rows).
+    # With 0.3 px the offset gate held back 34 % of the rows of tracks on lit labelled
+    # corners at 15-27 s (43 % emitted, 18 % not yet confirmed).
     emit_dv_max_px: float = 0.3          # |mean rectified v_left - v_right| [px]: the vertex
                                          # slides along the front edge between the views,
                                          # Δv = -slope·Δd off the epipolar line (Δd: the
@@ -203,6 +211,11 @@ class FrontEndConfig:
         w = min(width_px, 2 * REFERENCE_WIDTH_PX)
         return (self.win(self.edge_half_window_px, w), self.px(self.edge_band_px, w) + 1.0,
                 self.px(self.edge_hole_px, w) + 0.5)
+
+    def appearance_bound_px(self, value_px: float, width_px: int) -> float:
+        """An emission appearance bound (emit_dv_max_px, emit_offset_max_px) [px] at this
+        image width: as given up to 1024 px, scaled with the width above."""
+        return value_px * max(1.0, width_px / (2 * REFERENCE_WIDTH_PX))
 
     def map_floor_across(self, width_px: int) -> float:
         """The rigid map's floor across the line of sight [m] at this image width."""

@@ -451,7 +451,8 @@ class FrontEnd:
         mean epipolar patch offset (:meth:`_epipolar_offsets`) of at most
         ``emit_offset_max_px`` and a mean rectified row difference v_left − v_right of at
         most ``emit_dv_max_px`` in magnitude [full-resolution px, not scaled with the
-        width: the bound is set by the corner noise, which is not]."""
+        width up to 1024 px: the bound is set by the corner noise, which is not; above, by
+        a depth mismatch (``FrontEndConfig.appearance_bound_px``)]."""
         cfg = self.cfg
         seen = [tr for tr in self.tracks if tr.seen]
         if seen:
@@ -467,7 +468,9 @@ class FrontEnd:
                 tr.dv_sum += float(dv_k)
                 tr.ncc_n += 1
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
-        off_max, dv_max = cfg.emit_offset_max_px, cfg.emit_dv_max_px    # not scaled (noise)
+        W = self.rig.width
+        off_max = cfg.appearance_bound_px(cfg.emit_offset_max_px, W)
+        dv_max = cfg.appearance_bound_px(cfg.emit_dv_max_px, W)
         rigid = [tr for tr in self.tracks
                  if tr.seen and tr.id in self._inlier_now and tr.id in self.map
                  and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate]
