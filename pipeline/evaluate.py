@@ -185,6 +185,8 @@ class Labels:
     frame : (M,) int; corner : (M,) int model-corner id; p_body : (M, 3) [m] body frame;
     uv_left, uv_right : (M, 2) [px] true pixel positions; vis_left, vis_right : (M,) bool;
     lit : (M,) bool — lit by the sun (not in eclipse, a face toward the sun, unblocked).
+    kinds : model-corner id -> kind ("corner", "window", "bus_vertex", … from labels.json's
+    model header; empty when the file has none).
     """
 
     frame: np.ndarray
@@ -195,6 +197,7 @@ class Labels:
     vis_left: np.ndarray
     vis_right: np.ndarray
     lit: np.ndarray
+    kinds: dict[int, str] = field(default_factory=dict)
 
     def body_positions(self) -> dict[int, np.ndarray]:
         """Model-corner id -> body position (3,) [m]."""
@@ -219,8 +222,9 @@ def load_labels(path: str | Path) -> Labels:
     """
     data = json.loads(Path(path).read_text())
     frames = data["frames"] if isinstance(data, dict) else data
-    model = {int(c["id"]): c["position_body_m"]
-             for c in (data.get("model", {}).get("corners", []) if isinstance(data, dict) else [])}
+    header = data.get("model", {}).get("corners", []) if isinstance(data, dict) else []
+    model = {int(c["id"]): c["position_body_m"] for c in header}
+    kinds = {int(c["id"]): str(c["kind"]) for c in header if "kind" in c}
     rows = []
     for k, fr in enumerate(frames):
         kf = int(_pick(fr, "frame", "index", default=k))
@@ -246,13 +250,13 @@ def load_labels(path: str | Path) -> Labels:
     if not rows:
         z = np.zeros((0,))
         return Labels(z.astype(int), z.astype(int), np.zeros((0, 3)), np.zeros((0, 2)),
-                      np.zeros((0, 2)), z.astype(bool), z.astype(bool), z.astype(bool))
+                      np.zeros((0, 2)), z.astype(bool), z.astype(bool), z.astype(bool), kinds)
     f, c, p, ul, ur, vl, vr, li = zip(*rows)
     nan2 = [np.nan, np.nan]
     return Labels(np.array(f), np.array(c), np.array(p, float),
                   np.array([u if u is not None else nan2 for u in ul], float),
                   np.array([u if u is not None else nan2 for u in ur], float),
-                  np.array(vl), np.array(vr), np.array(li))
+                  np.array(vl), np.array(vr), np.array(li), kinds)
 
 
 def load_run(run_dir: str | Path) -> RunData:
@@ -383,6 +387,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     frames_with_fewer_than_3_features and the longest such gap, track lengths in frames.
     windows: points per frame, false-match rate, pixel error and short frames per phase of
       the run (:func:`_front_end_windows`).
+    by_kind: the labelled rows per kind of model corner (:func:`_pixel_err_by_kind`).
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
@@ -467,6 +472,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
                           "max": int(lengths.max()) if len(lengths) else 0},
         "association_tol_px": ASSOCIATION_TOL_PX,
         "windows": windows,
+        "by_kind": _pixel_err_by_kind(assoc, labels, good),
     }
 
 
@@ -475,6 +481,26 @@ def _pixel_err_rms(assoc: dict, rows: np.ndarray) -> float | None:
     images together; None without rows."""
     d2 = np.concatenate([assoc["dist_left"][rows] ** 2, assoc["dist_right"][rows] ** 2])
     return float(np.sqrt(d2.mean())) if len(d2) else None
+
+
+def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
+    """Kind of model corner -> its labelled rows (mask ``rows``): how many, pixel error RMS
+    and median [px] (left and right together) and its share of the mean square over all
+    kinds (where the corner error sits); {} without kinds or rows."""
+    lr = assoc["label_row"]
+    if not labels.kinds or not rows.any():
+        return {}
+    kind = np.array([labels.kinds.get(int(c), "unknown") for c in labels.corner[lr[rows]]])
+    d2 = 0.5 * (assoc["dist_left"][rows] ** 2 + assoc["dist_right"][rows] ** 2)
+    out = {}
+    for k in sorted(set(kind)):
+        sel = kind == k
+        both = np.concatenate([assoc["dist_left"][rows][sel], assoc["dist_right"][rows][sel]])
+        out[k] = {"n_correct_points": int(sel.sum()),
+                  "pixel_err_rms_px": float(np.sqrt(d2[sel].mean())),
+                  "pixel_err_median_px": float(np.median(both)),
+                  "mean_square_share": float(d2[sel].sum() / d2.sum()) if d2.sum() > 0 else 0.0}
+    return out
 
 
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,

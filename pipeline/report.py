@@ -400,6 +400,14 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             "(self-shadow or eclipse; lit only by Earthshine) and frames in eclipse.\n\n"
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
             if lrows else "")
+    kinds = fe.get("by_kind") or {}
+    krows = [[name.replace("_", " "), str(b["n_correct_points"]), _fmt(b["pixel_err_rms_px"]),
+              _fmt(b["pixel_err_median_px"]), _fmt(b["mean_square_share"])]
+             for name, b in kinds.items()]
+    ktab = ("\nBy kind of model corner: where the corner pixel error sits (a large RMS over "
+            "a small median is a few rows on a neighbouring junction).\n\n"
+            + _table(["corners", "correct points", "pixel error RMS [px]", "median [px]",
+                      "share of the mean square"], krows) if krows else "")
     win = fe.get("windows") or []
     wrows = [[f"{_fmt(w['t0_s'])}–{_fmt(w['t1_s'])}", _fmt(w["points_per_frame"]),
               _fmt(w["labelled_per_frame"]), _fmt(w["false_match_rate"]),
@@ -424,7 +432,7 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
             f"{fe.get('n_points', '—')}).\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
-            + ltab + wtab + btext + "\n")
+            + ltab + ktab + wtab + btext + "\n")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,

@@ -287,7 +287,8 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
         "points_feat0_m": {str(100 + i): (R_FEAT0_FROM_BODY_123 @ (feats[i] - p1)).tolist()
                            for i in ids}, "reframes": []})
     write_json(tmp_path / "labels.json", {"model": {"corners": [
-        {"id": i, "kind": "corner", "position_body_m": feats[i].tolist()} for i in ids]},
+        {"id": i, "kind": "window" if i == 6 else "corner", "position_body_m": feats[i].tolist()}
+        for i in ids]},
         "frames": frames})
     cols = ["t", "frame", "id", "u_left", "v_left", "u_right", "v_right", "x_cam", "y_cam",
             "z_cam", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz"]
@@ -336,6 +337,16 @@ def test_front_end_metrics_and_association(tmp_path, small):
     assert sum(r * w["false_match_rate"] for r, w in zip(rows, win)) == pytest.approx(2 * n + 1)
     assert all(w["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6) for w in win)
     assert all(w["frames_with_fewer_than_3_features"] == 0 for w in win)
+    # by kind of corner (corner 6 is labelled a window): counts, errors, shares of the
+    # mean square (equal errors: shares as the counts)
+    bk = fe["by_kind"]
+    assert set(bk) == {"corner", "window"}
+    assert bk["window"]["n_correct_points"] == n and bk["corner"]["n_correct_points"] == 5 * n - 1
+    for b in bk.values():
+        assert b["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
+        assert b["pixel_err_median_px"] == pytest.approx(0.2, abs=1e-6)
+    assert bk["window"]["mean_square_share"] == pytest.approx(n / (6 * n - 1), rel=1e-6)
+    assert sum(b["mean_square_share"] for b in bk.values()) == pytest.approx(1.0)
     # Σf,0 from the tracks' body points (no labels): the same as synthetic; the ±e errors
     # average out to ≲ 0.3 mm over a track, i.e. ≲ 3e-4 rad over the 1 m baseline
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
@@ -470,3 +481,7 @@ def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp
     assert "By phase of the run" in text
     w0 = m["front_end"]["windows"][0]
     assert f"| 0–{w0['t1_s']:g} | {w0['points_per_frame']:g} |" in text
+    # the kind table: one row per kind of model corner, with its share of the mean square
+    assert "By kind of model corner" in text
+    share = m["front_end"]["by_kind"]["window"]["mean_square_share"]
+    assert f"| window | {len(truth)} | 0.2 | 0.2 | {share:.3g} |" in text
