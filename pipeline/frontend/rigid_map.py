@@ -12,10 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def floor_cov(p_cam: np.ndarray, along_m: float, across_m: float) -> np.ndarray:
+def floor_cov(p_cam: np.ndarray, along_m: float, across_m: float | None = None) -> np.ndarray:
     """(N, 3, 3) floor covariance [m²] of points p_cam (N, 3) [m]: ``along_m`` along each
-    point's line of sight, ``across_m`` across it (the across part of a corner's slide or
-    jump is what its pixels show: at a fixed pixel size it shrinks with the image's)."""
+    point's line of sight, ``across_m`` (default ``along_m``) across it, where a corner's
+    jump shows in its pixels (so it shrinks with the pixel size)."""
+    across_m = along_m if across_m is None else across_m
     los = p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
     return (across_m**2 * np.eye(3)
             + (along_m**2 - across_m**2) * np.einsum("ni,nj->nij", los, los))
@@ -86,16 +87,16 @@ class RigidMap:
         """(N,) squared Mahalanobis distance [-] of observations p_cam (N, 3) [m, cam] with
         covariance (N, 3, 3) [m²] from their map points under pose (R, t): χ²(3) for a
         body-fixed point (map covariance and the floor added: ``floor_m`` [m] along the line
-        of sight, ``floor_across_m`` across it, default the same; :func:`floor_cov`)."""
+        of sight, ``floor_across_m`` across it; :func:`floor_cov`)."""
         A = self.points(ids)
-        across = floor_m if floor_across_m is None else floor_across_m
-        S = cov_cam + self.covariances(ids) + floor_cov(p_cam, floor_m, across)
+        S = cov_cam + self.covariances(ids) + floor_cov(p_cam, floor_m, floor_across_m)
         r = p_cam - (A @ R_cam_from_map.T + t_cam)
         return np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
 
     def fit(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
             rng: np.random.Generator, iterations: int, chi2_gate: float, floor_m: float,
-            floor_across_m: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+            floor_across_m: float | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """RANSAC pose of the map in cam from observed mapped points.
 
         ids (N,), p_cam (N, 3) [m], cov_cam (N, 3, 3) [m²]; returns R_cam_from_map (3, 3),
@@ -106,8 +107,7 @@ class RigidMap:
         if n < 3:
             return None
         A = self.points(ids)
-        across = floor_m if floor_across_m is None else floor_across_m
-        S = cov_cam + self.covariances(ids) + floor_cov(p_cam, floor_m, across)
+        S = cov_cam + self.covariances(ids) + floor_cov(p_cam, floor_m, floor_across_m)
         S_inv = np.linalg.inv(S)
 
         def score(R, t):
