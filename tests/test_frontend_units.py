@@ -190,7 +190,7 @@ def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floo
     """A tracked corner that steps onto the next vertex, 3 mm across the line of sight
     (2.3 px at 2048² and 10 m), with the stereo noise of that resolution (0.5 mm across,
     6 mm in depth), over 40 frames: a 3 mm floor across hides it, the pixel-scaled one
-    flags it in most frames (E χ² ≈ 12 against the 7.81 gate)."""
+    flags it in most frames (E χ² ≈ 14 against the 7.81 gate)."""
     rng = np.random.default_rng(6)
     A = rng.uniform(-1, 1, (30, 3)) + [0.0, 0.0, 10.0]
     C = np.tile(np.diag([0.5e-3, 0.5e-3, 6e-3]) ** 2, (30, 1, 1))
@@ -210,7 +210,7 @@ def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floo
         others_px.append(np.mean(m2_px[1:] > cfg.emit_gate))
     assert np.mean(flagged_iso) < 0.1
     assert np.mean(flagged_px) > 0.6
-    assert np.mean(others_px) < 0.08                           # 5 % expected: χ²(3) 95 %
+    assert np.mean(others_px) < 0.08          # their noise is inside the widened covariance
 
 
 def _wedge(c: np.ndarray, a1: float, a2: float, size: int = 48, ss: int = 8,
