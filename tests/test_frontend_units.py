@@ -179,11 +179,15 @@ def test_map_floor_is_split_along_and_across_the_line_of_sight():
     assert np.isclose(cfg.map_floor_across(2048), cfg.map_floor_across_m / 4)
 
 
-def test_appearance_bounds_are_pixels_up_to_1024_and_scale_above():
+def test_width_rules_of_the_appearance_bounds_and_the_edge_shift():
     cfg = FrontEndConfig()
     for w in (256, 512, 1024):
         assert cfg.appearance_bound_px(cfg.emit_offset_max_px, w) == cfg.emit_offset_max_px
     assert np.isclose(cfg.appearance_bound_px(cfg.emit_dv_max_px, 2048), 2 * cfg.emit_dv_max_px)
+    # the edge junction's allowed shift: scaled with the width, and twice more at 2048 px
+    assert cfg.edge_max_shift(512) == cfg.edge_max_shift_px
+    assert np.isclose(cfg.edge_max_shift(1024), 2 * cfg.edge_max_shift_px)
+    assert np.isclose(cfg.edge_max_shift(2048), 8 * cfg.edge_max_shift_px)
 
 
 def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floor():

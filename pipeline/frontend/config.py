@@ -44,6 +44,13 @@ class FrontEndConfig:
     edge_band_px: float = 1.5            # half width of the band around each edge (+1 px)
     edge_hole_px: float = 1.5            # radius around the vertex left out (+0.5 px)
     edge_max_shift_px: float = 0.5       # a junction further from cornerSubPix is not used
+                                         # (scaled with the width, twice more above 1024 px:
+                                         # edge_max_shift; the refine blur grows with the
+                                         # width, 2 px σ at 2048², the edge windows stop at
+                                         # 1024 px).  2048² render, 0-35 s, seed 0, 2 -> 3 / 4 px:
+                                         # corner RMS 0.548 -> 0.472 / 0.488 px, false rows
+                                         # 1.27 -> 0.91 / 0.35 %, 14.3 -> 14.8 / 16.1
+                                         # pts/frame; 1 px: 0.810 px; no edge fit: 1.023 px
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
     refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
@@ -215,7 +222,13 @@ class FrontEndConfig:
     def appearance_bound_px(self, value_px: float, width_px: int) -> float:
         """An emission appearance bound (emit_dv_max_px, emit_offset_max_px) [px] at this
         image width: as given up to 1024 px, scaled with the width above."""
-        return value_px * max(1.0, width_px / (2 * REFERENCE_WIDTH_PX))
+        return value_px * _above_1024(width_px)
+
+    def edge_max_shift(self, width_px: int) -> float:
+        """How far [full-resolution px] the edge junction may lie from the cornerSubPix
+        result at this image width (``edge_max_shift_px`` scaled with the width, and again
+        above 1024 px)."""
+        return self.px(self.edge_max_shift_px, width_px) * _above_1024(width_px)
 
     def map_floor_across(self, width_px: int) -> float:
         """The rigid map's floor across the line of sight [m] at this image width."""
@@ -224,3 +237,8 @@ class FrontEndConfig:
     def win(self, half_px: float, width_px: int) -> int:
         """Integer half window (>= 1) at this image width."""
         return max(1, int(round(self.px(half_px, width_px))))
+
+
+def _above_1024(width_px: int) -> float:
+    """1 up to 1024 px width, width / 1024 above."""
+    return max(1.0, width_px / (2 * REFERENCE_WIDTH_PX))

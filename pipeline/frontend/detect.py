@@ -246,11 +246,12 @@ def edge_junction(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole:
 
 def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     """(N, 2) corners [px] moved to their edge junction (:func:`edge_junctions`) where one
-    is found within ``edge_max_shift_px`` of the cornerSubPix result; the others are kept."""
+    is found within ``cfg.edge_max_shift(W)`` of the cornerSubPix result; the others are
+    kept."""
     W = gray.shape[1]
     half, band, hole = cfg.edge_windows(W)
     e, found = edge_junctions(gray, uv, half, band, hole)
-    use = found & (np.hypot(*(e - uv).T) <= cfg.px(cfg.edge_max_shift_px, W))
+    use = found & (np.hypot(*(e - uv).T) <= cfg.edge_max_shift(W))
     out = uv.copy()
     out[use] = e[use]
     return out
