@@ -485,21 +485,23 @@ def _pixel_err_rms(assoc: dict, rows: np.ndarray) -> float | None:
 
 def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
     """Kind of model corner -> its labelled rows (mask ``rows``): how many, pixel error RMS
-    and median [px] (left and right together) and its share of the mean square over all
-    kinds (where the corner error sits); {} without kinds or rows."""
-    lr = assoc["label_row"]
+    (:func:`_pixel_err_rms`) and median [px] (left and right together) and its share of the
+    mean square over all kinds (where the corner error sits); {} without kinds or rows."""
     if not labels.kinds or not rows.any():
         return {}
-    kind = np.array([labels.kinds.get(int(c), "unknown") for c in labels.corner[lr[rows]]])
-    d2 = 0.5 * (assoc["dist_left"][rows] ** 2 + assoc["dist_right"][rows] ** 2)
+    kind = np.full(len(rows), "", dtype=object)
+    kind[rows] = [labels.kinds.get(int(c), "unknown")
+                  for c in labels.corner[assoc["label_row"][rows]]]
+    d2 = assoc["dist_left"] ** 2 + assoc["dist_right"] ** 2
+    total = d2[rows].sum()
     out = {}
-    for k in sorted(set(kind)):
-        sel = kind == k
-        both = np.concatenate([assoc["dist_left"][rows][sel], assoc["dist_right"][rows][sel]])
-        out[k] = {"n_correct_points": int(sel.sum()),
-                  "pixel_err_rms_px": float(np.sqrt(d2[sel].mean())),
-                  "pixel_err_median_px": float(np.median(both)),
-                  "mean_square_share": float(d2[sel].sum() / d2.sum()) if d2.sum() > 0 else 0.0}
+    for k in sorted(set(kind[rows])):
+        g = rows & (kind == k)
+        out[k] = {"n_correct_points": int(g.sum()),
+                  "pixel_err_rms_px": _pixel_err_rms(assoc, g),
+                  "pixel_err_median_px": float(np.median(np.concatenate(
+                      [assoc["dist_left"][g], assoc["dist_right"][g]]))),
+                  "mean_square_share": float(d2[g].sum() / total) if total > 0 else 0.0}
     return out
 
 

@@ -453,10 +453,10 @@ class FrontEnd:
         most ``emit_dv_max_px`` in magnitude [full-resolution px, not scaled with the
         width up to 1024 px: the bound is set by the corner noise, which is not; above, by
         a depth mismatch (``FrontEndConfig.appearance_bound_px``)]."""
-        cfg = self.cfg
+        cfg, W = self.cfg, self.rig.width
         seen = [tr for tr in self.tracks if tr.seen]
         if seen:
-            half = cfg.win(cfg.ncc_half_window_px, self.rig.width)
+            half = cfg.win(cfg.ncc_half_window_px, W)
             uv_l = np.array([tr.uv_l for tr in seen])
             uv_r = np.array([tr.uv_r for tr in seen])
             s = ncc_pairs(patches(gl, uv_l, half), patches(gr, uv_r, half))
@@ -468,7 +468,6 @@ class FrontEnd:
                 tr.dv_sum += float(dv_k)
                 tr.ncc_n += 1
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
-        W = self.rig.width
         off_max = cfg.appearance_bound_px(cfg.emit_offset_max_px, W)
         dv_max = cfg.appearance_bound_px(cfg.emit_dv_max_px, W)
         rigid = [tr for tr in self.tracks
