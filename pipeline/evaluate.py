@@ -59,6 +59,9 @@ RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mah
 RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
 SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
+GLINT_RADIUS_PX = 3.0        # a corner is near a glint when the front end's glint mask has a
+                             # pixel within this radius (at 512 px width, scaled with the
+                             # width: its coarse cornerSubPix window)
 FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows [s]: the shortest that gives
 FE_MAX_WINDOWS = 12                     # at most this many over the run
 
@@ -357,6 +360,51 @@ def _true_points_cam(truth_row: dict, scn: Scenario, p_body: np.ndarray) -> np.n
     return p_body @ R_cam_from_body.T + p_com
 
 
+def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
+               ) -> list[np.ndarray] | None:
+    """For each query (frames (N,), uv (N, 2) [px], camera "left" | "right"): (N,) bool, a
+    glint (the front end's :func:`~pipeline.frontend.detect.glint_mask`: small saturated
+    regions, not a face in saturation) within GLINT_RADIUS_PX of uv in that frame's image.
+
+    Reads the run's PNGs (what the sensor digitised, no truth), one frame at a time; None
+    when the run directory holds no images or no camera.json.
+    """
+    import cv2
+
+    from pipeline.frontend.config import FrontEndConfig
+    from pipeline.frontend.detect import glint_mask, to_gray
+    from pipeline.sensor import read_png
+
+    run_dir = Path(run.run_dir)
+    cam_file = run_dir / "camera.json"
+    if not cam_file.exists() or not (run_dir / "images").is_dir():
+        return None
+    bit_depth = int(json.loads(cam_file.read_text()).get("sensor", {}).get("bit_depth", 16))
+    cfg = FrontEndConfig()
+    out = [np.zeros(len(f), bool) for f, _, _ in queries]
+    for side in ("left", "right"):
+        qs = [j for j, q in enumerate(queries) if q[2] == side]
+        frames = np.unique(np.concatenate([queries[j][0] for j in qs] or [np.zeros(0, int)]))
+        for k in frames.astype(int):
+            path = run_dir / "images" / side / f"{k:06d}.png"
+            if not path.exists():
+                return None
+            mask = glint_mask(to_gray(read_png(path, bit_depth), 2.0 ** bit_depth - 1), cfg)
+            if not mask.any():
+                continue
+            H, W = mask.shape
+            r = cfg.win(GLINT_RADIUS_PX, W)
+            near = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+            for j in qs:
+                f, uv, _ = queries[j]
+                sel = np.flatnonzero(f == k)
+                p = np.rint(np.nan_to_num(uv[sel], nan=-1.0)).astype(int)
+                inside = (p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)
+                sel, p = sel[inside], p[inside]
+                out[j][sel] = near[p[:, 1], p[:, 0]] > 0
+    return out
+
+
 def _longest_run(mask: np.ndarray) -> int:
     best = cur = 0
     for m in mask:
@@ -388,6 +436,10 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     windows: points per frame, false-match rate, pixel error and short frames per phase of
       the run (:func:`_front_end_windows`).
     by_kind: the labelled rows per kind of model corner (:func:`_pixel_err_by_kind`).
+    lighting: n_correct_points, pixel_err_rms_px and match_rate for corners lit by the sun,
+      corners in shadow, frames in eclipse and (:func:`near_glint`, the run's images) rows
+      and corners near a glint in either image or away from any; for the last three also
+      n_points and false_match_rate over all their rows.
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
@@ -430,18 +482,34 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
     lit_row[assoc["label_row"] >= 0] = labels.lit[assoc["label_row"][assoc["label_row"] >= 0]]
+    # (name, rows, label rows, whether the row selection is label-free)
+    phases = [("lit", lit_row, labels.lit, False),
+              ("unlit", ~lit_row, ~labels.lit, False),
+              ("eclipse_frames", eclipse[np.clip(frames, 0, n_frames - 1)],
+               eclipse[np.clip(labels.frame, 0, n_frames - 1)], True)]
+    # glints: a row near one in either image; a visible corner near one in either image
+    glint = near_glint(run, [
+        (frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),
+        (frames, np.column_stack([meas["u_right"], meas["v_right"]]), "right"),
+        (labels.frame[both], labels.uv_left[both], "left"),
+        (labels.frame[both], labels.uv_right[both], "right")])
+    if glint is not None:
+        row_g = glint[0] | glint[1]
+        lab_g = np.zeros(len(labels.frame), bool)
+        lab_g[np.flatnonzero(both)] = glint[2] | glint[3]
+        phases += [("near_glint", row_g, lab_g, True), ("away_from_glint", ~row_g, ~lab_g, True)]
     lighting = {}
-    for name, row_sel, lab_sel in [
-            ("lit", lit_row, labels.lit),
-            ("unlit", ~lit_row, ~labels.lit),
-            ("eclipse_frames", eclipse[np.clip(frames, 0, n_frames - 1)],
-             eclipse[np.clip(labels.frame, 0, n_frames - 1)])]:
+    for name, row_sel, lab_sel, every_row in phases:
         g = good & row_sel
         vp = {(int(f), int(c)) for f, c in zip(labels.frame[both & lab_sel],
                                                labels.corner[both & lab_sel])}
         lighting[name] = {"n_correct_points": int(g.sum()),
                           "pixel_err_rms_px": _pixel_err_rms(assoc, g),
                           "match_rate": len(matched & vp) / len(vp) if vp else None}
+        if every_row:                    # rows labelled or not: the false-match rate too
+            lighting[name].update({
+                "n_points": int(row_sel.sum()),
+                "false_match_rate": float(false[row_sel].mean()) if row_sel.any() else None})
     return {
         "lighting": lighting,
         "pixel_err_rms_px": _pixel_err_rms(assoc, good),
@@ -1028,6 +1096,51 @@ def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
     return out
 
 
+def _intervals(t: np.ndarray, mask: np.ndarray) -> list[list[float]]:
+    """[[t_first, t_last], …] of the runs of True in ``mask`` over the samples ``t``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
+    return [[float(t[a]), float(t[b - 1])] for a, b in zip(edges[::2], edges[1::2])]
+
+
+def eclipse_metrics(run: RunData, s: Series) -> dict | None:
+    """The estimators in and out of the Earth's shadow (truth's ``eclipse`` flag); None when
+    the run never enters it.
+
+    intervals_s: the eclipse intervals; per filter (ekf, ukf) the attitude error RMS [deg]
+    (of its norm) and max per axis, and the rate error RMS [deg/s], over the rotation
+    window's sunlit and eclipse frames; kf: the position and mass-centre error RMS [mm] (of
+    the norm) after ``convergence_s``, sunlit and in eclipse; the features per frame handed
+    to the estimators in both.
+    """
+    if "eclipse" not in run.truth:
+        return None
+    ecl = np.asarray(run.truth["eclipse"], bool)[_truth_index(run.truth["t"], s.t)]
+    if not ecl.any():
+        return None
+    lo, hi = run.scn.evaluation.rotation_window_s
+    rot_win = (s.t >= lo) & (s.t <= hi)
+    kf_win = s.t >= run.scn.evaluation.convergence_s
+
+    def rms(e, sel, k):
+        e = e[sel & np.all(np.isfinite(e), axis=1)]
+        return float(k * np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else None
+
+    out = {"intervals_s": _intervals(s.t, ecl), "n_frames": int(ecl.sum())}
+    for phase, sel in (("sunlit", ~ecl), ("eclipse", ecl)):
+        block = {"n_frames_rotation_window": int((sel & rot_win).sum()),
+                 "features_per_frame": _nanmean(np.asarray(s.n_features, float)[sel])}
+        for f in FILTERS:
+            r = s.rot[f]
+            mx = _nanmax_abs(r["att_err"][sel & rot_win])
+            block[f] = {"attitude_err_rms_deg": rms(r["att_err"], sel & rot_win, np.rad2deg(1)),
+                        "attitude_err_max_deg": None if mx is None else np.rad2deg(mx).tolist(),
+                        "omega_err_rms_deg_s": rms(r["omega_err"], sel & rot_win, np.rad2deg(1))}
+        block["kf"] = {"position_err_rms_mm": rms(s.pos_err, sel & kf_win, 1e3),
+                       "com_err_rms_mm": rms(s.b_err, sel & kf_win, 1e3)}
+        out[phase] = block
+    return out
+
+
 def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
     """(N, 3) [m] residual of the KF measurement eq. (17) evaluated with the true state.
 
@@ -1094,6 +1207,9 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         # filters the back end stopped (covariance no longer PD): name -> {t, error}
         "filter_failures": dict(run.fmap.get("filter_failures") or {}),
     }
+    ecl = eclipse_metrics(run, s)
+    if ecl is not None:
+        m["eclipse"] = ecl
     res = eq17_residual_at_truth(run, s)
     if res is not None and np.isfinite(res).any():
         ok = np.all(np.isfinite(res), axis=1)

@@ -395,10 +395,15 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
                                       for o in others.values()])
     light = fe.get("lighting") or {}
     lrows = [[name.replace("_", " "), str(b.get("n_correct_points")), _fmt(b.get("pixel_err_rms_px")),
-              _fmt(b.get("match_rate"))] for name, b in light.items()]
+              _fmt(b.get("match_rate")), str(b.get("n_points", "—")),
+              _fmt(b.get("false_match_rate"))] for name, b in light.items()]
     ltab = ("\nLighting: the same figures for corners lit by the sun, corners in shadow "
-            "(self-shadow or eclipse; lit only by Earthshine) and frames in eclipse.\n\n"
-            + _table(["corners", "correct points", "pixel error RMS [px]", "match rate"], lrows)
+            "(self-shadow or eclipse; lit only by Earthshine), frames in eclipse, and points "
+            "with a glint (a small saturated region) within the corner window in either image "
+            "or away from any. Lit and shadowed are told apart only for labelled corners, so "
+            "their points and false-match rate are left out.\n\n"
+            + _table(["corners", "correct points", "pixel error RMS [px]", "match rate",
+                      "points", "false-match rate"], lrows)
             if lrows else "")
     kinds = fe.get("by_kind") or {}
     krows = [[name.replace("_", " "), str(b["n_correct_points"]), _fmt(b["pixel_err_rms_px"]),
@@ -433,6 +438,34 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"{fe.get('n_points', '—')}).\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
             + ltab + ktab + wtab + btext + "\n")
+
+
+def _eclipse_section(m: Mapping) -> str:
+    """The estimators sunlit and in the Earth's shadow (metrics ``eclipse``); "" without."""
+    e = m.get("eclipse")
+    if not e:
+        return ""
+    rows = []
+    for phase in ("sunlit", "eclipse"):
+        b = e.get(phase) or {}
+        rows.append([phase, str(b.get("n_frames_rotation_window", "—")),
+                     _fmt(b.get("features_per_frame")),
+                     _fmt(_get(b, "ukf.attitude_err_rms_deg")),
+                     _fmt(_get(b, "ukf.attitude_err_max_deg")),
+                     _fmt(_get(b, "ukf.omega_err_rms_deg_s")),
+                     _fmt(_get(b, "ekf.attitude_err_rms_deg")),
+                     _fmt(_get(b, "kf.position_err_rms_mm"), 1),
+                     _fmt(_get(b, "kf.com_err_rms_mm"), 1)])
+    spans = ", ".join(f"{_fmt(a)}–{_fmt(b)} s" for a, b in e["intervals_s"])
+    return ("## Eclipse\n\n"
+            f"The target is in the Earth's shadow at {spans} ({e['n_frames']} frames): "
+            "the sun is off and only Earthshine lights it. The estimators' errors over the "
+            "rotation window's frames (the KF's after the convergence time), in sunlight and "
+            "in the shadow (RMS of the error's norm; max per axis):\n\n"
+            + _table(["frames", "in rotation window", "features / frame",
+                      "UKF attitude RMS [°]", "UKF attitude max [°]", "UKF rate RMS [°/s]",
+                      "EKF attitude RMS [°]", "KF position RMS [mm]",
+                      "mass-centre RMS [mm]"], rows) + "\n")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,
@@ -483,6 +516,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     if cons.exists():
         parts.append(consistency_section(json.loads(cons.read_text())))
     parts.append(_front_end_section(m, others))
+    parts.append(_eclipse_section(m))
     fm = m.get("feature_map")
     if fm:
         parts.append(f"Feature map: {fm['n_points']} points, largest error of a mapped "

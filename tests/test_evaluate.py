@@ -205,6 +205,51 @@ def test_metrics_recover_injected_errors(tmp_path, small):
     assert m["paper"]["rotation"]["ukf"]["inertia_ratios"]["Iyy"] == pytest.approx(1.29)
 
 
+def test_eclipse_metrics_split_the_errors_at_the_shadow(tmp_path, small):
+    """An eclipse at 30-45 s in the fake run's truth: the filters' and the KF's error RMS
+    over the sunlit and eclipse frames are those of the injected errors there."""
+    import dataclasses
+
+    scn, truth = small
+    ecl = (truth.t >= 30.0) & (truth.t <= 45.0)
+    truth_e = dataclasses.replace(truth, eclipse=ecl)
+    err = make_fake_run(tmp_path, scn, truth_e)
+    m = evaluate_run(tmp_path)
+    e = m["eclipse"]
+    assert e["intervals_s"] == [[30.0, 45.0]] and e["n_frames"] == int(ecl.sum())
+    rot_win = (truth.t >= 10.0) & (truth.t <= 60.0)
+    rms = lambda x, sel: np.sqrt(np.mean(np.sum(x[sel] ** 2, axis=1)))
+    for phase, sel in (("sunlit", ~ecl), ("eclipse", ecl)):
+        b = e[phase]
+        assert b["n_frames_rotation_window"] == int((sel & rot_win).sum())
+        assert b["features_per_frame"] == pytest.approx(6.0)
+        for f in FILTERS:
+            att = err[f][:, :3]
+            assert b[f]["attitude_err_rms_deg"] == pytest.approx(
+                np.rad2deg(rms(att, sel & rot_win)), rel=1e-6)
+            np.testing.assert_allclose(b[f]["attitude_err_max_deg"],
+                                       np.rad2deg(np.abs(att[sel & rot_win]).max(axis=0)),
+                                       rtol=1e-6)
+            assert b[f]["omega_err_rms_deg_s"] == pytest.approx(
+                np.rad2deg(rms(err[f][:, 3:6], sel & rot_win)), rel=1e-6)
+        kf = sel & (truth.t >= 5.0)
+        assert b["kf"]["position_err_rms_mm"] == pytest.approx(1e3 * rms(err["pos"], kf), rel=1e-6)
+        assert b["kf"]["com_err_rms_mm"] == pytest.approx(1e3 * rms(err["b"], kf), rel=1e-6)
+    # the report's section: one row per phase
+    from pipeline.report import write_report
+    write_json(tmp_path / "metrics.json", m)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert "## Eclipse" in text and "shadow at 30–45 s" in text
+    ukf = e["eclipse"]["ukf"]["attitude_err_rms_deg"]
+    assert f"| eclipse | {e['eclipse']['n_frames_rotation_window']} | 6 | {ukf:.3g} |" in text
+    # no eclipse, no block and no section
+    make_fake_run(tmp_path / "sunlit", scn, truth)
+    m = evaluate_run(tmp_path / "sunlit")
+    assert "eclipse" not in m
+    write_json(tmp_path / "sunlit" / "metrics.json", m)
+    assert "## Eclipse" not in write_report(tmp_path / "sunlit", metrics=m).read_text()
+
+
 def test_converged_time_definition():
     t = np.arange(10.0)
     e = np.zeros((10, 3))
@@ -356,6 +401,84 @@ def test_front_end_metrics_and_association(tmp_path, small):
     res = m["translation"]["eq17_residual_at_truth_rms_mm"]
     assert res[0] == pytest.approx(2.0, abs=0.05) and res[2] == pytest.approx(1.0, abs=0.05)
     assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=0.5)
+
+
+def _write_glint_images(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
+    """PNGs for the fake rendered run: black, but for a 3 x 3 px glint ``offset_px`` to the
+    right of Table 2 corner ``corner_id`` in every left image it lies in; camera.json's
+    sensor block.  Returns the frames with a glint."""
+    from pipeline import sensor as snr
+
+    bits = 12
+    write_json(run_dir / "camera.json", {"sensor": {"bit_depth": bits}})
+    rig = StereoRig.from_config(scn.camera)
+    p = scn.target.feature_positions()[corner_id]
+    black = np.zeros((rig.height, rig.width), np.uint16)
+    for side in ("left", "right"):
+        (run_dir / "images" / side).mkdir(parents=True, exist_ok=True)
+    snr.write_png(run_dir / "images" / "black.png", black, bits)
+    frames = []
+    for k in range(len(truth)):
+        uv, _ = rig.project((truth.R_cam_from_body[k] @ p + truth.p_com_cam[k])[None], "left")
+        u, v = np.rint(uv[0] + [offset_px, 0.0]).astype(int)
+        img = black.copy()
+        if 1 <= u < rig.width - 1 and 1 <= v < rig.height - 1:
+            img[v - 1:v + 2, u - 1:u + 2] = 2 ** bits - 1
+            frames.append(k)
+        snr.write_png(run_dir / "images" / "left" / f"{k:06d}.png", img, bits)
+        (run_dir / "images" / "right" / f"{k:06d}.png").symlink_to(
+            run_dir / "images" / "black.png")
+    return frames
+
+
+def test_near_glint_reads_the_images_radius_and_blob_size(tmp_path):
+    """A point is near a glint within GLINT_RADIUS_PX (scaled with the width) of a small
+    saturated blob; a face in saturation is no glint; no images: None."""
+    from types import SimpleNamespace
+
+    from pipeline import sensor as snr
+    from pipeline.evaluate import GLINT_RADIUS_PX, near_glint
+
+    run = SimpleNamespace(run_dir=tmp_path)
+    q = [(np.array([0]), np.array([[100.0, 100.0]]), "left")]
+    assert near_glint(run, q) is None                        # no camera.json, no images
+    write_json(tmp_path / "camera.json", {"sensor": {"bit_depth": 12}})
+    (tmp_path / "images" / "left").mkdir(parents=True)
+    img = np.zeros((512, 512), np.uint16)
+    img[99:102, 99:102] = 4095                               # a 3 x 3 glint at (100, 100)
+    img[300:500, 300:500] = 4095                             # a face in saturation
+    snr.write_png(tmp_path / "images" / "left" / "000000.png", img, 12)
+    r = GLINT_RADIUS_PX                                      # 3 px at 512 px width
+    uv = np.array([[100.0, 100.0], [101.0 + r, 100.0], [102.0 + r, 100.0],
+                   [400.0, 400.0], [np.nan, np.nan]])
+    got = near_glint(run, [(np.zeros(5, int), uv, "left")])[0]
+    assert got.tolist() == [True, True, False, False, False]
+    # a frame whose image is missing: no figure rather than a wrong one
+    assert near_glint(run, [(np.array([0, 1]), uv[:2], "left")]) is None
+    # at 2048 px width the radius is 4 x as large (a glint's reach in the scene is the same)
+    big = np.zeros((2048, 2048), np.uint16)
+    big[999:1002, 999:1002] = 4095
+    snr.write_png(tmp_path / "images" / "left" / "000001.png", big, 12)
+    uv = np.array([[1001.0 + 4 * r, 1000.0], [1003.0 + 4 * r, 1000.0]])
+    assert near_glint(run, [(np.ones(2, int), uv, "left")])[0].tolist() == [True, False]
+
+
+def test_front_end_lighting_near_glint(tmp_path, small):
+    """The fake rendered run with a glint 2 px beside corner 2 in every left image: its
+    rows (and only those) are near a glint, with their pixel error, match and false rate."""
+    scn, truth = small
+    n = len(truth)
+    n_rows = _fake_rendered(tmp_path, scn, truth)
+    g = len(_write_glint_images(tmp_path, scn, truth, corner_id=2, offset_px=2.0))
+    assert 0.3 * n < g < n                     # corner 2 leaves the 2048² image at times
+    light = evaluate_run(tmp_path)["front_end"]["lighting"]
+    near, away = light["near_glint"], light["away_from_glint"]
+    assert near["n_points"] == g and near["n_correct_points"] == g
+    assert near["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    assert near["match_rate"] == pytest.approx(1.0) and near["false_match_rate"] == 0.0
+    assert away["n_points"] == n_rows - g and away["n_correct_points"] == 6 * n - 1 - g
+    assert away["false_match_rate"] == pytest.approx((2 * n + 1) / (n_rows - g))
+    assert light["eclipse_frames"]["n_points"] == 0                    # no eclipse in 60 s
 
 
 def test_association_rejects_far_detections(tmp_path, small):
