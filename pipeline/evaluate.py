@@ -59,9 +59,6 @@ RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mah
 RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
 SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
-GLINT_RADIUS_PX = 3.0        # a corner is near a glint when the front end's glint mask has a
-                             # pixel within this radius (at 512 px width, scaled with the
-                             # width: its coarse cornerSubPix window)
 FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows [s]: the shortest that gives
 FE_MAX_WINDOWS = 12                     # at most this many over the run
 
@@ -363,45 +360,39 @@ def _true_points_cam(truth_row: dict, scn: Scenario, p_body: np.ndarray) -> np.n
 def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
                ) -> list[np.ndarray] | None:
     """For each query (frames (N,), uv (N, 2) [px], camera "left" | "right"): (N,) bool, a
-    glint (the front end's :func:`~pipeline.frontend.detect.glint_mask`: small saturated
-    regions, not a face in saturation) within GLINT_RADIUS_PX of uv in that frame's image.
+    glint in that image near uv: in uv's glint cell or one of its 8 neighbours, cells of
+    ``cell_px`` (3 px at 512 px width, scaled; at least that far around uv, at most twice).
 
-    Reads the run's PNGs (what the sensor digitised, no truth), one frame at a time; None
-    when the run directory holds no images or no camera.json.
+    The glints are the run's glints.npz, written in the rendered mode's pass over the images
+    (:func:`pipeline.frontend.detect.glint_cells`: small saturated regions, not a face in
+    saturation; no truth).  None when the run has none (written before it existed).
     """
     import cv2
 
-    from pipeline.frontend.config import FrontEndConfig
-    from pipeline.frontend.detect import glint_mask, to_gray
-    from pipeline.sensor import read_png
-
-    run_dir = Path(run.run_dir)
-    cam_file = run_dir / "camera.json"
-    if not cam_file.exists() or not (run_dir / "images").is_dir():
+    path = Path(run.run_dir) / "glints.npz"
+    if not path.exists():
         return None
-    bit_depth = int(json.loads(cam_file.read_text()).get("sensor", {}).get("bit_depth", 16))
-    cfg = FrontEndConfig()
+    with np.load(path) as z:
+        frames, c = z["frames"], int(z["cell_px"])
+        packed = {"left": z["left"], "right": z["right"]}
+        w = -(-int(z["image_shape"][1]) // c)          # cells per row
     out = [np.zeros(len(f), bool) for f, _, _ in queries]
     for side in ("left", "right"):
-        qs = [j for j, q in enumerate(queries) if q[2] == side]
-        frames = np.unique(np.concatenate([queries[j][0] for j in qs] or [np.zeros(0, int)]))
-        for k in frames.astype(int):
-            path = run_dir / "images" / side / f"{k:06d}.png"
-            if not path.exists():
-                return None
-            mask = glint_mask(to_gray(read_png(path, bit_depth), 2.0 ** bit_depth - 1), cfg)
-            if not mask.any():
-                continue
-            H, W = mask.shape
-            r = cfg.win(GLINT_RADIUS_PX, W)
-            near = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-            for j in qs:
-                f, uv, _ = queries[j]
-                sel = np.flatnonzero(f == k)
-                p = np.rint(np.nan_to_num(uv[sel], nan=-1.0)).astype(int)
-                inside = (p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)
-                sel, p = sel[inside], p[inside]
-                out[j][sel] = near[p[:, 1], p[:, 0]] > 0
+        mine = [j for j, q in enumerate(queries) if q[2] == side]
+        cells = {j: np.floor(np.nan_to_num(np.asarray(queries[j][1], float), nan=-1e9) / c
+                             ).astype(np.int64) for j in mine}
+        for row, k in enumerate(frames):
+            near = None
+            for j in mine:
+                sel = np.flatnonzero(queries[j][0] == k)
+                if len(sel) == 0:
+                    continue
+                if near is None:
+                    grid = np.unpackbits(packed[side][row], axis=-1)[:, :w]
+                    near = cv2.dilate(grid, np.ones((3, 3), np.uint8)).astype(bool)
+                cu, cv_ = cells[j][sel, 0], cells[j][sel, 1]
+                ok = (cu >= 0) & (cv_ >= 0) & (cu < near.shape[1]) & (cv_ < near.shape[0])
+                out[j][sel[ok]] = near[cv_[ok], cu[ok]]
     return out
 
 
@@ -437,9 +428,9 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
       the run (:func:`_front_end_windows`).
     by_kind: the labelled rows per kind of model corner (:func:`_pixel_err_by_kind`).
     lighting: n_correct_points, pixel_err_rms_px and match_rate for corners lit by the sun,
-      corners in shadow, frames in eclipse and (:func:`near_glint`, the run's images) rows
-      and corners near a glint in either image or away from any; for the last three also
-      n_points and false_match_rate over all their rows.
+      corners in shadow, frames in eclipse and (:func:`near_glint`, the run's glints.npz)
+      rows and corners near a glint in either image or away from any; for the last three
+      also n_points and false_match_rate over all their rows.
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:

@@ -16,8 +16,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import sensor as snr
-from pipeline.io import write_json
+from pipeline.io import atomic_path, write_json
 from pipeline.frontend import FrontEnd
+from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
 from pipeline.render_run import iter_render
 from pipeline.synthetic import FrameRecord
 from pipeline.truth import Truth
@@ -27,7 +28,9 @@ from scenes.config import Scenario
 def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,
                           progress: bool = True, log: Callable[[str], None] = lambda s: None
                           ) -> tuple[list[FrameRecord], dict]:
-    """Render (resuming what is on disk) and run the front end frame by frame.
+    """Render (resuming what is on disk) and run the front end frame by frame; writes
+    front_end.json (its bookkeeping) and glints.npz (where every image has glints,
+    :func:`write_glints`).
 
     Returns the frame records and a timing block: render_s and front_end_s in all [s],
     s_per_stereo_pair (Mitsuba, pairs after the first, which compiles the kernels),
@@ -39,6 +42,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     rendered = []
     front_end = None
     bit_depth = scn.render.sensor.bit_depth
+    glints: list[tuple[int, list[np.ndarray]]] = []   # (frame, [left, right] packed cells)
     bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
     frames = iter_render(scn, truth, run_dir, seed=scn.run.seed)
     try:
@@ -53,6 +57,9 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             t0 = time.perf_counter()
             frame, obs = front_end.process(f.t, left, right)
             t_front += time.perf_counter() - t0
+            glints.append((f.index, [np.packbits(glint_cells(img, 2.0 ** bit_depth - 1,
+                                                             front_end.cfg), axis=1)
+                                     for img in (left, right)]))
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
             bar.update(1)
             bar.set_postfix(points=len(frame.ids))
@@ -60,6 +67,10 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
         frames.close()
         bar.close()
     log(f"front end: {np.mean([len(r.frame.ids) for r in records]):.1f} points per frame")
+    if front_end is not None and glints:
+        write_glints(run_dir / "glints.npz", glints, front_end.cfg.win(GLINT_CELL_PX,
+                                                                       front_end.rig.width),
+                     (front_end.rig.height, front_end.rig.width))
     if front_end is not None:
         # the front end's bookkeeping (tracks started, lost, re-identified, dropped, emission
         # fallbacks) and its time per stage: evaluate.compute_metrics puts them in metrics.json
@@ -76,3 +87,16 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
               "render_resolution_px": list(scn.render.resolution_px or scn.camera.resolution_px),
               "spp": scn.render.spp}
     return records, timing
+
+
+def write_glints(path: Path, glints: list[tuple[int, list[np.ndarray]]], cell_px: int,
+                 image_shape: tuple[int, int]) -> None:
+    """glints.npz: ``frames`` (N,), ``left`` and ``right`` (N, h, ceil(w / 8)) uint8 — the
+    :func:`~pipeline.frontend.detect.glint_cells` of each image, bit-packed along rows
+    (``np.unpackbits(..., axis=-1)[..., :w]``) — ``cell_px`` and ``image_shape`` (H, W)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, frames=np.array([k for k, _ in glints], int),
+                                left=np.stack([g[0] for _, g in glints]),
+                                right=np.stack([g[1] for _, g in glints]),
+                                cell_px=np.array(cell_px), image_shape=np.array(image_shape))

@@ -403,64 +403,78 @@ def test_front_end_metrics_and_association(tmp_path, small):
     assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=0.5)
 
 
-def _write_glint_images(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
-    """PNGs for the fake rendered run: black, but for a 3 x 3 px glint ``offset_px`` to the
-    right of Table 2 corner ``corner_id`` in every left image it lies in; camera.json's
-    sensor block.  Returns the frames with a glint."""
-    from pipeline import sensor as snr
+def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
+    """glints.npz for the fake rendered run: a glint pixel ``offset_px`` to the right of
+    Table 2 corner ``corner_id`` in every left image it lies in, none in the right images.
+    Returns the frames with a glint."""
+    from pipeline.frontend.config import FrontEndConfig
+    from pipeline.frontend.detect import GLINT_CELL_PX
+    from pipeline.rendered import write_glints
 
-    bits = 12
-    write_json(run_dir / "camera.json", {"sensor": {"bit_depth": bits}})
     rig = StereoRig.from_config(scn.camera)
+    c = FrontEndConfig().win(GLINT_CELL_PX, rig.width)
     p = scn.target.feature_positions()[corner_id]
-    black = np.zeros((rig.height, rig.width), np.uint16)
-    for side in ("left", "right"):
-        (run_dir / "images" / side).mkdir(parents=True, exist_ok=True)
-    snr.write_png(run_dir / "images" / "black.png", black, bits)
-    frames = []
+    shape = (-(-rig.height // c), -(-rig.width // c))
+    glints, frames = [], []
     for k in range(len(truth)):
         uv, _ = rig.project((truth.R_cam_from_body[k] @ p + truth.p_com_cam[k])[None], "left")
         u, v = np.rint(uv[0] + [offset_px, 0.0]).astype(int)
-        img = black.copy()
-        if 1 <= u < rig.width - 1 and 1 <= v < rig.height - 1:
-            img[v - 1:v + 2, u - 1:u + 2] = 2 ** bits - 1
+        left = np.zeros(shape, bool)
+        if 0 <= u < rig.width and 0 <= v < rig.height:
+            left[v // c, u // c] = True
             frames.append(k)
-        snr.write_png(run_dir / "images" / "left" / f"{k:06d}.png", img, bits)
-        (run_dir / "images" / "right" / f"{k:06d}.png").symlink_to(
-            run_dir / "images" / "black.png")
+        glints.append((k, [np.packbits(left, axis=1), np.packbits(np.zeros(shape, bool), axis=1)]))
+    write_glints(run_dir / "glints.npz", glints, c, (rig.height, rig.width))
     return frames
 
 
-def test_near_glint_reads_the_images_radius_and_blob_size(tmp_path):
-    """A point is near a glint within GLINT_RADIUS_PX (scaled with the width) of a small
-    saturated blob; a face in saturation is no glint; no images: None."""
+def test_glint_cells_small_saturated_blobs_only():
+    """glint_cells: the cells (3 px at 512 px width) holding a pixel of a small saturated
+    region of the raw image, glint_mask's rule; a face in saturation holds none."""
+    from pipeline.frontend.config import FrontEndConfig
+    from pipeline.frontend.detect import glint_cells, glint_mask
+
+    cfg = FrontEndConfig()
+    img = np.zeros((512, 512), np.uint16)
+    img[99:102, 99:104] = 4095                               # a 3 x 5 glint
+    img[200, 300] = 4095                                     # a one-pixel firefly
+    img[300:500, 300:500] = 4095                             # a face in saturation
+    img[50, 50] = 4000                                       # below 98 % of full scale
+    cells = glint_cells(img, 4095.0, cfg)
+    assert cells.shape == (171, 171)
+    assert sorted(zip(*np.nonzero(cells))) == [(33, 33), (33, 34), (66, 100)]
+    mask = glint_mask(img / 4095.0, cfg)
+    assert mask.sum() == 16 and not mask[400, 400]
+    big = np.zeros((2048, 2048), np.uint16)
+    big[1000, 1000] = 4095
+    assert glint_cells(big, 4095.0, cfg).shape == (171, 171)        # 12 px cells at 2048²
+    assert np.flatnonzero(glint_cells(big, 4095.0, cfg).ravel()).tolist() == [83 * 171 + 83]
+
+
+def test_near_glint_neighbouring_cells(tmp_path):
+    """near_glint: a glint in the point's cell or a neighbouring one, in that frame and
+    camera; no glints.npz: None."""
     from types import SimpleNamespace
 
-    from pipeline import sensor as snr
-    from pipeline.evaluate import GLINT_RADIUS_PX, near_glint
+    from pipeline.evaluate import near_glint
+    from pipeline.rendered import write_glints
 
     run = SimpleNamespace(run_dir=tmp_path)
     q = [(np.array([0]), np.array([[100.0, 100.0]]), "left")]
-    assert near_glint(run, q) is None                        # no camera.json, no images
-    write_json(tmp_path / "camera.json", {"sensor": {"bit_depth": 12}})
-    (tmp_path / "images" / "left").mkdir(parents=True)
-    img = np.zeros((512, 512), np.uint16)
-    img[99:102, 99:102] = 4095                               # a 3 x 3 glint at (100, 100)
-    img[300:500, 300:500] = 4095                             # a face in saturation
-    snr.write_png(tmp_path / "images" / "left" / "000000.png", img, 12)
-    r = GLINT_RADIUS_PX                                      # 3 px at 512 px width
-    uv = np.array([[100.0, 100.0], [101.0 + r, 100.0], [102.0 + r, 100.0],
-                   [400.0, 400.0], [np.nan, np.nan]])
-    got = near_glint(run, [(np.zeros(5, int), uv, "left")])[0]
-    assert got.tolist() == [True, True, False, False, False]
-    # a frame whose image is missing: no figure rather than a wrong one
-    assert near_glint(run, [(np.array([0, 1]), uv[:2], "left")]) is None
-    # at 2048 px width the radius is 4 x as large (a glint's reach in the scene is the same)
-    big = np.zeros((2048, 2048), np.uint16)
-    big[999:1002, 999:1002] = 4095
-    snr.write_png(tmp_path / "images" / "left" / "000001.png", big, 12)
-    uv = np.array([[1001.0 + 4 * r, 1000.0], [1003.0 + 4 * r, 1000.0]])
-    assert near_glint(run, [(np.ones(2, int), uv, "left")])[0].tolist() == [True, False]
+    assert near_glint(run, q) is None
+    grid = np.zeros((171, 171), bool)
+    grid[33, 33] = True                                       # pixels 99..101 in u and v
+    none = np.zeros_like(grid)
+    write_glints(tmp_path / "glints.npz",
+                 [(0, [np.packbits(grid, axis=1), np.packbits(none, axis=1)]),
+                  (1, [np.packbits(none, axis=1), np.packbits(grid, axis=1)])], 3, (512, 512))
+    uv = np.array([[100.0, 100.0], [104.9, 96.0], [105.0, 100.0], [95.9, 100.0],
+                   [np.nan, np.nan], [-3e4, 100.0]])
+    f = np.zeros(len(uv), int)
+    left, right, other, missing = near_glint(run, [(f, uv, "left"), (f, uv, "right"),
+                                                   (f + 1, uv, "right"), (f + 2, uv, "left")])
+    assert left.tolist() == [True, True, False, False, False, False]
+    assert not right.any() and other.tolist() == left.tolist() and not missing.any()
 
 
 def test_front_end_lighting_near_glint(tmp_path, small):
@@ -469,7 +483,7 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     scn, truth = small
     n = len(truth)
     n_rows = _fake_rendered(tmp_path, scn, truth)
-    g = len(_write_glint_images(tmp_path, scn, truth, corner_id=2, offset_px=2.0))
+    g = len(_write_glints(tmp_path, scn, truth, corner_id=2, offset_px=2.0))
     assert 0.3 * n < g < n                     # corner 2 leaves the 2048² image at times
     light = evaluate_run(tmp_path)["front_end"]["lighting"]
     near, away = light["near_glint"], light["away_from_glint"]

@@ -37,11 +37,11 @@ def rendered(tmp_path_factory):
               snr.read_png(out / "images/right" / f"{k:06d}.png", bits))
              for k in range(N_FRAMES)]
     camera = json.loads((out / "camera.json").read_text())
-    return camera, pairs, load_labels(out / "labels.json"), truth
+    return camera, pairs, load_labels(out / "labels.json"), truth, scn, out
 
 
 def test_rendered_sequence_ids_matches_and_chi2(rendered):
-    camera, pairs, lab, truth = rendered
+    camera, pairs, lab, truth, _, _ = rendered
     fe = FrontEnd(camera, rng=np.random.default_rng(0))
     out = [fe.process(t, L, R) for t, L, R in pairs]
     id_corner, lr_wrong, switches, n_assoc, pix, chi2 = {}, 0, 0, 0, [], []
@@ -80,3 +80,28 @@ def test_rendered_sequence_ids_matches_and_chi2(rendered):
     assert np.mean(chi2 > 16.27) < 0.2, np.round(chi2, 1)
     # every emitted point is consistent with one rigid motion: the map's own fit
     assert fe.timing.counters["map_resets"] == 0
+
+
+def test_rendered_measurements_write_the_glints_of_every_image(rendered):
+    """The rendered mode's pass over the images (on disk: nothing re-rendered) writes
+    glints.npz: every image's glint_cells, bit-packed, by frame and camera."""
+    from pipeline.frontend.config import FrontEndConfig
+    from pipeline.frontend.detect import glint_cells
+    from pipeline.rendered import rendered_measurements
+
+    camera, pairs, _, truth, scn, out = rendered
+    records, timing = rendered_measurements(scn, truth, out, np.random.default_rng(0),
+                                            progress=False)
+    assert len(records) == N_FRAMES and timing["frames_rendered"] == 0
+    full = 2.0 ** scn.render.sensor.bit_depth - 1
+    with np.load(out / "glints.npz") as z:
+        assert z["frames"].tolist() == list(range(N_FRAMES))
+        assert z["image_shape"].tolist() == [RES, RES]
+        n_glint = 0
+        for k, (_, L, R) in enumerate(pairs):
+            for side, img in (("left", L), ("right", R)):
+                expect = glint_cells(img, full, FrontEndConfig())
+                got = np.unpackbits(z[side][k], axis=-1)[:, :expect.shape[1]].astype(bool)
+                np.testing.assert_array_equal(got, expect)
+                n_glint += int(expect.sum())
+    assert n_glint > 0                                # the sun glints off the target
