@@ -428,7 +428,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
       the run (:func:`_front_end_windows`).
     by_kind: the labelled rows per kind of model corner (:func:`_pixel_err_by_kind`).
     lighting: n_correct_points, pixel_err_rms_px and match_rate for corners lit by the sun,
-      corners in shadow, frames in eclipse and (:func:`near_glint`, the run's glints.npz)
+      corners in shadow (``unlit``), of those the ones in sunlit frames (``self_shadow``),
+      frames in eclipse and (:func:`near_glint`, the run's glints.npz)
       rows and corners near a glint in either image or away from any; for the last three
       also n_points and false_match_rate over all their rows.
     """
@@ -474,10 +475,12 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     lit_row = np.zeros(len(good), bool)
     lit_row[assoc["label_row"] >= 0] = labels.lit[assoc["label_row"][assoc["label_row"] >= 0]]
     # (name, rows, label rows, whether the row selection is label-free)
+    row_ecl = eclipse[np.clip(frames, 0, n_frames - 1)]
+    lab_ecl = eclipse[np.clip(labels.frame, 0, n_frames - 1)]
     phases = [("lit", lit_row, labels.lit, False),
               ("unlit", ~lit_row, ~labels.lit, False),
-              ("eclipse_frames", eclipse[np.clip(frames, 0, n_frames - 1)],
-               eclipse[np.clip(labels.frame, 0, n_frames - 1)], True)]
+              ("self_shadow", ~lit_row & ~row_ecl, ~labels.lit & ~lab_ecl, False),
+              ("eclipse_frames", row_ecl, lab_ecl, True)]
     # glints: a row near one in either image; a visible corner near one in either image
     glint = near_glint(run, [
         (frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),

@@ -398,7 +398,8 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
               _fmt(b.get("match_rate")), str(b.get("n_points", "—")),
               _fmt(b.get("false_match_rate"))] for name, b in light.items()]
     ltab = ("\nLighting: the same figures for corners lit by the sun, corners in shadow "
-            "(self-shadow or eclipse; lit only by Earthshine), frames in eclipse, and points "
+            "(self-shadow or eclipse; lit only by Earthshine), of those the self-shadowed ones "
+            "in sunlit frames, frames in eclipse, and points "
             "with a glint (a small saturated region) within the corner window in either image "
             "or away from any. Lit and shadowed are told apart only for labelled corners, so "
             "their points and false-match rate are left out.\n\n"
@@ -454,8 +455,8 @@ def _eclipse_section(m: Mapping) -> str:
                      _fmt(_get(b, "ukf.attitude_err_max_deg")),
                      _fmt(_get(b, "ukf.omega_err_rms_deg_s")),
                      _fmt(_get(b, "ekf.attitude_err_rms_deg")),
-                     _fmt(_get(b, "kf.position_err_rms_mm"), 1),
-                     _fmt(_get(b, "kf.com_err_rms_mm"), 1)])
+                     _fmt(_get(b, "kf.position_err_rms_mm")),
+                     _fmt(_get(b, "kf.com_err_rms_mm"))])
     spans = ", ".join(f"{_fmt(a)}–{_fmt(b)} s" for a, b in e["intervals_s"])
     return ("## Eclipse\n\n"
             f"The target is in the Earth's shadow at {spans} ({e['n_frames']} frames): "

@@ -117,3 +117,26 @@ def test_the_example_sweep_is_valid():
     sw = load_sweep(Path(PAPER_SCENARIO).parent / "sweep_example.toml")
     assert len(sw.cases) == 6 and sw.mode == "synthetic"
     assert {c.scenario.estimation.measurement_noise for c in sw.cases} == {"paper", "propagated"}
+
+
+def test_the_eclipse_sweep_enters_the_shadow_at_20_s():
+    """scenes/eclipse_sweep.toml: its two cases put the eclipse entry at 20.0 s (the truth's
+    cylindrical shadow) and differ only in the exposure."""
+    from pathlib import Path
+
+    from pipeline.truth import simulate_truth
+
+    sw = load_sweep(Path(PAPER_SCENARIO).parent / "eclipse_sweep.toml")
+    assert [c.name for c in sw.cases] == ["fixed-exposure", "auto-exposure-2ms"]
+    assert sw.mode == "rendered"
+    scn = sw.cases[0].scenario
+    truth = simulate_truth(scn)
+    first = float(truth.t[np.argmax(truth.eclipse)])
+    assert first == pytest.approx(20.0) and truth.eclipse[truth.t >= 20.0].all()
+    # the chaser keeps its place 9.94 m behind (the relative state of the paper scenario)
+    paper = simulate_truth(scn.with_overrides(**{"orbit.target.mean_anomaly_deg": 0.0,
+                                                 "orbit.chaser.mean_anomaly_deg": -8.5e-5}))
+    np.testing.assert_allclose(truth.rho_lvlh, paper.rho_lvlh, atol=2e-3)
+    ae = sw.cases[1].scenario.render.sensor
+    assert ae.auto_exposure and ae.exposure_max_s == 0.002
+    assert not scn.render.sensor.auto_exposure

@@ -373,6 +373,7 @@ def test_front_end_metrics_and_association(tmp_path, small):
     assert fe["lighting"]["unlit"]["n_correct_points"] == n          # corner 6
     assert fe["lighting"]["lit"]["n_correct_points"] == 5 * n - 1
     assert fe["lighting"]["unlit"]["match_rate"] == pytest.approx(1.0, abs=1e-12)
+    assert fe["lighting"]["self_shadow"] == fe["lighting"]["unlit"]     # no eclipse
     # by phase: the windows tile the run, and their rows and false rows add up
     win = fe["windows"]
     assert 1 <= len(win) <= 12 and win[0]["t0_s"] == pytest.approx(truth.t[0])
@@ -493,6 +494,24 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     assert away["n_points"] == n_rows - g and away["n_correct_points"] == 6 * n - 1 - g
     assert away["false_match_rate"] == pytest.approx((2 * n + 1) / (n_rows - g))
     assert light["eclipse_frames"]["n_points"] == 0                    # no eclipse in 60 s
+
+
+def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
+    """An eclipse at 30-45 s in the fake rendered run's truth: its frames' rows (labelled or
+    not) make the eclipse figures, and self-shadow keeps the unlit corner's sunlit rows."""
+    import dataclasses
+
+    scn, truth = small
+    ecl = (truth.t >= 30.0) & (truth.t <= 45.0)
+    n, n_ecl = len(truth), int(ecl.sum())
+    _fake_rendered(tmp_path, scn, dataclasses.replace(truth, eclipse=ecl))
+    light = evaluate_run(tmp_path)["front_end"]["lighting"]
+    e = light["eclipse_frames"]
+    assert e["n_points"] == 8 * n_ecl and e["n_correct_points"] == 6 * n_ecl
+    # in eclipse frames the shadow track and the off-surface track are the false rows
+    assert e["false_match_rate"] == pytest.approx(0.25)
+    assert light["unlit"]["n_correct_points"] == n                       # corner 6
+    assert light["self_shadow"]["n_correct_points"] == n - n_ecl
 
 
 def test_association_rejects_far_detections(tmp_path, small):
