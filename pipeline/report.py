@@ -368,6 +368,45 @@ def _load_others(compare_to) -> dict[str, dict]:
     return out
 
 
+def _pct(x) -> str:
+    return "—" if x is None else f"{100.0 * x:.1f} %"
+
+
+def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
+    """Sentences on what shadows, glints and the eclipse cost the front end (and the
+    filters), from ``front_end.lighting`` and ``eclipse``; a line only where both sides of
+    its comparison have corners."""
+    out = []
+    lit, shade = light.get("lit") or {}, light.get("self_shadow") or {}
+    if lit.get("match_rate") is not None and shade.get("match_rate") is not None:
+        out.append(f"Self-shadow: a visible corner the sun does not reach (in a sunlit frame) "
+                   f"is matched {_pct(shade['match_rate'])} of the time against "
+                   f"{_pct(lit['match_rate'])} for lit corners, at "
+                   f"{_fmt(shade.get('pixel_err_rms_px'))} px RMS against "
+                   f"{_fmt(lit.get('pixel_err_rms_px'))} px.")
+    near, away = light.get("near_glint") or {}, light.get("away_from_glint") or {}
+    if near.get("match_rate") is not None and away.get("match_rate") is not None:
+        out.append(f"Glints: a corner with a glint in its window is matched "
+                   f"{_pct(near['match_rate'])} of the time against {_pct(away['match_rate'])} "
+                   f"away from glints, at {_fmt(near.get('pixel_err_rms_px'))} px RMS against "
+                   f"{_fmt(away.get('pixel_err_rms_px'))} px; {near.get('n_points')} points "
+                   f"near a glint were handed over, {_pct(near.get('false_match_rate'))} of "
+                   f"them false ({_pct(away.get('false_match_rate'))} away).")
+    ecl = light.get("eclipse_frames") or {}
+    if eclipse and ecl.get("match_rate") is not None:
+        sun, dark = eclipse.get("sunlit") or {}, eclipse.get("eclipse") or {}
+        out.append(f"Eclipse: in the Earth's shadow ({eclipse.get('n_frames')} frames, lit "
+                   f"by Earthshine only) corners are matched {_pct(ecl['match_rate'])} of the "
+                   f"time at {_fmt(ecl.get('pixel_err_rms_px'))} px RMS; the estimators get "
+                   f"{_fmt(dark.get('features_per_frame'))} points per frame against "
+                   f"{_fmt(sun.get('features_per_frame'))} in sunlight, and the UKF attitude "
+                   f"error over the rotation window's eclipse frames is "
+                   f"{_fmt(_get(dark, 'ukf.attitude_err_rms_deg'))}° RMS against "
+                   f"{_fmt(_get(sun, 'ukf.attitude_err_rms_deg'))}° over its sunlit ones "
+                   f"(section Eclipse; the by-phase table shows where points run out).")
+    return out
+
+
 def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
     fe = m.get("front_end")
     if not fe:
@@ -406,6 +445,9 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate",
                       "points", "false-match rate"], lrows)
             if lrows else "")
+    hurt = _lighting_summary(light, m.get("eclipse"))
+    ltab += ("\nWhich lighting hurts, and how much:\n\n" + "\n".join(f"- {h}" for h in hurt)
+             + "\n") if hurt else ""
     kinds = fe.get("by_kind") or {}
     krows = [[name.replace("_", " "), str(b["n_correct_points"]), _fmt(b["pixel_err_rms_px"]),
               _fmt(b["pixel_err_median_px"]), _fmt(b["mean_square_share"])]

@@ -486,7 +486,8 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     n_rows = _fake_rendered(tmp_path, scn, truth)
     g = len(_write_glints(tmp_path, scn, truth, corner_id=2, offset_px=2.0))
     assert 0.3 * n < g < n                     # corner 2 leaves the 2048² image at times
-    light = evaluate_run(tmp_path)["front_end"]["lighting"]
+    m = evaluate_run(tmp_path)
+    light = m["front_end"]["lighting"]
     near, away = light["near_glint"], light["away_from_glint"]
     assert near["n_points"] == g and near["n_correct_points"] == g
     assert near["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
@@ -494,6 +495,12 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     assert away["n_points"] == n_rows - g and away["n_correct_points"] == 6 * n - 1 - g
     assert away["false_match_rate"] == pytest.approx((2 * n + 1) / (n_rows - g))
     assert light["eclipse_frames"]["n_points"] == 0                    # no eclipse in 60 s
+    from pipeline.report import write_report
+    write_json(tmp_path / "metrics.json", m)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert ("- Glints: a corner with a glint in its window is matched 100.0 % of the time "
+            f"against {100 * away['match_rate']:.1f} % away from glints, at 0.2 px RMS") in text
+    assert "- Eclipse:" not in text
 
 
 def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
@@ -505,13 +512,24 @@ def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
     ecl = (truth.t >= 30.0) & (truth.t <= 45.0)
     n, n_ecl = len(truth), int(ecl.sum())
     _fake_rendered(tmp_path, scn, dataclasses.replace(truth, eclipse=ecl))
-    light = evaluate_run(tmp_path)["front_end"]["lighting"]
+    m = evaluate_run(tmp_path)
+    light = m["front_end"]["lighting"]
     e = light["eclipse_frames"]
     assert e["n_points"] == 8 * n_ecl and e["n_correct_points"] == 6 * n_ecl
     # in eclipse frames the shadow track and the off-surface track are the false rows
     assert e["false_match_rate"] == pytest.approx(0.25)
     assert light["unlit"]["n_correct_points"] == n                       # corner 6
     assert light["self_shadow"]["n_correct_points"] == n - n_ecl
+    # the report says what each costs
+    from pipeline.report import write_report
+    write_json(tmp_path / "metrics.json", m)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert "Which lighting hurts, and how much:" in text
+    assert "- Self-shadow: a visible corner the sun does not reach (in a sunlit frame) is " \
+           "matched 100.0 % of the time" in text
+    assert f"- Eclipse: in the Earth's shadow ({n_ecl} frames, lit by Earthshine only) " \
+           f"corners are matched 100.0 % of the time at 0.2 px RMS" in text
+    assert "- Glints:" not in text                         # no glints.npz in this run
 
 
 def test_association_rejects_far_detections(tmp_path, small):
