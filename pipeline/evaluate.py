@@ -364,18 +364,30 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
     ``cell_px`` (3 px at 512 px width, scaled; at least that far around uv, at most twice).
 
     The glints are the run's glints.npz, written in the rendered mode's pass over the images
-    (:func:`pipeline.frontend.detect.glint_cells`: small saturated regions, not a face in
-    saturation; no truth).  None when the run has none (written before it existed).
+    (:func:`pipeline.frontend.detect.glint_cells`: small regions saturated in the raw image,
+    not a face in saturation; no truth).  None — no figure rather than a wrong one — when
+    the run has none (written before it existed), when it lacks a queried frame, or when
+    its image size is not the run's camera.json's.
     """
     import cv2
 
-    path = Path(run.run_dir) / "glints.npz"
+    run_dir = Path(run.run_dir)
+    path = run_dir / "glints.npz"
     if not path.exists():
         return None
     with np.load(path) as z:
         frames, c = z["frames"], int(z["cell_px"])
         packed = {"left": z["left"], "right": z["right"]}
-        w = -(-int(z["image_shape"][1]) // c)          # cells per row
+        shape = [int(x) for x in z["image_shape"]]
+    w = -(-shape[1] // c)                              # cells per row
+    cam = run_dir / "camera.json"
+    if cam.exists():
+        data = json.loads(cam.read_text())
+        if [data.get("height"), data.get("width")] != shape:
+            return None
+    asked = np.unique(np.concatenate([np.asarray(q[0], int) for q in queries] or [[]]))
+    if not np.isin(asked, frames).all():
+        return None
     out = [np.zeros(len(f), bool) for f, _, _ in queries]
     for side in ("left", "right"):
         mine = [j for j, q in enumerate(queries) if q[2] == side]
@@ -1100,11 +1112,12 @@ def eclipse_metrics(run: RunData, s: Series) -> dict | None:
     """The estimators in and out of the Earth's shadow (truth's ``eclipse`` flag); None when
     the run never enters it.
 
-    intervals_s: the eclipse intervals; per filter (ekf, ukf) the attitude error RMS [deg]
+    intervals_s: the eclipse intervals; earthshine: whether anything lights the target in
+    them; features per frame over the rotation window; per filter (ekf, ukf) the attitude
+    error RMS [deg]
     (of its norm) and max per axis, and the rate error RMS [deg/s], over the rotation
     window's sunlit and eclipse frames; kf: the position and mass-centre error RMS [mm] (of
-    the norm) after ``convergence_s``, sunlit and in eclipse; the features per frame handed
-    to the estimators in both.
+    the norm) after ``convergence_s``, sunlit and in eclipse.
     """
     if "eclipse" not in run.truth:
         return None
@@ -1119,10 +1132,11 @@ def eclipse_metrics(run: RunData, s: Series) -> dict | None:
         e = e[sel & np.all(np.isfinite(e), axis=1)]
         return float(k * np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else None
 
-    out = {"intervals_s": _intervals(s.t, ecl), "n_frames": int(ecl.sum())}
+    out = {"intervals_s": _intervals(s.t, ecl), "n_frames": int(ecl.sum()),
+           "earthshine": bool(run.scn.environment.earthshine)}
     for phase, sel in (("sunlit", ~ecl), ("eclipse", ecl)):
         block = {"n_frames_rotation_window": int((sel & rot_win).sum()),
-                 "features_per_frame": _nanmean(np.asarray(s.n_features, float)[sel])}
+                 "features_per_frame": _nanmean(np.asarray(s.n_features, float)[sel & rot_win])}
         for f in FILTERS:
             r = s.rot[f]
             mx = _nanmax_abs(r["att_err"][sel & rot_win])

@@ -56,10 +56,10 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             right = snr.read_png(f.png["right"], bit_depth)
             t0 = time.perf_counter()
             frame, obs = front_end.process(f.t, left, right)
-            t_front += time.perf_counter() - t0
             glints.append((f.index, [np.packbits(glint_cells(img, 2.0 ** bit_depth - 1,
                                                              front_end.cfg), axis=1)
                                      for img in (left, right)]))
+            t_front += time.perf_counter() - t0
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
             bar.update(1)
             bar.set_postfix(points=len(frame.ids))
@@ -91,9 +91,10 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
 
 def write_glints(path: Path, glints: list[tuple[int, list[np.ndarray]]], cell_px: int,
                  image_shape: tuple[int, int]) -> None:
-    """glints.npz: ``frames`` (N,), ``left`` and ``right`` (N, h, ceil(w / 8)) uint8 — the
-    :func:`~pipeline.frontend.detect.glint_cells` of each image, bit-packed along rows
-    (``np.unpackbits(..., axis=-1)[..., :w]``) — ``cell_px`` and ``image_shape`` (H, W)."""
+    """glints.npz: ``frames`` (N,), ``left`` and ``right`` (N, rows, ceil(cols / 8)) uint8 —
+    the :func:`~pipeline.frontend.detect.glint_cells` of each image (rows × cols cells),
+    bit-packed along rows (``np.unpackbits(..., axis=-1)[..., :cols]``) — ``cell_px`` and
+    ``image_shape`` (H, W) [px]."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, frames=np.array([k for k, _ in glints], int),

@@ -386,17 +386,20 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
                    f"{_fmt(lit.get('pixel_err_rms_px'))} px.")
     near, away = light.get("near_glint") or {}, light.get("away_from_glint") or {}
     if near.get("match_rate") is not None and away.get("match_rate") is not None:
-        out.append(f"Glints: a corner with a glint in its window is matched "
-                   f"{_pct(near['match_rate'])} of the time against {_pct(away['match_rate'])} "
-                   f"away from glints, at {_fmt(near.get('pixel_err_rms_px'))} px RMS against "
+        out.append(f"Glints: a corner with a glint near it (within one to two coarse corner "
+                   f"windows) is matched {_pct(near['match_rate'])} of the time against "
+                   f"{_pct(away['match_rate'])} away from glints, at "
+                   f"{_fmt(near.get('pixel_err_rms_px'))} px RMS against "
                    f"{_fmt(away.get('pixel_err_rms_px'))} px; {near.get('n_points')} points "
-                   f"near a glint were handed over, {_pct(near.get('false_match_rate'))} of "
-                   f"them false ({_pct(away.get('false_match_rate'))} away).")
+                   f"near a glint were handed over (summed over the frames), "
+                   f"{_pct(near.get('false_match_rate'))} of them false "
+                   f"({_pct(away.get('false_match_rate'))} away).")
     ecl = light.get("eclipse_frames") or {}
     if eclipse and ecl.get("match_rate") is not None:
         sun, dark = eclipse.get("sunlit") or {}, eclipse.get("eclipse") or {}
-        out.append(f"Eclipse: in the Earth's shadow ({eclipse.get('n_frames')} frames, lit "
-                   f"by Earthshine only) corners are matched {_pct(ecl['match_rate'])} of the "
+        light_src = "lit by Earthshine only" if eclipse.get("earthshine", True) else "unlit"
+        out.append(f"Eclipse: in the Earth's shadow ({eclipse.get('n_frames')} frames, "
+                   f"{light_src}) corners are matched {_pct(ecl['match_rate'])} of the "
                    f"time at {_fmt(ecl.get('pixel_err_rms_px'))} px RMS; the estimators get "
                    f"{_fmt(dark.get('features_per_frame'))} points per frame against "
                    f"{_fmt(sun.get('features_per_frame'))} in sunlight, and the UKF attitude "
@@ -439,7 +442,9 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
     ltab = ("\nLighting: the same figures for corners lit by the sun, corners in shadow "
             "(self-shadow or eclipse; lit only by Earthshine), of those the self-shadowed ones "
             "in sunlit frames, frames in eclipse, and points "
-            "with a glint (a small saturated region) within the corner window in either image "
+            "with a glint (a small region saturated in the raw image) within one to two "
+            "coarse corner windows (the 3 px cell, scaled with the width, and its neighbours) "
+            "in either image "
             "or away from any. Lit and shadowed are told apart only for labelled corners, so "
             "their points and false-match rate are left out.\n\n"
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate",
@@ -500,9 +505,11 @@ def _eclipse_section(m: Mapping) -> str:
                      _fmt(_get(b, "kf.position_err_rms_mm")),
                      _fmt(_get(b, "kf.com_err_rms_mm"))])
     spans = ", ".join(f"{_fmt(a)}–{_fmt(b)} s" for a, b in e["intervals_s"])
+    lit_by = ("only Earthshine lights it" if e.get("earthshine", True)
+              else "nothing lights it (Earthshine is off)")
     return ("## Eclipse\n\n"
             f"The target is in the Earth's shadow at {spans} ({e['n_frames']} frames): "
-            "the sun is off and only Earthshine lights it. The estimators' errors over the "
+            f"the sun is off and {lit_by}. The estimators' errors over the "
             "rotation window's frames (the KF's after the convergence time), in sunlight and "
             "in the shadow (RMS of the error's norm; max per axis):\n\n"
             + _table(["frames", "in rotation window", "features / frame",

@@ -301,9 +301,9 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
         p_cam = P @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
         uvl, _ = rig.project(p_cam, "left")
         uvr, _ = rig.project(p_cam, "right")
-        # the layout pipeline.render_run writes; corner 6 is never lit
+        # the layout pipeline.render_run writes; corner 6 is never lit, none in eclipse
         frames.append({"frame": k, "t_s": float(truth.t[k]),
-                       "lit": {str(i): i != 6 for i in ids},
+                       "lit": {str(i): i != 6 and not truth.eclipse[k] for i in ids},
                        "cameras": {side: {"corners": [
                            {"id": i, "uv_px": uv[j].tolist(), "visible": True,
                             "in_image": True, "facing": True, "unoccluded": True}
@@ -472,10 +472,16 @@ def test_near_glint_neighbouring_cells(tmp_path):
     uv = np.array([[100.0, 100.0], [104.9, 96.0], [105.0, 100.0], [95.9, 100.0],
                    [np.nan, np.nan], [-3e4, 100.0]])
     f = np.zeros(len(uv), int)
-    left, right, other, missing = near_glint(run, [(f, uv, "left"), (f, uv, "right"),
-                                                   (f + 1, uv, "right"), (f + 2, uv, "left")])
+    left, right, other = near_glint(run, [(f, uv, "left"), (f, uv, "right"),
+                                          (f + 1, uv, "right")])
     assert left.tolist() == [True, True, False, False, False, False]
-    assert not right.any() and other.tolist() == left.tolist() and not missing.any()
+    assert not right.any() and other.tolist() == left.tolist()
+    # a frame the file lacks, or a file of another image size: no figure, not a wrong one
+    assert near_glint(run, [(np.array([0, 2]), uv[:2], "left")]) is None
+    write_json(tmp_path / "camera.json", {"width": 512, "height": 512})
+    assert near_glint(run, q) is not None
+    write_json(tmp_path / "camera.json", {"width": 1024, "height": 1024})
+    assert near_glint(run, q) is None
 
 
 def test_front_end_lighting_near_glint(tmp_path, small):
@@ -498,8 +504,9 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     from pipeline.report import write_report
     write_json(tmp_path / "metrics.json", m)
     text = write_report(tmp_path, metrics=m).read_text()
-    assert ("- Glints: a corner with a glint in its window is matched 100.0 % of the time "
-            f"against {100 * away['match_rate']:.1f} % away from glints, at 0.2 px RMS") in text
+    assert ("- Glints: a corner with a glint near it (within one to two coarse corner "
+            "windows) is matched 100.0 % of the time against "
+            f"{100 * away['match_rate']:.1f} % away from glints, at 0.2 px RMS") in text
     assert "- Eclipse:" not in text
 
 
@@ -518,7 +525,9 @@ def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
     assert e["n_points"] == 8 * n_ecl and e["n_correct_points"] == 6 * n_ecl
     # in eclipse frames the shadow track and the off-surface track are the false rows
     assert e["false_match_rate"] == pytest.approx(0.25)
-    assert light["unlit"]["n_correct_points"] == n                       # corner 6
+    # corner 6 is never lit, corners 1-5 not in eclipse; self-shadow leaves the eclipse out
+    assert light["unlit"]["n_correct_points"] == n + 5 * n_ecl
+    assert light["lit"]["n_correct_points"] == 5 * (n - n_ecl) - 1      # less the wrong depth
     assert light["self_shadow"]["n_correct_points"] == n - n_ecl
     # the report says what each costs
     from pipeline.report import write_report

@@ -86,7 +86,10 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
     """The rendered mode's pass over the images (on disk: nothing re-rendered) writes
     glints.npz: every image's glint_cells, bit-packed, by frame and camera."""
     from pipeline.frontend.config import FrontEndConfig
-    from pipeline.frontend.detect import glint_cells
+    from types import SimpleNamespace
+
+    from pipeline.evaluate import near_glint
+    from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
     from pipeline.rendered import rendered_measurements
 
     camera, pairs, _, truth, scn, out = rendered
@@ -97,6 +100,7 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
     with np.load(out / "glints.npz") as z:
         assert z["frames"].tolist() == list(range(N_FRAMES))
         assert z["image_shape"].tolist() == [RES, RES]
+        assert int(z["cell_px"]) == FrontEndConfig().win(GLINT_CELL_PX, RES)
         n_glint = 0
         for k, (_, L, R) in enumerate(pairs):
             for side, img in (("left", L), ("right", R)):
@@ -105,3 +109,10 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
                 np.testing.assert_array_equal(got, expect)
                 n_glint += int(expect.sum())
     assert n_glint > 0                                # the sun glints off the target
+    # the evaluation reads it back: a pixel of a glint is near one, a far corner is not
+    k = next(k for k, (_, L, _) in enumerate(pairs) if glint_cells(L, full, FrontEndConfig()).any())
+    from pipeline.frontend.detect import glint_mask, to_gray
+    v, u = np.argwhere(glint_mask(to_gray(pairs[k][1], full), FrontEndConfig()))[0]
+    near = near_glint(SimpleNamespace(run_dir=out),
+                      [(np.array([k, k]), np.array([[u, v], [-50.0, -50.0]], float), "left")])
+    assert near[0].tolist() == [True, False]
