@@ -119,3 +119,22 @@ def test_single_frame_run(paper):
     tr = simulate_truth(scn)
     assert len(tr) == 1
     assert np.allclose(tr.rho_lvlh[0], simulate_truth(paper, np.array([0.0, 0.1])).rho_lvlh[0])
+
+
+def test_eclipse_entry_matches_the_cylinder_geometry(paper):
+    """The paper orbit (circular, equatorial, radius a) enters the cylindrical shadow where
+    r̂·ŝ = −√(1 − (R/a)²) on the way to the anti-sun side: with r̂ = (cos nt, sin nt, 0) and
+    ŝ = cos β (cos λ, sin λ, 0) + sin β ẑ, at n t = λ + arccos(−√(1 − (R/a)²) / cos β).
+    The truth's flag switches within one 0.1 s sample of that time (668.4 s)."""
+    a = paper.orbit.target.a_km * 1e3
+    s = np.asarray(paper.environment.sun_dir_eci, float)
+    s /= np.linalg.norm(s)
+    R = paper.environment.earth_radius_m
+    n = np.sqrt(paper.environment.mu_m3_s2 / a**3)
+    lam, cos_b = np.arctan2(s[1], s[0]), np.hypot(s[0], s[1])
+    t_entry = (lam + np.arccos(-np.sqrt(1.0 - (R / a) ** 2) / cos_b)) % (2 * np.pi) / n
+    assert t_entry == pytest.approx(668.4, abs=0.1)
+    t = np.arange(0.0, 680.0, 0.1)                 # the orbits start at t[0]
+    ecl = simulate_truth(paper, t).eclipse
+    first = t[np.argmax(ecl)]
+    assert not ecl[t < 660.0].any() and ecl[-1] and abs(first - t_entry) <= 0.1 + 1e-9
