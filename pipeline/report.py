@@ -376,22 +376,22 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
     """Sentences on what shadows, glints and the eclipse cost the front end (and the
     filters), from ``front_end.lighting`` and ``eclipse``; a line only where both sides of
     its comparison have corners."""
+    def versus(a: Mapping, b: Mapping, b_is: str) -> str:
+        return (f"is matched {_pct(a['match_rate'])} of the time against "
+                f"{_pct(b['match_rate'])} {b_is}, at {_fmt(a.get('pixel_err_rms_px'))} px RMS "
+                f"against {_fmt(b.get('pixel_err_rms_px'))} px")
+
     out = []
     lit, shade = light.get("lit") or {}, light.get("self_shadow") or {}
     if lit.get("match_rate") is not None and shade.get("match_rate") is not None:
-        out.append(f"Self-shadow: a visible corner the sun does not reach (in a sunlit frame) "
-                   f"is matched {_pct(shade['match_rate'])} of the time against "
-                   f"{_pct(lit['match_rate'])} for lit corners, at "
-                   f"{_fmt(shade.get('pixel_err_rms_px'))} px RMS against "
-                   f"{_fmt(lit.get('pixel_err_rms_px'))} px.")
+        out.append("Self-shadow: a visible corner the sun does not reach (in a sunlit frame) "
+                   + versus(shade, lit, "for lit corners") + ".")
     near, away = light.get("near_glint") or {}, light.get("away_from_glint") or {}
     if near.get("match_rate") is not None and away.get("match_rate") is not None:
-        out.append(f"Glints: a corner with a glint near it (within one to two coarse corner "
-                   f"windows) is matched {_pct(near['match_rate'])} of the time against "
-                   f"{_pct(away['match_rate'])} away from glints, at "
-                   f"{_fmt(near.get('pixel_err_rms_px'))} px RMS against "
-                   f"{_fmt(away.get('pixel_err_rms_px'))} px; {near.get('n_points')} points "
-                   f"near a glint were handed over (summed over the frames), "
+        out.append("Glints: a corner with a glint near it (within one to two coarse corner "
+                   "windows) " + versus(near, away, "away from glints")
+                   + f"; {near.get('n_points')} points near a glint were handed over "
+                   f"(summed over the frames), "
                    f"{_pct(near.get('false_match_rate'))} of them false "
                    f"({_pct(away.get('false_match_rate'))} away).")
     ecl = light.get("eclipse_frames") or {}
