@@ -1113,11 +1113,10 @@ def eclipse_metrics(run: RunData, s: Series) -> dict | None:
     the run never enters it.
 
     intervals_s: the eclipse intervals; earthshine: whether anything lights the target in
-    them; features per frame over the rotation window; per filter (ekf, ukf) the attitude
-    error RMS [deg]
-    (of its norm) and max per axis, and the rate error RMS [deg/s], over the rotation
-    window's sunlit and eclipse frames; kf: the position and mass-centre error RMS [mm] (of
-    the norm) after ``convergence_s``, sunlit and in eclipse.
+    them.  Per phase (sunlit, eclipse), over the rotation window's frames of that phase: the
+    features per frame and, per filter (ekf, ukf), the attitude error RMS [deg] (of its
+    norm) and max per axis and the rate error RMS [deg/s]; kf: the position and
+    mass-centre error RMS [mm] (of the norm) after ``convergence_s``.
     """
     if "eclipse" not in run.truth:
         return None
