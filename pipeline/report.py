@@ -377,9 +377,12 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
     filters), from ``front_end.lighting`` and ``eclipse``; a line only where both sides of
     its comparison have corners."""
     def versus(a: Mapping, b: Mapping, b_is: str) -> str:
-        return (f"is matched {_pct(a['match_rate'])} of the time against "
-                f"{_pct(b['match_rate'])} {b_is}, at {_fmt(a.get('pixel_err_rms_px'))} px RMS "
-                f"against {_fmt(b.get('pixel_err_rms_px'))} px")
+        out = (f"is matched {_pct(a['match_rate'])} of the time against "
+               f"{_pct(b['match_rate'])} {b_is}")
+        if a.get("pixel_err_rms_px") is None or b.get("pixel_err_rms_px") is None:
+            return out + " (too few matched to compare their pixel error)"
+        return (out + f", at {_fmt(a['pixel_err_rms_px'])} px RMS against "
+                f"{_fmt(b['pixel_err_rms_px'])} px")
 
     out = []
     lit, shade = light.get("lit") or {}, light.get("self_shadow") or {}

@@ -110,8 +110,9 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
                 n_glint += int(expect.sum())
     assert n_glint > 0                                # the sun glints off the target
     # the evaluation reads it back: a pixel of a glint is near one, a far corner is not
-    k = next(k for k, (_, L, _) in enumerate(pairs) if glint_cells(L, full, FrontEndConfig()).any())
     from pipeline.frontend.detect import glint_mask, to_gray
+    k = next(k for k, (_, L, _) in enumerate(pairs)
+             if glint_cells(L, full, FrontEndConfig()).any())
     v, u = np.argwhere(glint_mask(to_gray(pairs[k][1], full), FrontEndConfig()))[0]
     near = near_glint(SimpleNamespace(run_dir=out),
                       [(np.array([k, k]), np.array([[u, v], [-50.0, -50.0]], float), "left")])

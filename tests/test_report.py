@@ -137,3 +137,15 @@ def test_simulated_triad_sigma_of_stated_setup(tmp_path, small):
     # 600 samples per axis: the sample σ is within ~6 % (1σ) of the true one
     assert np.all((sig > 0.35) & (sig < 1.2)), sig
     assert np.mean(sig) > 2.0 * np.mean([0.27, 0.11, 0.26])
+
+
+def test_lighting_summary_without_matched_shadowed_corners():
+    """A comparison whose one side has no matched corner says so instead of a blank error."""
+    from pipeline.report import _lighting_summary
+    light = {"lit": {"match_rate": 0.27, "pixel_err_rms_px": 0.54},
+             "self_shadow": {"match_rate": 0.0, "pixel_err_rms_px": None}}
+    (line,) = _lighting_summary(light, None)
+    assert line == ("Self-shadow: a visible corner the sun does not reach (in a sunlit frame) "
+                    "is matched 0.0 % of the time against 27.0 % for lit corners (too few "
+                    "matched to compare their pixel error).")
+    assert _lighting_summary({}, None) == []
