@@ -99,7 +99,8 @@ def body_from_cam(R_cam_from_body: np.ndarray, p_com_cam: np.ndarray) -> np.ndar
 
 
 def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False,
-                world_from_cam: np.ndarray | None = None) -> dict:
+                world_from_cam: np.ndarray | None = None,
+                sampler: str = "independent") -> dict:
     """Mitsuba perspective sensor of one camera of the rig (box filter = pixel area);
     ``world_from_cam`` (4, 4) places cam in Mitsuba's world (None: world = cam).
 
@@ -119,7 +120,7 @@ def sensor_dict(rig: StereoRig, camera: str, spp: int, mono: bool = False,
             "film": {"type": "hdrfilm", "width": rig.width, "height": rig.height,
                      "rfilter": {"type": "box"},
                      "pixel_format": "luminance" if mono else "rgb"},
-            "sampler": {"type": "independent", "sample_count": spp}}
+            "sampler": {"type": sampler, "sample_count": spp}}
 
 
 def roi_rig(rig: StereoRig, roi_px: tuple[int, int, int, int] | None) -> StereoRig:
@@ -173,9 +174,9 @@ def load_scene(content: dict, rig: StereoRig, cfg: RenderConfig,
              "integrator": ({"type": "path", "max_depth": cfg.max_depth}
                             if cfg.integrator == "path" else {"type": "direct"}),
              "left": sensor_dict(rig, "left", cfg.spp, "mono" in cfg.variant,
-                                 world_from_cam),
+                                 world_from_cam, cfg.sampler),
              "right": sensor_dict(rig, "right", cfg.spp, "mono" in cfg.variant,
-                                  world_from_cam)}
+                                  world_from_cam, cfg.sampler)}
     scene.update(content)
     return mi.load_dict(_to_mitsuba(mi, scene))
 

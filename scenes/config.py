@@ -298,6 +298,10 @@ class RenderConfig(_Model):
     """Mitsuba settings of the rendered mode; ``sensor`` digitises the radiance."""
     resolution_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = None
     spp: Annotated[int, Field(gt=0)] = 16
+    # Mitsuba's pixel sampler: "independent" (uniform random), or "stratified" /
+    # "multijitter" (jittered strata: less anti-aliasing noise on edges at the same spp;
+    # spp and the Earthshine pass's count must then be perfect squares)
+    sampler: Literal["independent", "stratified", "multijitter"] = "independent"
     integrator: Literal["path", "direct"] = "path"
     max_depth: Annotated[int, Field(ge=1)] = 4
     roi_px: tuple[int, int, int, int] | None = None   # x0, y0, width, height
@@ -312,6 +316,20 @@ class RenderConfig(_Model):
     earthshine_map_px: tuple[Annotated[int, Field(ge=8)], Annotated[int, Field(ge=4)]] = (256, 128)
     earthshine_spp: Annotated[int, Field(gt=0)] | None = None   # Earth pass; None: spp // 4
     sensor: SensorConfig = SensorConfig()
+
+    @model_validator(mode="after")
+    def _square_spp(self):
+        if self.sampler != "independent":
+            for name in ("spp", "earthshine_spp"):
+                n = getattr(self, name)
+                if name == "earthshine_spp" and n is None:
+                    n = max(1, self.spp // 4)
+                    name = "spp // 4 (the Earthshine pass's default count)"
+                if round(n ** 0.5) ** 2 != n:
+                    raise ValueError(f"render.sampler = {self.sampler!r} needs square sample "
+                                     f"counts; {name} is {n} (use 1, 4, 9, 16, ... or "
+                                     f"sampler = \"independent\")")
+        return self
 
     @field_validator("roi_px")
     @classmethod

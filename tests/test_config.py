@@ -149,3 +149,17 @@ def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
     with pytest.raises(ScenarioError, match="another scenario"):
         check_resumable(resolve(paper.with_overrides(**{"render.spp": 4}), "rendered"),
                         tmp_path)
+
+
+@pytest.mark.parametrize("over, key", [({"render.sampler": "stratified", "render.spp": 8},
+                                        "spp is 8"),
+                                       ({"render.sampler": "multijitter", "render.spp": 16,
+                                         "render.earthshine_spp": 2}, "earthshine_spp is 2"),
+                                       ({"render.sampler": "stratified", "render.spp": 9},
+                                        "spp // 4")])
+def test_jittered_samplers_need_square_counts(paper, over, key):
+    with pytest.raises(ScenarioError) as exc:
+        paper.with_overrides(**over)
+    assert key in str(exc.value) and "render" in str(exc.value)
+    ok = paper.with_overrides(**{"render.sampler": "stratified", "render.spp": 16})
+    assert ok.render.sampler == "stratified"

@@ -236,3 +236,36 @@ def test_moving_cameras_in_body_renders_what_moving_the_target_in_cam_did(tmp_pa
             assert abs(a.mean() / b.mean() - 1.0) < 0.01
             lit_a, lit_b = a.mean(axis=2) > 20.0, b.mean(axis=2) > 20.0
             assert (lit_a == lit_b).mean() > 0.98
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "multijitter"])
+def test_jittered_strata_halve_edge_noise_without_bias(sampler):
+    """A sunlit plate's straight edge across the view: per edge pixel the coverage estimate
+    of ``sampler`` at 16 spp scatters well under the independent sampler's (which is
+    binomial, sqrt(c(1-c)/16)), and the image mean is the same (no bias)."""
+    from pipeline.render import load_scene, render_pair, render_rig
+    from scenes import materials
+    out = {}
+    for name in ("independent", sampler):
+        scn = small(64, 16, **{"render.sampler": name})
+        content = materials.lights(None)
+        content["sun"]["to_world"] = materials.sun_to_world([0.0, 0.0, -1.0])
+        tilt = np.deg2rad(17.0)                     # an edge not aligned with the pixels
+        Rz = np.array([[np.cos(tilt), -np.sin(tilt), 0.0], [np.sin(tilt), np.cos(tilt), 0.0],
+                       [0.0, 0.0, 1.0]])
+        content["plate"] = {"type": "rectangle", "to_world": materials.homogeneous(
+            Rz @ np.diag([1.0, 1.0, -1.0]), [1.0, 0.1, 6.0]),   # one edge crosses the view
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5] * 3}}}
+        scene = load_scene(content, render_rig(scn), scn.render)
+        imgs = [render_pair(scene, seed=s)[0].mean(axis=2) for s in (1, 2, 3, 4)]
+        out[name] = np.array(imgs)
+    L = 0.5 * materials.SOLAR_IRRADIANCE_W_M2 / np.pi
+    mean = out["independent"].mean(axis=0) / L                      # coverage per pixel
+    edge = (mean > 0.15) & (mean < 0.85)
+    assert edge.sum() > 40                                           # the edge is in view
+    sd = {k: np.sqrt(v.var(axis=0, ddof=1)[edge].mean()) / L for k, v in out.items()}
+    binomial = np.sqrt((mean * (1 - mean))[edge].mean() / 16)
+    assert abs(sd["independent"] / binomial - 1.0) < 0.25
+    assert sd[sampler] < 0.6 * sd["independent"]
+    m_ind, m_s = out["independent"].mean(), out[sampler].mean()
+    assert abs(m_s / m_ind - 1.0) < 0.01
