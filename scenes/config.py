@@ -9,6 +9,7 @@ scenario must never be silently ignored.
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -300,7 +301,7 @@ class RenderConfig(_Model):
     spp: Annotated[int, Field(gt=0)] = 16
     # Mitsuba's pixel sampler: "independent" (uniform random), or "stratified" /
     # "multijitter" (jittered strata: less anti-aliasing noise on edges at the same spp;
-    # spp and the Earthshine pass's count must then be perfect squares)
+    # the counts must then fill the strata, see _sampler_counts)
     sampler: Literal["independent", "stratified", "multijitter"] = "independent"
     integrator: Literal["path", "direct"] = "path"
     max_depth: Annotated[int, Field(ge=1)] = 4
@@ -318,17 +319,22 @@ class RenderConfig(_Model):
     sensor: SensorConfig = SensorConfig()
 
     @model_validator(mode="after")
-    def _square_spp(self):
-        if self.sampler != "independent":
-            for name in ("spp", "earthshine_spp"):
-                n = getattr(self, name)
-                if name == "earthshine_spp" and n is None:
-                    n = max(1, self.spp // 4)
-                    name = "spp // 4 (the Earthshine pass's default count)"
-                if round(n ** 0.5) ** 2 != n:
-                    raise ValueError(f"render.sampler = {self.sampler!r} needs square sample "
-                                     f"counts; {name} is {n} (use 1, 4, 9, 16, ... or "
-                                     f"sampler = \"independent\")")
+    def _sampler_counts(self):
+        """Mitsuba rounds a count its strata cannot hold up (with a warning): stratified
+        needs a square, multijitter an r x ceil(n / r) grid, r = floor(sqrt(n))."""
+        if self.sampler == "independent":
+            return self
+        for name in ("spp", "earthshine_spp"):
+            n = getattr(self, name)
+            if name == "earthshine_spp" and n is None:
+                n, name = max(1, self.spp // 4), "spp // 4 (the Earthshine pass's default count)"
+            r = math.isqrt(n)
+            ok = r * r == n if self.sampler == "stratified" else r * -(-n // r) == n
+            if not ok:
+                need = ("a perfect square (1, 4, 9, 16, ...)" if self.sampler == "stratified"
+                        else "r x ceil(n/r) with r = floor(sqrt(n)) (e.g. 4, 6, 8, 9, 12, 16)")
+                raise ValueError(f"render.sampler = {self.sampler!r} needs a sample count that "
+                                 f"is {need}; {name} is {n} (or use sampler = \"independent\")")
         return self
 
     @field_validator("roi_px")

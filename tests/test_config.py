@@ -154,12 +154,17 @@ def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
 @pytest.mark.parametrize("over, key", [({"render.sampler": "stratified", "render.spp": 8},
                                         "spp is 8"),
                                        ({"render.sampler": "multijitter", "render.spp": 16,
+                                         "render.earthshine_spp": 5}, "earthshine_spp is 5"),
+                                       ({"render.sampler": "stratified", "render.spp": 16,
                                          "render.earthshine_spp": 2}, "earthshine_spp is 2"),
                                        ({"render.sampler": "stratified", "render.spp": 9},
                                         "spp // 4")])
-def test_jittered_samplers_need_square_counts(paper, over, key):
+def test_jittered_samplers_need_counts_that_fill_their_strata(paper, over, key):
     with pytest.raises(ScenarioError) as exc:
         paper.with_overrides(**over)
     assert key in str(exc.value) and "render" in str(exc.value)
     ok = paper.with_overrides(**{"render.sampler": "stratified", "render.spp": 16})
     assert ok.render.sampler == "stratified"
+    for n in (2, 3, 4, 6, 8, 12, 16):          # grids Mitsuba's multijitter fills exactly
+        assert paper.with_overrides(**{"render.sampler": "multijitter",
+                                       "render.spp": n}).render.spp == n

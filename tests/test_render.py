@@ -269,3 +269,21 @@ def test_jittered_strata_halve_edge_noise_without_bias(sampler):
     assert sd[sampler] < 0.6 * sd["independent"]
     m_ind, m_s = out["independent"].mean(), out[sampler].mean()
     assert abs(m_s / m_ind - 1.0) < 0.01
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "multijitter"])
+def test_sample_count_rule_is_mitsubas(sampler):
+    """render.sampler's count check accepts exactly the counts Mitsuba keeps as given
+    (it rounds the others up, with a warning)."""
+    from pydantic import ValidationError
+    from pipeline.render import mitsuba
+    from scenes.config import RenderConfig
+    mi, _ = mitsuba()
+    for n in range(1, 41):
+        kept = mi.load_dict({"type": sampler, "sample_count": n}).sample_count() == n
+        try:
+            RenderConfig(sampler=sampler, spp=n, earthshine_spp=1)
+            accepted = True
+        except ValidationError:
+            accepted = False
+        assert accepted == kept, (sampler, n)
