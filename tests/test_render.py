@@ -239,7 +239,7 @@ def test_moving_cameras_in_body_renders_what_moving_the_target_in_cam_did(tmp_pa
 
 
 @pytest.mark.parametrize("sampler", ["stratified", "multijitter"])
-def test_jittered_strata_halve_edge_noise_without_bias(sampler):
+def test_jittered_strata_cut_edge_noise_without_bias(sampler):
     """A sunlit plate's straight edge across the view: per edge pixel the coverage estimate
     of ``sampler`` at 16 spp scatters well under the independent sampler's (which is
     binomial, sqrt(c(1-c)/16)), and the image mean is the same (no bias)."""
