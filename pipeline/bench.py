@@ -2,7 +2,8 @@
 
 Stages: the synthetic 300 s paper run (truth, measurer, back end), one rendered stereo pair
 (first pair with kernel compilation against later pairs, and the kernels compiled after the
-first), and the front end on those images.  Ratios are taken inside this one run, so a
+first), the front end on those images, and the same pairs with the other pixel sampler
+(``render.sampler``: independent against multijitter, notes §21).  Ratios are taken inside this one run, so a
 noisy shared machine shifts numerator and denominator alike.
 """
 
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.config import Scenario
+from scenes.config import Scenario, ScenarioError
 
 
 def _peak_rss_mb() -> float:
@@ -35,16 +36,21 @@ def bench_synthetic(scn: Scenario) -> dict:
             "measure_s": timing["measure_s"], "frames_per_s": n / wall}
 
 
-def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3) -> dict:
-    """Time ``pairs`` consecutive stereo pairs and run the front end on them."""
+def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3,
+                 sampler: str | None = None) -> dict:
+    """Time ``pairs`` consecutive stereo pairs and run the front end on them (``sampler``:
+    that ``render.sampler`` instead of the scenario's)."""
     from pipeline import sensor as snr
     from pipeline.frontend import FrontEnd
     from pipeline.render import TargetRenderer, jit_misses
     from pipeline.render_run import camera_json
     from pipeline.truth import simulate_truth
 
-    scn = scn.with_overrides(**{"render.resolution_px": (resolution, resolution),
-                                "render.spp": spp, "run.duration_s": pairs / scn.run.camera_rate_hz})
+    over = {"render.resolution_px": (resolution, resolution), "render.spp": spp,
+            "run.duration_s": pairs / scn.run.camera_rate_hz}
+    if sampler is not None:
+        over["render.sampler"] = sampler
+    scn = scn.with_overrides(**over)
     truth = simulate_truth(scn)
     t0 = time.perf_counter()
     renderer = TargetRenderer(scn)
@@ -70,7 +76,8 @@ def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3) -> di
         front.process(float(truth.t[k]), dn[0], dn[1])
         front_s.append(time.perf_counter() - t0)
     steady = float(np.mean(render_s[1:])) if pairs > 1 else render_s[0]
-    return {"resolution_px": resolution, "spp": spp, "scene_load_s": load_s,
+    return {"resolution_px": resolution, "spp": spp, "sampler": scn.render.sampler,
+            "scene_load_s": load_s,
             "first_pair_s": render_s[0], "pair_s": steady,
             "first_over_steady": render_s[0] / steady,
             "kernels_compiled_after_first_pair": int(sum(misses[1:])),
@@ -82,6 +89,11 @@ def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 
     """Measure everything, print the table, optionally write JSON to ``out``."""
     res = {"synthetic": bench_synthetic(scn)}
     res["render"] = bench_render(scn, resolution, spp, pairs)
+    other = "multijitter" if scn.render.sampler == "independent" else "independent"
+    try:
+        res["render_other_sampler"] = bench_render(scn, resolution, spp, pairs, sampler=other)
+    except ScenarioError as exc:          # a count the other sampler's strata cannot hold
+        res["render_other_sampler"] = {"sampler": other, "skipped": str(exc)}
     res["peak_rss_mb"] = _peak_rss_mb()
     s, r = res["synthetic"], res["render"]
     rows = [
@@ -94,8 +106,14 @@ def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 
          f"{r['kernels_compiled_after_first_pair']} kernels compiled after the first"),
         ("front end, per pair", f"{r['front_end_pair_s']:.3f} s",
          f"{r['front_end_pair_s'] / r['pair_s']:.2f}x the render"),
-        ("peak memory (RSS)", f"{res['peak_rss_mb']:.0f} MB", ""),
     ]
+    o = res["render_other_sampler"]
+    if "skipped" in o:
+        rows.append((f"render, {o['sampler']} sampler", "skipped", o["skipped"]))
+    else:
+        rows.append((f"render, later pair, {o['sampler']} sampler", f"{o['pair_s']:.2f} s",
+                     f"{o['pair_s'] / r['pair_s']:.2f}x the {r['sampler']} sampler"))
+    rows.append(("peak memory (RSS)", f"{res['peak_rss_mb']:.0f} MB", ""))
     w = max(len(a) for a, _, _ in rows)
     for a, b, c in rows:
         echo(f"{a:<{w}}  {b:>10}  {c}")

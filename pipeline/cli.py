@@ -173,7 +173,8 @@ def report(run_dir, compare_to):
               metavar="FILE", help="also write the figures as JSON")
 @_user_errors
 def bench(config, resolution, spp, out):
-    """Performance table: synthetic run, render pair (compile vs cached), front end."""
+    """Performance table: synthetic run, render pair (compile vs cached), front end,
+    the render with the other pixel sampler."""
     from pipeline.bench import run_bench
     from pipeline.llvm_check import require_llvm
     require_llvm()

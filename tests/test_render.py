@@ -287,3 +287,13 @@ def test_sample_count_rule_is_mitsubas(sampler):
         except ValidationError:
             accepted = False
         assert accepted == kept, (sampler, n)
+
+
+def test_bench_renders_with_the_sampler_it_names():
+    """``satpose bench``'s sampler row renders with the other sampler, not the scenario's."""
+    from pipeline.bench import bench_render
+    a = bench_render(SCN, resolution=32, spp=4, pairs=2)
+    b = bench_render(SCN, resolution=32, spp=4, pairs=2, sampler="multijitter")
+    assert (a["sampler"], b["sampler"]) == ("independent", "multijitter")
+    assert a["pair_s"] > 0.0 and b["pair_s"] > 0.0
+    assert b["kernels_compiled_after_first_pair"] == 0
