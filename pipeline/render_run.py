@@ -156,7 +156,7 @@ def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
             "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),
             "resolution_px": [renderer.rig.width, renderer.rig.height],
-            "spp": scn.render.spp}
+            "spp": scn.render.spp, "sampler": scn.render.sampler}
 
 
 def make_preview(scn: Scenario, truth: Truth, path: str | Path, frame: int = 0,

@@ -85,7 +85,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
               "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
               "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),
               "render_resolution_px": list(scn.render.resolution_px or scn.camera.resolution_px),
-              "spp": scn.render.spp}
+              "spp": scn.render.spp, "sampler": scn.render.sampler}
     return records, timing
 
 

@@ -43,6 +43,8 @@ def _fmt(x, digits: int = 3) -> str:
         return " / ".join(_fmt(v, digits) for v in x)
     if isinstance(x, dict):
         return " / ".join(_fmt(x[k], digits) for k in RATIO_NAMES if k in x)
+    if isinstance(x, str):
+        return x
     if isinstance(x, (bool, np.bool_)):
         return str(bool(x))
     if isinstance(x, (int, np.integer)):

@@ -96,6 +96,7 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
     records, timing = rendered_measurements(scn, truth, out, np.random.default_rng(0),
                                             progress=False)
     assert len(records) == N_FRAMES and timing["frames_rendered"] == 0
+    assert (timing["spp"], timing["sampler"]) == (scn.render.spp, scn.render.sampler)
     full = 2.0 ** scn.render.sensor.bit_depth - 1
     with np.load(out / "glints.npz") as z:
         assert z["frames"].tolist() == list(range(N_FRAMES))
