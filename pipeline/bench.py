@@ -3,8 +3,8 @@
 Stages: the synthetic 300 s paper run (truth, measurer, back end), one rendered stereo pair
 (first pair with kernel compilation against later pairs, and the kernels compiled after the
 first), the front end on those images, and the same pairs with the other pixel sampler
-(``render.sampler``: independent against multijitter, notes §21).  Ratios are taken inside this one run, so a
-noisy shared machine shifts numerator and denominator alike.
+(``render.sampler``: independent against multijitter, notes §21).  Ratios are taken inside
+this one run, so a noisy shared machine shifts numerator and denominator alike.
 """
 
 from __future__ import annotations
