@@ -391,12 +391,19 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
     out = [np.zeros(len(f), bool) for f, _, _ in queries]
     for side in ("left", "right"):
         mine = [j for j, q in enumerate(queries) if q[2] == side]
-        cells = {j: np.floor(np.nan_to_num(np.asarray(queries[j][1], float), nan=-1e9) / c
-                             ).astype(np.int64) for j in mine}
-        for row, k in enumerate(frames):
+        cells, rows_of = {}, {}
+        for j in mine:
+            f = np.asarray(queries[j][0], int)
+            cells[j] = np.floor(np.nan_to_num(np.asarray(queries[j][1], float), nan=-1e9) / c
+                                ).astype(np.int64)
+            order = np.argsort(f, kind="stable")      # the query's rows grouped by frame
+            rows_of[j] = (order, np.searchsorted(f[order], frames, "left"),
+                          np.searchsorted(f[order], frames, "right"))
+        for row in range(len(frames)):
             near = None
             for j in mine:
-                sel = np.flatnonzero(queries[j][0] == k)
+                order, lo, hi = rows_of[j]
+                sel = order[lo[row]:hi[row]]
                 if len(sel) == 0:
                     continue
                 if near is None:

@@ -272,7 +272,7 @@ class TargetRenderer:
         self.params = self.mi.traverse(mi_scene)
         self._sun_strength = materials.SOLAR_IRRADIANCE_W_M2
         self._earth_strength = 0.0
-        self._earth_spp = self.cfg.earthshine_spp or max(1, self.cfg.spp // 4)
+        self._earth_spp = self.cfg.earthshine_pass_spp
 
     def _earth_half_angle(self) -> float:
         a = self.scn.orbit.target.a_km * 1e3 * (1.0 - self.scn.orbit.target.e)

@@ -318,16 +318,20 @@ class RenderConfig(_Model):
     earthshine_spp: Annotated[int, Field(gt=0)] | None = None   # Earth pass; None: spp // 4
     sensor: SensorConfig = SensorConfig()
 
+    @property
+    def earthshine_pass_spp(self) -> int:
+        """Samples of the Earthshine pass: ``earthshine_spp``, or spp // 4 (at least 1)."""
+        return self.earthshine_spp or max(1, self.spp // 4)
+
     @model_validator(mode="after")
     def _sampler_counts(self):
         """Mitsuba rounds a count its strata cannot hold up (with a warning): stratified
         needs a square, multijitter an r x ceil(n / r) grid, r = floor(sqrt(n))."""
         if self.sampler == "independent":
             return self
-        for name in ("spp", "earthshine_spp"):
-            n = getattr(self, name)
-            if name == "earthshine_spp" and n is None:
-                n, name = max(1, self.spp // 4), "spp // 4 (the Earthshine pass's default count)"
+        earth = ("earthshine_spp" if self.earthshine_spp is not None
+                 else "spp // 4 (the Earthshine pass's default count)")
+        for name, n in (("spp", self.spp), (earth, self.earthshine_pass_spp)):
             r = math.isqrt(n)
             ok = r * r == n if self.sampler == "stratified" else r * -(-n // r) == n
             if not ok:

@@ -257,31 +257,23 @@ def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig) -> np.n
     return out
 
 
-def _glint_components(sat: np.ndarray, cfg: FrontEndConfig
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Connected regions of the saturated pixels ``sat`` (H, W) bool: (labels (H, W),
-    stats (K, 5) of ``cv2.connectedComponentsWithStats``, glint (K,) bool: a region of at
-    most ``cfg.glint_max_area_px`` scaled with the image area, never the background);
-    None when nothing is saturated."""
+def _glint_pixels(sat: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """(H, W) bool: the saturated pixels ``sat`` (H, W) bool that belong to a connected
+    saturated region of at most ``cfg.glint_max_area_px`` (scaled with the image area)."""
     if not sat.any():
-        return None
-    W = sat.shape[1]
-    max_area = cfg.glint_max_area_px * (W / REFERENCE_WIDTH_PX) ** 2
+        return np.zeros(sat.shape, bool)
+    max_area = cfg.glint_max_area_px * (sat.shape[1] / REFERENCE_WIDTH_PX) ** 2
     _, lab, stats, _ = cv2.connectedComponentsWithStats(sat.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] <= max_area
     small[0] = False                                      # background label
-    return lab, stats, small
+    return small[lab]
 
 
 def glint_mask(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     """(H, W) bool: saturated pixels (>= ``cfg.saturation``) of connected saturated regions
     smaller than ``cfg.glint_max_area_px`` (scaled with the image area): specular glints and
     render fireflies, not a whole face driven into saturation."""
-    comp = _glint_components(gray >= cfg.saturation, cfg)
-    if comp is None:
-        return np.zeros(gray.shape, bool)
-    lab, _, small = comp
-    return small[lab]
+    return _glint_pixels(gray >= cfg.saturation, cfg)
 
 
 GLINT_CELL_PX = 3.0      # glint census cell at 512 px width, scaled with the width (12 px at
@@ -296,11 +288,8 @@ def glint_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig) -> np.nd
     H, W = dn.shape
     c = cfg.win(GLINT_CELL_PX, W)
     out = np.zeros((-(-H // c), -(-W // c)), bool)
-    comp = _glint_components(dn >= cfg.saturation * full_scale, cfg)
-    if comp is not None:
-        lab, _, small = comp
-        v, u = np.nonzero(small[lab])
-        out[v // c, u // c] = True
+    v, u = np.nonzero(_glint_pixels(dn >= cfg.saturation * full_scale, cfg))
+    out[v // c, u // c] = True
     return out
 
 
