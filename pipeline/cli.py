@@ -122,14 +122,29 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
 @seed_opt
 @set_opt
 @out_opt
+@click.option("--shard", default="1/1", show_default=True, metavar="K/N",
+              help="render only the frames k with k mod N = K-1 (1 <= K <= N); N processes "
+                   "or machines with --shard 1/N .. N/N and one --out render the sequence "
+                   "in parallel, byte for byte as one process would")
+@click.option("--threads", type=click.IntRange(min=1), default=None, metavar="T",
+              help="drjit (Mitsuba LLVM) threads [default: every core]; keep shards on one "
+                   "machine x threads <= cores")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_user_errors
-def render(config, duration, seed, sets, out, quiet):
-    """Render the stereo image sequence with labels (no estimation)."""
+def render(config, duration, seed, sets, out, shard, threads, quiet):
+    """Render the stereo image sequence with labels (no estimation).
+
+    Resumable: frames whose images exist are skipped.  After sharded renders, running
+    this once more without --shard (nothing left to render) writes labels.json for every
+    frame; 'satpose run --mode rendered --out DIR' does so too."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_render_seed{scn.run.seed}"
+    shard_kn = _parse_shard(shard, scn)
     from pipeline.llvm_check import require_llvm
     require_llvm()
+    if threads is not None:
+        import drjit as dr
+        dr.set_thread_count(threads)
     from pipeline.render_run import render_sequence
     from pipeline.run import check_resumable, resolve, write_scenario, write_truth
     from pipeline.truth import simulate_truth
@@ -139,10 +154,30 @@ def render(config, duration, seed, sets, out, quiet):
     write_scenario(scn, out)
     truth = simulate_truth(scn)
     write_truth(truth, out)
-    timing = render_sequence(scn, truth, out, seed=scn.run.seed, progress=not quiet)
+    timing = render_sequence(scn, truth, out, seed=scn.run.seed, progress=not quiet,
+                             shard=shard_kn)
     if not quiet:
-        _log(f"rendered {len(truth)} stereo pairs; {timing}")
+        what = "" if shard_kn == (1, 1) else f" (shard {shard})"
+        _log(f"rendered {timing['frames_rendered']} stereo pairs{what}, "
+             f"{timing['frames_on_disk']} of {timing['frames_total']} on disk; {timing}")
     click.echo(str(out))
+
+
+def _parse_shard(text: str, scn: Scenario) -> tuple[int, int]:
+    """--shard K/N -> (K, N); InputError naming the option and the fix."""
+    from pipeline.render_run import check_shard
+    k, sep, n = text.partition("/")
+    try:
+        kn = (int(k), int(n))
+    except ValueError:
+        kn = None
+    if not sep or kn is None:
+        raise InputError(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. --shard 1/4")
+    try:
+        check_shard(kn, scn)
+    except ValueError as exc:
+        raise InputError(f"--{exc}") from None
+    return kn
 
 
 @main.command()

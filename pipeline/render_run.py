@@ -5,7 +5,11 @@
 timing of the frame), ``camera.json`` (the rig plus the sensor block) and ``labels.json``.
 Every file is written atomically.  Re-running skips the frames whose two PNGs exist
 (resumable); each frame's noise comes from its own generator seeded (seed, frame), so a
-resumed sequence equals an uninterrupted one.
+resumed sequence equals an uninterrupted one.  For the same reason the frames can be
+split between processes or machines (``shard`` K/N renders the frames k with
+k mod N = K − 1) writing into one directory: the union is the sequence one process would
+have rendered, byte for byte.  Auto-exposure chains each frame's exposure to the last
+image, so it renders in one shard only.
 
 :func:`iter_render` yields frame by frame (the rendered-mode run consumes PNGs as they
 appear); :func:`render_sequence` drives it with a progress bar and returns the timing.
@@ -63,15 +67,38 @@ def camera_json(renderer: TargetRenderer, scn: Scenario) -> dict:
     return data
 
 
+def check_shard(shard: tuple[int, int], scn: Scenario) -> None:
+    """Raise ValueError unless ``shard`` (K, N) is 1 ≤ K ≤ N and the scenario's frames
+    are independent of each other (no auto-exposure) when N > 1."""
+    k, n = shard
+    if not 1 <= k <= n:
+        raise ValueError(f"shard {k}/{n}: expected K/N with 1 <= K <= N, e.g. 1/4")
+    if n > 1 and scn.render.sensor.auto_exposure:
+        raise ValueError(f"shard {k}/{n}: render.sensor.auto_exposure = true sets each "
+                         f"frame's exposure from the previous image, so its frames cannot "
+                         f"be split; render it in one process (no shard) or set "
+                         f"render.sensor.auto_exposure=false")
+
+
+def in_shard(index: int, shard: tuple[int, int]) -> bool:
+    """Whether frame ``index`` belongs to shard (K, N): index mod N = K − 1."""
+    return index % shard[1] == shard[0] - 1
+
+
 def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                 renderer: TargetRenderer | None = None,
-                keep_radiance: bool = False) -> Iterator[RenderedFrame]:
-    """Render (or skip, if done) every truth frame; yields each frame once it is on disk
-    (with its radiance images if ``keep_radiance``).
+                keep_radiance: bool = False,
+                shard: tuple[int, int] = (1, 1)) -> Iterator[RenderedFrame]:
+    """Render (or skip, if done) every truth frame of ``shard`` (:func:`in_shard`);
+    yields each frame once it is on disk (with its radiance images if ``keep_radiance``),
+    and the other shards' frames that are already on disk as skipped ones.
 
     labels.json is (re)written when the generator finishes or is closed, for the frames
-    reached so far.
+    reached so far that are on disk (with several shards, the last one to finish writes
+    the fullest; any later pass over the directory, e.g. the rendered run, rewrites it
+    for every frame).
     """
+    check_shard(shard, scn)
     out_dir = Path(out_dir)
     renderer = renderer or TargetRenderer(scn)
     rig, cam_cfg, s_cfg = renderer.rig, scn.camera, scn.render.sensor
@@ -92,12 +119,15 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             if all(p.exists() for p in paths.values()) and meta_path.exists():
                 meta = json.loads(meta_path.read_text())
                 exposure = meta["exposure_s"]
-                dn_left = snr.read_png(paths["left"], s_cfg.bit_depth)
                 frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids,
                                             exposure_s=exposure))
                 yield RenderedFrame(k, float(truth.t[k]), paths, exposure, 0.0, True, 0)
-                exposure = ae.next(dn_left, exposure)
+                if s_cfg.auto_exposure:        # the next exposure needs this image
+                    exposure = ae.next(snr.read_png(paths["left"], s_cfg.bit_depth),
+                                       exposure)
                 continue
+            if not in_shard(k, shard):
+                continue                        # another shard's frame, not rendered yet
             renderer.set_frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                renderer.light_for(truth.sun_cam[k], truth.earth_cam[k],
                                                   bool(truth.eclipse[k])))
@@ -127,31 +157,41 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
 
 
 def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
-                    progress: bool = True) -> dict:
-    """Write the whole sequence; returns the timing block for metrics.json.
+                    progress: bool = True, shard: tuple[int, int] = (1, 1)) -> dict:
+    """Write the whole sequence, or the frames of ``shard`` (K, N); returns the timing
+    block for metrics.json.
 
     s_per_stereo_pair is the mean Mitsuba time of a pair after the first (compiling)
     frame; jit_misses_after_first_frame must be 0 (kernels compiled once).
+    frames_skipped counts the shard's frames found on disk, frames_on_disk every frame of
+    the sequence that is.
     """
     from tqdm import tqdm
 
+    check_shard(shard, scn)
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     renderer = TargetRenderer(scn)
     load_s = time.perf_counter() - t0
     rendered = []
-    bar = tqdm(total=len(truth), desc="render", unit="pair", disable=not progress)
+    n_shard = sum(in_shard(k, shard) for k in range(len(truth)))
+    on_disk = 0
+    bar = tqdm(total=n_shard, desc="render", unit="pair", disable=not progress)
     try:
-        for f in iter_render(scn, truth, out_dir, seed, renderer=renderer):
+        for f in iter_render(scn, truth, out_dir, seed, renderer=renderer, shard=shard):
+            on_disk += 1
             if not f.skipped:
                 rendered.append(f)
-            bar.update(1)
+            if in_shard(f.index, shard):
+                bar.update(1)
     finally:
         bar.close()
     steady = [f.render_s for f in rendered[1:]] or [f.render_s for f in rendered]
     return {"wall_s": time.perf_counter() - t_start, "scene_load_s": load_s,
             "render_s": float(sum(f.render_s for f in rendered)),
-            "frames_rendered": len(rendered), "frames_skipped": len(truth) - len(rendered),
+            "frames_rendered": len(rendered), "frames_skipped": n_shard - len(rendered),
+            "frames_on_disk": on_disk, "frames_total": len(truth),
+            "shard": f"{shard[0]}/{shard[1]}",
             "first_pair_s": rendered[0].render_s if rendered else None,
             "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
             "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),

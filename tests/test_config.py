@@ -137,6 +137,22 @@ def test_rendered_dir_of_another_scenario_is_not_resumed(paper, tmp_path):
     assert res.exit_code == 2 and "another scenario" in res.output, res.output
 
 
+@pytest.mark.parametrize("shard, msg", [("2", "expected K/N"), ("a/b", "expected K/N"),
+                                        ("0/3", "1 <= K <= N"), ("4/3", "1 <= K <= N")])
+def test_bad_render_shard_is_one_error_and_writes_nothing(tmp_path, shard, msg):
+    res = CliRunner().invoke(main, ["render", "--shard", shard, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and msg in res.output and "--shard" in res.output, res.output
+    assert "Traceback" not in res.output and not (tmp_path / "o").exists()
+
+
+def test_render_shards_refuse_auto_exposure(tmp_path):
+    res = CliRunner().invoke(main, ["render", "--shard", "1/2", "--set",
+                                    "render.sensor.auto_exposure=true",
+                                    "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "render.sensor.auto_exposure" in res.output, res.output
+    assert not (tmp_path / "o").exists()
+
+
 def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
     """The images do not depend on the estimation, evaluation or Monte Carlo settings: a run
     that changes only those reuses them (and estimates afresh); a render key still refuses."""

@@ -153,6 +153,54 @@ def test_sequence_files_seeds_resume_and_no_recompiles(tmp_path, truth3):
     assert cam["width"] == 72 and cam["sensor"]["bit_depth"] == scn.render.sensor.bit_depth
 
 
+def test_shards_render_the_sequence_byte_for_byte(tmp_path):
+    """Two shards into one directory (the second first, as on another machine) give the
+    PNGs, meta files and labels of one unsharded render; each shard renders its frames only
+    and labels the frames on disk."""
+    import json
+    from pipeline.render_run import render_sequence
+    from pipeline.truth import simulate_truth
+    scn = small(48, 2)
+    truth5 = simulate_truth(SCN, t=np.arange(5) * 0.1)
+    render_sequence(scn, truth5, tmp_path / "one", seed=8, progress=False)
+    b = render_sequence(scn, truth5, tmp_path / "split", seed=8, progress=False, shard=(2, 2))
+    assert (b["frames_rendered"], b["frames_on_disk"], b["frames_total"]) == (2, 2, 5)
+    assert sorted(p.name for p in (tmp_path / "split/images/left").glob("*.png")) == [
+        "000001.png", "000003.png"]
+    lab = json.loads((tmp_path / "split/labels.json").read_text())
+    assert [f["frame"] for f in lab["frames"]] == [1, 3]
+    a = render_sequence(scn, truth5, tmp_path / "split", seed=8, progress=False, shard=(1, 2))
+    assert (a["frames_rendered"], a["frames_skipped"], a["frames_on_disk"]) == (3, 0, 5)
+    for sub in ("images/left", "images/right", "images/meta"):
+        names = sorted(p.name for p in (tmp_path / "one" / sub).iterdir())
+        assert len(names) == (5 if sub.endswith("meta") else 10)      # PNG and EXR
+        assert names == sorted(p.name for p in (tmp_path / "split" / sub).iterdir())
+        for n in names:
+            one, split = (tmp_path / d / sub / n for d in ("one", "split"))
+            if sub.endswith("meta"):   # wall time and compiles differ, nothing else
+                m1, m2 = (json.loads(f.read_text()) for f in (one, split))
+                for m in (m1, m2):
+                    m.pop("render_s"), m.pop("jit_misses")
+                assert m1 == m2 and set(m1) == {"frame", "t_s", "exposure_s"}
+            else:
+                assert one.read_bytes() == split.read_bytes(), (sub, n)
+    assert (json.loads((tmp_path / "split/labels.json").read_text())
+            == json.loads((tmp_path / "one/labels.json").read_text()))
+
+
+def test_shard_spec_and_auto_exposure_are_checked():
+    from pipeline.render_run import check_shard, in_shard
+    check_shard((3, 3), SCN)
+    for bad in ((0, 2), (3, 2), (1, 0)):
+        with pytest.raises(ValueError, match="1 <= K <= N"):
+            check_shard(bad, SCN)
+    ae = SCN.with_overrides(**{"render.sensor.auto_exposure": True})
+    check_shard((1, 1), ae)                     # one process: the exposure chain is kept
+    with pytest.raises(ValueError, match="render.sensor.auto_exposure"):
+        check_shard((1, 2), ae)
+    assert [k for k in range(7) if in_shard(k, (2, 3))] == [1, 4]
+
+
 def test_rendered_flat_field_png_follows_the_sensor_model(tmp_path):
     """A Lambertian plane lit head-on by the sun renders L = ρ E_sun / π exactly; its PNG's
     mean and variance are the shot + read noise prediction."""
