@@ -378,7 +378,8 @@ def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig
         dv = {0: 0.0, 1: 0.0, 2: 0.5, 3: 0.9}  # mean rectified row difference [px]
         fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
                             uv_r=np.array([180.0 + 20 * i, 250.0]), inlier_frames=9,
-                            m2_now=1.0, ncc_sum=0.99 * n, ncc_n=n, dv_sum=dv[i] * n)
+                            m2_now=1.0, m2_stated=1.0, ncc_sum=0.99 * n, ncc_n=n,
+                            dv_sum=dv[i] * n)
                      for i in range(4)]
         fe._inlier_now = set(range(4))
         fe._n_fits = 10
@@ -390,6 +391,35 @@ def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig
     fe = setup(replace(FrontEndConfig(), emit_min_points=0))
     frame, _ = fe._emit(0.0, g, g)
     assert list(frame.ids) == [0, 1] and fe.timing.counters["emit_fallback"] == 0
+
+
+def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(rig):
+    """emit_gate_stated: inside the map's floor (m2_now below emit_gate) but 20 > 16.27
+    with the stated covariance alone (the end of a sliding track): held back; with the gate
+    off it is emitted, and no fallback fills its place while three others pass."""
+    from dataclasses import replace
+
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
+    stated = {0: 1.0, 1: 20.0, 2: 3.0, 3: 16.0}
+
+    def emitted(cfg):
+        fe = FrontEnd(rig.to_json(), cfg)
+        for i in range(4):
+            fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
+                                 np.eye(3), np.zeros(3))
+        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
+                            uv_r=np.array([180.0 + 20 * i, 250.0]), inlier_frames=9,
+                            m2_now=2.0, m2_stated=stated[i], ncc_sum=0.99 * 10_000,
+                            ncc_n=10_000)            # long history: this frame's is noise
+                     for i in range(4)]
+        fe._inlier_now, fe._n_fits = set(range(4)), 10
+        frame, _ = fe._emit(0.0, g, g)
+        return list(frame.ids), fe.timing.counters["emit_fallback"]
+
+    assert emitted(FrontEndConfig()) == ([0, 2, 3], 0)
+    assert emitted(replace(FrontEndConfig(), emit_gate_stated=np.inf)) == ([0, 1, 2, 3], 0)
 
 
 def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detections(rig):

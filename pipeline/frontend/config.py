@@ -131,6 +131,16 @@ class FrontEndConfig:
                                          # than chi2_gate that keeps it in the map; rejects
                                          # the rows of a track that has begun to slide
                                          # (the frames before it is dropped)
+    emit_gate_stated: float = 16.27      # χ²(3) 99.9 %: the same residual with the stated
+                                         # covariances alone (the map floor left out): a
+                                         # row that its own covariance cannot put on its map
+                                         # point is not handed over with that covariance —
+                                         # the end of a sliding track, inside the floor.
+                                         # 40 s at 512², seeds 2014 / 7: false rows 1.04 /
+                                         # 1.30 -> 0.99 / 1.15 %, points -1.3 %; multijitter
+                                         # images 2.09 / 1.44 -> 1.61 / 1.31 %; UKF attitude
+                                         # RMS 30-40 s better on all four (notes §22);
+                                         # 11.34 (99 %): 1.44 % but -3.8 % points
     emit_ncc_min: float = 0.85           # mean left-right NCC of a track's patches (ncc_half_
                                          # window_px) over the frames it was seen: below it the
                                          # two views see different structure (occlusion

@@ -19,7 +19,8 @@ Per stereo pair (``FrontEnd.process``):
    tracks with new ids;
 6. triangulate with a per-point σ (``StereoRig.triangulate``) and emit the points whose map
    point has been a rigid-fit inlier for ``n_confirm`` frames (``n_confirm_startup`` while
-   the map is young), whose map residual is inside ``emit_gate`` this frame, whose
+   the map is young), whose map residual is inside ``emit_gate`` this frame (and inside
+   ``emit_gate_stated`` with the stated covariances alone, no map floor), whose
    mean left-right NCC over the track is at least ``emit_ncc_min``, and whose means over
    the track of the epipolar patch offset (the shift of the right patch along the
    epipolar line that best matches the left one) and of the rectified row difference
@@ -77,6 +78,7 @@ class _Track:
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
+    m2_stated: float = np.inf  # ... with the stated covariances only (no map floor)
     ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
     ncc_n: int = 0             # ... and those frames
     offset_sum: float = 0.0    # epipolar patch offset [rectified px] summed over those frames
@@ -332,11 +334,14 @@ class FrontEnd:
         self._pose = pose
         drop = set()
         m2 = np.full(len(seen), np.inf)
+        m2_stated = np.full(len(seen), np.inf)
         if fit is not None:
             m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m,
                                               cfg.map_floor_across(W))
+            m2_stated[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, 0.0)
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
+            tr.m2_stated = float(m2_stated[k])
             if tr.id not in self.map:
                 if new_ok and pose is not None:             # learn new points only under a fitted pose
                     self.map.add_or_update(tr.id, p[k], C[k], *pose)
@@ -446,7 +451,9 @@ class FrontEnd:
               ) -> tuple[StereoFrame, FrameObservations]:
         """Points seen this frame, rigid-fit inliers for ``n_confirm`` frames (for
         ``n_confirm_startup`` while the map has had fewer than ``n_confirm`` fits), with
-        a map residual χ² below ``emit_gate`` now, a mean left-right NCC over the
+        a map residual χ² below ``emit_gate`` now (below ``emit_gate_stated`` without the
+        map floor: the covariance the point is handed over with must hold it on its map
+        point), a mean left-right NCC over the
         track's frames (gl, gr: this pair's gray images) of at least ``emit_ncc_min``, a
         mean epipolar patch offset (:meth:`_epipolar_offsets`) of at most
         ``emit_offset_max_px`` and a mean rectified row difference v_left − v_right of at
@@ -472,7 +479,8 @@ class FrontEnd:
         dv_max = cfg.appearance_bound_px(cfg.emit_dv_max_px, W)
         rigid = [tr for tr in self.tracks
                  if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-                 and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate]
+                 and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate
+                 and tr.m2_stated <= cfg.emit_gate_stated]
 
         def excess(tr: _Track) -> float:
             """How far the track's means miss the appearance gates [-, px] (0: passes)."""
