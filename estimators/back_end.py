@@ -175,6 +175,9 @@ class BackEndConfig:
     loop_closure : attitude method "rigid" only: register the points in view to the old
         part of the map and move the recent part onto it (``FeatureFrameTracker.close_loop``);
         the filters' states follow (``BackEnd._follow_closure``)
+    map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
+        the map frame's drift against Σf,0 as a consider term
+        (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`)
     """
 
     n_rad_s: float
@@ -195,6 +198,7 @@ class BackEndConfig:
     reidentify: bool = False
     remap_after_reframe: bool = True
     loop_closure: bool = False
+    map_drift_consider: bool = False
 
 
 @dataclass(frozen=True)
@@ -204,7 +208,8 @@ class StepEstimate:
     q_triad, q_quest, q_rigid : (4,) measured q_tgt_from_eci or None
     ekf_P_consider, ukf_P_consider : (11, 11) consider covariance of the frame chain
         (:func:`chain_consider_covariance`) to add to the filter's P when the estimate is
-        compared with the truth in Σf,0; None (zero) before a re-established frame
+        compared with the truth in Σf,0; None (zero) before a re-established frame (in
+        "rigid" mode: of the map frame's drift, ``map_drift_consider``)
     """
 
     t: float
@@ -324,6 +329,10 @@ class BackEnd:
         self.assumed_com = (None if cfg.assumed_com_feat0_m is None
                             else np.asarray(cfg.assumed_com_feat0_m, float))
         self._att_buffer: list[tuple[float, np.ndarray]] = []
+        # "rigid": the map frame's rotation covariance against Σf,0 at the last fit [rad²]
+        self._map_drift = np.zeros((3, 3))
+        # "rigid", propagated noise: the part of R_rot from the averaged coordinates (_noise)
+        self._R_coords = np.zeros((3, 3))
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
         if cfg.com_prior not in ("paper", "extent"):
@@ -367,6 +376,7 @@ class BackEnd:
         for j, i in enumerate(ids):
             Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
         R_rot = G @ Sig @ G.T
+        self._R_coords = np.zeros((3, 3))
         if method == "rigid":
             # the fit also reads the averaged coordinates X_j: δp_j ≡ −R δX_j to first order
             R_fit = m.R_cam_from_feat0_rigid
@@ -376,7 +386,8 @@ class BackEnd:
                 if np.isfinite(CXi).all():
                     j = ids.index(i)
                     Gj = G[:, 3 * j:3 * j + 3] @ R_fit
-                    R_rot = R_rot + Gj @ CXi @ Gj.T
+                    self._R_coords = self._R_coords + Gj @ CXi @ Gj.T
+            R_rot = R_rot + self._R_coords
         b0 = np.zeros(3) if b0 is None else np.asarray(b0, float)
         J = -C @ skew(r_bar + b0) @ G
         n = len(used)
@@ -465,10 +476,19 @@ class BackEnd:
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
-            # map with the UKF's updated attitude (FeatureFrameTracker.map_pending)
+            # map with the UKF's updated attitude (FeatureFrameTracker.map_pending); a new
+            # point's map drift adds that attitude's covariance (or the measured one's)
+            if cfg.map_drift_consider:                 # of this frame's fit
+                self._map_drift = self.tracker.map_drift_cov(m.used_ids)
             ref = self._rot_reference()
+            # ... and the fit's error from its points' own averaged coordinates: a bias while
+            # they are in view (the filter takes it for white noise and averages it away),
+            # which the new points inherit with the attitude
+            att_cov = (ref.P[0:3, 0:3] + self._R_coords if ref is not None
+                       else self.R_rot if R_rot is None else R_rot)
             self.tracker.map_pending(
-                None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt))
+                None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt),
+                att_cov)
             if cfg.loop_closure and ref is not None:
                 lc = self.tracker.close_loop()
                 if lc is not None:
@@ -479,6 +499,12 @@ class BackEnd:
             for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, fr.chain_cov)
+        if rigid and cfg.map_drift_consider and self._map_drift.any():
+            # the map frame's drift against Σf,0 (FeatureFrameTracker.map_drift_cov): the
+            # same Schmidt consider term as a re-established frame's, reported, not fed back
+            for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
+                if st is not None:
+                    Pc[name] = chain_consider_covariance(st.x, self._map_drift)
             if self.kf is not None and self._kf_S is not None:
                 Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.consider_cov())
         return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
@@ -564,7 +590,7 @@ class BackEnd:
         z_hat = x[0:3] - C @ x[6:9]                                       # H x̂, eq. (17)
         rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)
         X = self.assumed_com + (z_hat + rho_i) @ C                        # o_r + Ĉᵀ(ẑ + ρ_i)
-        self.tracker.bridge(frame.ids, X, frame.t)
+        self.tracker.bridge(frame.ids, X, frame.t, self._map_drift + ref.P[0:3, 0:3])
 
     def _guarded(self, name: str, t: float, update):
         """update() -> the filter's new state; on CovarianceError the filter stops (None)

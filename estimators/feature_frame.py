@@ -187,11 +187,17 @@ class _Mapped:
     m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     restart: bool = False      # the next sample starts the average again (_restart_map)
     t_last: float = -np.inf    # time of the last sample [s]
+    # covariance [rad², feat0 axes] of the rotation, against Σf,0, of the map frame the point
+    # was first mapped in ("rigid": FeatureFrameTracker.map_drift_cov); 0 in Σf,0's frame
+    drift: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
-    def add(self, x: np.ndarray, t: float) -> None:
+    def add(self, x: np.ndarray, t: float, drift: np.ndarray | None = None) -> None:
+        """One sample x (3,) [m] at t [s]; ``drift`` sets :attr:`drift` on the first."""
         self.t_last = float(t)
         if self.restart:
             self.n, self.mean, self.m2, self.restart = 0, np.zeros(3), np.zeros((3, 3)), False
+        if self.n == 0 and drift is not None:
+            self.drift = np.asarray(drift, float)
         self.n += 1
         d = x - self.mean
         self.mean = self.mean + d / self.n
@@ -207,6 +213,7 @@ class _Mapped:
         """Apply the rigid transform X -> R X + t to the mean and its scatter."""
         self.mean = R @ self.mean + t
         self.m2 = R @ self.m2 @ R.T
+        self.drift = R @ self.drift @ R.T
 
 
 @dataclass(frozen=True)
@@ -371,6 +378,29 @@ class FeatureFrameTracker:
         C = np.array([self.points[int(i)].cov_of_mean() for i in ids]).reshape(-1, 3, 3)
         return X, C
 
+    def map_drift_cov(self, ids) -> np.ndarray:
+        """(3, 3) [rad², feat0 axes] covariance of the rotation error, against Σf,0, of the
+        map frame that a rigid fit of ``ids`` measures in: the mean of their
+        :attr:`_Mapped.drift`, weighted as this frame's fit weighed them (equal weights
+        without a fit).
+
+        Why ("rigid" mode): a point first mapped at t₁ takes the filter's attitude then, so
+        its coordinates carry that attitude's error against Σf,0 for good; once the points
+        of Σf,0's frame are out of view, the fit measures in a map frame turned by the
+        errors of its points' mapping times, and no later measurement reveals it — the
+        same kind of bias as a re-established frame's (chain_cov).  A point's drift is set
+        at its first sample (:meth:`map_pending`): the map drift of the fit it was mapped
+        under plus the filter's attitude covariance then; the points of the first frame
+        have none.  Every point's share is taken at full correlation (one common rotation
+        of the map frame), so that many points do not average it away."""
+        ids = [int(i) for i in ids]
+        if not ids:
+            return np.zeros((3, 3))
+        w = self._weights(ids)
+        w = np.ones(len(ids)) if w is None else np.asarray(w, float)
+        D = np.einsum("n,nij->ij", w / w.sum(), np.array([self.points[i].drift for i in ids]))
+        return 0.5 * (D + D.T)
+
     def mapped(self, min_n: int = 1) -> set[int]:
         return {i for i, m in self.points.items() if m.n >= min_n}
 
@@ -506,6 +536,11 @@ class FeatureFrameTracker:
         tv = c + shift - R @ c
         t_prev = (self.closures[-1].t_s if self.closures
                   else self.frames[0].t if self.frames else 0.0)
+        # map drift (map_drift_cov): the young frame's error is the old one's plus what it
+        # grew by, e_y = e_o + Δ; moved by the share g of the correction it keeps (1 − g) Δ
+        # and takes the registration's error: B' = B_o + (1 − g)² (B − B_o) + f² cov_theta
+        old_in = [old[k] for k in np.asarray(j)[inl]]
+        B_o = np.mean([self.points[i].drift for i in old_in], axis=0)
         n_moved = 0
         for m in self.points.values():
             if m.t_last >= t - CLOSURE_GAP_S:
@@ -516,6 +551,9 @@ class FeatureFrameTracker:
                 continue
             Rf = R if f >= 1.0 else dcm_from_quat(quat_from_rotvec(f * rv))
             m.move(Rf, c + f * shift - Rf @ c)
+            lam, E = np.linalg.eigh(0.5 * (m.drift + m.drift.T) - B_o)
+            grown = (E * np.clip(lam, 0.0, None)) @ E.T
+            m.drift = B_o + (1.0 - CLOSURE_GAIN * min(f, 1.0))**2 * grown + f**2 * cov_theta
             n_moved += 1
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=n_in, n_young=len(young),
                          n_old=len(old), cov_theta=cov_theta, cov_t=cov_t,
@@ -624,13 +662,15 @@ class FeatureFrameTracker:
         P = g @ S @ g.T
         return 0.5 * (P + P.T)
 
-    def bridge(self, ids, X_feat0: np.ndarray, t: float) -> None:
+    def bridge(self, ids, X_feat0: np.ndarray, t: float,
+               drift: np.ndarray | None = None) -> None:
         """Map points across a gap in which no frame can be held (no three mapped points in
         view): X_feat0 (N, 3) [m] are feat0 coordinates of ``ids`` that the caller predicts
         (the back end: from its filters' predicted attitude and position).  Only points
         without measured coordinates take the sample; the next ``process`` re-establishes a
         frame on them (eq. 10) and the chain to Σf,0 goes on, carrying the prediction's
-        error as a constant bias (like any re-established frame's)."""
+        error as a constant bias (like any re-established frame's); ``drift`` (3, 3)
+        [rad²] is that bias's rotation covariance (:meth:`map_drift_cov`)."""
         new_gap = not self.bridges or self.bridges[-1]["closed"]
         if new_gap:
             self.bridges.append({"t": float(t), "ids": [], "closed": False})
@@ -638,7 +678,7 @@ class FeatureFrameTracker:
             i = int(i)
             if i in self.points and i not in self.bridged:
                 continue
-            self.points.setdefault(i, _Mapped()).add(x, t)
+            self.points.setdefault(i, _Mapped()).add(x, t, drift)
             self.bridged.add(i)
             if i not in self.bridges[-1]["ids"]:
                 self.bridges[-1]["ids"].append(i)
@@ -848,7 +888,8 @@ class FeatureFrameTracker:
                 self.map_pending()
         return meas
 
-    def map_pending(self, R_cam_from_feat0: np.ndarray | None = None) -> None:
+    def map_pending(self, R_cam_from_feat0: np.ndarray | None = None,
+                    attitude_cov: np.ndarray | None = None) -> None:
         """Add the last processed frame's samples to the averages, eqs. (4)-(5).
 
         R_cam_from_feat0 : the attitude to map with, or None for the measured one.  The back
@@ -857,11 +898,17 @@ class FeatureFrameTracker:
         drifts less over a revolution.  The translation then follows from the inliers'
         centroids (t = p̄ − R X̄, weighted as the fit was), so the points still agree with
         the fit on average.
+        attitude_cov : (3, 3) [rad², feat0 axes] covariance of that attitude against the map
+        it was measured in; a point's first sample sets its drift to the fit's
+        :meth:`map_drift_cov` plus this (None: 0).
         """
         if self._pending is None:
             return
         obs, outliers, used, R_map, origin_cam, t = self._pending
         self._pending = None
+        drift = self.map_drift_cov(used)
+        if attitude_cov is not None:
+            drift = drift + np.asarray(attitude_cov, float)
         if R_cam_from_feat0 is not None and used:
             X, _ = self.coords(used)
             R_map = R_cam_from_feat0
@@ -871,7 +918,8 @@ class FeatureFrameTracker:
             origin_cam = (w @ P - R_map @ (w @ X)) / w.sum()
         for i in obs:                                                           # eqs. (4)-(5)
             if i not in outliers:
-                self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam), t)
+                self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam), t,
+                                                         drift)
         self._restarted_now = False       # a point still waiting for a sample is stale now
         self.bridged -= set(obs)          # measured from here on
         if self.bridges:

@@ -7,7 +7,8 @@ Files (all atomic, via pipeline.io):
                     (and the *_sig_* columns) are the filter's P plus the frame chain's
                     consider covariance (back_end.kf_chain_consider_covariance,
                     chain_consider_covariance): the error of a re-established frame that no
-                    measurement reveals
+                    measurement reveals — in "rigid" mode (rendered), the EKF/UKF's is the
+                    map frame's drift instead (FeatureFrameTracker.map_drift_cov)
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
@@ -214,7 +215,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         omega_init_frames=n_omega,
                         reidentify=method == "rigid" and est.reidentify_mapped,
                         remap_after_reframe=est.remap_after_reframe,
-                        loop_closure=method == "rigid" and est.loop_closure)
+                        loop_closure=method == "rigid" and est.loop_closure,
+                        map_drift_consider=method == "rigid" and est.map_drift_consider)
     return BackEnd(cfg)
 
 

@@ -365,3 +365,53 @@ def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper
     assert not build_back_end(off, None, [], "rendered").cfg.loop_closure
     quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
     assert not build_back_end(quest, None, [], "rendered").cfg.loop_closure
+
+
+def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, paper_truth):
+    """Rigid mode on a body-fixed cloud seen ~10 points at a time, each for 4 s, a new one
+    every 0.4 s, so that the points of Σf,0's frame leave by 4 s and the map turns over
+    three times in 15 s.  Each generation of points is mapped with the UKF's attitude and
+    carries its error for good: without the consider term the UKF states σ ~0.03° while
+    its error over seeds is ~0.3° (NEES ~10³); with it (map_drift_consider) the stated σ
+    is of the error's size (the RMS over seeds 0.6–3× it: 1.6–2.1× seen; without, 10–14×)
+    and the estimate is the same to the bit (reported, never fed back)."""
+    from estimators.attitude import triad
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.stereo_frame import StereoFrame
+    from pipeline.estimation import mean_motion, rot_covariance
+    from pipeline.rig import StereoRig
+    rig = StereoRig.from_config(paper.camera)
+    poses = chaser_poses(paper_truth)
+    n_frames, life, every = 151, 4.0, 0.4
+    out = {False: [], True: []}
+    for seed in range(5):
+        for consider in (False, True):
+            rng = np.random.default_rng(seed)
+            X = rng.uniform(-0.8, 0.8, (60, 3))                          # [m], body
+            born = np.arange(60) * every - (life - every)
+            be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1,
+                                       rig=rig.geometry(), attitude_method="rigid",
+                                       noise_mode="propagated", omega_init_frames=15,
+                                       map_drift_consider=consider))
+            R_fb = None
+            for k in range(n_frames):
+                t = paper_truth.t[k]
+                ids = np.flatnonzero((born <= t + 1e-9) & (t < born + life - 1e-9))
+                p = X[ids] @ paper_truth.R_cam_from_body[k].T + paper_truth.p_com_cam[k]
+                ul = rig.project(p, "left")[0] + rng.normal(0, 0.3, (len(ids), 2))
+                ur = rig.project(p, "right")[0] + rng.normal(0, 0.3, (len(ids), 2))
+                pc, cov = rig.triangulate(ul, ur, 0.3)
+                e = be.step(StereoFrame(t=float(t), ids=ids, p_cam=pc, cov_cam=cov), poses[k])
+                if R_fb is None and be.tracker.frames:
+                    o, x, q = be.tracker.frames[0].ids
+                    R_fb = triad(X[o], X[x], X[q]).T                          # feat0 <- body
+            q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
+            err = attitude_error(e.ukf.q_tgt_from_eci, q_true)
+            sig = np.sqrt(np.diag(rot_covariance(e, "ukf")[:3, :3]))
+            out[consider].append((e.ukf.x.copy(), err, sig))
+    for (x0, _, _), (x1, _, _) in zip(out[False], out[True]):
+        assert np.array_equal(x0, x1)                                # the estimate: same
+    rms = np.sqrt(np.mean([o[1] ** 2 for o in out[True]], axis=0))
+    for consider, lo, hi in ((False, 5.0, np.inf), (True, 0.6, 3.0)):
+        ratio = rms / np.median([o[2] for o in out[consider]], axis=0)
+        assert np.all((ratio > lo) & (ratio < hi)), (consider, ratio)

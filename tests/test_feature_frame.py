@@ -295,6 +295,9 @@ def test_loop_closure_moves_the_drifted_recent_map_onto_the_old_one():
     c = X[10:28].mean(axis=0)
     drift = lambda x: D.apply(x - c) + c + np.array([0.02, -0.03, 0.01])   # noqa: E731
     tr = _closure_tracker(X, drift(X[10:28]), rng=rng)
+    B_old, B_young = np.diag([1e-6, 2e-6, 1e-6]), np.diag([9e-6, 4e-6, 1.6e-5])   # [rad²]
+    for i, m in tr.points.items():
+        m.drift = B_old.copy() if i < 60 else B_young.copy()
     mid = _Mapped()
     mid.add(drift(X[[40]])[0], 10.5)                  # f = 10.5 / 30 of the drift
     mid.n = 10
@@ -307,6 +310,13 @@ def test_loop_closure_moves_the_drifted_recent_map_onto_the_old_one():
     assert np.degrees(Rotation.from_matrix(lc.R).magnitude()) == pytest.approx(
         2.0 * CLOSURE_GAIN, abs=0.05)
     young_after = np.array([tr.points[1000 + k].mean for k in range(18)])
+    # map drift: the young frame keeps (1 − g)² of what it grew by beyond the old one's,
+    # plus the registration's covariance; the old points' stays
+    grown = lc.R @ B_young @ lc.R.T - B_old
+    expect = B_old + (1.0 - CLOSURE_GAIN)**2 * grown + lc.cov_theta
+    assert np.allclose(tr.points[1000].drift, expect, rtol=1e-9, atol=1e-15)
+    assert np.trace(tr.points[1000].drift) < 0.6 * np.trace(B_young)
+    assert all(np.array_equal(tr.points[i].drift, B_old) for i in range(60))
     target = young_before + CLOSURE_GAIN * (X[10:28] - young_before)
     assert np.abs(young_after - target).max() < 0.002
     assert all(np.array_equal(tr.points[i].mean, old_before[i]) for i in range(60))
@@ -343,3 +353,43 @@ def test_loop_closure_refuses_repeated_structure_and_needless_moves():
     X = rng.uniform(-0.6, 0.6, (40, 3))
     tr = _closure_tracker(X, X[:15], rng=rng)
     assert tr.close_loop() is None and not tr.closures
+
+
+def test_map_drift_is_set_at_a_points_first_sample_and_inherited_by_the_next():
+    """"rigid": a point's map drift (FeatureFrameTracker.map_drift_cov) is fixed at its
+    first sample — the fit's drift (weighted mean over the fit's points) plus the attitude
+    covariance it was mapped with; the first frame's points have none, later samples and
+    points already mapped keep theirs, and a restarted average takes a new one."""
+    from estimators.feature_frame import FeatureFrameTracker
+    from estimators.stereo_frame import StereoFrame
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.6, 0.6, (12, 3)) + np.array([0.0, 0.0, 10.0])
+    tr = FeatureFrameTracker(method="rigid")
+    P = np.diag([4e-6, 1e-6, 9e-6])
+
+    def frame(t, ids):
+        p = X[ids] + rng.normal(0.0, 1e-4, (len(ids), 3))
+        cov = np.repeat((1e-4**2 * np.eye(3))[None], len(ids), axis=0)
+        m = tr.process(StereoFrame(t=t, ids=np.array(ids), p_cam=p, cov_cam=cov),
+                       defer_mapping=True)
+        assert m is not None
+        return m
+
+    frame(0.0, list(range(6)))                                   # Σf,0 and its points
+    assert all(not tr.points[i].drift.any() for i in range(6))
+    m = frame(0.1, list(range(7)))
+    assert tr.map_drift_cov(m.used_ids) == pytest.approx(np.zeros((3, 3)))
+    tr.map_pending(attitude_cov=P)
+    assert np.allclose(tr.points[6].drift, P)                    # new: fit (0) + P
+    assert all(not tr.points[i].drift.any() for i in range(6))   # mapped before: kept
+    m = frame(0.2, [3, 4, 5, 6, 7])
+    D = tr.map_drift_cov(m.used_ids)
+    w = np.array([tr._weights(list(m.used_ids))]).ravel()
+    share = w[list(m.used_ids).index(6)] / w.sum()
+    assert np.allclose(D, share * P) and 0.0 < share < 1.0       # weighted mean
+    tr.map_pending(attitude_cov=P)
+    assert np.allclose(tr.points[7].drift, D + P)
+    assert np.allclose(tr.points[6].drift, P)                    # its first sample's
+    tr.points[6].restart = True                                  # a restarted average
+    tr.points[6].add(X[6], 0.3, drift=2 * P)
+    assert np.allclose(tr.points[6].drift, 2 * P) and tr.points[6].n == 1
