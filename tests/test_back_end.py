@@ -415,3 +415,12 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
     for consider, lo, hi in ((False, 5.0, np.inf), (True, 0.6, 3.0)):
         ratio = rms / np.median([o[2] for o in out[consider]], axis=0)
         assert np.all((ratio > lo) & (ratio < hi)), (consider, ratio)
+
+
+def test_map_drift_consider_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper):
+    from pipeline.estimation import build_back_end
+    assert build_back_end(paper, None, [], "rendered").cfg.map_drift_consider
+    off = paper.with_overrides(**{"estimation.map_drift_consider": False})
+    assert not build_back_end(off, None, [], "rendered").cfg.map_drift_consider
+    quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered").cfg.map_drift_consider
