@@ -499,14 +499,14 @@ class BackEnd:
             for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, fr.chain_cov)
+            if self.kf is not None and self._kf_S is not None:
+                Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.consider_cov())
         if rigid and cfg.map_drift_consider and self._map_drift.any():
             # the map frame's drift against Σf,0 (FeatureFrameTracker.map_drift_cov): the
             # same Schmidt consider term as a re-established frame's, reported, not fed back
             for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, self._map_drift)
-            if self.kf is not None and self._kf_S is not None:
-                Pc["kf"] = kf_chain_consider_covariance(self._kf_S, fr.consider_cov())
         return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
                             ukf_P_consider=Pc["ukf"], kf_P_consider=Pc["kf"],
                             frame_k=-1 if m is None else m.frame_k,

@@ -217,6 +217,8 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
             err.append(np.rad2deg(attitude_error(e.ukf.q_tgt_from_eci, q_true)))
             t_all.append(t)
     assert 51 in k_meas and all(k in k_meas for k in range(52, 100))     # resumes at once
+    if method == "triad":           # the re-established frame's consider term, every filter
+        assert e.kf_P_consider is not None and e.ukf_P_consider is not None
     assert be.feature_map()["bridges"] and be.feature_map()["bridges"][0]["t"] == \
         pytest.approx(5.0)
     err, t_all = np.array(err), np.array(t_all)
