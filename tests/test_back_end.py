@@ -175,6 +175,26 @@ def test_inertia_process_noise_model_decays_with_the_inertia_covariance():
         assert BackEnd(cfg)._q_rot(RotState(t=0.0, x=x, P=P0), 0.1) is None
 
 
+def _cloud_frame(rig, truth, k, X, ids, rng, sigma_px):
+    """StereoFrame of body points X[ids] (body [m]) at truth frame k, pixels with
+    N(0, sigma_px²) noise in both cameras, triangulated."""
+    from estimators.stereo_frame import StereoFrame
+    p = X[ids] @ truth.R_cam_from_body[k].T + truth.p_com_cam[k]
+    ul = rig.project(p, "left")[0] + rng.normal(0, sigma_px, (len(ids), 2))
+    ur = rig.project(p, "right")[0] + rng.normal(0, sigma_px, (len(ids), 2))
+    pc, cov = rig.triangulate(ul, ur, sigma_px)
+    return StereoFrame(t=float(truth.t[k]), ids=ids, p_cam=pc, cov_cam=cov)
+
+
+def _feat0_from_body(be, X):
+    """R_feat0_from_body (3, 3) of the back end's Σf,0 on body points X, or None yet."""
+    from estimators.attitude import triad
+    if not be.tracker.frames:
+        return None
+    o, x, q = be.tracker.frames[0].ids
+    return triad(X[o], X[x], X[q]).T
+
+
 @pytest.mark.parametrize("method", ["rigid", "triad"])
 def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth, method):
     """Body-fixed cloud on the paper's truth: points A are seen up to 5 s, then only points
@@ -183,12 +203,9 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
     prediction) the measurements resume on the next frame, the UKF attitude does not jump
     across the switch (mean error moves ≤ 0.3°; 0.04-0.16° seen) and stays ≤ 0.5° off the
     truth (0.14° rigid, 0.23° TRIAD seen)."""
-    from estimators.attitude import triad
     from estimators.back_end import BackEnd, BackEndConfig
     from pipeline.estimation import mean_motion
     from pipeline.rig import StereoRig
-    from scipy.spatial.transform import Rotation
-    from estimators.stereo_frame import StereoFrame
     rng = np.random.default_rng(11)
     rig = StereoRig.from_config(paper.camera)
     X = rng.uniform(-0.8, 0.8, (40, 3))                                   # [m], body
@@ -202,14 +219,8 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
     for k in range(100):
         t = paper_truth.t[k]
         ids = A if t < 5.0 - 1e-9 else B
-        p = X[ids] @ paper_truth.R_cam_from_body[k].T + paper_truth.p_com_cam[k]
-        ul = rig.project(p, "left")[0] + rng.normal(0, 0.2, (len(ids), 2))
-        ur = rig.project(p, "right")[0] + rng.normal(0, 0.2, (len(ids), 2))
-        pc, cov = rig.triangulate(ul, ur, 0.2)
-        e = be.step(StereoFrame(t=float(t), ids=ids, p_cam=pc, cov_cam=cov), poses[k])
-        if R_fb is None and be.tracker.frames:
-            o, x, q = be.tracker.frames[0].ids
-            R_fb = triad(X[o], X[x], X[q]).T                              # feat0 <- body
+        e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.2), poses[k])
+        R_fb = _feat0_from_body(be, X) if R_fb is None else R_fb
         if e.frame_k >= 0:
             k_meas.append(k)
         if e.ukf is not None:
@@ -377,9 +388,7 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
     its error over seeds is ~0.3° (NEES ~10³); with it (map_drift_consider) the stated σ
     is of the error's size (the RMS over seeds 0.6–3× it: 1.6–2.1× seen; without, 10–14×)
     and the estimate is the same to the bit (reported, never fed back)."""
-    from estimators.attitude import triad
     from estimators.back_end import BackEnd, BackEndConfig
-    from estimators.stereo_frame import StereoFrame
     from pipeline.estimation import mean_motion, rot_covariance
     from pipeline.rig import StereoRig
     rig = StereoRig.from_config(paper.camera)
@@ -399,14 +408,8 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
             for k in range(n_frames):
                 t = paper_truth.t[k]
                 ids = np.flatnonzero((born <= t + 1e-9) & (t < born + life - 1e-9))
-                p = X[ids] @ paper_truth.R_cam_from_body[k].T + paper_truth.p_com_cam[k]
-                ul = rig.project(p, "left")[0] + rng.normal(0, 0.3, (len(ids), 2))
-                ur = rig.project(p, "right")[0] + rng.normal(0, 0.3, (len(ids), 2))
-                pc, cov = rig.triangulate(ul, ur, 0.3)
-                e = be.step(StereoFrame(t=float(t), ids=ids, p_cam=pc, cov_cam=cov), poses[k])
-                if R_fb is None and be.tracker.frames:
-                    o, x, q = be.tracker.frames[0].ids
-                    R_fb = triad(X[o], X[x], X[q]).T                          # feat0 <- body
+                e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.3), poses[k])
+                R_fb = _feat0_from_body(be, X) if R_fb is None else R_fb
             q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
             err = attitude_error(e.ukf.q_tgt_from_eci, q_true)
             sig = np.sqrt(np.diag(rot_covariance(e, "ukf")[:3, :3]))
