@@ -114,9 +114,12 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
         for k in range(len(truth)):
             paths = image_paths(out_dir, k)
             meta_path = out_dir / "images" / "meta" / f"{frame_name(k)}.json"
+            done = all(p.exists() for p in paths.values()) and meta_path.exists()
+            if not done and not in_shard(k, shard):
+                continue                        # another shard's frame, not rendered yet
             lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                  truth.sun_cam[k], bool(truth.eclipse[k]))
-            if all(p.exists() for p in paths.values()) and meta_path.exists():
+            if done:
                 meta = json.loads(meta_path.read_text())
                 exposure = meta["exposure_s"]
                 frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids,
@@ -126,8 +129,6 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                     exposure = ae.next(snr.read_png(paths["left"], s_cfg.bit_depth),
                                        exposure)
                 continue
-            if not in_shard(k, shard):
-                continue                        # another shard's frame, not rendered yet
             renderer.set_frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                renderer.light_for(truth.sun_cam[k], truth.earth_cam[k],
                                                   bool(truth.eclipse[k])))
