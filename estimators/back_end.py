@@ -331,8 +331,6 @@ class BackEnd:
         self._att_buffer: list[tuple[float, np.ndarray]] = []
         # "rigid": the map frame's rotation covariance against Σf,0 at the last fit [rad²]
         self._map_drift = np.zeros((3, 3))
-        # "rigid", propagated noise: the part of R_rot from the averaged coordinates (_noise)
-        self._R_coords = np.zeros((3, 3))
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
         if cfg.com_prior not in ("paper", "extent"):
@@ -362,7 +360,9 @@ class BackEnd:
     def _noise(self, frame: StereoFrame, m: AttitudeMeasurement, C: np.ndarray,
                R_lvlh_from_cam: np.ndarray, r_bar: np.ndarray, used: list[int],
                P_bb: np.ndarray | None = None, b0: np.ndarray | None = None):
-        """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²]) propagated from cov_cam (module doc).
+        """(R_kf (3, 3) [m²], R_rot (3, 3) [rad²], R_coords (3, 3) [rad²]) propagated from
+        cov_cam (module doc); R_coords is the part of R_rot from the rigid fit's averaged
+        coordinates (zero for TRIAD/QUEST).
 
         r_bar (3,) [m]: mean lever arm of the used points about the assumed CoM (tgt axes);
         b0 (3,), P_bb (3, 3): the prior mean and spread of b [m, m²]; the measured attitude
@@ -376,7 +376,7 @@ class BackEnd:
         for j, i in enumerate(ids):
             Sig[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
         R_rot = G @ Sig @ G.T
-        self._R_coords = np.zeros((3, 3))
+        R_coords = np.zeros((3, 3))
         if method == "rigid":
             # the fit also reads the averaged coordinates X_j: δp_j ≡ −R δX_j to first order
             R_fit = m.R_cam_from_feat0_rigid
@@ -386,8 +386,8 @@ class BackEnd:
                 if np.isfinite(CXi).all():
                     j = ids.index(i)
                     Gj = G[:, 3 * j:3 * j + 3] @ R_fit
-                    self._R_coords = self._R_coords + Gj @ CXi @ Gj.T
-            R_rot = R_rot + self._R_coords
+                    R_coords = R_coords + Gj @ CXi @ Gj.T
+            R_rot = R_rot + R_coords
         b0 = np.zeros(3) if b0 is None else np.asarray(b0, float)
         J = -C @ skew(r_bar + b0) @ G
         n = len(used)
@@ -403,7 +403,7 @@ class BackEnd:
             for lk, ek in zip(np.clip(lam, 0.0, None), E.T):
                 S = skew(ek)
                 R_kf = R_kf + lk * C @ S @ R_rot @ S.T @ C.T
-        return 0.5 * (R_kf + R_kf.T), 0.5 * (R_rot + R_rot.T)
+        return 0.5 * (R_kf + R_kf.T), 0.5 * (R_rot + R_rot.T), R_coords
 
     # --- the step ---------------------------------------------------------------------------
     def step(self, frame: StereoFrame, chaser: ChaserPose) -> StepEstimate:
@@ -441,6 +441,8 @@ class BackEnd:
                 for R in (m.R_cam_from_feat0_triad, m.R_cam_from_feat0_quest,
                           m.R_cam_from_feat0_rigid))
         R_att = None if m is None else m.R(cfg.attitude_method)
+        R_kf = R_rot = None                     # None: the filters' fixed (paper) noise
+        R_coords = np.zeros((3, 3))
         if R_att is not None:
             C = R_lvlh_from_cam @ R_att                                   # C_t^o, eq. (14)
             used = [i for i in m.used_ids]
@@ -449,7 +451,6 @@ class BackEnd:
             r = X - self.assumed_com                                      # r_i in Σr
             rho_i = self._rho_points(np.array([obs[i] for i in used]), chaser)  # eq. (16)
             z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
-            R_kf = R_rot = None
             C_gain = None
             if cfg.noise_mode == "propagated":
                 if cfg.kf_h_attitude == "predicted":
@@ -462,8 +463,9 @@ class BackEnd:
                 # z − H x carries C [δθ×](r̄ + b) with the measured C in H (module doc):
                 # lever arm r̄ + b0 with b's prior spread P1,0[b] as noise — not the running
                 # b̂ (that feeds back: b̂ diverged to −0.8 m on the paper scenario)
-                R_kf, R_rot = self._noise(frame, m, C, R_lvlh_from_cam, r.mean(axis=0),
-                                          used, self.P_bb, b0=self.b0)
+                R_kf, R_rot, R_coords = self._noise(frame, m, C, R_lvlh_from_cam,
+                                                    r.mean(axis=0), used, self.P_bb,
+                                                    b0=self.b0)
             q_meas_eci_from_tgt = quat_from_dcm(R_cam_from_eci.T @ R_att)
             M = None
             fr = self.tracker.current
@@ -477,18 +479,18 @@ class BackEnd:
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending); a new
-            # point's map drift adds that attitude's covariance (or the measured one's)
-            if cfg.map_drift_consider:                 # of this frame's fit
-                self._map_drift = self.tracker.map_drift_cov(m.used_ids)
+            # point's map drift adds that attitude's covariance and the fit's error from its
+            # points' own averaged coordinates (a bias while they are in view, which the
+            # filter takes for white noise) — or, before the filters run, the measured one's
             ref = self._rot_reference()
-            # ... and the fit's error from its points' own averaged coordinates: a bias while
-            # they are in view (the filter takes it for white noise and averages it away),
-            # which the new points inherit with the attitude
-            att_cov = (ref.P[0:3, 0:3] + self._R_coords if ref is not None
-                       else self.R_rot if R_rot is None else R_rot)
-            self.tracker.map_pending(
-                None if ref is None else R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt),
-                att_cov)
+            if ref is not None:
+                R_map, att_cov = R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt), \
+                    ref.P[0:3, 0:3] + R_coords
+            else:
+                R_map, att_cov = None, self.R_rot if R_rot is None else R_rot
+            drift = self.tracker.map_pending(R_map, att_cov)
+            if cfg.map_drift_consider and drift is not None:
+                self._map_drift = drift                          # of this frame's fit
             if cfg.loop_closure and ref is not None:
                 lc = self.tracker.close_loop()
                 if lc is not None:

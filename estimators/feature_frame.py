@@ -889,7 +889,7 @@ class FeatureFrameTracker:
         return meas
 
     def map_pending(self, R_cam_from_feat0: np.ndarray | None = None,
-                    attitude_cov: np.ndarray | None = None) -> None:
+                    attitude_cov: np.ndarray | None = None) -> np.ndarray | None:
         """Add the last processed frame's samples to the averages, eqs. (4)-(5).
 
         R_cam_from_feat0 : the attitude to map with, or None for the measured one.  The back
@@ -901,14 +901,15 @@ class FeatureFrameTracker:
         attitude_cov : (3, 3) [rad², feat0 axes] covariance of that attitude against the map
         it was measured in; a point's first sample sets its drift to the fit's
         :meth:`map_drift_cov` plus this (None: 0).
+        Returns the fit's map drift (3, 3) [rad²], or None when nothing was pending.
         """
         if self._pending is None:
-            return
+            return None
         obs, outliers, used, R_map, origin_cam, t = self._pending
         self._pending = None
-        drift = self.map_drift_cov(used)
-        if attitude_cov is not None:
-            drift = drift + np.asarray(attitude_cov, float)
+        fit_drift = self.map_drift_cov(used)
+        drift = fit_drift if attitude_cov is None else fit_drift + np.asarray(attitude_cov,
+                                                                               float)
         if R_cam_from_feat0 is not None and used:
             X, _ = self.coords(used)
             R_map = R_cam_from_feat0
@@ -927,6 +928,7 @@ class FeatureFrameTracker:
         self._last_mapped = (set(obs) - outliers, t)
         if self.reidentify:
             self._reidentify_new(set(obs) - outliers)
+        return fit_drift
 
     def to_json(self, assumed_com_feat0: np.ndarray | None) -> dict:
         """feature_map.json content."""

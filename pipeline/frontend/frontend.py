@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 from estimators.stereo_frame import StereoFrame
 from pipeline.frontend.config import FrontEndConfig
 from pipeline.frontend.detect import Corners, detect_corners, refine_corners, to_gray
-from pipeline.frontend.rigid_map import RigidMap
+from pipeline.frontend.rigid_map import RigidMap, floor_cov, mahalanobis2
 from pipeline.frontend.stereo import (Rectifier, epipolar_offset, match_stereo, ncc_pairs,
                                       patches)
 from pipeline.frontend.track import klt_track, stretch, to_uint8
@@ -336,9 +336,10 @@ class FrontEnd:
         m2 = np.full(len(seen), np.inf)
         m2_stated = np.full(len(seen), np.inf)
         if fit is not None:
-            m2[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, cfg.map_floor_m,
-                                              cfg.map_floor_across(W))
-            m2_stated[in_map] = self.map.residual_m2(ids, p[in_map], C[in_map], *pose, 0.0)
+            r, S = self.map.residual(ids, p[in_map], C[in_map], *pose)
+            m2_stated[in_map] = mahalanobis2(r, S)
+            m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
+                                                       cfg.map_floor_across(W)))
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             tr.m2_stated = float(m2_stated[k])

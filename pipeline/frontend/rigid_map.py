@@ -22,6 +22,11 @@ def floor_cov(p_cam: np.ndarray, along_m: float, across_m: float | None = None) 
             + (along_m**2 - across_m**2) * np.einsum("ni,nj->nij", los, los))
 
 
+def mahalanobis2(r: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(N,) rᵀ S⁻¹ r of residuals r (N, 3) with covariances S (N, 3, 3)."""
+    return np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+
+
 def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) minimising Σ w |B - (R A + t)|²: rotation and translation mapping points A
@@ -81,6 +86,15 @@ class RigidMap:
     def covariances(self, ids) -> np.ndarray:
         return np.array([np.linalg.inv(self.info[int(i)]) for i in ids]).reshape(-1, 3, 3)
 
+    def residual(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
+                 R_cam_from_map: np.ndarray, t_cam: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals r (N, 3) [m, cam] of observations p_cam (N, 3) [m] with covariance
+        cov_cam (N, 3, 3) [m²] from their map points under pose (R, t), and their covariance
+        (N, 3, 3) [m²] without a floor: cov_cam + the map points' own."""
+        r = p_cam - (self.points(ids) @ R_cam_from_map.T + t_cam)
+        return r, cov_cam + self.covariances(ids)
+
     def residual_m2(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
                     R_cam_from_map: np.ndarray, t_cam: np.ndarray, floor_m: float,
                     floor_across_m: float | None = None) -> np.ndarray:
@@ -88,10 +102,8 @@ class RigidMap:
         covariance (N, 3, 3) [m²] from their map points under pose (R, t): χ²(3) for a
         body-fixed point (map covariance and the floor added: ``floor_m`` [m] along the line
         of sight, ``floor_across_m`` across it; :func:`floor_cov`)."""
-        A = self.points(ids)
-        S = cov_cam + self.covariances(ids) + floor_cov(p_cam, floor_m, floor_across_m)
-        r = p_cam - (A @ R_cam_from_map.T + t_cam)
-        return np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+        r, S = self.residual(ids, p_cam, cov_cam, R_cam_from_map, t_cam)
+        return mahalanobis2(r, S + floor_cov(p_cam, floor_m, floor_across_m))
 
     def fit(self, ids: np.ndarray, p_cam: np.ndarray, cov_cam: np.ndarray,
             rng: np.random.Generator, iterations: int, chi2_gate: float, floor_m: float,
