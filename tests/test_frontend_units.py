@@ -3,14 +3,16 @@ rectification, stereo matching, Kabsch/RANSAC."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.frontend.config import FrontEndConfig
-from pipeline.frontend.detect import (detect_corners, edge_junction, glint_mask, noise_model,
-                                      refine_corners, to_gray)
+from pipeline.frontend.detect import (detect_corners, edge_image, edge_junction, glint_mask,
+                                      noise_model, refine_corners, to_gray)
 from pipeline.frontend.rigid_map import RigidMap, kabsch
 from pipeline.frontend.stereo import Rectifier, epipolar_offset, match_stereo
 from pipeline.frontend.synthetic_images import (BoxModel, digitise, render_view,
@@ -124,7 +126,6 @@ def test_ransac_rejects_non_rigid_points():
 
 
 def test_stereo_cov_reduces_to_independent_errors_and_grows_laterally_with_correlation():
-    from dataclasses import replace
 
     from pipeline.frontend import FrontEnd
     from pipeline.rig import StereoRig
@@ -179,7 +180,7 @@ def test_map_floor_is_split_along_and_across_the_line_of_sight():
     assert np.isclose(cfg.map_floor_across(2048), cfg.map_floor_across_m / 4)
 
 
-def test_width_rules_of_the_appearance_bounds_and_the_edge_shift():
+def test_width_rules_of_the_appearance_bounds_the_edge_shift_and_blur():
     cfg = FrontEndConfig()
     for w in (256, 512, 1024):
         assert cfg.appearance_bound_px(cfg.emit_offset_max_px, w) == cfg.emit_offset_max_px
@@ -188,6 +189,18 @@ def test_width_rules_of_the_appearance_bounds_and_the_edge_shift():
     assert cfg.edge_max_shift(512) == cfg.edge_max_shift_px
     assert np.isclose(cfg.edge_max_shift(1024), 2 * cfg.edge_max_shift_px)
     assert np.isclose(cfg.edge_max_shift(2048), 8 * cfg.edge_max_shift_px)
+    # the edge fit's smoothing: the cornerSubPix one up to 1024 px (no second image), half
+    # of it at 2048 px
+    rng = np.random.default_rng(0)
+    for w in (512, 1024):
+        assert cfg.edge_blur(w) == cfg.px(cfg.refine_blur_px, w)
+        g = rng.random((64, w)).astype(np.float32)
+        assert edge_image(g, g, cfg) is None
+    assert np.isclose(cfg.edge_blur(2048), 0.5 * cfg.px(cfg.refine_blur_px, 2048))
+    g = rng.random((64, 2048)).astype(np.float32)
+    np.testing.assert_array_equal(edge_image(g, g, cfg),
+                                  cv2.GaussianBlur(g, (0, 0), cfg.edge_blur(2048)))
+    assert edge_image(g, g, replace(cfg, edge_blur_px=None)) is None
 
 
 def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floor():
@@ -362,7 +375,6 @@ def test_epipolar_offset_finds_a_biased_right_vertex(rig):
 
 
 def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig):
-    from dataclasses import replace
 
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
@@ -397,7 +409,6 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
     """emit_gate_stated: inside the map's floor (m2_now below emit_gate) but 20 > 16.27
     with the stated covariance alone (the end of a sliding track): held back; with the gate
     off it is emitted, and no fallback fills its place while three others pass."""
-    from dataclasses import replace
 
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
@@ -426,7 +437,6 @@ def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detectio
     """FrontEnd._reidentify with 2000 lost mapped points out of the image and three in it:
     the detection pair at a lost point's predicted pixels gets its id back; a point with two
     detections within two gates, or one predicted within two gates of another, does not."""
-    from dataclasses import replace
 
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.detect import Corners

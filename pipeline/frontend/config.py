@@ -54,6 +54,17 @@ class FrontEndConfig:
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
     refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
+    edge_blur_px: float | None = 0.5     # ... for the edge-junction fit (None: refine_blur_px),
+                                         # scaled with the width up to 1024 px only, as the
+                                         # edge windows (edge_blur: 1 px σ at 2048² instead
+                                         # of 2 px; the same up to 1024 px).  2048² render,
+                                         # 0-7.6 s, seeds 0 / 1: corner RMS 0.425 / 0.418 ->
+                                         # 0.365 / 0.390 px (window corners 0.36 -> 0.28 /
+                                         # 0.30), 23.6 / 23.7 -> 22.7 / 23.0 pts/frame, false
+                                         # rows 1.43 -> 1.55 / 1.47 %.  Neutral on synthetic
+                                         # straight-edged squares (0.11 px either way).  The
+                                         # cornerSubPix blur at 1 px too: 0.353 px, but 17.4
+                                         # pts/frame (more rows dropped by the rigid map)
     roi_threshold: float = 0.02          # the target is where the image is brighter than this
                                          # (fraction of full scale) -> detect in its bounding box
     saturation: float = 0.98             # corners with > 25 % glint pixels are dropped:
@@ -233,6 +244,14 @@ class FrontEndConfig:
         """An emission appearance bound (emit_dv_max_px, emit_offset_max_px) [px] at this
         image width: as given up to 1024 px, scaled with the width above."""
         return value_px * _above_1024(width_px)
+
+    def edge_blur(self, width_px: int) -> float:
+        """σ [full-resolution px] of the smoothing the edge-junction fit runs on: the
+        cornerSubPix one (``refine_blur_px`` scaled with the width) unless ``edge_blur_px``
+        is set, which is scaled with the width up to 1024 px only, as the edge windows."""
+        if self.edge_blur_px is None:
+            return self.px(self.refine_blur_px, width_px)
+        return self.px(self.edge_blur_px, min(width_px, 2 * REFERENCE_WIDTH_PX))
 
     def edge_max_shift(self, width_px: int) -> float:
         """How far [full-resolution px] the edge junction may lie from the cornerSubPix

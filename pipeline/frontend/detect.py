@@ -34,6 +34,8 @@ class Corners:
     noise: tuple[float, float] = (0.0, 0.0)   # (a, b) of sigma_n^2 = a + b I (noise_model)
     ref_image: np.ndarray | None = None       # the (H, W) image the corners were refined on
     glint: np.ndarray | None = None           # its glint_mask (H, W) bool, computed once
+    edge_image: np.ndarray | None = None      # the (H, W) image of the edge-junction fit
+                                              # (None: ref_image; FrontEndConfig.edge_blur)
 
     def __len__(self) -> int:
         return len(self.uv)
@@ -295,7 +297,7 @@ def glint_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig) -> np.nd
 
 def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
                    noise: tuple[float, float], max_shift_px: float | None = None,
-                   glint: np.ndarray | None = None
+                   glint: np.ndarray | None = None, edge_gray: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine (N, 2) start pixels to sub-pixel corners at full resolution.
 
@@ -306,6 +308,8 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     sigma (N,) [px] (:func:`corner_sigma_px`).  Used for fresh detections and to re-centre
     tracked points (KLT predictions) on their corner each frame.  ``glint``: the image's
     :func:`glint_mask` if already computed (``Corners.glint``), else computed here.
+    ``edge_gray``: the image the edge junctions are fitted on (``Corners.edge_image``,
+    :func:`edge_image`), default ``gray``.
     """
     H, W = gray.shape
     n = len(uv0)
@@ -330,7 +334,7 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
         shift = cfg.subpix_max_shift_px if max_shift_px is None else max_shift_px
         ok[inside] = moved <= cfg.px(shift, W)
         if cfg.edge_refine:
-            uv[ok] = _refine_edges(gray, uv[ok], cfg)
+            uv[ok] = _refine_edges(gray if edge_gray is None else edge_gray, uv[ok], cfg)
     # Glints: corners of small saturated blobs are not model corners (a saturated face is
     # no glint: its corners are kept, see glint_mask)
     if ok.any():
@@ -379,11 +383,24 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
     g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.px(cfg.refine_blur_px, W))
              if cfg.refine_blur_px > 0 else gray)
     glint = glint_mask(g_ref, cfg)
-    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px, glint)
+    g_edge = edge_image(gray, g_ref, cfg)
+    uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px, glint,
+                                   g_edge)
     # two detections (strongest first) that refined onto one corner: keep the first
     keep = np.flatnonzero(ok)
     if len(keep) > 1:
         D = np.linalg.norm(uv[keep, None, :] - uv[None, keep, :], axis=2)
         dup = np.triu(D < cfg.px(cfg.detect_merge_px, W), 1).any(axis=0)
         keep = keep[~dup]
-    return Corners(uv[keep], sigma[keep], noise, g_ref, glint)
+    return Corners(uv[keep], sigma[keep], noise, g_ref, glint, g_edge)
+
+
+def edge_image(gray: np.ndarray, g_ref: np.ndarray, cfg: FrontEndConfig) -> np.ndarray | None:
+    """The image :func:`edge_junctions` fits on: ``gray`` (H, W) smoothed by
+    ``cfg.edge_blur(W)``, or None (fit on the cornerSubPix image ``g_ref``) where that is
+    the same blur."""
+    W = gray.shape[1]
+    s_edge, s_ref = cfg.edge_blur(W), cfg.px(cfg.refine_blur_px, W)
+    if s_edge == s_ref:
+        return None
+    return cv2.GaussianBlur(gray, (0, 0), s_edge) if s_edge > 0 else gray

@@ -255,8 +255,10 @@ class FrontEnd:
         if fall_l.any() or fall_r.any():
             ul[fall_l], ur[fall_r] = guess_l[fall_l], guess_r[fall_r]
             okl, okr = okl | fall_l, okr | fall_r
-        rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise, glint=cl.glint)
-        rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise, glint=cr.glint)
+        rl, rokl, sl = refine_corners(cl.ref_image, ul, cfg, cl.noise, glint=cl.glint,
+                                      edge_gray=cl.edge_image)
+        rr, rokr, sr = refine_corners(cr.ref_image, ur, cfg, cr.noise, glint=cr.glint,
+                                      edge_gray=cr.edge_image)
         epi = self._epipolar_ok(rl, rr)
         gate = cfg.px(cfg.reid_gate_px, W)
         near = ((~fall_l | (np.linalg.norm(rl - ul, axis=1) <= gate))
