@@ -177,7 +177,9 @@ class BackEndConfig:
         the filters' states follow (``BackEnd._follow_closure``)
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
-        (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`)
+        (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
+        KF's b block with what that drift does to the mass centre's map coordinates
+        (:func:`kf_map_drift_consider_covariance`)
     """
 
     n_rad_s: float
@@ -210,6 +212,8 @@ class StepEstimate:
         (:func:`chain_consider_covariance`) to add to the filter's P when the estimate is
         compared with the truth in Σf,0; None (zero) before a re-established frame (in
         "rigid" mode: of the map frame's drift, ``map_drift_consider``)
+    kf_P_consider : (9, 9) the KF's (:func:`kf_chain_consider_covariance`; in "rigid" mode
+        :func:`kf_map_drift_consider_covariance`), or None
     """
 
     t: float
@@ -272,6 +276,24 @@ def kf_chain_consider_covariance(S: np.ndarray, phi_cov: np.ndarray) -> np.ndarr
     return 0.5 * (P + P.T)
 
 
+def kf_map_drift_consider_covariance(lever_m: np.ndarray, drift_cov: np.ndarray) -> np.ndarray:
+    """(9, 9) KF consider covariance of the map frame's drift δ ~ N(0, drift_cov) [rad²]
+    ("rigid" attitude; ``FeatureFrameTracker.map_drift_cov``), at the converged state.
+
+    The fit holds its points where the cameras see them, so a map turned by δ about the
+    fit's points X̄ (X' = X̄ + exp(−[δ×])(X − X̄)) moves no point in LVLH: ρ and ρ̇ of the
+    mass centre are unchanged, but its map coordinates o_t' ≈ o_t − δ × (o_t − X̄) are
+    off, and with them b = o_r − o_t (eq. 17): δb = δ × (o_t − X̄) = [lever×] δ with
+    lever = X̄ − o_t = r̄ + b (``lever_m``: the lever arm of eq. 17's attitude term, r̄ the
+    mean of the fit's points about o_r, unweighted).  So only the b block, L drift_cov Lᵀ
+    with L = [lever×].  Like :func:`chain_consider_covariance`: reported, never fed back.
+    """
+    L = skew(np.asarray(lever_m, float))
+    P = np.zeros((9, 9))
+    P[6:9, 6:9] = L @ drift_cov @ L.T
+    return 0.5 * (P + P.T)
+
+
 def chain_consider_covariance(x: np.ndarray, chain_cov: np.ndarray) -> np.ndarray:
     """(11, 11) error-state covariance that a frozen frame-chain error δ ~ N(0, chain_cov)
     (FrameDefinition.chain_cov, rad², feat0 axes) gives a state x (12,) that has converged
@@ -329,8 +351,10 @@ class BackEnd:
         self.assumed_com = (None if cfg.assumed_com_feat0_m is None
                             else np.asarray(cfg.assumed_com_feat0_m, float))
         self._att_buffer: list[tuple[float, np.ndarray]] = []
-        # "rigid": the map frame's rotation covariance against Σf,0 at the last fit [rad²]
+        # "rigid": the map frame's rotation covariance against Σf,0 at the last fit [rad²],
+        # and that fit's lever arm r̄ + b̂ of the mass centre about its points [m, tgt axes]
         self._map_drift = np.zeros((3, 3))
+        self._drift_lever = np.zeros(3)
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
         if cfg.com_prior not in ("paper", "extent"):
@@ -476,6 +500,8 @@ class BackEnd:
                 arm = fr.origin_feat0 - self.assumed_com if remapped else r.mean(axis=0)
                 M = kf_chain_residual_jacobian(C, arm + b_hat, remapped)
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
+            if rigid and self.kf is not None:
+                self._drift_lever = r.mean(axis=0) + self.kf.x[6:9]
             ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending); a new
@@ -509,6 +535,8 @@ class BackEnd:
             for name, st in (("ekf", self.ekf), ("ukf", self.ukf)):
                 if st is not None:
                     Pc[name] = chain_consider_covariance(st.x, self._map_drift)
+            if self.kf is not None:
+                Pc["kf"] = kf_map_drift_consider_covariance(self._drift_lever, self._map_drift)
         return StepEstimate(t=t, n_features=len(frame.ids), ekf_P_consider=Pc["ekf"],
                             ukf_P_consider=Pc["ukf"], kf_P_consider=Pc["kf"],
                             frame_k=-1 if m is None else m.frame_k,
@@ -728,4 +756,5 @@ class BackEnd:
 
 __all__ = ["BackEnd", "BackEndConfig", "InitialState", "KFTuning", "RotationTuning",
            "StepEstimate", "NE", "chain_consider_covariance", "kf_chain_consider_covariance",
+           "kf_map_drift_consider_covariance",
            "kf_chain_residual_jacobian", "kf_chain_sensitivity_update"]

@@ -7,8 +7,9 @@ Files (all atomic, via pipeline.io):
                     (and the *_sig_* columns) are the filter's P plus the frame chain's
                     consider covariance (back_end.kf_chain_consider_covariance,
                     chain_consider_covariance): the error of a re-established frame that no
-                    measurement reveals — in "rigid" mode (rendered), the EKF/UKF's is the
-                    map frame's drift instead (FeatureFrameTracker.map_drift_cov)
+                    measurement reveals — in "rigid" mode (rendered), the map frame's drift
+                    instead (FeatureFrameTracker.map_drift_cov; for the KF its share in b,
+                    back_end.kf_map_drift_consider_covariance)
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):

@@ -260,8 +260,9 @@ class EstimationConfig(_Model):
     # "rigid" attitude only: register the points in view to the part of the map unseen for
     # a while and move the recent part onto it — loop closure (estimators/feature_frame.py)
     loop_closure: bool = True
-    # "rigid" attitude only: the EKF/UKF covariance is reported with the map frame's drift
-    # against Σf,0 as a consider term (estimators/feature_frame.py, map_drift_cov)
+    # "rigid" attitude only: the EKF/UKF covariance, and the KF's b block, are reported with
+    # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
+    # map_drift_cov; estimators/back_end.py)
     map_drift_consider: bool = True
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None

@@ -380,6 +380,33 @@ def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper
     assert not build_back_end(quest, None, [], "rendered").cfg.loop_closure
 
 
+def test_kf_map_drift_consider_is_the_mass_centre_seen_from_a_turned_map():
+    """A map turned by δ about its points' centroid X̄ (exact rotation) holds the points
+    where the cameras see them (C' (X' − X̄) = C (X − X̄) with the fit's C' = C exp(−[δ×])ᵀ),
+    so the mass centre's LVLH position is unchanged while its map coordinates, and b =
+    o_r − o_t with them, move: with drift_cov = δ δᵀ the consider term's b block is that
+    move's outer product to first order, and its ρ, ρ̇ blocks are zero."""
+    from estimators.back_end import kf_map_drift_consider_covariance
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.8, 0.8, (8, 3)) + [0.0, -0.9, 0.0]          # points on one side
+    o_t, o_r = np.array([0.05, 0.1, -0.03]), X.mean(axis=0) + [0.0, 0.3, 0.0]
+    Xc = X.mean(axis=0)
+    delta = np.array([3e-5, -2e-5, 4e-5])                              # [rad]
+    E = Rotation.from_rotvec(-delta).as_matrix()                       # exp(−[δ×])
+    C = Rotation.random(random_state=5).as_matrix()
+    X_t, o_t_t = Xc + (X - Xc) @ E.T, Xc + E @ (o_t - Xc)
+    C_t = C @ E.T
+    np.testing.assert_allclose((X_t - Xc) @ C_t.T, (X - Xc) @ C.T, atol=1e-15)
+    np.testing.assert_allclose(C_t @ (o_t_t - Xc), C @ (o_t - Xc), atol=1e-15)
+    b, b_t = o_r - o_t, o_r - o_t_t
+    e = b_t - b
+    lever = (Xc - o_r) + b                                              # r̄ + b
+    P = kf_map_drift_consider_covariance(lever, np.outer(delta, delta))
+    np.testing.assert_allclose(P[6:9, 6:9], np.outer(e, e), atol=1e-4 * np.abs(e).max() ** 2)
+    assert not P[0:6].any() and not P[:, 0:6].any()
+
+
 def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, paper_truth):
     """Rigid mode on a body-fixed cloud seen ~10 points at a time, each for 4 s, a new one
     every 0.4 s, so that the points of Σf,0's frame leave by 4 s and the map turns over
@@ -394,7 +421,7 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
     rig = StereoRig.from_config(paper.camera)
     poses = chaser_poses(paper_truth)
     n_frames, life, every = 151, 4.0, 0.4
-    out = {False: [], True: []}
+    out, kf = {False: [], True: []}, {False: [], True: []}
     for seed in range(5):
         for consider in (False, True):
             rng = np.random.default_rng(seed)
@@ -414,8 +441,13 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
             err = attitude_error(e.ukf.q_tgt_from_eci, q_true)
             sig = np.sqrt(np.diag(rot_covariance(e, "ukf")[:3, :3]))
             out[consider].append((e.ukf.x.copy(), err, sig))
+            kf[consider].append((e.kf.x.copy(), e.kf_P_consider))
     for (x0, _, _), (x1, _, _) in zip(out[False], out[True]):
         assert np.array_equal(x0, x1)                                # the estimate: same
+    for (x0, P0), (x1, P1) in zip(kf[False], kf[True]):
+        assert np.array_equal(x0, x1) and P0 is None                 # the KF's too
+        lam = np.linalg.eigvalsh(P1[6:9, 6:9])          # rank 2: nothing along the lever
+        assert lam[0] > -1e-12 * lam[2] and lam[1] > 0 and not P1[0:6].any()
     rms = np.sqrt(np.mean([o[1] ** 2 for o in out[True]], axis=0))
     for consider, lo, hi in ((False, 5.0, np.inf), (True, 0.6, 3.0)):
         ratio = rms / np.median([o[2] for o in out[consider]], axis=0)
