@@ -225,7 +225,7 @@ class KFConfig(_Model):
     # attitude of the KF's gain with propagated noise (back_end.py module doc): "measured"
     # (eq. 17 as written) or "predicted" (the rotational filter's prediction)
     h_attitude: Literal["measured", "predicted"] = "predicted"
-    h_attitude_rendered: Literal["measured", "predicted"] = "measured"
+    h_attitude_rendered: Literal["measured", "predicted"] = "predicted"
 
 
 class RotationConfig(_Model):

@@ -454,6 +454,15 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
         assert np.all((ratio > lo) & (ratio < hi)), (consider, ratio)
 
 
+def test_kf_gain_attitude_key_reaches_the_back_end_per_mode(paper):
+    """estimation.kf.h_attitude_rendered: the KF's gain takes the UKF's predicted attitude
+    in rendered mode by default (notes section 23), the measured one with the key."""
+    from pipeline.estimation import build_back_end
+    assert build_back_end(paper, None, [], "rendered").cfg.kf_h_attitude == "predicted"
+    off = paper.with_overrides(**{"estimation.kf.h_attitude_rendered": "measured"})
+    assert build_back_end(off, None, [], "rendered").cfg.kf_h_attitude == "measured"
+
+
 def test_map_drift_consider_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper):
     from pipeline.estimation import build_back_end
     assert build_back_end(paper, None, [], "rendered").cfg.map_drift_consider
