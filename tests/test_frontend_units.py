@@ -126,7 +126,6 @@ def test_ransac_rejects_non_rigid_points():
 
 
 def test_stereo_cov_reduces_to_independent_errors_and_grows_laterally_with_correlation():
-
     from pipeline.frontend import FrontEnd
     from pipeline.rig import StereoRig
     from scenes.config import PAPER_SCENARIO, load_scenario
@@ -375,7 +374,6 @@ def test_epipolar_offset_finds_a_biased_right_vertex(rig):
 
 
 def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig):
-
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     rng = np.random.default_rng(3)
@@ -409,7 +407,6 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
     """emit_gate_stated: inside the map's floor (m2_now below emit_gate) but 20 > 16.27
     with the stated covariance alone (the end of a sliding track): held back; with the gate
     off it is emitted, and no fallback fills its place while three others pass."""
-
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
@@ -437,7 +434,6 @@ def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detectio
     """FrontEnd._reidentify with 2000 lost mapped points out of the image and three in it:
     the detection pair at a lost point's predicted pixels gets its id back; a point with two
     detections within two gates, or one predicted within two gates of another, does not."""
-
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.detect import Corners
     fe = FrontEnd(rig.to_json(), replace(FrontEndConfig(), reid_ncc_min=-1.0))
