@@ -194,12 +194,12 @@ def test_width_rules_of_the_appearance_bounds_the_edge_shift_and_blur():
     for w in (512, 1024):
         assert cfg.edge_blur(w) == cfg.px(cfg.refine_blur_px, w)
         g = rng.random((64, w)).astype(np.float32)
-        assert edge_image(g, g, cfg) is None
+        assert edge_image(g, cfg) is None
     assert np.isclose(cfg.edge_blur(2048), 0.5 * cfg.px(cfg.refine_blur_px, 2048))
     g = rng.random((64, 2048)).astype(np.float32)
-    np.testing.assert_array_equal(edge_image(g, g, cfg),
+    np.testing.assert_array_equal(edge_image(g, cfg),
                                   cv2.GaussianBlur(g, (0, 0), cfg.edge_blur(2048)))
-    assert edge_image(g, g, replace(cfg, edge_blur_px=None)) is None
+    assert edge_image(g, replace(cfg, edge_blur_px=None)) is None
 
 
 def test_a_3_mm_step_across_the_view_is_flagged_only_under_the_pixel_scaled_floor():

@@ -245,12 +245,17 @@ class FrontEndConfig:
         image width: as given up to 1024 px, scaled with the width above."""
         return value_px * _above_1024(width_px)
 
+    def refine_blur(self, width_px: int) -> float:
+        """σ [full-resolution px] of the smoothing cornerSubPix runs on (``refine_blur_px``
+        scaled with the width)."""
+        return self.px(self.refine_blur_px, width_px)
+
     def edge_blur(self, width_px: int) -> float:
         """σ [full-resolution px] of the smoothing the edge-junction fit runs on: the
-        cornerSubPix one (``refine_blur_px`` scaled with the width) unless ``edge_blur_px``
-        is set, which is scaled with the width up to 1024 px only, as the edge windows."""
+        cornerSubPix one (:meth:`refine_blur`) unless ``edge_blur_px`` is set, which is
+        scaled with the width up to 1024 px only, as the edge windows."""
         if self.edge_blur_px is None:
-            return self.px(self.refine_blur_px, width_px)
+            return self.refine_blur(width_px)
         return self.px(self.edge_blur_px, min(width_px, 2 * REFERENCE_WIDTH_PX))
 
     def edge_max_shift(self, width_px: int) -> float:

@@ -380,10 +380,10 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
         return Corners(np.zeros((0, 2)), np.zeros(0), noise, gray)
     # small pixel i covers full pixels i*s .. i*s+s-1: its centre is i*s + (s-1)/2
     uv0 = pts.reshape(-1, 2).astype(np.float64) * s + (s - 1) / 2.0 + [x0, y0]
-    g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.px(cfg.refine_blur_px, W))
+    g_ref = (cv2.GaussianBlur(gray, (0, 0), cfg.refine_blur(W))
              if cfg.refine_blur_px > 0 else gray)
     glint = glint_mask(g_ref, cfg)
-    g_edge = edge_image(gray, g_ref, cfg)
+    g_edge = edge_image(gray, cfg)
     uv, ok, sigma = refine_corners(g_ref, uv0, cfg, noise, cfg.detect_max_shift_px, glint,
                                    g_edge)
     # two detections (strongest first) that refined onto one corner: keep the first
@@ -395,12 +395,12 @@ def detect_corners(gray: np.ndarray, cfg: FrontEndConfig,
     return Corners(uv[keep], sigma[keep], noise, g_ref, glint, g_edge)
 
 
-def edge_image(gray: np.ndarray, g_ref: np.ndarray, cfg: FrontEndConfig) -> np.ndarray | None:
+def edge_image(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray | None:
     """The image :func:`edge_junctions` fits on: ``gray`` (H, W) smoothed by
-    ``cfg.edge_blur(W)``, or None (fit on the cornerSubPix image ``g_ref``) where that is
-    the same blur."""
+    ``cfg.edge_blur(W)``, or None (fit on the cornerSubPix image) where that is the same
+    blur."""
     W = gray.shape[1]
-    s_edge, s_ref = cfg.edge_blur(W), cfg.px(cfg.refine_blur_px, W)
-    if s_edge == s_ref:
+    s_edge = cfg.edge_blur(W)
+    if s_edge == cfg.refine_blur(W):
         return None
     return cv2.GaussianBlur(gray, (0, 0), s_edge) if s_edge > 0 else gray
