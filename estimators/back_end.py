@@ -89,11 +89,19 @@ from estimators.translational import KFState, TranslationalKF, measurement_matri
 
 @dataclass(frozen=True)
 class KFTuning:
-    """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²]."""
+    """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²].
+
+    Q_translation_diag: Q1's ρ, ρ̇ entries in its place (b keeps Q_diag); None: Q_diag."""
 
     P0_diag: float = 1e-2
     Q_diag: float = 1e-8
     R_diag_m2: float = 4e-4
+    Q_translation_diag: float | None = None
+
+    def Q1(self) -> np.ndarray:
+        """(9, 9) Q1 = ηηᵀ of eq. (21) on [ρ, ρ̇, b]."""
+        q_t = self.Q_diag if self.Q_translation_diag is None else self.Q_translation_diag
+        return np.diag(np.r_[[q_t] * 6, [self.Q_diag] * 3])
 
 
 @dataclass(frozen=True)
@@ -335,7 +343,7 @@ class BackEnd:
                                            reidentify=cfg.reidentify,
                                            remap_after_reframe=cfg.remap_after_reframe)
         k = cfg.kf
-        self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q_diag * np.eye(9), k.R_diag_m2 * np.eye(3))
+        self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q1(), k.R_diag_m2 * np.eye(3))
         r = cfg.rotation
         self.P0_rot, Q_rot, self.R_rot = r.matrices(cfg.noise_mode)
         self.ekf_filter = RotationalEKF(Q_rot, self.R_rot, substeps=r.substeps)

@@ -216,6 +216,9 @@ class KFConfig(_Model):
     # synthetic mode with propagated noise: Q1 in its place (None: Q_diag); rendered mode
     # keeps Q_diag (docs/estimation-notes.md §12)
     Q_diag_propagated: NonNegFloat | None = None
+    # rendered mode: Q1's ρ, ρ̇ entries in Q_diag's place, b keeps Q_diag (None: Q_diag;
+    # docs/estimation-notes.md §24)
+    Q_translation_rendered: NonNegFloat | None = None
     R_diag_m2: PosFloat
     position_err0_mm: Vec3
     velocity_err0_mm_s: Vec3

@@ -470,3 +470,20 @@ def test_map_drift_consider_key_reaches_the_back_end_in_rendered_rigid_mode_only
     assert not build_back_end(off, None, [], "rendered").cfg.map_drift_consider
     quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
     assert not build_back_end(quest, None, [], "rendered").cfg.map_drift_consider
+
+
+def test_rendered_translation_process_noise_key_sets_rho_and_rate_entries_only(paper,
+                                                                              paper_truth):
+    """estimation.kf.Q_translation_rendered: Q1's ρ, ρ̇ entries in rendered mode (b keeps
+    Q_diag); synthetic mode and an unset key keep Q_diag on all nine (notes section 24)."""
+    from pipeline.estimation import build_back_end
+    q_b = paper.estimation.kf.Q_diag
+    off = paper.with_overrides(**{"estimation.kf.Q_translation_rendered": None})
+    assert np.array_equal(build_back_end(off, None, [], "rendered").kf_filter.Q_proc,
+                          q_b * np.eye(9))
+    on = paper.with_overrides(**{"estimation.kf.Q_translation_rendered": 3e-6})
+    Q = build_back_end(on, None, [], "rendered").kf_filter.Q_proc
+    assert np.array_equal(Q, np.diag([3e-6] * 6 + [q_b] * 3))
+    frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
+    syn = build_back_end(on, paper_truth, frames, "synthetic")
+    assert np.array_equal(syn.kf_filter.Q_proc, q_b * np.eye(9))
