@@ -214,7 +214,7 @@ class KFConfig(_Model):
     P0_diag: PosFloat
     Q_diag: NonNegFloat
     # synthetic mode with propagated noise: Q1 in its place (None: Q_diag); rendered mode
-    # keeps Q_diag (docs/estimation-notes.md §12)
+    # keeps Q_diag, or Q_translation_rendered below (docs/estimation-notes.md §12)
     Q_diag_propagated: NonNegFloat | None = None
     # rendered mode: Q1's ρ, ρ̇ entries in Q_diag's place, b keeps Q_diag (None: Q_diag;
     # docs/estimation-notes.md §24)
