@@ -49,6 +49,12 @@ KF gain, ``kf_h_attitude`` (propagated mode; paper mode keeps eq. 17 as written)
       rotational filters run (the first frame; rendered start-up) the gain falls back to the
       measured attitude.
 
+KF measurement bias (rendered mode, ``KFTuning.z_bias_sigma_m``): z carries a slowly varying
+error of a few millimetres (the map's generations disagree as the view changes) that R_kf
+takes for white; the KF carries it as a Gauss–Markov bias β (estimators/translational.py),
+so ρ̇ is not bent to follow it.  A bridge predicts z as H x̂ + β̂; a loop closure turns the
+cross-covariance P_xβ with x.  x̂, P stay the nine states (estimates.csv, covariances.npz).
+
 The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
 run on δθ, so their attitude blocks of P0, Q and R are multiplied by 4 (equivalent).
 
@@ -71,7 +77,7 @@ Mass-centre prior, ``com_prior`` (rendered mode; the paper's P1,0 needs a known 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -91,12 +97,16 @@ from estimators.translational import KFState, TranslationalKF, measurement_matri
 class KFTuning:
     """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²].
 
-    Q_translation_diag: Q1's ρ, ρ̇ entries in its place (b keeps Q_diag); None: Q_diag."""
+    Q_translation_diag: Q1's ρ, ρ̇ entries in its place (b keeps Q_diag); None: Q_diag.
+    z_bias_sigma_m [m], z_bias_tau_s [s]: the Gauss–Markov bias of z the KF carries
+    (estimators/translational.py; σ = 0: none)."""
 
     P0_diag: float = 1e-2
     Q_diag: float = 1e-8
     R_diag_m2: float = 4e-4
     Q_translation_diag: float | None = None
+    z_bias_sigma_m: float = 0.0
+    z_bias_tau_s: float = 20.0
 
     def Q1(self) -> np.ndarray:
         """(9, 9) Q1 = ηηᵀ of eq. (21) on [ρ, ρ̇, b]."""
@@ -343,7 +353,9 @@ class BackEnd:
                                            reidentify=cfg.reidentify,
                                            remap_after_reframe=cfg.remap_after_reframe)
         k = cfg.kf
-        self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q1(), k.R_diag_m2 * np.eye(3))
+        self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q1(), k.R_diag_m2 * np.eye(3),
+                                         bias_sigma_m=k.z_bias_sigma_m,
+                                         bias_tau_s=k.z_bias_tau_s)
         r = cfg.rotation
         self.P0_rot, Q_rot, self.R_rot = r.matrices(cfg.noise_mode)
         self.ekf_filter = RotationalEKF(Q_rot, self.R_rot, substeps=r.substeps)
@@ -597,7 +609,8 @@ class BackEnd:
             P = T @ self.kf.P @ T.T
             L = skew(o_r - self.kf.x[6:9] - lc.centroid)       # o_t about the matched points
             P[6:9, 6:9] += lc.cov_t + L @ lc.cov_theta @ L.T
-            self.kf = KFState(t=self.kf.t, x=x, P=0.5 * (P + P.T))
+            P_xbeta = None if self.kf.P_xbeta is None else T @ self.kf.P_xbeta
+            self.kf = replace(self.kf, x=x, P=0.5 * (P + P.T), P_xbeta=P_xbeta)
             if self._kf_S is not None:
                 self._kf_S = T @ self._kf_S
         if o_r is not None:
@@ -626,6 +639,8 @@ class BackEnd:
         C = R_lvlh_from_cam @ R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt)  # Ĉ, eq. 14
         x = self.kf.x
         z_hat = x[0:3] - C @ x[6:9]                                       # H x̂, eq. (17)
+        if self.kf.beta is not None:
+            z_hat = z_hat + self.kf.beta                                  # + the bias β̂
         rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)
         X = self.assumed_com + (z_hat + rho_i) @ C                        # o_r + Ĉᵀ(ẑ + ρ_i)
         self.tracker.bridge(frame.ids, X, frame.t, self._map_drift + ref.P[0:3, 0:3])
@@ -680,7 +695,7 @@ class BackEnd:
                 J = np.vstack([C, np.zeros((3, 3)), np.eye(3)])            # δρ0 = C δb0 + n
                 P0[6:, 6:] = 0.0
                 P0 = P0 + J @ self.P_bb @ J.T
-            self.kf = KFState(t=t, x=x0, P=P0)
+            self.kf = self.kf_filter.start(t, x0, P0)
             self._kf_S = np.zeros((9, 6))
         kf = self.kf
         out = self._guarded("kf", t, lambda: self.kf_filter.update(

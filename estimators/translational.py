@@ -15,6 +15,13 @@ the per-step matrix instead lets ρ̇ random-walk by ~5 mm/s over 300 s, which s
 slow signal that separates b from ρ (final mass-centre error 30/34/48 mm instead of
 10/10/15 mm on the paper scenario, seed 2014).
 Measurement (eq. 17): z = mean_i(C_t^o r_i − ρ_i) = ρ − C_t^o b + ε, H = [I, 0, −C_t^o].
+Measurement bias (optional, rendered mode): z = H x + β + ε with β (3,) [m, LVLH] a
+first-order Gauss–Markov process, β_{k+1} = f β_k + u_k, f = exp(−T/τ), Var u_k = (1 − f²) σ²
+(stationary variance σ², correlation time τ).  The filter then carries β as three more states
+(kept in KFState.beta / P_xbeta / P_beta, so x and P stay the nine states of eq. 19): the
+rendered front end's z has a slowly varying error of a few millimetres (the map's generations
+disagree as the view changes, docs/estimation-notes.md §24) that, taken for white noise, the
+CW dynamics turn into ρ̇ and an overconfident ρ.
 NEES against truth (evaluator): e = x_true − x̂ with b_true = target.com_offset_b in tgt
 axes; NEES = eᵀ P⁻¹ e (χ², 9 dof), P = covariances.npz["P_kf"].
 """
@@ -56,28 +63,49 @@ def measurement_matrix(R_lvlh_from_tgt: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class KFState:
-    """x (9,) = [ρ, ρ̇, b] (module docstring); P (9, 9); t [s]."""
+    """x (9,) = [ρ, ρ̇, b] (module docstring); P (9, 9); t [s].
+
+    With a measurement bias (module docstring): beta (3,) [m] its estimate, P_xbeta (9, 3)
+    its cross-covariance with x, P_beta (3, 3) its covariance; all None without one."""
 
     t: float
     x: np.ndarray
     P: np.ndarray
+    beta: np.ndarray | None = None
+    P_xbeta: np.ndarray | None = None
+    P_beta: np.ndarray | None = None
 
 
 class TranslationalKF:
     """Linear KF of section 4.3.  ``predict``/``update`` return new states.
 
     n : orbit mean motion [rad/s]; Q_proc : (9, 9) ηηᵀ of eq. (21) (the paper's Q1);
-    R_meas : (3, 3) R1 [m²]
+    R_meas : (3, 3) R1 [m²]; bias_sigma_m [m], bias_tau_s [s] : the measurement bias's
+    stationary σ and correlation time (module docstring); σ = 0: no bias states.
     """
 
     name = "kf"
 
-    def __init__(self, n: float, Q_proc: np.ndarray, R_meas: np.ndarray):
+    def __init__(self, n: float, Q_proc: np.ndarray, R_meas: np.ndarray,
+                 bias_sigma_m: float = 0.0, bias_tau_s: float = np.inf):
+        if bias_sigma_m < 0.0 or not bias_tau_s > 0.0:
+            raise ValueError(f"measurement bias needs σ ≥ 0 and τ > 0, got σ = "
+                             f"{bias_sigma_m} m, τ = {bias_tau_s} s")
         self.n = float(n)
         self.A = cw_matrix(self.n)
         self.Q_proc = np.asarray(Q_proc, float)
         self.R_meas = np.asarray(R_meas, float)
+        self.bias_sigma_m = float(bias_sigma_m)
+        self.bias_tau_s = float(bias_tau_s)
         self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def start(self, t: float, x: np.ndarray, P: np.ndarray) -> KFState:
+        """The state at t from x (9,), P (9, 9); the bias, if carried, starts at its
+        stationary distribution (mean 0, σ² I), uncorrelated with x."""
+        if self.bias_sigma_m == 0.0:
+            return KFState(t=t, x=x, P=P)
+        return KFState(t=t, x=x, P=P, beta=np.zeros(3), P_xbeta=np.zeros((9, 3)),
+                       P_beta=self.bias_sigma_m**2 * np.eye(3))
 
     def discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Φ₁ and Q₁ₖ of eq. (21) for step dt [s]."""
@@ -91,7 +119,12 @@ class TranslationalKF:
     def predict(self, s: KFState, dt: float) -> KFState:
         Phi, Q = self.discretise(dt)                                        # eq. (24)
         P = check_pd(Phi @ s.P @ Phi.T + Q, f"kf predict t={s.t + dt:.3f}s")
-        return KFState(t=s.t + dt, x=Phi @ s.x, P=P)
+        if s.beta is None:
+            return KFState(t=s.t + dt, x=Phi @ s.x, P=P)
+        f = np.exp(-dt / self.bias_tau_s)                         # Gauss–Markov, exact
+        P_beta = f * f * s.P_beta + (1.0 - f * f) * self.bias_sigma_m**2 * np.eye(3)
+        return KFState(t=s.t + dt, x=Phi @ s.x, P=P, beta=f * s.beta,
+                       P_xbeta=f * Phi @ s.P_xbeta, P_beta=0.5 * (P_beta + P_beta.T))
 
     def update(self, s: KFState, z: np.ndarray, R_lvlh_from_tgt: np.ndarray,
                R_meas: np.ndarray | None = None,
@@ -105,5 +138,14 @@ class TranslationalKF:
         H = measurement_matrix(R_lvlh_from_tgt)
         H_gain = H if R_lvlh_from_tgt_gain is None else measurement_matrix(R_lvlh_from_tgt_gain)
         R = self.R_meas if R_meas is None else R_meas
-        dx, P, inn = linear_update(s.P, H_gain, R, z - H @ s.x, f"kf update t={s.t:.3f}s")
-        return KFState(t=s.t, x=s.x + dx, P=P), inn
+        where = f"kf update t={s.t:.3f}s"
+        if s.beta is None:
+            dx, P, inn = linear_update(s.P, H_gain, R, z - H @ s.x, where)
+            return KFState(t=s.t, x=s.x + dx, P=P), inn
+        # the twelve states [x, β]: z = [H, I] [x; β] + ε
+        Pa = np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]])
+        dx, Pa, inn = linear_update(Pa, np.hstack([H_gain, np.eye(3)]), R,
+                                    z - H @ s.x - s.beta, where)
+        inn = Innovation(y=inn.y, S=inn.S, nis=inn.nis, K=inn.K[:9])
+        return KFState(t=s.t, x=s.x + dx[:9], P=Pa[:9, :9], beta=s.beta + dx[9:],
+                       P_xbeta=Pa[:9, 9:], P_beta=Pa[9:, 9:]), inn

@@ -179,9 +179,11 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     Q_kf = est.kf.Q_diag
     if mode == "synthetic" and noise == "propagated" and est.kf.Q_diag_propagated is not None:
         Q_kf = est.kf.Q_diag_propagated
-    Q_t = est.kf.Q_translation_rendered if mode == "rendered" else None
+    rendered = mode == "rendered"
     kf = KFTuning(P0_diag=est.kf.P0_diag, Q_diag=Q_kf, R_diag_m2=est.kf.R_diag_m2,
-                  Q_translation_diag=Q_t)
+                  Q_translation_diag=est.kf.Q_translation_rendered if rendered else None,
+                  z_bias_sigma_m=1e-3 * est.kf.z_bias_rendered_mm if rendered else 0.0,
+                  z_bias_tau_s=est.kf.z_bias_tau_rendered_s)
     init_ids = reframe_ids = assumed = s0 = None
     # rendered mode: b prior from the extent of the mapped points (BackEnd module doc);
     # synthetic mode keeps the paper's P1,0.

@@ -219,6 +219,10 @@ class KFConfig(_Model):
     # rendered mode: Q1's ρ, ρ̇ entries in Q_diag's place, b keeps Q_diag (None: Q_diag;
     # docs/estimation-notes.md §24)
     Q_translation_rendered: NonNegFloat | None = None
+    # rendered mode: the KF carries a Gauss–Markov bias of eq. (17)'s z, σ [mm] and
+    # correlation time [s] (estimators/translational.py; 0 mm: none; notes §24)
+    z_bias_rendered_mm: NonNegFloat = 5.0
+    z_bias_tau_rendered_s: PosFloat = 20.0
     R_diag_m2: PosFloat
     position_err0_mm: Vec3
     velocity_err0_mm_s: Vec3

@@ -487,3 +487,15 @@ def test_rendered_translation_process_noise_key_sets_rho_and_rate_entries_only(p
     frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
     syn = build_back_end(on, paper_truth, frames, "synthetic")
     assert np.array_equal(syn.kf_filter.Q_proc, q_b * np.eye(9))
+
+
+def test_measurement_bias_keys_reach_the_rendered_kf_only(paper, paper_truth):
+    """estimation.kf.z_bias_rendered_mm / z_bias_tau_rendered_s: the rendered KF carries
+    the Gauss–Markov bias of z (notes section 24); 0 mm, and synthetic mode, carry none."""
+    from pipeline.estimation import build_back_end
+    kf = build_back_end(paper, None, [], "rendered").kf_filter
+    assert (kf.bias_sigma_m, kf.bias_tau_s) == (0.005, 20.0)
+    off = paper.with_overrides(**{"estimation.kf.z_bias_rendered_mm": 0.0})
+    assert build_back_end(off, None, [], "rendered").kf_filter.bias_sigma_m == 0.0
+    frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
+    assert build_back_end(paper, paper_truth, frames, "synthetic").kf_filter.bias_sigma_m == 0.0

@@ -59,3 +59,76 @@ def test_kf_estimates_mass_centre_offset_of_a_tumbling_target():
     assert err_mm[6:].max() < 10.0                          # b [mm]
     assert err_mm[:3].max() < 10.0                          # ρ [mm]
     assert 2.7 < np.mean(nis[200:]) < 3.3                   # χ²(3) mean, 1000 samples
+
+
+def _tumbling_C(t: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+    w1, w2 = np.array([0.3, 0.5, 0.8]), np.array([0.6, -0.1, 0.2])
+    return (Rotation.from_rotvec(w1 / np.linalg.norm(w1) * 0.11 * t)
+            * Rotation.from_rotvec(w2 * np.sin(0.05 * t))).as_matrix()
+
+
+def test_measurement_bias_states_leave_the_filter_alone_when_zero_and_stay_stationary():
+    """σ = 0: no bias states, the plain filter.  σ > 0: a tiny σ gives the plain filter's
+    update to first order, and prediction alone keeps the bias at its stationary σ² I with
+    the exact Gauss–Markov decay exp(−T/τ) of the estimate and the cross-covariance."""
+    plain = TranslationalKF(N_RAD_S, 1e-8 * np.eye(9), 1e-4 * np.eye(3))
+    assert plain.start(0.0, np.zeros(9), np.eye(9)).beta is None
+    tiny = TranslationalKF(N_RAD_S, 1e-8 * np.eye(9), 1e-4 * np.eye(3),
+                           bias_sigma_m=1e-9, bias_tau_s=5.0)
+    x0, P0 = np.r_[0.0, -9.9, 0.0, 0, 0, 0, 0.1, 0.2, 0.3], 1e-2 * np.eye(9)
+    a, b = plain.start(0.0, x0, P0), tiny.start(0.0, x0, P0)
+    z = np.array([0.05, -9.7, 0.1])
+    for k in range(20):
+        C = _tumbling_C(0.1 * (k + 1))
+        a, _ = plain.update(plain.predict(a, 0.1), z, C)
+        b, _ = tiny.update(tiny.predict(b, 0.1), z, C)
+    np.testing.assert_allclose(b.x, a.x, atol=1e-9)
+    np.testing.assert_allclose(b.P, a.P, atol=1e-12)
+    gm = TranslationalKF(N_RAD_S, 1e-8 * np.eye(9), 1e-4 * np.eye(3),
+                         bias_sigma_m=0.005, bias_tau_s=5.0)
+    s = gm.start(0.0, x0, P0)
+    s, _ = gm.update(s, z, _tumbling_C(0.0))
+    s1 = gm.predict(s, 0.1)
+    f = np.exp(-0.1 / 5.0)
+    np.testing.assert_allclose(s1.beta, f * s.beta, rtol=1e-12)
+    np.testing.assert_allclose(s1.P_xbeta, f * gm.discretise(0.1)[0] @ s.P_xbeta, rtol=1e-12)
+    for _ in range(2000):                                    # 200 s = 40 τ
+        s1 = gm.predict(s1, 0.1)
+    np.testing.assert_allclose(s1.P_beta, 0.005**2 * np.eye(3), rtol=1e-6)
+
+
+def test_measurement_bias_states_make_rho_consistent_under_a_slowly_varying_error():
+    """z = H x + β + ε with β a Gauss–Markov process (σ 5 mm, τ 5 s) and white ε of 2 mm:
+    the filter that carries β reports ρ's covariance right (mean NEES, 3 dof, over 20 runs
+    inside the χ² band), the filter that takes the error for white claims far too much."""
+    from scipy.stats import chi2
+    dt, n_steps, n_runs, sig, tau = 0.1, 600, 20, 0.005, 5.0
+    f = np.exp(-dt / tau)
+    Phi_true = cw_closed_form(N_RAD_S, dt)
+    R = 0.002**2 * np.eye(3)
+    nees = {0.0: [], sig: []}
+    for run in range(n_runs):
+        rng = np.random.default_rng(100 + run)
+        x_true = np.r_[0.0, -9.94, 0.0, 0.0, 0.0, 0.0, -0.1, 0.2, -0.3]
+        P0 = np.diag([0.1] * 3 + [0.01] * 3 + [0.1] * 3)
+        x0 = x_true + rng.multivariate_normal(np.zeros(9), P0)
+        beta = rng.normal(0.0, sig, 3)
+        filters = {s: TranslationalKF(N_RAD_S, 1e-10 * np.eye(9), R, bias_sigma_m=s,
+                                      bias_tau_s=tau) for s in nees}
+        states = {s: filters[s].start(0.0, x0.copy(), P0) for s in nees}
+        for k in range(n_steps):
+            t = (k + 1) * dt
+            x_true[:6] = Phi_true @ x_true[:6]
+            beta = f * beta + rng.normal(0.0, sig * np.sqrt(1 - f * f), 3)
+            C = _tumbling_C(t)
+            z = measurement_matrix(C) @ x_true + beta + rng.multivariate_normal(np.zeros(3), R)
+            for s, kf in filters.items():
+                st, _ = kf.update(kf.predict(states[s], dt), z, C)
+                states[s] = st
+        for s, st in states.items():
+            e = st.x[:3] - x_true[:3]
+            nees[s].append(e @ np.linalg.solve(st.P[:3, :3], e))
+    lo, hi = chi2.ppf([0.005, 0.995], 3 * n_runs) / n_runs
+    assert lo < np.mean(nees[sig]) < hi, nees[sig]
+    assert np.mean(nees[0.0]) > 5 * hi, nees[0.0]
