@@ -53,7 +53,8 @@ KF measurement bias (rendered mode, ``KFTuning.z_bias_sigma_m``): z carries a sl
 error of a few millimetres (the map's generations disagree as the view changes) that R_kf
 takes for white; the KF carries it as a Gauss–Markov bias β (estimators/translational.py),
 so ρ̇ is not bent to follow it.  A bridge predicts z as H x̂ + β̂; a loop closure turns the
-cross-covariance P_xβ with x.  x̂, P stay the nine states (estimates.csv, covariances.npz).
+cross-covariance P_xβ with x.  x̂, P stay the nine states (estimates.csv, covariances.npz);
+the frame chain's sensitivity S (TRIAD/QUEST re-framing) is carried for x alone.
 
 The paper's rotational matrices are on the quaternion vector part δq13 ≈ δθ/2; the filters
 run on δθ, so their attitude blocks of P0, Q and R are multiplied by 4 (equivalent).
