@@ -28,7 +28,7 @@ axes; NEES = eᵀ P⁻¹ e (χ², 9 dof), P = covariances.npz["P_kf"].
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -124,7 +124,7 @@ class TranslationalKF:
         f = np.exp(-dt / self.bias_tau_s)                         # Gauss–Markov, exact
         P_beta = f * f * s.P_beta + (1.0 - f * f) * self.bias_sigma_m**2 * np.eye(3)
         return KFState(t=s.t + dt, x=Phi @ s.x, P=P, beta=f * s.beta,
-                       P_xbeta=f * Phi @ s.P_xbeta, P_beta=0.5 * (P_beta + P_beta.T))
+                       P_xbeta=f * Phi @ s.P_xbeta, P_beta=P_beta)
 
     def update(self, s: KFState, z: np.ndarray, R_lvlh_from_tgt: np.ndarray,
                R_meas: np.ndarray | None = None,
@@ -146,6 +146,5 @@ class TranslationalKF:
         Pa = np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]])
         dx, Pa, inn = linear_update(Pa, np.hstack([H_gain, np.eye(3)]), R,
                                     z - H @ s.x - s.beta, where)
-        inn = Innovation(y=inn.y, S=inn.S, nis=inn.nis, K=inn.K[:9])
         return KFState(t=s.t, x=s.x + dx[:9], P=Pa[:9, :9], beta=s.beta + dx[9:],
-                       P_xbeta=Pa[:9, 9:], P_beta=Pa[9:, 9:]), inn
+                       P_xbeta=Pa[:9, 9:], P_beta=Pa[9:, 9:]), replace(inn, K=inn.K[:9])

@@ -2,6 +2,7 @@
 
 import numpy as np
 from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
 
 from estimators.translational import (KFState, TranslationalKF, cw_closed_form, cw_matrix,
                                       measurement_matrix)
@@ -34,6 +35,13 @@ def test_cw_free_drift_matches_paper_truth(paper_truth):
     assert np.abs(x300[:3] - tr.rho_lvlh[-1]).max() < 1e-4
 
 
+def _tumbling_C(t: float) -> np.ndarray:
+    """C_t^o of a target spinning at 0.11 rad/s with a slow nutation."""
+    w1, w2 = np.array([0.3, 0.5, 0.8]), np.array([0.6, -0.1, 0.2])
+    return (Rotation.from_rotvec(w1 / np.linalg.norm(w1) * 0.11 * t)
+            * Rotation.from_rotvec(w2 * np.sin(0.05 * t))).as_matrix()
+
+
 def test_kf_estimates_mass_centre_offset_of_a_tumbling_target():
     rng = np.random.default_rng(11)
     dt, T = 0.1, 120.0
@@ -41,16 +49,12 @@ def test_kf_estimates_mass_centre_offset_of_a_tumbling_target():
     x_true = np.r_[0.0, -9.94, 0.0, 0.0, 0.0, 0.0, -0.1, 0.2, -0.3]
     s = KFState(t=0.0, x=x_true + np.r_[[0.3] * 3, [0.05] * 3, 0.1, -0.2, 0.3],
                 P=np.diag([0.1] * 3 + [0.01] * 3 + [0.1] * 3))
-    w1, w2 = np.array([0.3, 0.5, 0.8]), np.array([0.6, -0.1, 0.2])
     Phi_true = cw_closed_form(N_RAD_S, dt)
     nis = []
     for k in range(int(T / dt)):
         t = (k + 1) * dt
         x_true[:6] = Phi_true @ x_true[:6]
-        th = 0.11 * t
-        from scipy.spatial.transform import Rotation
-        C = (Rotation.from_rotvec(w1 / np.linalg.norm(w1) * th)
-             * Rotation.from_rotvec(w2 * np.sin(0.05 * t))).as_matrix()
+        C = _tumbling_C(t)
         z = measurement_matrix(C) @ x_true + rng.normal(0.0, 0.02, 3)
         s = kf.predict(s, dt)
         s, inn = kf.update(s, z, C)
@@ -59,13 +63,6 @@ def test_kf_estimates_mass_centre_offset_of_a_tumbling_target():
     assert err_mm[6:].max() < 10.0                          # b [mm]
     assert err_mm[:3].max() < 10.0                          # ρ [mm]
     assert 2.7 < np.mean(nis[200:]) < 3.3                   # χ²(3) mean, 1000 samples
-
-
-def _tumbling_C(t: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-    w1, w2 = np.array([0.3, 0.5, 0.8]), np.array([0.6, -0.1, 0.2])
-    return (Rotation.from_rotvec(w1 / np.linalg.norm(w1) * 0.11 * t)
-            * Rotation.from_rotvec(w2 * np.sin(0.05 * t))).as_matrix()
 
 
 def test_measurement_bias_states_leave_the_filter_alone_when_zero_and_stay_stationary():
