@@ -194,6 +194,10 @@ class BackEndConfig:
     loop_closure : attitude method "rigid" only: register the points in view to the old
         part of the map and move the recent part onto it (``FeatureFrameTracker.close_loop``);
         the filters' states follow (``BackEnd._follow_closure``)
+    map_adjust : with ``loop_closure``: a registration joins its pairs of old and young ids
+        and the whole map, keyframe poses and points, is adjusted
+        (``FeatureFrameTracker._join_and_adjust``, :mod:`estimators.map_adjust`) instead of
+        moving the recent part a share of the way
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
@@ -219,6 +223,7 @@ class BackEndConfig:
     reidentify: bool = False
     remap_after_reframe: bool = True
     loop_closure: bool = False
+    map_adjust: bool = False
     map_drift_consider: bool = False
 
 
@@ -352,7 +357,8 @@ class BackEnd:
         self.tracker = FeatureFrameTracker(cfg.initial_frame_ids, cfg.reframe_ids,
                                            method=cfg.attitude_method,
                                            reidentify=cfg.reidentify,
-                                           remap_after_reframe=cfg.remap_after_reframe)
+                                           remap_after_reframe=cfg.remap_after_reframe,
+                                           map_adjust=cfg.loop_closure and cfg.map_adjust)
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q1(), k.R_diag_m2 * np.eye(3),
                                          bias_sigma_m=k.z_bias_sigma_m,

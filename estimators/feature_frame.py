@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from estimators.attitude import quest, quest_weights, triad
+from estimators.map_adjust import Adjustment, Keyframe, bundle_adjust
 from estimators.rotations import (dcm_from_quat, quat_from_dcm, quat_from_rotvec,
                                   rotvec_from_quat, skew)
 from estimators.stereo_frame import StereoFrame
@@ -75,6 +76,16 @@ CLOSURE_MAX_DEG = 5.0
 CLOSURE_RIVAL = 3
 CLOSURE_MIN_MOVE_M = 0.01
 CLOSURE_GAIN = 0.3
+# Map adjustment (``map_adjust``, :mod:`estimators.map_adjust`): every ADJUST_KEYFRAME_EVERY-th
+# mapped frame is kept as a keyframe; an accepted registration (of any size: no
+# CLOSURE_MIN_MOVE_M) joins its pairs and the whole map is adjusted (ADJUST_ITERATIONS
+# Gauss-Newton steps, observation floor ADJUST_FLOOR_M, Huber threshold RIGID_GATE).  The drift of a point after
+# an adjustment is the rotation covariance of the keyframe nearest its last sample, of
+# ADJUST_COV_KEYFRAMES keyframes spread over the record.  Values: notes §25.
+ADJUST_KEYFRAME_EVERY = 3
+ADJUST_ITERATIONS = 10
+ADJUST_FLOOR_M = 0.003
+ADJUST_COV_KEYFRAMES = 60
 
 
 def _kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
@@ -101,12 +112,14 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator
+def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator,
+              min_move_m: float = CLOSURE_MIN_MOVE_M
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The RANSAC registration of :meth:`FeatureFrameTracker.close_loop`: young points
     Y (N, 3) onto old points O (M, 3) [m].  Returns (R, t, inlier mask (N,), the old index
     of every young point's nearest neighbour (N,)) of the accepted fit, or None when a test
-    of the module constants refuses it."""
+    of the module constants refuses it (``min_move_m``: the smallest correction, RMS over Y,
+    worth applying)."""
     tree = cKDTree(O)
     cand = tree.query_ball_point(Y, CLOSURE_SEARCH_M)
     pool = [k for k, c in enumerate(cand) if c]
@@ -157,7 +170,7 @@ def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator
     if _angle_deg(R) > CLOSURE_MAX_DEG:
         return None
     moved_rms = float(np.sqrt(np.mean(np.sum((Y @ R.T + tv - Y) ** 2, axis=1))))
-    if moved_rms < CLOSURE_MIN_MOVE_M:
+    if moved_rms < min_move_m:
         return None
     # a rival: a trial with nearly as many inliers that puts the young points elsewhere
     # (> tol RMS from the accepted fit) on mostly other pairs — repeated structure,
@@ -187,6 +200,7 @@ class _Mapped:
     m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     restart: bool = False      # the next sample starts the average again (_restart_map)
     t_last: float = -np.inf    # time of the last sample [s]
+    t_first: float = np.inf    # time of the first sample [s] (of the oldest joined generation)
     # covariance [rad², feat0 axes] of the rotation, against Σf,0, of the map frame the point
     # was first mapped in ("rigid": FeatureFrameTracker.map_drift_cov); 0 in Σf,0's frame
     drift: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
@@ -196,8 +210,10 @@ class _Mapped:
         self.t_last = float(t)
         if self.restart:
             self.n, self.mean, self.m2, self.restart = 0, np.zeros(3), np.zeros((3, 3)), False
-        if self.n == 0 and drift is not None:
-            self.drift = np.asarray(drift, float)
+        if self.n == 0:
+            self.t_first = float(t)
+            if drift is not None:
+                self.drift = np.asarray(drift, float)
         self.n += 1
         d = x - self.mean
         self.mean = self.mean + d / self.n
@@ -208,6 +224,16 @@ class _Mapped:
         if self.n < 2:
             return np.full((3, 3), np.nan)
         return self.m2 / (self.n - 1) / self.n
+
+    def absorb(self, other: "_Mapped") -> None:
+        """Join another generation of the same point (``map_adjust``): the counts and the
+        scatters about each generation's own mean add, the mean stays this one's (the
+        adjustment that follows sets it); the two means differ by the map's drift between
+        them, which is no scatter of the samples."""
+        self.n += other.n
+        self.m2 = self.m2 + other.m2
+        self.t_last = max(self.t_last, other.t_last)
+        self.t_first = min(self.t_first, other.t_first)
 
     def move(self, R: np.ndarray, t: np.ndarray) -> None:
         """Apply the rigid transform X -> R X + t to the mean and its scatter."""
@@ -337,12 +363,14 @@ class FeatureFrameTracker:
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
                  reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
                  method: str = "triad", reidentify: bool = False,
-                 remap_after_reframe: bool = True):
+                 remap_after_reframe: bool = True, map_adjust: bool = False):
         if method not in ("triad", "quest", "rigid"):
             raise ValueError(f"method must be 'triad', 'quest' or 'rigid', got {method!r}")
         if reidentify and method != "rigid":
             # TRIAD/QUEST map inside process(), before the caller has read the coordinates
             raise ValueError("reidentify needs method 'rigid'")
+        if map_adjust and method != "rigid":
+            raise ValueError("map_adjust needs method 'rigid'")
         self.method = method        # "rigid": the rigid fit maps points (else TRIAD does)
         self.initial_ids = None if initial_ids is None else tuple(int(i) for i in initial_ids)
         self.reframe_ids = None if reframe_ids is None else tuple(int(i) for i in reframe_ids)
@@ -366,6 +394,12 @@ class FeatureFrameTracker:
         # the weights of the last gated rigid fit (_rigid_gated), read by _rigid for the same
         # frame (the fit's refits and ``sensitivity``)
         self._fit_w: dict[int, float] | None = None
+        # map adjustment at loop closures (:meth:`_join_and_adjust`, estimators.map_adjust)
+        self.map_adjust = map_adjust
+        self.keyframes: list[Keyframe] = []
+        self._mapped_frames = 0             # frames mapped since the first (keyframe choice)
+        self.adjustments: list[dict] = []   # one entry per adjustment (feature_map.json)
+        self._old_reidentified = 0          # re-identifications onto old points since then
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -464,6 +498,8 @@ class FeatureFrameTracker:
             if inside.sum() != 1 or (inside & is_obs).any():
                 continue
             i = cand[int(np.flatnonzero(inside)[0])]
+            if self.points[i].t_last < self._last_mapped[1] - CLOSURE_GAP_S:
+                self._old_reidentified += 1     # a loop closed point by point (map_adjust)
             self.alias[j] = i
             del self.points[j]
 
@@ -508,11 +544,21 @@ class FeatureFrameTracker:
                        and self.points[i].n >= REID_SAMPLES)
         old = [i for i, m in self.points.items()
                if m.n >= REID_SAMPLES and m.t_last < t - CLOSURE_GAP_S]
-        if len(young) < CLOSURE_MIN_INLIERS or len(old) < 3:
-            return None
-        Y, _ = self.coords(young)
-        O, _ = self.coords(old)
-        reg = _register(Y, O, self._rng)
+        if self.map_adjust:
+            # the points in view that are old themselves (first seen before the gap: joined
+            # already, or never lost) are their own old points: anchors that register onto
+            # themselves, so that the new ones need not carry the registration alone
+            old += [i for i in young if self.points[i].t_first < t - CLOSURE_GAP_S]
+        reg = None
+        if len(young) >= CLOSURE_MIN_INLIERS and len(old) >= 3:
+            Y, _ = self.coords(young)
+            O, _ = self.coords(old)
+            reg = _register(Y, O, self._rng, 0.0 if self.map_adjust else CLOSURE_MIN_MOVE_M)
+        if self.map_adjust:
+            joined = 0 if reg is None else self._join(t, young, old, reg[2], reg[3])
+            joined += self._old_reidentified
+            self._old_reidentified = 0
+            return self._adjust(t, joined, len(young), len(old)) if joined else None
         if reg is None:
             return None
         R, tv, inl, j = reg
@@ -559,6 +605,98 @@ class FeatureFrameTracker:
                          n_old=len(old), cov_theta=cov_theta, cov_t=cov_t,
                          centroid=c, n_moved=n_moved)
         self.closures.append(lc)
+        return lc
+
+    def _join(self, t: float, young: list[int], old: list[int], inl: np.ndarray,
+              j: np.ndarray) -> int:
+        """``map_adjust``: take each registered young point (first seen within
+        ``CLOSURE_GAP_S``) for the old point it landed on — an alias, as
+        :meth:`_reidentify_new` makes one, the two generations' samples pooled
+        (:meth:`_Mapped.absorb`).  Returns how many were joined."""
+        joined = 0
+        targets: set[int] = set()
+        for k in np.flatnonzero(inl):
+            y, o = young[k], old[int(j[k])]
+            if (o in targets or y == o or y not in self.points or o not in self.points
+                    or self.points[y].t_first < t - CLOSURE_GAP_S):
+                continue
+            targets.add(o)
+            self.points[o].absorb(self.points.pop(y))
+            for a, b in list(self.alias.items()):
+                if b == y:
+                    self.alias[a] = o
+            self.alias[y] = o
+            self.bridged.discard(y)
+            joined += 1
+        return joined
+
+    def _adjust(self, t: float, joined: int, n_young: int, n_old: int) -> LoopClosure | None:
+        """``map_adjust``: ids were joined across the loop (:meth:`_join`, or
+        :meth:`_reidentify_new` onto a point unseen for ``CLOSURE_GAP_S``): adjust every
+        keyframe's pose and every point together (:func:`estimators.map_adjust
+        .bundle_adjust`).  The joined ids tie the loop's ends, and the adjustment spreads
+        its error over the poses that made it, instead of moving the recent part of the map
+        onto the old as it was (``CLOSURE_GAIN``).  The points in view moved nearly rigidly;
+        that move, the least-squares rigid fit of their coordinates before onto after, is
+        returned as the closure the filters follow (``BackEnd._follow_closure``), with the
+        fit's residual scatter as its uncertainty.  A point's map drift becomes the rotation
+        covariance, against the held first keyframe, of the keyframe nearest its last
+        sample."""
+        if len(self.keyframes) < 2:
+            return None
+        observed, _ = self._last_mapped
+        view = sorted({self.alias.get(i, i) for i in observed} & set(self.points))
+        before = {i: self.points[i].mean.copy() for i in view}
+        kfs = []
+        for f in self.keyframes:
+            seen: dict[int, int] = {}
+            for n, i in enumerate(f.ids):
+                i = self.alias.get(int(i), int(i))
+                if i in self.points:
+                    seen.setdefault(i, n)
+            keep = list(seen.values())
+            kfs.append(Keyframe(f.t, np.array(list(seen), int), f.p_cam[keep], f.cov_cam[keep],
+                                f.R_cam_from_feat0, f.origin_cam))
+        kfs = [f for k, f in enumerate(kfs) if k == 0 or len(f.ids)]
+        K = len(kfs)
+        cov_at = sorted(set(np.linspace(0, K - 1, min(K, ADJUST_COV_KEYFRAMES)).astype(int)))
+        try:
+            adj = bundle_adjust(kfs, {i: m.mean for i, m in self.points.items()},
+                                ADJUST_FLOOR_M, RIGID_GATE, ADJUST_ITERATIONS,
+                                cov_keyframes=cov_at)
+        except ValueError:                   # nothing but the held keyframe is well posed
+            return None
+        self.keyframes = [Keyframe(f.t, f.ids, f.p_cam, f.cov_cam, adj.R_cam_from_feat0[k],
+                                   adj.origin_cam[k]) for k, f in enumerate(kfs)]
+        k_cov = sorted(adj.cov_rot_feat0)                  # the adjusted ones of cov_at
+        t_cov = np.array([kfs[k].t for k in k_cov])
+        for i, x in adj.X_feat0.items():
+            m = self.points[i]
+            m.mean = np.array(x, float)
+            m.drift = adj.cov_rot_feat0[k_cov[int(np.argmin(np.abs(t_cov - m.t_last)))]]
+        view = [i for i in view if i in adj.X_feat0]
+        if len(view) < 3:
+            return None
+        A = np.array([before[i] for i in view])
+        B = np.array([self.points[i].mean for i in view])
+        fit = _kabsch(A, B)
+        if fit is None:
+            return None
+        R, tv = fit
+        c = A.mean(axis=0)
+        res = A @ R.T + tv - B
+        s2 = float(np.sum(res**2)) / max(1, 3 * len(view) - 6)
+        V = A - c
+        cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
+        lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=joined, n_young=n_young,
+                         n_old=n_old, cov_theta=cov_theta, cov_t=s2 / len(view) * np.eye(3),
+                         centroid=c, n_moved=len(adj.X_feat0))
+        self.closures.append(lc)
+        self.adjustments.append({"t": float(t), "joined": joined, "keyframes": K,
+                                 "points": len(adj.X_feat0), "iterations": adj.iterations,
+                                 "chi2_per_dof": adj.chi2_per_dof,
+                                 "downweighted": adj.n_down, "observations": adj.n_obs,
+                                 "view_moved_deg": _angle_deg(R)})
         return lc
 
     # --- frame management -------------------------------------------------------------------
@@ -857,6 +995,12 @@ class FeatureFrameTracker:
                 self.points.setdefault(i, _Mapped()).add(R0.T @ (obs[i] - obs[fr.ids[0]]), t)
             self.centroid0_feat0 = np.mean([m.mean for m in self.points.values()], axis=0)
             used = sorted(obs)
+            if self.map_adjust:             # the adjustment's held keyframe: the gauge
+                self.keyframes.append(Keyframe(t, np.array(list(obs), int),
+                                               np.array(list(obs.values())),
+                                               np.asarray(frame.cov_cam, float)
+                                               [[list(frame.ids).index(i) for i in obs]],
+                                               R0, obs[fr.ids[0]].copy()))
         if self.method == "rigid" and not first:
             cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
             rigid = self._rigid_gated(obs, cov, used)
@@ -883,7 +1027,8 @@ class FeatureFrameTracker:
                                    R_cam_from_feat0_rigid=None if rigid is None else rigid[0])
         self._pending = None
         if not first:
-            self._pending = (obs, outliers, used, R_map, origin_cam, t)
+            cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
+            self._pending = (obs, outliers, used, R_map, origin_cam, t, cov)
             if not defer_mapping:
                 self.map_pending()
         return meas
@@ -905,7 +1050,7 @@ class FeatureFrameTracker:
         """
         if self._pending is None:
             return None
-        obs, outliers, used, R_map, origin_cam, t = self._pending
+        obs, outliers, used, R_map, origin_cam, t, cov = self._pending
         self._pending = None
         fit_drift = self.map_drift_cov(used)
         drift = fit_drift if attitude_cov is None else fit_drift + np.asarray(attitude_cov,
@@ -921,6 +1066,16 @@ class FeatureFrameTracker:
             if i not in outliers:
                 self.points.setdefault(i, _Mapped()).add(R_map.T @ (obs[i] - origin_cam), t,
                                                          drift)
+        if self.map_adjust:
+            self._mapped_frames += 1
+            if self._mapped_frames % ADJUST_KEYFRAME_EVERY == 0:
+                ids = [i for i in obs if i not in outliers]
+                if ids:
+                    self.keyframes.append(Keyframe(t, np.array(ids, int),
+                                                   np.array([obs[i] for i in ids]),
+                                                   np.array([cov[i] for i in ids]),
+                                                   np.array(R_map, float),
+                                                   np.array(origin_cam, float)))
         self._restarted_now = False       # a point still waiting for a sample is stale now
         self.bridged -= set(obs)          # measured from here on
         if self.bridges:
@@ -942,4 +1097,5 @@ class FeatureFrameTracker:
             "bridges": [{"t": b["t"], "ids": list(b["ids"])} for b in self.bridges],
             "aliases": {str(j): i for j, i in sorted(self.alias.items())},
             "loop_closures": [c.to_json() for c in self.closures],
+            "map_adjustments": self.adjustments,
         }
