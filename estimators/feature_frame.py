@@ -78,14 +78,15 @@ CLOSURE_MIN_MOVE_M = 0.01
 CLOSURE_GAIN = 0.3
 # Map adjustment (``map_adjust``, :mod:`estimators.map_adjust`): every ADJUST_KEYFRAME_EVERY-th
 # mapped frame is kept as a keyframe; an accepted registration (of any size: no
-# CLOSURE_MIN_MOVE_M) joins its pairs and the whole map is adjusted (ADJUST_ITERATIONS
-# Gauss-Newton steps, observation floor ADJUST_FLOOR_M, Huber threshold RIGID_GATE).  The drift of a point after
+# CLOSURE_MIN_MOVE_M) that finds new pairs of twins (_twin) has the whole map adjusted
+# (ADJUST_ITERATIONS Gauss-Newton steps, observation floor ADJUST_FLOOR_M, Huber threshold
+# RIGID_GATE).  The drift of a point after
 # an adjustment is the rotation covariance of the keyframe nearest its last sample, of
 # ADJUST_COV_KEYFRAMES keyframes spread over the record.  Values: notes §25.
 ADJUST_KEYFRAME_EVERY = 3
 ADJUST_ITERATIONS = 10
 ADJUST_FLOOR_M = 0.003
-ADJUST_COV_KEYFRAMES = 60
+ADJUST_COV_KEYFRAMES = 30
 
 
 def _kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
@@ -200,7 +201,7 @@ class _Mapped:
     m2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     restart: bool = False      # the next sample starts the average again (_restart_map)
     t_last: float = -np.inf    # time of the last sample [s]
-    t_first: float = np.inf    # time of the first sample [s] (of the oldest joined generation)
+    t_first: float = np.inf    # time of the first sample [s]
     # covariance [rad², feat0 axes] of the rotation, against Σf,0, of the map frame the point
     # was first mapped in ("rigid": FeatureFrameTracker.map_drift_cov); 0 in Σf,0's frame
     drift: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
@@ -224,16 +225,6 @@ class _Mapped:
         if self.n < 2:
             return np.full((3, 3), np.nan)
         return self.m2 / (self.n - 1) / self.n
-
-    def absorb(self, other: "_Mapped") -> None:
-        """Join another generation of the same point (``map_adjust``): the counts and the
-        scatters about each generation's own mean add, the mean stays this one's (the
-        adjustment that follows sets it); the two means differ by the map's drift between
-        them, which is no scatter of the samples."""
-        self.n += other.n
-        self.m2 = self.m2 + other.m2
-        self.t_last = max(self.t_last, other.t_last)
-        self.t_first = min(self.t_first, other.t_first)
 
     def move(self, R: np.ndarray, t: np.ndarray) -> None:
         """Apply the rigid transform X -> R X + t to the mean and its scatter."""
@@ -399,7 +390,7 @@ class FeatureFrameTracker:
         self.keyframes: list[Keyframe] = []
         self._mapped_frames = 0             # frames mapped since the first (keyframe choice)
         self.adjustments: list[dict] = []   # one entry per adjustment (feature_map.json)
-        self._old_reidentified = 0          # re-identifications onto old points since then
+        self.twins: dict[tuple[int, int], float] = {}   # (young, old) id -> σ [m] (_twin)
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -498,8 +489,6 @@ class FeatureFrameTracker:
             if inside.sum() != 1 or (inside & is_obs).any():
                 continue
             i = cand[int(np.flatnonzero(inside)[0])]
-            if self.points[i].t_last < self._last_mapped[1] - CLOSURE_GAP_S:
-                self._old_reidentified += 1     # a loop closed point by point (map_adjust)
             self.alias[j] = i
             del self.points[j]
 
@@ -545,9 +534,9 @@ class FeatureFrameTracker:
         old = [i for i, m in self.points.items()
                if m.n >= REID_SAMPLES and m.t_last < t - CLOSURE_GAP_S]
         if self.map_adjust:
-            # the points in view that are old themselves (first seen before the gap: joined
-            # already, or never lost) are their own old points: anchors that register onto
-            # themselves, so that the new ones need not carry the registration alone
+            # the points in view that are old themselves (first seen before the gap) are
+            # their own old points: anchors that register onto themselves, so that the new
+            # ones need not carry the registration alone
             old += [i for i in young if self.points[i].t_first < t - CLOSURE_GAP_S]
         reg = None
         if len(young) >= CLOSURE_MIN_INLIERS and len(old) >= 3:
@@ -555,10 +544,9 @@ class FeatureFrameTracker:
             O, _ = self.coords(old)
             reg = _register(Y, O, self._rng, 0.0 if self.map_adjust else CLOSURE_MIN_MOVE_M)
         if self.map_adjust:
-            joined = 0 if reg is None else self._join(t, young, old, reg[2], reg[3])
-            joined += self._old_reidentified
-            self._old_reidentified = 0
-            return self._adjust(t, joined, len(young), len(old)) if joined else None
+            if reg is None or not self._twin(t, young, old, Y, O, *reg):
+                return None
+            return self._adjust(t, len(young), len(old))
         if reg is None:
             return None
         R, tv, inl, j = reg
@@ -607,41 +595,40 @@ class FeatureFrameTracker:
         self.closures.append(lc)
         return lc
 
-    def _join(self, t: float, young: list[int], old: list[int], inl: np.ndarray,
+    def _twin(self, t: float, young: list[int], old: list[int], Y: np.ndarray,
+              O: np.ndarray, R: np.ndarray, tv: np.ndarray, inl: np.ndarray,
               j: np.ndarray) -> int:
-        """``map_adjust``: take each registered young point (first seen within
-        ``CLOSURE_GAP_S``) for the old point it landed on — an alias, as
-        :meth:`_reidentify_new` makes one, the two generations' samples pooled
-        (:meth:`_Mapped.absorb`).  Returns how many were joined."""
-        joined = 0
-        targets: set[int] = set()
+        """``map_adjust``: record each registered young point (first seen within
+        ``CLOSURE_GAP_S``) and the old point it landed on as twins — one corner under two
+        ids, drawn together in the adjustment with σ the registration's residual scatter
+        per axis (at least ``ADJUST_FLOOR_M``).  Not joined into one id: at 512² a young
+        point lands within the registration's tolerance of a neighbouring junction 1-4 cm
+        from its own corner about as often as on its own (notes §25), and a hard join of
+        two physical points bends the whole adjusted map; a twin pulls with a bounded
+        force (the Huber weight).  Returns how many new pairs were recorded."""
+        res = Y[inl] @ R.T + tv - O[j[inl]]
+        s2 = float(np.sum(res**2)) / max(1, 3 * int(inl.sum()) - 6)
+        sigma = max(float(np.sqrt(s2)), ADJUST_FLOOR_M)
+        new = 0
         for k in np.flatnonzero(inl):
             y, o = young[k], old[int(j[k])]
-            if (o in targets or y == o or y not in self.points or o not in self.points
-                    or self.points[y].t_first < t - CLOSURE_GAP_S):
+            if y == o or self.points[y].t_first < t - CLOSURE_GAP_S or (y, o) in self.twins:
                 continue
-            targets.add(o)
-            self.points[o].absorb(self.points.pop(y))
-            for a, b in list(self.alias.items()):
-                if b == y:
-                    self.alias[a] = o
-            self.alias[y] = o
-            self.bridged.discard(y)
-            joined += 1
-        return joined
+            self.twins[(y, o)] = sigma
+            new += 1
+        return new
 
-    def _adjust(self, t: float, joined: int, n_young: int, n_old: int) -> LoopClosure | None:
-        """``map_adjust``: ids were joined across the loop (:meth:`_join`, or
-        :meth:`_reidentify_new` onto a point unseen for ``CLOSURE_GAP_S``): adjust every
-        keyframe's pose and every point together (:func:`estimators.map_adjust
-        .bundle_adjust`).  The joined ids tie the loop's ends, and the adjustment spreads
-        its error over the poses that made it, instead of moving the recent part of the map
-        onto the old as it was (``CLOSURE_GAIN``).  The points in view moved nearly rigidly;
-        that move, the least-squares rigid fit of their coordinates before onto after, is
-        returned as the closure the filters follow (``BackEnd._follow_closure``), with the
-        fit's residual scatter as its uncertainty.  A point's map drift becomes the rotation
-        covariance, against the held first keyframe, of the keyframe nearest its last
-        sample."""
+    def _adjust(self, t: float, n_young: int, n_old: int) -> LoopClosure | None:
+        """``map_adjust``: new twins were found across the loop (:meth:`_twin`): adjust
+        every keyframe's pose and every point together, the twins drawn together
+        (:func:`estimators.map_adjust.bundle_adjust`).  They tie the loop's ends, and the
+        adjustment spreads its error over the poses that made it, instead of moving the
+        recent part of the map onto the old as it was (``CLOSURE_GAIN``).  The points in
+        view moved nearly rigidly; that move, the least-squares rigid fit of their
+        coordinates before onto after, is returned as the closure the filters follow
+        (``BackEnd._follow_closure``), with the fit's residual scatter as its uncertainty.
+        A point's map drift becomes the rotation covariance, against the held first
+        keyframe, of the keyframe nearest its last sample."""
         if len(self.keyframes) < 2:
             return None
         observed, _ = self._last_mapped
@@ -655,16 +642,20 @@ class FeatureFrameTracker:
                 if i in self.points:
                     seen.setdefault(i, n)
             keep = list(seen.values())
-            kfs.append(Keyframe(f.t, np.array(list(seen), int), f.p_cam[keep], f.cov_cam[keep],
-                                f.R_cam_from_feat0, f.origin_cam))
+            kfs.append(Keyframe(f.t, np.array(list(seen), int), f.p_cam[keep],
+                                f.cov_cam[keep], f.R_cam_from_feat0, f.origin_cam))
         kfs = [f for k, f in enumerate(kfs) if k == 0 or len(f.ids)]
         K = len(kfs)
         cov_at = sorted(set(np.linspace(0, K - 1, min(K, ADJUST_COV_KEYFRAMES)).astype(int)))
+        twins = [(self.alias.get(a, a), self.alias.get(b, b), sg)
+                 for (a, b), sg in self.twins.items()]
         try:
             adj = bundle_adjust(kfs, {i: m.mean for i, m in self.points.items()},
                                 ADJUST_FLOOR_M, RIGID_GATE, ADJUST_ITERATIONS,
-                                cov_keyframes=cov_at)
+                                cov_keyframes=cov_at, twins=twins)
         except ValueError:                   # nothing but the held keyframe is well posed
+            adj = None
+        if adj is None:
             return None
         self.keyframes = [Keyframe(f.t, f.ids, f.p_cam, f.cov_cam, adj.R_cam_from_feat0[k],
                                    adj.origin_cam[k]) for k, f in enumerate(kfs)]
@@ -688,11 +679,11 @@ class FeatureFrameTracker:
         s2 = float(np.sum(res**2)) / max(1, 3 * len(view) - 6)
         V = A - c
         cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
-        lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=joined, n_young=n_young,
+        lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=len(twins), n_young=n_young,
                          n_old=n_old, cov_theta=cov_theta, cov_t=s2 / len(view) * np.eye(3),
                          centroid=c, n_moved=len(adj.X_feat0))
         self.closures.append(lc)
-        self.adjustments.append({"t": float(t), "joined": joined, "keyframes": K,
+        self.adjustments.append({"t": float(t), "twins": len(twins), "keyframes": K,
                                  "points": len(adj.X_feat0), "iterations": adj.iterations,
                                  "chi2_per_dof": adj.chi2_per_dof,
                                  "downweighted": adj.n_down, "observations": adj.n_obs,

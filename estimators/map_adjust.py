@@ -68,6 +68,8 @@ class Adjustment:
     keyframe left out, :func:`_constrained`, keeps its own); X_feat0 : dict id -> (3,) [m]
     the adjusted points (the points left out are not in it); cov_rot_feat0 : dict keyframe index ->
     (3, 3) [rad², feat0 axes] the rotation's covariance against the held first keyframe;
+    point_chi2 : dict id -> the mean Mahalanobis² d² of the point's observations at the
+    solution (about 3 when they agree with one point within their covariances);
     iterations : Gauss-Newton steps taken; chi2_per_dof : Σ w d² / (3 N − unknowns) at the
     solution (w the Huber weights); n_obs : observations used; n_down : observations whose
     Huber weight is below one.
@@ -77,6 +79,7 @@ class Adjustment:
     origin_cam: np.ndarray
     X_feat0: dict[int, np.ndarray]
     cov_rot_feat0: dict[int, np.ndarray]
+    point_chi2: dict[int, float]
     iterations: int
     chi2_per_dof: float
     n_obs: int
@@ -123,7 +126,8 @@ def _constrained(kk: np.ndarray, ids: np.ndarray, p: np.ndarray,
 def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
                   floor_m: float, gate: float, iterations: int = 10, tol_m: float = 1e-5,
                   cov_keyframes: list[int] | None = None,
-                  min_spread_m: float = 0.05) -> Adjustment:
+                  min_spread_m: float = 0.05,
+                  twins: list[tuple[int, int, float]] | None = None) -> Adjustment:
     """Adjust the keyframes' poses and the points seen in them (module doc).
 
     keyframes : ids already in the names wanted (duplicates within a keyframe removed by the
@@ -133,7 +137,11 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     from another side); gate : the Huber threshold on d² (χ²(3)); stops after
     ``iterations`` steps, when no unknown moves by more than ``tol_m`` (rotations times
     1 m) or the robust cost falls by less than 1e-6 of itself; cov_keyframes : indices whose
-    rotation covariance to return (the first is 0); min_spread_m : :func:`_constrained`.
+    rotation covariance to return (the first is 0); min_spread_m : :func:`_constrained`;
+    twins : (id a, id b, σ [m]) — two ids taken for one corner, a loop closure's pairs:
+    a residual (X_a − X_b) / σ per axis, under the same Huber weight (a pair that is two
+    neighbouring corners pulls with a bounded force; ids not in the adjustment are
+    ignored).
     """
     kk = np.concatenate([np.full(len(f.ids), k) for k, f in enumerate(keyframes)])
     ids = np.concatenate([np.asarray(f.ids, int) for f in keyframes])
@@ -172,9 +180,19 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     col_th = np.repeat((cpose[:, None] + np.arange(3))[:, None, :], 3, 1)
     col_X = np.repeat((n_pose + 3 * jj[:, None] + np.arange(3))[:, None, :], 3, 1)
 
+    col = {int(i): j for j, i in enumerate(uid)}
+    tw = [(col[a], col[b], sg) for a, b, sg in (twins or []) if a in col and b in col
+          and a != b]
+    ta = np.array([a for a, _, _ in tw], int)
+    tb = np.array([b for _, b, _ in tw], int)
+    ts = np.array([sg for _, _, sg in tw], float)
+    T = len(tw)
+
     def residuals(R, o, X):
         RX = np.einsum("nij,nj->ni", R[kk], X[jj])
         r = np.einsum("nij,nj->ni", Lt, RX + o[kk] - p)
+        if T:
+            r = np.vstack([r, (X[ta] - X[tb]) / ts[:, None]])
         return RX, r, np.sum(r**2, axis=1)
 
     def huber(d2):                      # ρ(d²): d² inside the gate, linear in d outside
@@ -183,26 +201,33 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
 
     RX, r, d2 = residuals(R, o, X)
     cost = huber(d2)
-    lam = 1e-4
+    lam = lam_used = 1e-4
     it = 0
-    lu = None
+    lu = H = None
     for it in range(1, iterations + 1):
         w = np.minimum(1.0, np.sqrt(gate / np.maximum(d2, 1e-12)))
-        s = np.sqrt(w)[:, None, None]
+        s = np.sqrt(w[:N])[:, None, None]
         J_th = -np.einsum("nij,njk->nik", Lt, _skew_n(RX)) * s
         J_o = Lt * s
         J_X = np.einsum("nij,njk->nik", Lt, R[kk]) * s
-        A = sp.csr_matrix((np.concatenate([J_th[free].ravel(), J_o[free].ravel(), J_X.ravel()]),
-                           (np.concatenate([rows[free].ravel(), rows[free].ravel(),
-                                            rows.ravel()]),
-                            np.concatenate([col_th[free].ravel(), col_th[free].ravel() + 3,
-                                            col_X.ravel()]))),
-                          shape=(3 * N, n_unk))
+        vals = [J_th[free].ravel(), J_o[free].ravel(), J_X.ravel()]
+        rr = [rows[free].ravel(), rows[free].ravel(), rows.ravel()]
+        cc = [col_th[free].ravel(), col_th[free].ravel() + 3, col_X.ravel()]
+        if T:                           # twins: ±I / σ on the two points, three rows each
+            st = np.repeat(np.sqrt(w[N:]) / ts, 3)
+            r_t = 3 * N + np.arange(3 * T)
+            for pts, sign in ((ta, 1.0), (tb, -1.0)):
+                vals.append(sign * st)
+                rr.append(r_t)
+                cc.append((n_pose + 3 * pts[:, None] + np.arange(3)).ravel())
+        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rr), np.concatenate(cc))),
+                          shape=(3 * (N + T), n_unk))
         H = (A.T @ A).tocsc()
         g = A.T @ (r * np.sqrt(w)[:, None]).ravel()
         Hd = sp.diags(H.diagonal())
         while True:                     # Levenberg-Marquardt: a step that lowers ρ
             lu = splu((H + lam * Hd).tocsc(), permc_spec="MMD_AT_PLUS_A")
+            lam_used = lam
             dx = -lu.solve(g)
             th = dx[:n_pose].reshape(K - 1, 6)
             R1 = R.copy()
@@ -223,9 +248,10 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         lam = max(lam / 10.0, 1e-8)
         if done:
             break
-    lu = splu(H, permc_spec="MMD_AT_PLUS_A")          # the covariance: undamped normal matrix
+    if lu is None or lam_used > 1e-3:   # the covariance: the last factorisation, unless
+        lu = splu(H, permc_spec="MMD_AT_PLUS_A")      # damped beyond 1e-3 of the diagonal
     w = np.minimum(1.0, np.sqrt(gate / np.maximum(d2, 1e-12)))
-    dof = max(1, 3 * N - n_unk)
+    dof = max(1, 3 * (N + T) - n_unk)
     cov: dict[int, np.ndarray] = {}
     ks = [int(k) for k in (cov_keyframes or []) if 0 <= k < len(keyframes) and renum[k] >= 0]
     if lu is not None and ks:
@@ -244,6 +270,9 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     R_all[kept], o_all[kept] = R, o
     return Adjustment(R_cam_from_feat0=R_all, origin_cam=o_all,
                       X_feat0={int(i): X[j].copy() for j, i in enumerate(uid)},
-                      cov_rot_feat0=cov, iterations=it,
+                      cov_rot_feat0=cov,
+                      point_chi2={int(i): float(c) for i, c in zip(
+                          uid, np.bincount(jj, d2[:N], J) / np.bincount(jj, minlength=J))},
+                      iterations=it,
                       chi2_per_dof=float(np.sum(w * d2) / dof), n_obs=int(N),
                       n_down=int(np.sum(w < 1.0)))

@@ -380,6 +380,23 @@ def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper
     assert not build_back_end(quest, None, [], "rendered").cfg.loop_closure
 
 
+def test_map_adjust_key_reaches_the_tracker_in_rendered_rigid_mode_with_loop_closure(paper):
+    """estimation.map_adjust: the tracker adjusts the map at loop closures only in rendered
+    mode with the rigid fit and the loop closure on; a TRIAD/QUEST tracker refuses it."""
+    from estimators.feature_frame import FeatureFrameTracker
+    from pipeline.estimation import build_back_end
+    on = paper.with_overrides(**{"estimation.map_adjust": True})
+    assert build_back_end(on, None, [], "rendered").tracker.map_adjust
+    off = paper.with_overrides(**{"estimation.map_adjust": False})
+    assert not build_back_end(off, None, [], "rendered").tracker.map_adjust
+    no_lc = on.with_overrides(**{"estimation.loop_closure": False})
+    assert not build_back_end(no_lc, None, [], "rendered").tracker.map_adjust
+    quest = on.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered").tracker.map_adjust
+    with pytest.raises(ValueError, match="map_adjust needs method 'rigid'"):
+        FeatureFrameTracker(method="triad", map_adjust=True)
+
+
 def test_kf_map_drift_consider_is_the_mass_centre_seen_from_a_turned_map():
     """A map turned by δ about its points' centroid X̄ (exact rotation) holds the points
     where the cameras see them (C' (X' − X̄) = C (X − X̄) with the fit's C' = C exp(−[δ×])ᵀ),
