@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from estimators.attitude import quest, quest_weights, triad
-from estimators.map_adjust import Adjustment, Keyframe, bundle_adjust
+from estimators.map_adjust import Keyframe, bundle_adjust
 from estimators.rotations import (dcm_from_quat, quat_from_dcm, quat_from_rotvec,
                                   rotvec_from_quat, skew)
 from estimators.stereo_frame import StereoFrame
@@ -79,10 +79,10 @@ CLOSURE_GAIN = 0.3
 # Map adjustment (``map_adjust``, :mod:`estimators.map_adjust`): every ADJUST_KEYFRAME_EVERY-th
 # mapped frame is kept as a keyframe; an accepted registration (of any size: no
 # CLOSURE_MIN_MOVE_M) that finds new pairs of twins (_twin) has the whole map adjusted
-# (ADJUST_ITERATIONS Gauss-Newton steps, observation floor ADJUST_FLOOR_M, Huber threshold
-# RIGID_GATE).  The drift of a point after
-# an adjustment is the rotation covariance of the keyframe nearest its last sample, of
-# ADJUST_COV_KEYFRAMES keyframes spread over the record.  Values: notes §25.
+# (ADJUST_ITERATIONS Levenberg-Marquardt steps, observation floor ADJUST_FLOOR_M, Huber
+# threshold RIGID_GATE).  After it a point's drift is the rotation covariance of the keyframe
+# nearest its last sample, of ADJUST_COV_KEYFRAMES keyframes spread over the record.
+# Values: notes §25.
 ADJUST_KEYFRAME_EVERY = 3
 ADJUST_ITERATIONS = 10
 ADJUST_FLOOR_M = 0.003
@@ -385,7 +385,7 @@ class FeatureFrameTracker:
         # the weights of the last gated rigid fit (_rigid_gated), read by _rigid for the same
         # frame (the fit's refits and ``sensitivity``)
         self._fit_w: dict[int, float] | None = None
-        # map adjustment at loop closures (:meth:`_join_and_adjust`, estimators.map_adjust)
+        # map adjustment at loop closures (:meth:`_twin`, :meth:`_adjust`; map_adjust.py)
         self.map_adjust = map_adjust
         self.keyframes: list[Keyframe] = []
         self._mapped_frames = 0             # frames mapped since the first (keyframe choice)
@@ -601,14 +601,16 @@ class FeatureFrameTracker:
         """``map_adjust``: record each registered young point (first seen within
         ``CLOSURE_GAP_S``) and the old point it landed on as twins — one corner under two
         ids, drawn together in the adjustment with σ the registration's residual scatter
-        per axis (at least ``ADJUST_FLOOR_M``).  Not joined into one id: at 512² a young
-        point lands within the registration's tolerance of a neighbouring junction 1-4 cm
-        from its own corner about as often as on its own (notes §25), and a hard join of
-        two physical points bends the whole adjusted map; a twin pulls with a bounded
-        force (the Huber weight).  Returns how many new pairs were recorded."""
+        per axis, at least ``RIGID_FLOOR_M`` (a corner seen from another side is a
+        neighbouring junction a few millimetres off, as the rigid fit allows).  Not joined
+        into one id: at 512² a young point lands within the registration's tolerance of a
+        neighbouring junction 1-4 cm from its own corner about as often as on its own
+        (notes §25), and a hard join of two physical points bends the whole adjusted map; a
+        twin pulls with a bounded force (the Huber weight).  Returns how many new pairs
+        were recorded."""
         res = Y[inl] @ R.T + tv - O[j[inl]]
         s2 = float(np.sum(res**2)) / max(1, 3 * int(inl.sum()) - 6)
-        sigma = max(float(np.sqrt(s2)), ADJUST_FLOOR_M)
+        sigma = max(float(np.sqrt(s2)), RIGID_FLOOR_M)
         new = 0
         for k in np.flatnonzero(inl):
             y, o = young[k], old[int(j[k])]

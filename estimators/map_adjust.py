@@ -5,22 +5,23 @@ Why ("rigid" mode, notes §25): a point is mapped with the filter's attitude at 
 times (eqs. 4-5 with the UKF's pose), so its coordinates keep that pose's error for good,
 and once Σf,0's first points are out of view the map frame drifts with the filters' errors.
 A loop closure (``FeatureFrameTracker.close_loop``) finds the same corners under old and new
-ids a revolution later; joined, the two generations tie the ends of the loop together, and a
-least-squares adjustment of every keyframe's pose and every point spreads the loop's error
-over the poses that made it, as a pose graph does, instead of keeping the first
-revolution's drift in the old map.  With the true mapping attitudes (a diagnostic only) the
-UKF's attitude error on the 150 s 512² set falls to 0.1-0.3° from 0.5-1.7°: the map, not the
-filters, holds most of the error.
+ids a revolution later; drawn together as twins, the two generations tie the ends of the
+loop, and a least-squares adjustment of every keyframe's pose and every point spreads the
+loop's error over the poses that made it, as a pose graph does, instead of keeping the
+first revolution's drift in the old map.  With the true mapping attitudes (a diagnostic
+only) the UKF's attitude error on the 150 s 512² set falls to 0.1-0.3° from 0.5-1.7°: the
+map, not the filters, holds most of the error.
 
 The problem: keyframe k saw point j at p_jk (3,) [m, cam] with covariance C_jk (3, 3) [m²];
 the model is p_jk = R_k X_j + o_k (R_k = R_cam_from_feat0 of keyframe k, o_k the feat0
-origin in cam [m], X_j (3,) [m, feat0]).  Minimise Σ ρ(e_jkᵀ W_jk e_jk), e_jk = R_k X_j + o_k
-− p_jk, W_jk = (C_jk + floor² I)⁻¹, with a Huber ρ on the Mahalanobis distance (iteratively
-reweighted: weight min(1, √(gate / d²))) so that a false match pulls with a bounded force.
-The first keyframe is held (it defines Σf,0, eq. 4: the gauge).  Gauss-Newton with the
-rotation perturbed on the left, R_k ← exp([δθ_k×]) R_k (δθ in cam axes): ∂e/∂δθ_k = −[(R_k
-X_j)×], ∂e/∂o_k = I, ∂e/∂X_j = R_k.  The normal equations are sparse (a keyframe touches the
-points it saw); SuperLU with the minimum-degree ordering of Hᵀ + H solves them.
+origin in cam [m], X_j (3,) [m, feat0]).  Minimise Σ ρ(e_jkᵀ W_jk e_jk) + Σ ρ(|X_a −
+X_b|² / σ_ab²) over the twins (a, b), e_jk = R_k X_j + o_k − p_jk, W_jk = (C_jk + floor²
+I)⁻¹, with a Huber ρ on the Mahalanobis distance (iteratively reweighted: weight min(1,
+√(gate / d²))) so that a false match or a false twin pulls with a bounded force.  The first
+keyframe is held (it defines Σf,0, eq. 4: the gauge).  Levenberg-Marquardt with the rotation
+perturbed on the left, R_k ← exp([δθ_k×]) R_k (δθ in cam axes): ∂e/∂δθ_k = −[(R_k X_j)×],
+∂e/∂o_k = I, ∂e/∂X_j = R_k.  The normal equations are sparse (a keyframe touches the points
+it saw); SuperLU with the minimum-degree ordering of Hᵀ + H solves them.
 
 The covariance of a keyframe's rotation against the gauge (the map frame's drift a fit in
 that keyframe's points measures in) is the matching 3 × 3 block of the inverse normal matrix
@@ -104,10 +105,10 @@ def _constrained(kk: np.ndarray, ids: np.ndarray, p: np.ndarray,
     """Mask of the observations (keyframe kk, point ids) that a well-posed adjustment keeps:
     points seen in at least two keyframes, in keyframes (but the held first) that see at
     least four such points spread by ``min_spread_m`` RMS across their main axis (the
-    rotation about it is held by that lever arm) — pruned alternately until both hold.  Anything else has a free
-    mode (a point seen once moves with its keyframe; a pose on two points turns about
-    their line, and on three nearly in line it is barely held) that would make the normal
-    equations singular."""
+    rotation about it is held by that lever arm) — pruned alternately until both hold.
+    Anything else has a free mode (a point seen once moves with its keyframe; a pose on
+    two points turns about their line, and on three nearly in line it is barely held) that
+    would make the normal equations singular."""
     use = np.ones(len(kk), bool)
     while True:
         pairs = np.unique(np.stack([ids[use], kk[use]], 1), axis=0)
