@@ -587,6 +587,9 @@ class BackEnd:
           KF        ρ, ρ̇ unchanged (LVLH); the CoM is a point of the moved map,
                     o_t' = D o_t + d, and o_r stays, so b' = o_r − o_t' = D b + (I − D) o_r − d,
                     δb' = D δb; the prior b0 and P_bb (lever arm of R_kf) likewise.
+                    After a map adjustment (``lc.R_map``) the map moved non-rigidly, and the
+                    mass centre, a point of the whole body, follows the rigid fit of every
+                    adjusted point instead of the points in view.
         (D, d) itself is known exactly; what the filters' P cannot know is that the moved
         map is itself uncertain: the registration's residual scatter (``cov_theta`` about the
         matched points' centroid c, ``cov_t``) is added to the attitude block and, through
@@ -608,6 +611,8 @@ class BackEnd:
             P = T @ st.P @ T.T
             P[0:3, 0:3] += lc.cov_theta
             setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))
+        if lc.R_map is not None:            # map adjustment: the body as a whole moved so
+            D, d = lc.R_map, lc.t_map        # (notes §25: b 30 / 39 / 22 -> 5 / 10 / 2 mm)
         if self.kf is not None and o_r is not None:
             x = self.kf.x.copy()
             x[6:9] = D @ x[6:9] + (np.eye(3) - D) @ o_r - d

@@ -251,6 +251,10 @@ class LoopClosure:
     cov_t: np.ndarray
     centroid: np.ndarray
     n_moved: int
+    # map_adjust: the move of the whole map (every adjusted point), X -> R_map X + t_map,
+    # which the mass centre, a point of the whole body, follows (None: R, t)
+    R_map: np.ndarray | None = None
+    t_map: np.ndarray | None = None
 
     def to_json(self) -> dict:
         return {"t": self.t_s, "angle_deg": _angle_deg(self.R),
@@ -636,6 +640,7 @@ class FeatureFrameTracker:
         observed, _ = self._last_mapped
         view = sorted({self.alias.get(i, i) for i in observed} & set(self.points))
         before = {i: self.points[i].mean.copy() for i in view}
+        before_all = {i: m.mean.copy() for i, m in self.points.items()}
         kfs = []
         for f in self.keyframes:
             seen: dict[int, int] = {}
@@ -681,9 +686,14 @@ class FeatureFrameTracker:
         s2 = float(np.sum(res**2)) / max(1, 3 * len(view) - 6)
         V = A - c
         cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
+        ids = [i for i in adj.X_feat0 if i in before_all]
+        whole = _kabsch(np.array([before_all[i] for i in ids]),
+                        np.array([adj.X_feat0[i] for i in ids])) if len(ids) >= 3 else None
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=len(twins), n_young=n_young,
                          n_old=n_old, cov_theta=cov_theta, cov_t=s2 / len(view) * np.eye(3),
-                         centroid=c, n_moved=len(adj.X_feat0))
+                         centroid=c, n_moved=len(adj.X_feat0),
+                         R_map=None if whole is None else whole[0],
+                         t_map=None if whole is None else whole[1])
         self.closures.append(lc)
         self.adjustments.append({"t": float(t), "twins": len(twins), "keyframes": K,
                                  "points": len(adj.X_feat0), "iterations": adj.iterations,

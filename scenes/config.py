@@ -269,7 +269,7 @@ class EstimationConfig(_Model):
     loop_closure: bool = True
     # with loop_closure: a registration joins its old and young ids and the whole map —
     # keyframe poses and points — is adjusted jointly (estimators/map_adjust.py)
-    map_adjust: bool = False
+    map_adjust: bool = True
     # "rigid" attitude only: the EKF/UKF covariance, and the KF's b block, are reported with
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
     # map_drift_cov; estimators/back_end.py)

@@ -367,6 +367,18 @@ def test_filters_follow_a_loop_closure_without_a_jump(paper):
     after = C @ D.T @ ((X @ D.T + d).mean(axis=0) - o_r + be.kf.x[6:9])
     assert np.allclose(after, before, atol=1e-12)
     assert np.allclose(be.kf.x[0:6], x_kf[0:6])
+    # a map adjustment: the attitude follows the points in view (D), the mass centre the
+    # whole map's rigid move (D_map, d_map)
+    D_map = Rotation.from_rotvec(np.deg2rad([-0.5, 0.3, 0.8])).as_matrix()
+    d_map = np.array([-0.01, 0.004, 0.02])
+    b_before, R_before = be.kf.x[6:9].copy(), R_et(be.ukf)
+    be._follow_closure(LoopClosure(t_s=0.0, R=D, t=d, n_inliers=10, n_young=12, n_old=50,
+                                   cov_theta=np.zeros((3, 3)), cov_t=np.zeros((3, 3)),
+                                   centroid=np.zeros(3), n_moved=0, R_map=D_map,
+                                   t_map=d_map))
+    assert np.allclose(R_et(be.ukf), R_before @ D.T, atol=1e-12)
+    assert np.allclose(be.kf.x[6:9], D_map @ b_before + (np.eye(3) - D_map) @ o_r - d_map,
+                       atol=1e-15)
 
 
 def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper):
