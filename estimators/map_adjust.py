@@ -55,11 +55,6 @@ class Keyframe:
     R_cam_from_feat0: np.ndarray
     origin_cam: np.ndarray
 
-    def moved(self, D: np.ndarray, d: np.ndarray) -> "Keyframe":
-        """The same keyframe in a map moved by X -> D X + d (p = R X + o = R Dᵀ (X' − d) + o)."""
-        R = self.R_cam_from_feat0 @ D.T
-        return Keyframe(self.t, self.ids, self.p_cam, self.cov_cam, R, self.origin_cam - R @ d)
-
 
 @dataclass(frozen=True)
 class Adjustment:
@@ -67,20 +62,17 @@ class Adjustment:
 
     R_cam_from_feat0 : (K, 3, 3), origin_cam : (K, 3) [m] the keyframes' adjusted poses (a
     keyframe left out, :func:`_constrained`, keeps its own); X_feat0 : dict id -> (3,) [m]
-    the adjusted points (the points left out are not in it); cov_rot_feat0 : dict keyframe index ->
-    (3, 3) [rad², feat0 axes] the rotation's covariance against the held first keyframe;
-    point_chi2 : dict id -> the mean Mahalanobis² d² of the point's observations at the
-    solution (about 3 when they agree with one point within their covariances);
-    iterations : Gauss-Newton steps taken; chi2_per_dof : Σ w d² / (3 N − unknowns) at the
-    solution (w the Huber weights); n_obs : observations used; n_down : observations whose
-    Huber weight is below one.
+    the adjusted points (the points left out are not in it); cov_rot_feat0 : dict keyframe
+    index -> (3, 3) [rad², feat0 axes] the rotation's covariance against the held first
+    keyframe; iterations : Levenberg-Marquardt steps taken; chi2_per_dof : Σ w d² over the
+    observations and twins / (3 (N + T) − unknowns) at the solution (w the Huber weights);
+    n_obs : observations used; n_down : residuals whose Huber weight is below one.
     """
 
     R_cam_from_feat0: np.ndarray
     origin_cam: np.ndarray
     X_feat0: dict[int, np.ndarray]
     cov_rot_feat0: dict[int, np.ndarray]
-    point_chi2: dict[int, float]
     iterations: int
     chi2_per_dof: float
     n_obs: int
@@ -271,9 +263,6 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     R_all[kept], o_all[kept] = R, o
     return Adjustment(R_cam_from_feat0=R_all, origin_cam=o_all,
                       X_feat0={int(i): X[j].copy() for j, i in enumerate(uid)},
-                      cov_rot_feat0=cov,
-                      point_chi2={int(i): float(c) for i, c in zip(
-                          uid, np.bincount(jj, d2[:N], J) / np.bincount(jj, minlength=J))},
-                      iterations=it,
+                      cov_rot_feat0=cov, iterations=it,
                       chi2_per_dof=float(np.sum(w * d2) / dof), n_obs=int(N),
                       n_down=int(np.sum(w < 1.0)))

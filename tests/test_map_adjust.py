@@ -47,14 +47,18 @@ def _perturbed(kfs, rng, deg, m):
 def test_bundle_adjust_agrees_with_scipy_least_squares():
     """Without the robust weights (gate → ∞) the adjustment is the weighted least-squares
     solution: scipy's least_squares on the same residuals (rotation vectors about the
-    start, the first pose held) finds the same poses and points (0.01 mm, 1e-4°)."""
+    start, the first pose held, one pair of twins) finds the same poses and points
+    (0.01 mm, 1e-4°)."""
     rng = np.random.default_rng(1)
     X = rng.uniform(-0.5, 0.5, (14, 3))
+    X[11] = X[2] + [0.003, -0.002, 0.001]          # a neighbouring junction: twins below
     see = lambda k: [i for i in range(14) if (i + k) % 5 != 0]             # noqa: E731
     _, kfs = _views(X, 6, 40.0, see, rng)
     start = _perturbed(kfs, rng, 0.5, 0.01)
     X0 = {i: X[i] + rng.normal(0.0, 0.01, 3) for i in range(14)}
-    adj = bundle_adjust(start, X0, floor_m=0.001, gate=1e12, iterations=30, tol_m=1e-12)
+    twins = [(2, 11, 0.004)]                       # drawn together: (X_2 − X_11) / σ
+    adj = bundle_adjust(start, X0, floor_m=0.001, gate=1e12, iterations=30, tol_m=1e-12,
+                        twins=twins)
     W = np.linalg.cholesky(np.linalg.inv(COV_CAM + 0.001**2 * np.eye(3))).T
 
     def res(v):
@@ -65,6 +69,7 @@ def test_bundle_adjust_agrees_with_scipy_least_squares():
                 Rotation.from_rotvec(th[k - 1]).as_matrix() @ f.R_cam_from_feat0
             ok = f.origin_cam if k == 0 else o[k - 1]
             out.append(((Xs[f.ids] @ R.T + ok - f.p_cam) @ W.T).ravel())
+        out += [(Xs[a] - Xs[b]) / sg for a, b, sg in twins]
         return np.concatenate(out)
 
     v0 = np.concatenate([np.zeros(15), np.array([f.origin_cam for f in start[1:]]).ravel(),
