@@ -1216,6 +1216,8 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                   "n_reidentified_ids": len(run.fmap.get("aliases") or {}),
                   # closures of the map onto its old part (FeatureFrameTracker.close_loop)
                   "n_loop_closures": len(run.fmap.get("loop_closures") or []),
+                  # of them, adjustments of the whole map (estimation.map_adjust)
+                  "n_map_adjustments": len(run.fmap.get("map_adjustments") or []),
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
                       np.isfinite(s.truth.R_feat0_from_body)) else None)},
         # filters the back end stopped (covariance no longer PD): name -> {t, error}

@@ -479,7 +479,8 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
         f"{k.replace('_', ' ')} {v}" for k, v in bk.items())
         + f"; ids the back end took for a lost mapped point: "
         f"{_get(m, 'frame.n_reidentified_ids')}; loop closures of the map: "
-        f"{_get(m, 'frame.n_loop_closures')}.\n" if bk else "")
+        f"{_get(m, 'frame.n_loop_closures')} ({_get(m, 'frame.n_map_adjustments')} of them "
+        f"adjusting the whole map).\n" if bk else "")
     return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
             f"Pixel error, match rate and triangulation error: detections associated with "
             f"labelled model corners within {fe.get('association_tol_px')} px.  False "

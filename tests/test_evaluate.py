@@ -640,7 +640,8 @@ def test_rendered_run_without_any_feature_still_evaluates(tmp_path, small):
 def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp_path, small):
     """front_end.json (pipeline/rendered.py) lands in metrics.json front_end.bookkeeping and
     in the report; feature_map.json's aliases count as frame.n_reidentified_ids (its loop
-    closures as frame.n_loop_closures) and map the aliased rows onto their point for the
+    closures as frame.n_loop_closures, its map adjustments as frame.n_map_adjustments) and
+    map the aliased rows onto their point for the
     eq. (17) residual."""
     from pipeline.report import write_report
     scn, truth = small
@@ -649,17 +650,20 @@ def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp
     plain = evaluate_run(tmp_path)["translation"]["eq17_residual_at_truth_rms_mm"]
     # track 105 re-identified as 104's point would be wrong: its residual must change
     write_json(tmp_path / "feature_map.json", {**fm, "aliases": {"105": 104},
-                                               "loop_closures": [{"t": 5.0}, {"t": 6.0}]})
+                                               "loop_closures": [{"t": 5.0}, {"t": 6.0}],
+                                               "map_adjustments": [{"t": 6.0}]})
     write_json(tmp_path / "front_end.json", {"counters": {"new_tracks": 12, "emit_fallback": 3},
                                              "per_pair_s": {"total_s": 0.2}})
     m = evaluate_run(tmp_path)
     assert m["frame"]["n_reidentified_ids"] == 1 and m["frame"]["n_loop_closures"] == 2
+    assert m["frame"]["n_map_adjustments"] == 1
     assert m["front_end"]["bookkeeping"]["counters"] == {"new_tracks": 12, "emit_fallback": 3}
     assert m["translation"]["eq17_residual_at_truth_rms_mm"] != plain
     write_json(tmp_path / "metrics.json", m)
     text = write_report(tmp_path, metrics=m).read_text()
     assert "new tracks 12, emit fallback 3" in text
-    assert "ids the back end took for a lost mapped point: 1; loop closures of the map: 2" in text
+    assert ("ids the back end took for a lost mapped point: 1; loop closures of the map: 2 "
+            "(1 of them adjusting the whole map)") in text
     # the phase table: one row per window, the first from 0 s
     assert "By phase of the run" in text
     w0 = m["front_end"]["windows"][0]
