@@ -194,10 +194,10 @@ class BackEndConfig:
     loop_closure : attitude method "rigid" only: register the points in view to the old
         part of the map and move the recent part onto it (``FeatureFrameTracker.close_loop``);
         the filters' states follow (``BackEnd._follow_closure``)
-    map_adjust : with ``loop_closure``: a registration joins its pairs of old and young ids
-        and the whole map, keyframe poses and points, is adjusted
-        (``FeatureFrameTracker._join_and_adjust``, :mod:`estimators.map_adjust`) instead of
-        moving the recent part a share of the way
+    map_adjust : with ``loop_closure``: a registration records its pairs of old and young
+        ids as twins and the whole map, keyframe poses and points, is adjusted
+        (``FeatureFrameTracker._twin``, ``_adjust``, :mod:`estimators.map_adjust`) instead
+        of moving the recent part a share of the way
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the

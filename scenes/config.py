@@ -267,8 +267,9 @@ class EstimationConfig(_Model):
     # "rigid" attitude only: register the points in view to the part of the map unseen for
     # a while and move the recent part onto it — loop closure (estimators/feature_frame.py)
     loop_closure: bool = True
-    # with loop_closure: a registration joins its old and young ids and the whole map —
-    # keyframe poses and points — is adjusted jointly (estimators/map_adjust.py)
+    # with loop_closure: a registration records its old and young ids of one corner as twins
+    # and the whole map — keyframe poses and points — is adjusted jointly
+    # (estimators/map_adjust.py)
     map_adjust: bool = True
     # "rigid" attitude only: the EKF/UKF covariance, and the KF's b block, are reported with
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,

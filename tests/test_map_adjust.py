@@ -161,7 +161,7 @@ def test_tracker_closes_a_drifted_loop_through_the_adjustment(adjust):
     beyond the per-point re-identification), the "filter" turning with each closure as
     BackEnd._follow_closure turns it.  A revolution later the first corners return under
     new ids.  Without the adjustment the loop closure moves the recent map 0.3 of the way
-    back; with it the old and new ids are joined and every pose and point adjusted: over
+    back; with it the old and new ids are twinned and every pose and point adjusted: over
     the last 60 frames the points in view lie on their true positions within 0.25° on
     average (against ≥ 0.45° left without: 0.63°), and the adjustments are in
     feature_map.json."""
