@@ -980,6 +980,7 @@ class FeatureFrameTracker:
         ``defer_mapping``, when the caller calls :meth:`map_pending`.
         """
         obs = {int(i): np.asarray(p, float) for i, p in zip(frame.ids, frame.p_cam)}
+        cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
         t = float(frame.t)
         self._restarted_now = False
         if self.current is None:
@@ -1001,11 +1002,9 @@ class FeatureFrameTracker:
             if self.map_adjust:             # the adjustment's held keyframe: the gauge
                 self.keyframes.append(Keyframe(t, np.array(list(obs), int),
                                                np.array(list(obs.values())),
-                                               np.asarray(frame.cov_cam, float)
-                                               [[list(frame.ids).index(i) for i in obs]],
+                                               np.array(list(cov.values())),
                                                R0, obs[fr.ids[0]].copy()))
         if self.method == "rigid" and not first:
-            cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
             rigid = self._rigid_gated(obs, cov, used)
         else:                                  # first frame, or a diagnostic (TRIAD/QUEST)
             fit = self._rigid(obs, used)
@@ -1030,7 +1029,6 @@ class FeatureFrameTracker:
                                    R_cam_from_feat0_rigid=None if rigid is None else rigid[0])
         self._pending = None
         if not first:
-            cov = {int(i): np.asarray(c, float) for i, c in zip(frame.ids, frame.cov_cam)}
             self._pending = (obs, outliers, used, R_map, origin_cam, t, cov)
             if not defer_mapping:
                 self.map_pending()

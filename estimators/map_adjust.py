@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from estimators.rotations import dcm_from_quat, quat_from_rotvec
+from estimators.rotations import dcm_from_quat, quat_from_rotvec, skew
 
 
 @dataclass(frozen=True)
@@ -77,14 +77,6 @@ class Adjustment:
     chi2_per_dof: float
     n_obs: int
     n_down: int
-
-
-def _skew_n(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) cross-product matrices of v (N, 3)."""
-    z = np.zeros(len(v))
-    x, y, w = v[:, 0], v[:, 1], v[:, 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
-                     np.stack([-y, x, z], -1)], -2)
 
 
 def _spread(P: np.ndarray) -> float:
@@ -152,19 +144,14 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     if K < 2:
         raise ValueError("bundle_adjust: no keyframe but the first sees 4 points that other "
                          "keyframes see too")
-    uid, jj = np.unique(ids, return_inverse=True)
+    uid, first, jj = np.unique(ids, return_index=True, return_inverse=True)
     N, J = len(kk), len(uid)
     L = np.linalg.cholesky(np.linalg.inv(C + floor_m**2 * np.eye(3)))   # W = L Lᵀ
     Lt = np.transpose(L, (0, 2, 1))                                      # whitening Lᵀ
     R = np.array([keyframes[k].R_cam_from_feat0 for k in kept], float)
     o = np.array([keyframes[k].origin_cam for k in kept], float)
-    X = np.empty((J, 3))
-    first = np.full(J, -1)
-    for n in range(N - 1, -1, -1):
-        first[jj[n]] = n
-    for j, i in enumerate(uid):
-        n = first[j]
-        X[j] = X0_feat0.get(int(i), R[kk[n]].T @ (p[n] - o[kk[n]]))
+    X = np.array([X0_feat0.get(int(i), R[kk[n]].T @ (p[n] - o[kk[n]]))   # or the first
+                  for i, n in zip(uid, first)], float).reshape(J, 3)     # observation
     n_pose = 6 * (K - 1)
     n_unk = n_pose + 3 * J
     rows = np.repeat((3 * np.arange(N))[:, None, None] + np.arange(3)[None, :, None], 3, 2)
@@ -200,7 +187,7 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     for it in range(1, iterations + 1):
         w = np.minimum(1.0, np.sqrt(gate / np.maximum(d2, 1e-12)))
         s = np.sqrt(w[:N])[:, None, None]
-        J_th = -np.einsum("nij,njk->nik", Lt, _skew_n(RX)) * s
+        J_th = -np.einsum("nij,njk->nik", Lt, skew(RX)) * s
         J_o = Lt * s
         J_X = np.einsum("nij,njk->nik", Lt, R[kk]) * s
         vals = [J_th[free].ravel(), J_o[free].ravel(), J_X.ravel()]

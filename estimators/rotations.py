@@ -11,9 +11,16 @@ from scipy.spatial.transform import Rotation
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """[v×] : (3, 3) cross-product matrix, skew(a) @ b == cross(a, b)."""
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """[v×] : (3, 3) cross-product matrix, skew(a) @ b == cross(a, b); for v (N, 3) the
+    (N, 3, 3) stack of them."""
+    v = np.asarray(v, float)
+    if v.ndim == 1:
+        x, y, z = v
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    o = np.zeros_like(x)
+    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1),
+                     np.stack([-y, x, o], -1)], -2)
 
 
 def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:

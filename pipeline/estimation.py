@@ -221,7 +221,7 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         reidentify=method == "rigid" and est.reidentify_mapped,
                         remap_after_reframe=est.remap_after_reframe,
                         loop_closure=method == "rigid" and est.loop_closure,
-                        map_adjust=est.map_adjust,
+                        map_adjust=method == "rigid" and est.map_adjust,
                         map_drift_consider=method == "rigid" and est.map_drift_consider)
     return BackEnd(cfg)
 

@@ -201,3 +201,15 @@ def test_tracker_closes_a_drifted_loop_through_the_adjustment(adjust):
         assert np.mean(off) < 0.25
     else:
         assert np.mean(off) > 0.45
+
+
+def test_skew_of_a_stack_is_the_stack_of_skews_and_the_cross_product():
+    """rotations.skew on (N, 3) (the adjustment's Jacobian) against numpy's cross product
+    and the (3,) case."""
+    from estimators.rotations import skew
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    S = skew(a)
+    assert S.shape == (5, 3, 3)
+    assert np.allclose(np.einsum("nij,nj->ni", S, b), np.cross(a, b), atol=1e-15)
+    assert all(np.array_equal(S[k], skew(a[k])) for k in range(5))
