@@ -1090,6 +1090,8 @@ class FeatureFrameTracker:
         """feature_map.json content."""
         return {
             "frame_ids": list(self.frames[0].ids) if self.frames else [],
+            # the frame whose measured points defined Σf,0 (the evaluation's true Σf,0)
+            "feat0_t_s": self.frames[0].t if self.frames else None,
             "assumed_com_feat0_m": None if assumed_com_feat0 is None
             else [float(v) for v in assumed_com_feat0],
             "points_feat0_m": {str(i): [float(v) for v in m.mean]

@@ -7,11 +7,16 @@ estimate in their own frames, so the truth is first brought into them:
   positions of the three ``frame_ids`` of ``feature_map.json``; ``R_feat0_from_body``
   follows.  Rendered mode, without labels: every track id of measurements.csv gets its
   true body point, the covariance-weighted mean over the track of R_body_from_cam (p_cam −
-  p_com_cam) with the true pose (:func:`track_points`); the evaluation's definition of the
-  true Σf,0 is the weighted least-squares rigid fit (Kabsch) of the map's points_feat0_m
-  to those body points (:func:`frame_from_tracks`), which gives R_feat0_from_body and the
-  true centre of mass in feat0.  Tracks that are no body-fixed point of the target's
-  surface (the front end's false matches, see :func:`front_end_metrics`) are left out.
+  p_com_cam) with the true pose (:func:`track_points`).  The true Σf,0 is the frame the
+  back end built (:func:`frame_as_built`): TRIAD on the three ``frame_ids`` rows of the
+  frame at ``feat0_t_s``, as measured, brought into the body with that frame's true pose —
+  what the tracker defined, so neither its measurement noise nor the map's later drift is
+  taken from the estimates' errors or added to them by the choice of reference.  The
+  map's own orientation at the end against it (``frame.map_rotation_err_deg``) is the
+  weighted least-squares rigid fit (Kabsch) of the map's points_feat0_m to the tracks'
+  body points (:func:`frame_from_tracks`); tracks that are no body-fixed point of the
+  target's surface (the front end's false matches, see :func:`front_end_metrics`) are
+  left out.
 * ``R_tgt_from_eci = R_feat0_from_body R_body_from_eci`` (Σt axes ∥ Σf,0),
   ``ω_tgt = R_feat0_from_body ω_body``.
 * the inertia ratios in tgt axes are ``J_f / J_f[0,0]`` with ``J_f = R J Rᵀ`` (eq. 51, 52);
@@ -755,14 +760,48 @@ def track_points(run: RunData) -> TrackPoints:
     return run.tracks
 
 
-def frame_from_tracks(run: RunData, tp: TrackPoints) -> tuple[np.ndarray, np.ndarray]:
+def frame_as_built(run: RunData, tp: TrackPoints) -> tuple[np.ndarray, np.ndarray]:
     """R_feat0_from_body (3, 3) and the feat0 origin in body (3,) [m]: the true Σf,0.
 
-    Rendered mode defines the true Σf,0 as the weighted least-squares rigid fit (Wahba /
-    Kabsch, ``Rotation.align_vectors``) of the back end's map (points_feat0_m) to the true
-    body points of the same track ids (:func:`track_points`; valid tracks only), weights
-    1 / trace(cov of the track mean).  No labels are used.  Raises ValueError with fewer
-    than 3 common points.
+    The back end built Σf,0 by TRIAD (eq. 2) on the three ``frame_ids`` as measured on one
+    frame (``feat0_t_s`` in feature_map.json; older maps: the first frame with all three
+    rows), and every map coordinate is relative to that frame.  Its true pose is the same
+    TRIAD on those rows brought into the body with that frame's true pose
+    (``TrackPoints.p_body``): no estimate enters, so every run on the same measurements
+    shares it.  Raises ValueError when the map names no frame or its rows are missing.
+    """
+    ids = [int(i) for i in run.fmap.get("frame_ids") or []]
+    if len(ids) != 3:
+        raise ValueError(f"{run.run_dir}/feature_map.json: no feature frame Σf,0 was "
+                         f"established")
+    t0 = run.fmap.get("feat0_t_s")
+    frames = run.meas["frame"].astype(int)
+    if t0 is None:
+        has = [set(frames[tp.ids == i]) for i in ids]
+        common = sorted(has[0] & has[1] & has[2])
+        if not common:
+            raise ValueError(f"{run.run_dir}: no frame of measurements.csv holds all of "
+                             f"the frame ids {ids}; cannot rebuild Σf,0")
+        k0 = common[0]
+    else:
+        k0 = int(np.argmin(np.abs(run.truth["t"] - float(t0))))
+    rows = [np.flatnonzero((frames == k0) & (tp.ids == i)) for i in ids]
+    if any(len(r) != 1 for r in rows):
+        raise ValueError(f"{run.run_dir}: measurements.csv frame {k0} (t = {t0} s) does not "
+                         f"hold one row for each frame id {ids}; cannot rebuild Σf,0 — was "
+                         f"feature_map.json written from these measurements?")
+    p1, p2, p3 = (tp.p_body[r[0]] for r in rows)
+    return triad_R_frame_from_x(p1, p2, p3), p1
+
+
+def frame_from_tracks(run: RunData, tp: TrackPoints) -> tuple[np.ndarray, np.ndarray]:
+    """R_feat0_from_body (3, 3) and the feat0 origin in body (3,) [m] the final map stands in.
+
+    The weighted least-squares rigid fit (Wahba / Kabsch, ``Rotation.align_vectors``) of the
+    back end's map (points_feat0_m) to the true body points of the same track ids
+    (:func:`track_points`; valid tracks only), weights 1 / trace(cov of the track mean).
+    No labels are used.  Against :func:`frame_as_built` it gives how far the map as a whole
+    has turned from Σf,0 by the end.  Raises ValueError with fewer than 3 common points.
     """
     pts = {int(k): np.asarray(v, float) for k, v in (run.fmap.get("points_feat0_m") or {}).items()}
     body = tp.body_positions()
@@ -828,7 +867,7 @@ def truth_in_target_axes(run: RunData, body_pos: dict[int, np.ndarray],
     """Bring the truth into the filters' frames (see the module docstring).
 
     ``frame`` (R_feat0_from_body, feat0 origin in body [m]) given: the true Σf,0 as already
-    fitted (rendered mode, :func:`frame_from_tracks`); else TRIAD on ``body_pos``.
+    built (rendered mode, :func:`frame_as_built`); else TRIAD on ``body_pos``.
     """
     ids = [int(i) for i in run.fmap["frame_ids"]]
     missing = [i for i in ids if i not in body_pos]
@@ -988,7 +1027,11 @@ def run_series(run_dir: str | Path) -> tuple[RunData, Series, dict | None]:
     if _has_tracks(run):
         tp = track_points(run)
         try:
-            frame = frame_from_tracks(run, tp)
+            try:
+                frame = frame_as_built(run, tp)
+            except ValueError as exc:
+                frame = frame_from_tracks(run, tp)       # raises too with < 3 body points
+                run.warnings.append(f"{exc}; Σf,0 truth taken from a fit of the map instead")
         except ValueError as exc:
             # only ρ, ρ̇ and the front end can be evaluated; everything in Σf,0 axes is NaN
             frame = (np.full((3, 3), np.nan), np.full(3, np.nan))
@@ -1196,6 +1239,21 @@ def eq17_residual_at_truth(run: RunData, s: Series) -> np.ndarray | None:
     return out
 
 
+def _map_rotation_err_deg(run: RunData, s: Series) -> float | None:
+    """[deg] the angle between Σf,0 (:func:`frame_as_built`) and the frame the final map
+    stands in (:func:`frame_from_tracks`): how far the map as a whole has turned by the end
+    (a map drift no later measurement reveals, notes §22).  None outside rendered mode or
+    when either is unavailable."""
+    if not _has_tracks(run) or not np.all(np.isfinite(s.truth.R_feat0_from_body)):
+        return None
+    try:
+        R_map, _ = frame_from_tracks(run, track_points(run))
+    except ValueError:
+        return None
+    return float(np.degrees(Rotation.from_matrix(R_map @ s.truth.R_feat0_from_body.T)
+                            .magnitude()))
+
+
 def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     """The metrics.json dict (DESIGN schema) of a loaded run and its error series.
 
@@ -1219,7 +1277,9 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                   # of them, adjustments of the whole map (estimation.map_adjust)
                   "n_map_adjustments": len(run.fmap.get("map_adjustments") or []),
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
-                      np.isfinite(s.truth.R_feat0_from_body)) else None)},
+                      np.isfinite(s.truth.R_feat0_from_body)) else None),
+                  # rendered: the final map's orientation as a whole against Σf,0
+                  "map_rotation_err_deg": _map_rotation_err_deg(run, s)},
         # filters the back end stopped (covariance no longer PD): name -> {t, error}
         "filter_failures": dict(run.fmap.get("filter_failures") or {}),
     }

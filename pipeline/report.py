@@ -575,8 +575,13 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     parts.append(_eclipse_section(m))
     fm = m.get("feature_map")
     if fm:
+        turn = _get(m, "frame.map_rotation_err_deg")
         parts.append(f"Feature map: {fm['n_points']} points, largest error of a mapped "
-                     f"point in Σf,0 {fm['point_err_max_mm']:.2f} mm.\n\n")
+                     f"point in Σf,0 {fm['point_err_max_mm']:.2f} mm"
+                     + ("." if turn is None else
+                        f"; the map as a whole stands {turn:.2f}° off Σf,0 as its first frame "
+                        f"defined it (the frame every attitude error here is measured in).")
+                     + "\n\n")
     tm = m.get("timing") or {}
     if any(v is not None for v in tm.values()):
         parts.append("## Timing\n\n" + _table(

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, associate_detections, chi2_band,
                                converged_time, evaluate_run, matrix_to_ratios, rotate_ratios,
                                target_surface, track_points, triad_R_frame_from_x)
-from pipeline.io import write_csv, write_json, write_text
+from pipeline.io import read_csv, write_csv, write_json, write_text
 from pipeline.rig import StereoRig
 from pipeline.truth import Truth, simulate_truth
 from scenes.config import PAPER_SCENARIO, load_scenario, scenario_to_dict
@@ -326,11 +326,20 @@ def _fake_rendered(tmp_path: Path, scn, truth: Truth):
             ur, _ = rig.project(pc[None], "right")
             rows.append([truth.t[k], k, tid, *(ul[0] + [100.0, 0.0]), *(ur[0] + [100.0, 0.0]),
                          *(pc + e), *cov])
+    # the map as a tracker starting on frame 0 built it: Σf,0 on that frame's rows of
+    # 101-103, whose common error +e puts its origin R_body_from_cam e off corner 1 (the
+    # axes are exact); the fake's b estimates follow their frame
+    d = R_FEAT0_FROM_BODY_123 @ truth.R_cam_from_body[0].T @ np.array([1e-3, 2e-3, 3e-3])
     p1 = feats[1]
     write_json(tmp_path / "feature_map.json", {
         "frame_ids": [101, 102, 103], "assumed_com_feat0_m": ASSUMED_COM_FEAT0_M.tolist(),
-        "points_feat0_m": {str(100 + i): (R_FEAT0_FROM_BODY_123 @ (feats[i] - p1)).tolist()
+        "feat0_t_s": float(truth.t[0]),
+        "points_feat0_m": {str(100 + i): (R_FEAT0_FROM_BODY_123 @ (feats[i] - p1) - d).tolist()
                            for i in ids}, "reframes": []})
+    est = read_csv(tmp_path / "estimates.csv")
+    for a, da in zip("xyz", d):
+        est[f"kf_b_{a}"] = est[f"kf_b_{a}"] + da
+    write_csv(tmp_path / "estimates.csv", list(est), np.column_stack(list(est.values())))
     write_json(tmp_path / "labels.json", {"model": {"corners": [
         {"id": i, "kind": "window" if i == 6 else "corner", "position_body_m": feats[i].tolist()}
         for i in ids]},
@@ -393,10 +402,13 @@ def test_front_end_metrics_and_association(tmp_path, small):
         assert b["pixel_err_median_px"] == pytest.approx(0.2, abs=1e-6)
     assert bk["window"]["mean_square_share"] == pytest.approx(n / (6 * n - 1), rel=1e-6)
     assert sum(b["mean_square_share"] for b in bk.values()) == pytest.approx(1.0)
-    # Σf,0 from the tracks' body points (no labels): the same as synthetic; the ±e errors
-    # average out to ≲ 0.3 mm over a track, i.e. ≲ 3e-4 rad over the 1 m baseline
-    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
-    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=0.5)
+    # Σf,0 as built on frame 0 from its measured rows of 101-103 (no labels, no fit): the
+    # synthetic axes exactly, the origin where the fake's map put it
+    np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123,
+                               atol=1e-12)
+    np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=1e-9)
+    # the map (true coordinates) stands in the same axes: it has not turned
+    assert m["frame"]["map_rotation_err_deg"] < 0.03
     # eq. (17) at the truth: the ±[1, 2, 3] mm cam error is ∓(2, −3, 1) mm in chs ≈ LVLH;
     # the wrong-depth row adds 0.3 m / 6 in one of n frames (≈ 4.5 mm RMS along z_cam)
     res = m["translation"]["eq17_residual_at_truth_rms_mm"]
@@ -577,8 +589,9 @@ def test_track_points_body_fixed_shadow_and_off_surface(tmp_path, small):
 
 
 def test_frame_truth_needs_no_labels(tmp_path, small):
-    """Σf,0 truth comes from the tracks: frame ids, labels and false tracks in the map
-    do not move it; every pixel 10 px off its corner leaves the false-match rate alone."""
+    """A map whose frame ids have no rows (999): Σf,0 truth falls back to the fit of the
+    map to the tracks' body points, with a warning — labels and false tracks in the map do
+    not move it; every pixel 10 px off its corner leaves the false-match rate alone."""
     scn, truth = small
     n = len(truth)
     n_rows = _fake_rendered(tmp_path, scn, truth)
@@ -586,7 +599,6 @@ def test_frame_truth_needs_no_labels(tmp_path, small):
     fm["frame_ids"] = [999, 102, 103]             # 999: no such track
     fm["points_feat0_m"][str(OFF_SURFACE_ID)] = [5.0, -3.0, 2.0]   # left out of the fit
     write_json(tmp_path / "feature_map.json", fm)
-    from pipeline.io import read_csv
     meas = read_csv(tmp_path / "measurements.csv")
     meas["u_left"] = meas["u_left"] + 10.0          # every detection 10 px off its corner
     write_csv(tmp_path / "measurements.csv", list(meas), np.column_stack(list(meas.values())))
@@ -595,16 +607,67 @@ def test_frame_truth_needs_no_labels(tmp_path, small):
     assert fe["unlabelled_point_rate"] == pytest.approx(1.0, abs=1e-12)
     assert fe["false_match_rate"] == pytest.approx((2 * n + 1) / n_rows, abs=1e-12)
     assert fe["pixel_err_rms_px"] is None
+    # the ±e errors average out to ≲ 0.3 mm over a track, ≲ 3e-4 rad over the 1 m baseline
     np.testing.assert_allclose(m["frame"]["R_feat0_from_body"], R_FEAT0_FROM_BODY_123, atol=1e-3)
     np.testing.assert_allclose(m["translation"]["com_err_mm"], [1.0, 4.0, 2.0], atol=0.5)
     assert m["rotation"]["ukf"]["attitude_err_max_deg"] is not None
+    assert any("frame 0" in w and "fit of the map instead" in w for w in m["warnings"])
+
+
+def test_frame_truth_is_the_frame_the_tracker_built(tmp_path, small):
+    """The true Σf,0 of a rendered run is the one FeatureFrameTracker built from the rows of
+    its first frame (feat0_t_s): every point's first coordinates are its true body point
+    in it.  The map's later coordinates (any back end's) do not move it; the map's turn
+    against it is reported as map_rotation_err_deg."""
+    from estimators.feature_frame import FeatureFrameTracker
+    from estimators.stereo_frame import StereoFrame
+    from pipeline.evaluate import frame_as_built, load_run
+
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    meas = read_csv(tmp_path / "measurements.csv")
+    k0 = 4                                       # the tracker starts on frame 4
+    rows = np.flatnonzero((meas["frame"] == k0) & (meas["id"] > 100) & (meas["id"] < 107))
+    p = np.column_stack([meas[f"{a}_cam"][rows] for a in "xyz"])
+    tr = FeatureFrameTracker(method="rigid")
+    tr.process(StereoFrame(float(truth.t[k0]), meas["id"][rows].astype(int), p,
+                           np.broadcast_to(1e-6 * np.eye(3), (len(rows), 3, 3))))
+    fm = json.loads((tmp_path / "feature_map.json").read_text())
+    built = tr.to_json(ASSUMED_COM_FEAT0_M)
+    assert built["feat0_t_s"] == pytest.approx(truth.t[k0])
+    fm.update(frame_ids=built["frame_ids"], feat0_t_s=built["feat0_t_s"],
+              points_feat0_m=built["points_feat0_m"])
+    write_json(tmp_path / "feature_map.json", fm)
+    run = load_run(tmp_path)
+    tp = track_points(run)
+    R_fb, o_body = frame_as_built(run, tp)
+    for i, x in built["points_feat0_m"].items():
+        r = np.flatnonzero((tp.ids == int(i)) & (run.meas["frame"] == k0))[0]
+        np.testing.assert_allclose(R_fb @ (tp.p_body[r] - o_body), x, atol=1e-12)
+    m0 = evaluate_run(tmp_path)
+    assert m0["frame"]["map_rotation_err_deg"] < 0.03
+    # a map turned by 2° about z (another back end's coordinates): the same Σf,0
+    turn = Rotation.from_rotvec(np.deg2rad([0.0, 0.0, 2.0]))
+    fm["points_feat0_m"] = {i: turn.apply(x).tolist() for i, x in fm["points_feat0_m"].items()}
+    write_json(tmp_path / "feature_map.json", fm)
+    m1 = evaluate_run(tmp_path)
+    np.testing.assert_array_equal(m1["frame"]["R_feat0_from_body"], m0["frame"]["R_feat0_from_body"])
+    assert m1["rotation"]["ukf"] == m0["rotation"]["ukf"]
+    assert m1["frame"]["map_rotation_err_deg"] == pytest.approx(2.0, abs=0.03)
+    from pipeline.report import write_report
+    write_json(tmp_path / "metrics.json", m1)
+    text = write_report(tmp_path, metrics=m1).read_text()
+    assert (f"the map as a whole stands {m1['frame']['map_rotation_err_deg']:.2f}° off Σf,0 "
+            "as its first frame defined it") in text
 
 
 def test_rendered_without_body_fixed_map_still_evaluates_translation(tmp_path, small):
-    """No mapped id is a body-fixed track: ρ, ρ̇ and front-end metrics only, no crash."""
+    """No frame id has rows (Σf,0 cannot be rebuilt) and no mapped id is a body-fixed
+    track (no fit either): ρ, ρ̇ and front-end metrics only, no crash."""
     scn, truth = small
     _fake_rendered(tmp_path, scn, truth)
     fm = json.loads((tmp_path / "feature_map.json").read_text())
+    fm["frame_ids"] = [997, 998, 999]
     fm["points_feat0_m"] = {str(SHADOW_ID): [0.0, 0.0, 0.0], str(OFF_SURFACE_ID): [1.0, 0, 0],
                             "101": [0.0, 1.0, 0.0]}
     write_json(tmp_path / "feature_map.json", fm)
@@ -628,7 +691,6 @@ def test_rendered_run_without_any_feature_still_evaluates(tmp_path, small):
     fm = json.loads((tmp_path / "feature_map.json").read_text())
     fm.update(frame_ids=[], points_feat0_m={}, assumed_com_feat0_m=None)
     write_json(tmp_path / "feature_map.json", fm)
-    from pipeline.io import read_csv
     cols = list(read_csv(tmp_path / "measurements.csv"))
     write_csv(tmp_path / "measurements.csv", cols, np.zeros((0, len(cols))))
     m = evaluate_run(tmp_path)
