@@ -84,7 +84,8 @@ from typing import Literal
 import numpy as np
 
 from estimators.covariance import CovarianceError
-from estimators.feature_frame import AttitudeMeasurement, FeatureFrameTracker, LoopClosure
+from estimators.feature_frame import (AttitudeMeasurement, FeatureFrameTracker, LoopClosure,
+                                      rigid_fit)
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
                                    inertia_matrix, inertia_process_noise, qconj, qexp, qlog,
                                    qmul, ratios_from_inertia)
@@ -198,6 +199,9 @@ class BackEndConfig:
         ids as twins and the whole map, keyframe poses and points, is adjusted
         (``FeatureFrameTracker._twin``, ``_adjust``, :mod:`estimators.map_adjust`) instead
         of moving the recent part a share of the way
+    kf_refilter : with ``map_adjust``: when the map is adjusted, the KF is run again over
+        every update it has made, eq. (17) formed anew from the adjusted coordinates
+        (``BackEnd._refilter_kf``), instead of following the map's rigid move
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
@@ -224,7 +228,25 @@ class BackEndConfig:
     remap_after_reframe: bool = True
     loop_closure: bool = False
     map_adjust: bool = False
+    kf_refilter: bool = False
     map_drift_consider: bool = False
+
+
+@dataclass(frozen=True)
+class _KFRecord:
+    """One KF update as it was made (``kf_refilter``): what forms eq. (17) again from the
+    map as it stands later.  ids (N,) the fit's points; p_cam (N, 3) [m] their
+    observations; rho (N, 3) [m, LVLH] eq. (16); w (N,) the rigid fit's weights;
+    R_lvlh_from_cam (3, 3); R_kf (3, 3) [m²] or None, C_gain (3, 3) or None as passed."""
+
+    t: float
+    ids: np.ndarray
+    p_cam: np.ndarray
+    rho: np.ndarray
+    w: np.ndarray
+    R_lvlh_from_cam: np.ndarray
+    R_kf: np.ndarray | None
+    C_gain: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -384,6 +406,10 @@ class BackEnd:
         self._drift_lever = np.zeros(3)
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
+        # kf_refilter: every KF update as made, and the b prior it started from
+        self._refilter = cfg.kf_refilter and cfg.map_adjust and cfg.loop_closure
+        self._kf_log: list[_KFRecord] = []
+        self._kf_start: tuple[np.ndarray, np.ndarray] | None = None
         if cfg.com_prior not in ("paper", "extent"):
             raise ValueError(f"com_prior must be 'paper' or 'extent', got {cfg.com_prior!r}")
         s0 = cfg.initial_state
@@ -526,6 +552,11 @@ class BackEnd:
                 remapped = self.tracker.remap_after_reframe
                 arm = fr.origin_feat0 - self.assumed_com if remapped else r.mean(axis=0)
                 M = kf_chain_residual_jacobian(C, arm + b_hat, remapped)
+            if self._refilter:
+                w = self.tracker._weights(used)
+                self._kf_log.append(_KFRecord(
+                    t, np.array(used, int), np.array([obs[i] for i in used]), rho_i,
+                    np.ones(len(used)) if w is None else w, R_lvlh_from_cam, R_kf, C_gain))
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             if rigid and self.kf is not None:
                 self._drift_lever = r.mean(axis=0) + self.kf.x[6:9]
@@ -611,6 +642,8 @@ class BackEnd:
             P = T @ st.P @ T.T
             P[0:3, 0:3] += lc.cov_theta
             setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))
+        if lc.R_map is not None and self._refilter and self._refilter_kf():
+            return                           # the KF formed anew in the adjusted map
         if lc.R_map is not None:            # map adjustment: the body as a whole moved so
             D, d = lc.R_map, lc.t_map        # (notes §25: b 30 / 39 / 22 -> 5 / 10 / 2 mm)
         if self.kf is not None and o_r is not None:
@@ -697,17 +730,8 @@ class BackEnd:
         if "kf" in self.failed:
             return np.nan
         if self.kf is None:
-            s0 = self.cfg.initial_state
-            P0 = self.cfg.kf.P0_diag * np.eye(9)
-            if s0 is not None:
-                x0 = np.concatenate([s0.rho_lvlh, s0.rhodot_lvlh, s0.b_tgt])
-            else:
-                x0 = np.concatenate([z + C @ self.b0, np.zeros(3), self.b0])  # eq. 17, ρ̇ = 0
-            if self.cfg.com_prior == "extent":
-                J = np.vstack([C, np.zeros((3, 3)), np.eye(3)])            # δρ0 = C δb0 + n
-                P0[6:, 6:] = 0.0
-                P0 = P0 + J @ self.P_bb @ J.T
-            self.kf = self.kf_filter.start(t, x0, P0)
+            self._kf_start = (self.b0.copy(), self.P_bb.copy())
+            self.kf = self.kf_filter.start(t, *self._kf_prior(z, C, self.b0, self.P_bb))
             self._kf_S = np.zeros((9, 6))
         kf = self.kf
         out = self._guarded("kf", t, lambda: self.kf_filter.update(
@@ -718,6 +742,69 @@ class BackEnd:
                 self._kf_S, out[1].K, H, np.zeros((3, 6)) if M is None else M)
         self.kf = None if out is None else out[0]
         return np.nan if out is None else out[1].nis
+
+    def _kf_prior(self, z: np.ndarray, C: np.ndarray, b0: np.ndarray, P_bb: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The KF's start (x0 (9,), P0 (9, 9)) on its first measurement z with attitude C."""
+        s0 = self.cfg.initial_state
+        P0 = self.cfg.kf.P0_diag * np.eye(9)
+        if s0 is not None:
+            x0 = np.concatenate([s0.rho_lvlh, s0.rhodot_lvlh, s0.b_tgt])
+        else:
+            x0 = np.concatenate([z + C @ b0, np.zeros(3), b0])             # eq. 17, ρ̇ = 0
+        if self.cfg.com_prior == "extent":
+            J = np.vstack([C, np.zeros((3, 3)), np.eye(3)])                # δρ0 = C δb0 + n
+            P0[6:, 6:] = 0.0
+            P0 = P0 + J @ P_bb @ J.T
+        return x0, P0
+
+    def _refilter_kf(self) -> bool:
+        """``kf_refilter``: the map was just adjusted; run the KF again over every update it
+        has made, from its start, with eq. (17) formed anew from the adjusted coordinates.
+
+        Why: the KF's b is the mass centre in map coordinates, learnt from z = mean(C r_i −
+        ρ_i) over points whose coordinates each generation got from the fit that mapped
+        it — its translation too, so a generation mapped in a sparse phase sits off by a
+        common shift (notes §26: 14–24 mm along the spin axis on seed 7, 512²), and z
+        with it.  Along the spin axis the KF tells b from ρ only through the CW dynamics
+        and the axis' nutation, so it keeps such an offset long after the adjustment has
+        pulled that generation back.  Following the whole map's rigid move cannot undo a
+        shift of one generation; forming every z again can.  Each record's attitude is the
+        weighted rigid fit (``rigid_fit``) of its observations to the adjusted coordinates;
+        the noise and the gain's attitude are kept as they were.  The b prior is the one
+        the KF started from: the adjustment holds the first keyframe, the frame it was set
+        in.  Returns False (the KF kept, to follow the move) when no record can be formed
+        or the filter fails on the way."""
+        if self._kf_start is None or self.assumed_com is None:
+            return False
+        b0, P_bb = self._kf_start
+        tr, F = self.tracker, self.kf_filter
+        kf = None
+        for rec in self._kf_log:
+            ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
+            keep = [k for k, i in enumerate(ids) if i in tr.points]
+            if len(keep) < 3:
+                continue
+            X, _ = tr.coords([ids[k] for k in keep])
+            fit = rigid_fit(X, rec.p_cam[keep], rec.w[keep])
+            if fit is None:
+                continue
+            C = rec.R_lvlh_from_cam @ fit[0]                               # eq. (14)
+            z = np.mean((X - self.assumed_com) @ C.T - rec.rho[keep], axis=0)   # eq. (17)
+            try:
+                kf = (F.start(rec.t, *self._kf_prior(z, C, b0, P_bb)) if kf is None
+                      else F.predict(kf, rec.t - kf.t))
+                kf = F.update(kf, z, C, rec.R_kf, R_lvlh_from_tgt_gain=rec.C_gain)[0]
+            except CovarianceError:
+                return False
+        if kf is None or self.kf is None:
+            return False
+        if self.kf.t > kf.t:
+            kf = F.predict(kf, self.kf.t - kf.t)
+        self.kf = kf
+        self.b0, self.P_bb = b0.copy(), P_bb.copy()
+        self._kf_S = np.zeros((9, 6))
+        return True
 
     def _rot_step(self, t: float, q_meas: np.ndarray, R_rot) -> tuple[float, float]:
         cfg = self.cfg

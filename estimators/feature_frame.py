@@ -89,7 +89,7 @@ ADJUST_FLOOR_M = 0.003
 ADJUST_COV_KEYFRAMES = 30
 
 
-def _kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
+def rigid_fit(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
             ) -> tuple[np.ndarray, np.ndarray] | None:
     """(R, t) of the least-squares rigid fit R A + t ≈ B of two (N, 3) point sets: Wahba's
     problem on the vectors from the two centroids, solved by QUEST (eq. 8, weights |V||W|
@@ -143,7 +143,7 @@ def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator,
         if len(picks) < 3:
             continue
         B = O[picks]
-        fit = _kabsch(A, B)
+        fit = rigid_fit(A, B)
         if fit is None:
             continue
         R, tv = fit
@@ -159,7 +159,7 @@ def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator,
     for _ in range(3):                         # refit on the inliers
         d, j = tree.query(Y @ R.T + tv)
         inl = d <= CLOSURE_TOL_M
-        fit = _kabsch(Y[inl], O[j[inl]]) if inl.sum() >= 3 else None
+        fit = rigid_fit(Y[inl], O[j[inl]]) if inl.sum() >= 3 else None
         if fit is None:
             return None
         R, tv = fit
@@ -512,7 +512,7 @@ class FeatureFrameTracker:
         ``CLOSURE_GAP_S``.  RANSAC (:func:`_register`, module constants): a triplet of
         young points, each paired with a random old point within ``CLOSURE_SEARCH_M`` that
         keeps its distances to the earlier pairs' old points (within 2 ``CLOSURE_TOL_M``),
-        gives a rigid transform (``_kabsch``, the rigid fit's QUEST); its inliers are the
+        gives a rigid transform (``rigid_fit``, the rigid fit's QUEST); its inliers are the
         young points whose transformed coordinates lie within ``CLOSURE_TOL_M`` of an old
         point; the best is refitted on its inliers.
         Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered
@@ -677,7 +677,7 @@ class FeatureFrameTracker:
             return None
         A = np.array([before[i] for i in view])
         B = np.array([self.points[i].mean for i in view])
-        fit = _kabsch(A, B)
+        fit = rigid_fit(A, B)
         if fit is None:
             return None
         R, tv = fit
@@ -687,7 +687,7 @@ class FeatureFrameTracker:
         V = A - c
         cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
         ids = [i for i in adj.X_feat0 if i in before_all]
-        whole = _kabsch(np.array([before_all[i] for i in ids]),
+        whole = rigid_fit(np.array([before_all[i] for i in ids]),
                         np.array([adj.X_feat0[i] for i in ids])) if len(ids) >= 3 else None
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=len(twins), n_young=n_young,
                          n_old=n_old, cov_theta=cov_theta, cov_t=s2 / len(view) * np.eye(3),
@@ -867,7 +867,7 @@ class FeatureFrameTracker:
         if len(used) < 3:
             return None
         X, _ = self.coords(used)
-        return _kabsch(X, np.array([obs[i] for i in used]),     # R_cam_from_feat0, origin
+        return rigid_fit(X, np.array([obs[i] for i in used]),     # R_cam_from_feat0, origin
                        self._weights(used))
 
     def _weights(self, used: list[int]) -> np.ndarray | None:

@@ -222,6 +222,7 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         remap_after_reframe=est.remap_after_reframe,
                         loop_closure=method == "rigid" and est.loop_closure,
                         map_adjust=method == "rigid" and est.map_adjust,
+                        kf_refilter=method == "rigid" and est.kf_refilter,
                         map_drift_consider=method == "rigid" and est.map_drift_consider)
     return BackEnd(cfg)
 

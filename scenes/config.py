@@ -271,6 +271,9 @@ class EstimationConfig(_Model):
     # and the whole map — keyframe poses and points — is adjusted jointly
     # (estimators/map_adjust.py)
     map_adjust: bool = True
+    # with map_adjust: each adjustment runs the KF again over its updates so far, eq. (17)
+    # formed anew from the adjusted map (estimators/back_end.py, BackEnd._refilter_kf)
+    kf_refilter: bool = True
     # "rigid" attitude only: the EKF/UKF covariance, and the KF's b block, are reported with
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
     # map_drift_cov; estimators/back_end.py)

@@ -528,3 +528,64 @@ def test_measurement_bias_keys_reach_the_rendered_kf_only(paper, paper_truth):
     assert build_back_end(off, None, [], "rendered").kf_filter.bias_sigma_m == 0.0
     frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
     assert build_back_end(paper, paper_truth, frames, "synthetic").kf_filter.bias_sigma_m == 0.0
+
+
+def test_kf_refilter_undoes_what_a_shifted_generation_taught_the_kf(paper, paper_truth):
+    """BackEnd._refilter_kf (estimation.kf_refilter): a body-fixed cloud seen for 8 s by two
+    back ends on the same frames.  In one, half the map is shifted by 25 mm at 3 s (what a
+    generation mapped in a sparse phase carries, notes §26) and its KF's b goes wrong by
+    millimetres; set back to the other's map, the re-filter brings its b and ρ to the
+    other's re-filtered ones, and on an unchanged map the re-filter reproduces the online
+    KF (the records hold what eq. (17) needs)."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(5)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
+    ids = np.arange(30)
+    frames = [_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.02) for k in range(80)]
+    poses = chaser_poses(paper_truth)
+
+    def back_end():
+        return BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                                     attitude_method="rigid", noise_mode="propagated",
+                                     omega_init_frames=15, loop_closure=True,
+                                     map_adjust=True, kf_refilter=True))
+    good, bad = back_end(), back_end()
+    shift = np.array([0.025, -0.015, 0.02])
+    for k, f in enumerate(frames):
+        good.step(f, poses[k])
+        if k == 30:
+            for i in range(15, 30):
+                bad.tracker.points[i].mean = bad.tracker.points[i].mean + shift
+        bad.step(f, poses[k])
+    online = good.kf
+    b_off = np.abs(bad.kf.x[6:9] - online.x[6:9]).max()
+    assert b_off > 2e-3                                   # the shifted half taught it
+    # the unchanged map: the re-filter is the online filter (coordinates exact to ~µm; H
+    # takes each record's attitude re-fitted, ~0.01° from the one measured then)
+    assert good._refilter_kf()
+    assert np.allclose(good.kf.x, online.x, atol=2e-5)
+    assert np.allclose(good.kf.P, online.P, rtol=0.02, atol=1e-12)    # H from a re-fit C
+    # the shifted half set back ("adjusted"): the same KF as the good one's
+    for i, m in good.tracker.points.items():
+        bad.tracker.points[i].mean = m.mean.copy()
+    assert bad._refilter_kf()
+    assert np.abs(bad.kf.x[6:9] - good.kf.x[6:9]).max() < 0.05 * b_off
+    assert np.abs(bad.kf.x[0:3] - good.kf.x[0:3]).max() < 0.05 * b_off
+    # (P keeps each record's stated noise, which the shifted half's scatter had raised)
+    assert np.allclose(bad.b0, good.b0) and np.allclose(bad.P_bb, good.P_bb)
+
+
+def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):
+    """estimation.kf_refilter: on in rendered rigid mode with the map adjustment; off with
+    the key off, without map_adjust or loop_closure, or with TRIAD/QUEST attitude."""
+    from pipeline.estimation import build_back_end
+    on = paper.with_overrides(**{"estimation.map_adjust": True, "estimation.kf_refilter": True})
+    assert build_back_end(on, None, [], "rendered")._refilter
+    quest = on.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered")._refilter
+    for key in ("estimation.kf_refilter", "estimation.map_adjust", "estimation.loop_closure"):
+        off = on.with_overrides(**{key: False})
+        assert not build_back_end(off, None, [], "rendered")._refilter
