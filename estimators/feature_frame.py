@@ -90,7 +90,7 @@ ADJUST_COV_KEYFRAMES = 30
 
 
 def rigid_fit(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
-            ) -> tuple[np.ndarray, np.ndarray] | None:
+              ) -> tuple[np.ndarray, np.ndarray] | None:
     """(R, t) of the least-squares rigid fit R A + t ≈ B of two (N, 3) point sets: Wahba's
     problem on the vectors from the two centroids, solved by QUEST (eq. 8, weights |V||W|
     so that Σ a W Vᵀ is the unnormalised cross-covariance), or None when A is nearly
@@ -688,7 +688,7 @@ class FeatureFrameTracker:
         cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
         ids = [i for i in adj.X_feat0 if i in before_all]
         whole = rigid_fit(np.array([before_all[i] for i in ids]),
-                        np.array([adj.X_feat0[i] for i in ids])) if len(ids) >= 3 else None
+                          np.array([adj.X_feat0[i] for i in ids])) if len(ids) >= 3 else None
         lc = LoopClosure(t_s=float(t), R=R, t=tv, n_inliers=len(twins), n_young=n_young,
                          n_old=n_old, cov_theta=cov_theta, cov_t=s2 / len(view) * np.eye(3),
                          centroid=c, n_moved=len(adj.X_feat0),
@@ -867,8 +867,8 @@ class FeatureFrameTracker:
         if len(used) < 3:
             return None
         X, _ = self.coords(used)
-        return rigid_fit(X, np.array([obs[i] for i in used]),     # R_cam_from_feat0, origin
-                       self._weights(used))
+        return rigid_fit(X, np.array([obs[i] for i in used]),   # R_cam_from_feat0, origin
+                         self._weights(used))
 
     def _weights(self, used: list[int]) -> np.ndarray | None:
         """The rigid-fit weights of ``used`` set by the last :meth:`_rigid_gated` (this
