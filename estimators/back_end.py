@@ -785,8 +785,8 @@ class BackEnd:
             keep = [k for k, i in enumerate(ids) if i in tr.points]
             if len(keep) < 3:
                 continue
-            X, _ = tr.coords([ids[k] for k in keep])
-            fit = rigid_fit(X, rec.p_cam[keep], rec.w[keep])
+            X = np.array([tr.points[ids[k]].mean for k in keep])   # (coords' covariances
+            fit = rigid_fit(X, rec.p_cam[keep], rec.w[keep])        # are not needed here)
             if fit is None:
                 continue
             C = rec.R_lvlh_from_cam @ fit[0]                               # eq. (14)
