@@ -407,7 +407,7 @@ class BackEnd:
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
         # kf_refilter: every KF update as made, and the b prior it started from
-        self._refilter = cfg.kf_refilter and cfg.map_adjust and cfg.loop_closure
+        self._refilter = cfg.kf_refilter and self.tracker.map_adjust
         self._kf_log: list[_KFRecord] = []
         self._kf_start: tuple[np.ndarray, np.ndarray] | None = None
         if cfg.com_prior not in ("paper", "extent"):

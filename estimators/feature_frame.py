@@ -113,6 +113,17 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def _fit_scatter(A: np.ndarray, B: np.ndarray, R: np.ndarray, t: np.ndarray
+                 ) -> tuple[float, np.ndarray]:
+    """The residual variance per axis s² [m²] of the rigid fit R A + t ≈ B of (N, 3) point
+    sets (3N − 6 degrees of freedom) and, to first order, the covariance [rad²] of its
+    rotation about A's centroid, (Σ [v×]ᵀ[v×])⁻¹ s² with v the points about it."""
+    res = A @ R.T + t - B
+    s2 = float(np.sum(res**2)) / max(1, 3 * len(A) - 6)
+    S = skew(A - A.mean(axis=0))
+    return s2, s2 * np.linalg.pinv(np.einsum("nji,njk->ik", S, S))
+
+
 def _register(Y: np.ndarray, O: np.ndarray, rng: np.random.Generator,
               min_move_m: float = CLOSURE_MIN_MOVE_M
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -558,11 +569,8 @@ class FeatureFrameTracker:
         # registration covariance, first order: residual scatter σ² per axis over the
         # inliers; rotation about their centroid (Σ [v×]ᵀ[v×])⁻¹ σ², translation σ²/n
         c = Y[inl].mean(axis=0)
-        res = (Y[inl] @ R.T + tv) - O[j[inl]]
-        s2 = float(np.sum(res**2)) / max(1, 3 * n_in - 6)
-        V = Y[inl] - c
-        A_rot = sum(skew(v).T @ skew(v) for v in V)
-        cov_theta = CLOSURE_GAIN**2 * s2 * np.linalg.pinv(A_rot)     # of the applied share
+        s2, cov_theta = _fit_scatter(Y[inl], O[j[inl]], R, tv)
+        cov_theta = CLOSURE_GAIN**2 * cov_theta                       # of the applied share
         cov_t = CLOSURE_GAIN**2 * s2 / n_in * np.eye(3)
         # the applied correction, about the matched points' centroid c: rotation
         # exp(g log D), shift g (D c + d − c); a point last seen at t_i between the last
@@ -612,8 +620,7 @@ class FeatureFrameTracker:
         (notes §25), and a hard join of two physical points bends the whole adjusted map; a
         twin pulls with a bounded force (the Huber weight).  Returns how many new pairs
         were recorded."""
-        res = Y[inl] @ R.T + tv - O[j[inl]]
-        s2 = float(np.sum(res**2)) / max(1, 3 * int(inl.sum()) - 6)
+        s2, _ = _fit_scatter(Y[inl], O[j[inl]], R, tv)
         sigma = max(float(np.sqrt(s2)), RIGID_FLOOR_M)
         new = 0
         for k in np.flatnonzero(inl):
@@ -661,8 +668,6 @@ class FeatureFrameTracker:
                                 ADJUST_FLOOR_M, RIGID_GATE, ADJUST_ITERATIONS,
                                 cov_keyframes=cov_at, twins=twins)
         except ValueError:                   # nothing but the held keyframe is well posed
-            adj = None
-        if adj is None:
             return None
         self.keyframes = [Keyframe(f.t, f.ids, f.p_cam, f.cov_cam, adj.R_cam_from_feat0[k],
                                    adj.origin_cam[k]) for k, f in enumerate(kfs)]
@@ -682,10 +687,7 @@ class FeatureFrameTracker:
             return None
         R, tv = fit
         c = A.mean(axis=0)
-        res = A @ R.T + tv - B
-        s2 = float(np.sum(res**2)) / max(1, 3 * len(view) - 6)
-        V = A - c
-        cov_theta = s2 * np.linalg.pinv(sum(skew(v).T @ skew(v) for v in V))
+        s2, cov_theta = _fit_scatter(A, B, R, tv)
         ids = [i for i in adj.X_feat0 if i in before_all]
         whole = rigid_fit(np.array([before_all[i] for i in ids]),
                           np.array([adj.X_feat0[i] for i in ids])) if len(ids) >= 3 else None

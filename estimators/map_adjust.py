@@ -242,8 +242,8 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         S = lu.solve(E)
         for a, k in enumerate(ks):
             c = 6 * (renum[k] - 1)
-            blk = (np.zeros((3, 3)) if renum[k] == 0
-                   else 0.5 * (S[c:c + 3, 3 * a:3 * a + 3] + S[c:c + 3, 3 * a:3 * a + 3].T))
+            blk = np.zeros((3, 3)) if renum[k] == 0 else S[c:c + 3, 3 * a:3 * a + 3]
+            blk = 0.5 * (blk + blk.T)
             cov[k] = R[renum[k]].T @ blk @ R[renum[k]]                  # cam -> feat0 axes
     R_all = np.array([f.R_cam_from_feat0 for f in keyframes], float)
     o_all = np.array([f.origin_cam for f in keyframes], float)
