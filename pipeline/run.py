@@ -31,18 +31,27 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
 
 
 # what the images of a rendered run do not depend on: a run whose scenario differs only
-# here resumes its images and estimates afresh
-NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo")
+# here resumes its images and estimates afresh.  "section.key" names one key of a section.
+# run.duration_s: the truth is integrated from t = 0 with steps that do not depend on the
+# end time (only the last step is cut short: 1e-14 m and rad at the old end), so a longer
+# run renders only the frames past the old end and a shorter one reads the first frames
+NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
+                 "run.duration_s")
 
 
 def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta",)) -> bool:
-    """Whether run_dir/scenario.toml is this scenario, the top-level sections ``ignore``
-    (default: the [meta] block) aside."""
+    """Whether run_dir/scenario.toml is this scenario, the sections or "section.key" keys
+    ``ignore`` (default: the [meta] block) aside."""
     try:
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
         return False
     a, b = old.model_dump(), scn.model_dump()
+    for name in ignore:
+        if "." in name:
+            section, key = name.split(".", 1)
+            a[section].pop(key, None)
+            b[section].pop(key, None)
     return all(a[k] == b[k] for k in a if k not in ignore)
 
 

@@ -154,17 +154,22 @@ def test_render_shards_refuse_auto_exposure(tmp_path):
 
 
 def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
-    """The images do not depend on the estimation, evaluation or Monte Carlo settings: a run
-    that changes only those reuses them (and estimates afresh); a render key still refuses."""
+    """The images do not depend on the estimation, evaluation or Monte Carlo settings or on
+    the duration: a run that changes only those reuses them (and estimates afresh); a
+    render key, the frame rate or the seed still refuses."""
     from pipeline.run import check_resumable, resolve, write_scenario
     write_scenario(resolve(paper, "rendered"), tmp_path)
     (tmp_path / "images").mkdir()
     check_resumable(resolve(paper.with_overrides(**{
         "estimation.remap_after_reframe": False, "estimation.rotation.inertia_q_gain": 3.0,
         "evaluation.convergence_s": 5.0}), "rendered"), tmp_path)
-    with pytest.raises(ScenarioError, match="another scenario"):
-        check_resumable(resolve(paper.with_overrides(**{"render.spp": 4}), "rendered"),
-                        tmp_path)
+    # a longer (or shorter) run: the frames at the same times are the same images
+    check_resumable(resolve(paper.with_overrides(**{"run.duration_s": 600.0}), "rendered"),
+                    tmp_path)
+    for key, value in (("render.spp", 4), ("run.camera_rate_hz", 5.0), ("run.seed", 7)):
+        with pytest.raises(ScenarioError, match="another scenario"):
+            check_resumable(resolve(paper.with_overrides(**{key: value}), "rendered"),
+                            tmp_path)
 
 
 @pytest.mark.parametrize("over, key", [({"render.sampler": "stratified", "render.spp": 8},

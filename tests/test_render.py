@@ -188,6 +188,24 @@ def test_shards_render_the_sequence_byte_for_byte(tmp_path):
             == json.loads((tmp_path / "one/labels.json").read_text()))
 
 
+def test_a_longer_run_renders_only_the_frames_past_the_old_end(tmp_path):
+    """run.duration_s is not in the images: the truth of a 5-frame run, integrated to its
+    own end, renders the 3 frames of a 3-frame run byte for byte, so extending a sequence
+    renders frames 3 and 4 only and equals one 5-frame render."""
+    from pipeline.render_run import render_sequence
+    from pipeline.truth import simulate_truth
+    scn = small(48, 2)
+    short, long_ = (simulate_truth(SCN, t=np.arange(n) * 0.1) for n in (3, 5))
+    render_sequence(scn, long_, tmp_path / "one", seed=8, progress=False)
+    render_sequence(scn, short, tmp_path / "ext", seed=8, progress=False)
+    b = render_sequence(scn, long_, tmp_path / "ext", seed=8, progress=False)
+    assert (b["frames_rendered"], b["frames_skipped"]) == (2, 3)
+    for cam in ("left", "right"):
+        for k in range(5):
+            one, ext = (tmp_path / d / "images" / cam / f"{k:06d}.png" for d in ("one", "ext"))
+            assert one.read_bytes() == ext.read_bytes(), (cam, k)
+
+
 def test_shard_spec_and_auto_exposure_are_checked():
     from pipeline.render_run import check_shard, in_shard
     check_shard((3, 3), SCN)
