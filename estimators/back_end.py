@@ -85,7 +85,7 @@ import numpy as np
 
 from estimators.covariance import CovarianceError
 from estimators.feature_frame import (AttitudeMeasurement, FeatureFrameTracker, LoopClosure,
-                                      rigid_fit)
+                                      rigid_fits)
 from estimators.rotational import (NE, RotState, RotationalEKF, RotationalUKF,
                                    inertia_matrix, inertia_process_noise, qconj, qexp, qlog,
                                    qmul, ratios_from_inertia)
@@ -770,34 +770,41 @@ class BackEnd:
         and the axis' nutation, so it keeps such an offset long after the adjustment has
         pulled that generation back.  Following the whole map's rigid move cannot undo a
         shift of one generation; forming every z again can.  Each record's attitude is the
-        weighted rigid fit (``rigid_fit``) of its observations to the adjusted coordinates;
-        the noise and the gain's attitude are kept as they were.  The b prior is the one
-        the KF started from: the adjustment holds the first keyframe, the frame it was set
-        in.  Returns False (the KF kept, to follow the move) when no record can be formed
-        or the filter fails on the way."""
+        weighted rigid fit of its observations to the adjusted coordinates (``rigid_fits``,
+        all records in one batch, and the filter in one loop, ``filter_records``: the
+        history grows with the run and is filtered again at every adjustment); the noise
+        and the gain's attitude are kept as they were.  The b prior is the one the KF
+        started from: the adjustment holds the first keyframe, the frame it was set in.
+        Returns False (the KF kept, to follow the move) when no record can be formed or
+        the filter fails on the way."""
         if self._kf_start is None or self.assumed_com is None:
             return False
         b0, P_bb = self._kf_start
         tr, F = self.tracker, self.kf_filter
-        kf = None
+        recs, X, keeps = [], [], []
         for rec in self._kf_log:
             ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
             keep = [k for k, i in enumerate(ids) if i in tr.points]
-            if len(keep) < 3:
-                continue
-            X = np.array([tr.points[ids[k]].mean for k in keep])   # (coords' covariances
-            fit = rigid_fit(X, rec.p_cam[keep], rec.w[keep])        # are not needed here)
-            if fit is None:
-                continue
-            C = rec.R_lvlh_from_cam @ fit[0]                               # eq. (14)
-            z = np.mean((X - self.assumed_com) @ C.T - rec.rho[keep], axis=0)   # eq. (17)
-            try:
-                kf = (F.start(rec.t, *self._kf_prior(z, C, b0, P_bb)) if kf is None
-                      else F.predict(kf, rec.t - kf.t))
-                kf = F.update(kf, z, C, rec.R_kf, R_lvlh_from_tgt_gain=rec.C_gain)[0]
-            except CovarianceError:
-                return False
-        if kf is None or self.kf is None:
+            if len(keep) >= 3:                  # (the coords' covariances are not needed)
+                recs.append(rec)
+                keeps.append(keep)
+                X.append(np.array([tr.points[ids[k]].mean for k in keep]))
+        fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
+                          [r.w[k] for r, k in zip(recs, keeps)]) if recs else []
+        use = [j for j, fit in enumerate(fits) if fit is not None]
+        if not use or self.kf is None:
+            return False
+        C = np.array([recs[j].R_lvlh_from_cam @ fits[j][0] for j in use])          # eq. (14)
+        z = np.array([c @ (X[j].mean(axis=0) - self.assumed_com)                    # eq. (17)
+                      - recs[j].rho[keeps[j]].mean(axis=0) for c, j in zip(C, use)])
+        R = np.array([F.R_meas if recs[j].R_kf is None else recs[j].R_kf for j in use])
+        C_gain = np.array([c if recs[j].C_gain is None else recs[j].C_gain
+                           for c, j in zip(C, use)])
+        t = np.array([recs[j].t for j in use])
+        try:
+            kf = F.filter_records(F.start(t[0], *self._kf_prior(z[0], C[0], b0, P_bb)),
+                                  t, z, C, R, C_gain)
+        except (CovarianceError, np.linalg.LinAlgError):
             return False
         if self.kf.t > kf.t:
             kf = F.predict(kf, self.kf.t - kf.t)

@@ -91,22 +91,41 @@ ADJUST_COV_KEYFRAMES = 30
 
 def rigid_fit(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray] | None:
-    """(R, t) of the least-squares rigid fit R A + t ≈ B of two (N, 3) point sets: Wahba's
-    problem on the vectors from the two centroids, solved by QUEST (eq. 8, weights |V||W|
-    so that Σ a W Vᵀ is the unnormalised cross-covariance), or None when A is nearly
-    collinear (the rotation about the line is free) or B collapses onto one point."""
-    w = np.ones(len(A)) if w is None else np.asarray(w, float)
-    cA, cB = w @ A / w.sum(), w @ B / w.sum()
-    V, W = A - cA, B - cB
+    """(R, t) of the least-squares rigid fit R A + t ≈ B of two (N, 3) point sets with
+    weights w (N,), or None when A is nearly collinear (the rotation about the line is
+    free) or B collapses onto one point: :func:`rigid_fits` on one set."""
+    return rigid_fits([A], [B], None if w is None else [w])[0]
+
+
+def rigid_fits(A: list[np.ndarray], B: list[np.ndarray], w: list[np.ndarray] | None = None
+               ) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """:func:`rigid_fit` of many point-set pairs (A[k], B[k], w[k]) at once, each (N_k, 3).
+
+    Wahba's problem (eq. 8) on the vectors V, W from the two weighted centroids with
+    weights w |V||W|, so that the attitude profile Σ a Ŵ V̂ᵀ is the unnormalised
+    cross-covariance M = Σ w W Vᵀ; its optimum R = U diag(1, 1, det U Vᵀ) Vᵀ from
+    M = U S Vᵀ (the optimum QUEST finds, here for all sets in one batched SVD).  None for
+    a set whose V is nearly collinear (second singular value ≤ 5 % of the first) or whose
+    W has fewer than two vectors of non-zero weight."""
+    n = np.array([len(a) for a in A])
+    m, width = len(A), int(n.max()) if len(A) else 0
+    P, Q, wt = np.zeros((m, width, 3)), np.zeros((m, width, 3)), np.zeros((m, width))
+    for k in range(m):
+        P[k, :n[k]], Q[k, :n[k]] = A[k], B[k]
+        wt[k, :n[k]] = 1.0 if w is None else w[k]
+    inside = (np.arange(width) < n[:, None])[..., None]
+    ws = wt.sum(axis=1)[:, None]
+    cA = np.einsum("kn,kni->ki", wt, P) / ws
+    cB = np.einsum("kn,kni->ki", wt, Q) / ws
+    V, W = (P - cA[:, None]) * inside, (Q - cB[:, None]) * inside
     sv = np.linalg.svd(V, compute_uv=False)
-    if not sv[1] > 0.05 * sv[0]:
-        return None
-    a = w * np.linalg.norm(V, axis=1) * np.linalg.norm(W, axis=1)
-    keep = a > 0.0
-    if keep.sum() < 2:                     # B collapsed onto one point
-        return None
-    R = quest(W[keep], V[keep], a[keep])
-    return R, cB - R @ cA
+    a = wt * np.linalg.norm(V, axis=2) * np.linalg.norm(W, axis=2)
+    ok = (sv[:, 1] > 0.05 * sv[:, 0]) & (np.sum(a > 0.0, axis=1) >= 2)
+    U, _, Vt = np.linalg.svd(np.einsum("kn,kni,knj->kij", wt, W, V))
+    U[:, :, 2] *= np.where(np.linalg.det(U @ Vt) < 0.0, -1.0, 1.0)[:, None]  # proper
+    R = U @ Vt
+    t = cB - np.einsum("kij,kj->ki", R, cA)
+    return [(R[k], t[k]) if ok[k] else None for k in range(m)]
 
 
 def _angle_deg(R: np.ndarray) -> float:

@@ -126,6 +126,49 @@ class TranslationalKF:
         return KFState(t=s.t + dt, x=Phi @ s.x, P=P, beta=f * s.beta,
                        P_xbeta=f * Phi @ s.P_xbeta, P_beta=P_beta)
 
+    def filter_records(self, s: KFState, t: np.ndarray, z: np.ndarray, C: np.ndarray,
+                       R_meas: np.ndarray, C_gain: np.ndarray) -> KFState:
+        """The state after ``predict`` to each t[k] and ``update`` with z[k], C[k],
+        R_meas[k], C_gain[k] in turn (t (K,) [s], z (K, 3), the others (K, 3, 3)), from s:
+        the arithmetic of the two methods on the stacked state [x, β], without their
+        per-step objects and PD checks (``BackEnd._refilter_kf`` runs the whole history
+        again at every map adjustment); P is checked once, at the end.  No predict where
+        t[k] equals the time reached."""
+        nb = 0 if s.beta is None else 3
+        x = s.x if s.beta is None else np.concatenate([s.x, s.beta])
+        P = s.P if s.beta is None else np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]])
+        I, n = np.eye(9 + nb), 9 + nb
+        Phi_a, Q_a = np.eye(n), np.zeros((n, n))
+        H, Hg = np.zeros((3, n)), np.zeros((3, n))
+        H[:, 0:3] = Hg[:, 0:3] = np.eye(3)
+        if nb:
+            H[:, 9:] = Hg[:, 9:] = np.eye(3)
+        t_now = s.t
+        for k in range(len(t)):
+            dt = float(t[k] - t_now)
+            if dt != 0.0:                                                    # eq. (24)
+                Phi_a[:9, :9], Q_a[:9, :9] = self.discretise(dt)
+                if nb:
+                    f = np.exp(-dt / self.bias_tau_s)
+                    Phi_a[9:, 9:] = f * np.eye(3)
+                    Q_a[9:, 9:] = (1.0 - f * f) * self.bias_sigma_m**2 * np.eye(3)
+                x = Phi_a @ x
+                P = Phi_a @ P @ Phi_a.T + Q_a
+                P = 0.5 * (P + P.T)
+                t_now = float(t[k])
+            H[:, 6:9], Hg[:, 6:9] = -C[k], -C_gain[k]                      # eq. (17)
+            S = Hg @ P @ Hg.T + R_meas[k]
+            K = np.linalg.solve(0.5 * (S + S.T), Hg @ P).T                  # P Hᵀ S⁻¹
+            x = x + K @ (z[k] - H @ x)
+            IKH = I - K @ Hg                                                 # eq. (25)
+            P = IKH @ P @ IKH.T + K @ R_meas[k] @ K.T
+            P = 0.5 * (P + P.T)
+        P = check_pd(P, f"kf re-filter to t={t_now:.3f}s")
+        if not nb:
+            return KFState(t=t_now, x=x, P=P)
+        return KFState(t=t_now, x=x[:9], P=P[:9, :9], beta=x[9:], P_xbeta=P[:9, 9:],
+                       P_beta=P[9:, 9:])
+
     def update(self, s: KFState, z: np.ndarray, R_lvlh_from_tgt: np.ndarray,
                R_meas: np.ndarray | None = None,
                R_lvlh_from_tgt_gain: np.ndarray | None = None) -> tuple[KFState, Innovation]:

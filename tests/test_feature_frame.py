@@ -393,3 +393,42 @@ def test_map_drift_is_set_at_a_points_first_sample_and_inherited_by_the_next():
     tr.points[6].restart = True                                  # a restarted average
     tr.points[6].add(X[6], 0.3, drift=2 * P)
     assert np.allclose(tr.points[6].drift, 2 * P) and tr.points[6].n == 1
+
+
+def test_rigid_fits_in_one_batch_agree_with_quest_and_scipy_and_refuse_degenerate_sets():
+    """``rigid_fits`` over sets of 3–25 weighted points: each rotation is the one QUEST
+    (eq. 8, weights w |V||W|) and scipy's weighted align_vectors give for the same centroid
+    vectors, the translation maps the weighted centroid; a collinear set and a set whose
+    observations collapse onto one point give None, without disturbing the others."""
+    from scipy.spatial.transform import Rotation
+    from estimators.attitude import quest
+    from estimators.feature_frame import rigid_fits
+    rng = np.random.default_rng(11)
+    A, B, w = [], [], []
+    for k in range(60):
+        n = int(rng.integers(3, 26))
+        a = rng.normal(0.0, 0.5, (n, 3))
+        R = Rotation.random(random_state=k).as_matrix()
+        A.append(a)
+        B.append(a @ R.T + rng.normal(0.0, 3.0, 3) + rng.normal(0.0, 0.005, (n, 3)))
+        w.append(rng.uniform(0.2, 3.0, n))
+    A.insert(7, np.outer(np.arange(5.0), [1.0, 2.0, -1.0]))                  # collinear
+    B.insert(7, rng.normal(size=(5, 3)))
+    w.insert(7, np.ones(5))
+    A.insert(20, rng.normal(size=(4, 3)))                                   # B on a point
+    B.insert(20, np.tile([1.0, 2.0, 3.0], (4, 1)))
+    w.insert(20, np.ones(4))
+    fits = rigid_fits(A, B, w)
+    assert fits[7] is None and fits[20] is None
+    for a, b, wk, fit in zip(A, B, w, fits):
+        if fit is None:
+            continue
+        R, t = fit
+        cA, cB = wk @ a / wk.sum(), wk @ b / wk.sum()
+        V, W = a - cA, b - cB
+        q = quest(W, V, wk * np.linalg.norm(V, axis=1) * np.linalg.norm(W, axis=1))
+        s, _ = Rotation.align_vectors(W, V, weights=wk)
+        assert Rotation.from_matrix(q.T @ R).magnitude() < 1e-9
+        assert Rotation.from_matrix(s.as_matrix().T @ R).magnitude() < 1e-9
+        np.testing.assert_allclose(R @ cA + t, cB, atol=1e-12)
+    assert sum(f is not None for f in fits) == 60

@@ -129,3 +129,35 @@ def test_measurement_bias_states_make_rho_consistent_under_a_slowly_varying_erro
     lo, hi = chi2.ppf([0.005, 0.995], 3 * n_runs) / n_runs
     assert lo < np.mean(nees[sig]) < hi, nees[sig]
     assert np.mean(nees[0.0]) > 5 * hi, nees[0.0]
+
+
+def test_filter_records_is_predict_and_update_in_turn():
+    """The re-filter's one loop (``filter_records``) gives the state of ``predict`` and
+    ``update`` record by record — with a separate gain attitude, uneven steps, the record
+    at the start time (no predict) and the bias states — to rounding."""
+    rng = np.random.default_rng(3)
+    t = np.r_[0.0, np.cumsum(rng.choice([0.1, 0.2, 0.3], 40))]
+    C = np.array([_tumbling_C(tk) for tk in t])
+    C_gain = np.array([Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ c
+                       for c in C])
+    z = np.array([0.05, -9.7, 0.1]) + rng.normal(0.0, 0.01, (len(t), 3))
+    R = np.array([np.diag(rng.uniform(1e-5, 1e-4, 3)) for _ in t])
+    x0, P0 = np.r_[0.0, -9.9, 0.0, 0, 0, 0, 0.1, 0.2, 0.3], 1e-2 * np.eye(9)
+    for sigma in (0.0, 0.004):
+        kf = TranslationalKF(N_RAD_S, 1e-8 * np.eye(9), 1e-4 * np.eye(3),
+                             bias_sigma_m=sigma, bias_tau_s=20.0)
+        s = kf.start(t[0], x0, P0)
+        for k in range(len(t)):
+            if t[k] > s.t:
+                s = kf.predict(s, t[k] - s.t)
+            s = kf.update(s, z[k], C[k], R[k], R_lvlh_from_tgt_gain=C_gain[k])[0]
+        f = kf.filter_records(kf.start(t[0], x0, P0), t, z, C, R, C_gain)
+        assert f.t == s.t
+        np.testing.assert_allclose(f.x, s.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(f.P, s.P, rtol=0, atol=1e-15)
+        if sigma:
+            np.testing.assert_allclose(f.beta, s.beta, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(f.P_xbeta, s.P_xbeta, rtol=0, atol=1e-15)
+            np.testing.assert_allclose(f.P_beta, s.P_beta, rtol=0, atol=1e-15)
+        else:
+            assert f.beta is None
