@@ -21,7 +21,8 @@ I)⁻¹, with a Huber ρ on the Mahalanobis distance (iteratively reweighted: we
 keyframe is held (it defines Σf,0, eq. 4: the gauge).  Levenberg-Marquardt with the rotation
 perturbed on the left, R_k ← exp([δθ_k×]) R_k (δθ in cam axes): ∂e/∂δθ_k = −[(R_k X_j)×],
 ∂e/∂o_k = I, ∂e/∂X_j = R_k.  The normal equations are sparse (a keyframe touches the points
-it saw); SuperLU with the minimum-degree ordering of Hᵀ + H solves them.
+it saw); SuperLU with the minimum-degree ordering of Hᵀ + H and diagonal pivots (H is
+positive definite) solves them.
 
 The covariance of a keyframe's rotation against the gauge (the map frame's drift a fit in
 that keyframe's points measures in) is the matching 3 × 3 block of the inverse normal matrix
@@ -106,6 +107,19 @@ def _constrained(kk: np.ndarray, ids: np.ndarray, p: np.ndarray,
         if new.sum() == use.sum():
             return use
         use = new
+
+
+def _factor(M: sp.spmatrix):
+    """SuperLU of the normal matrix M, symmetric positive definite: the minimum-degree
+    ordering of Mᵀ + M with the diagonal as pivot (no row interchanges, which would undo the
+    ordering's sparsity; not needed for a positive definite matrix: at 150 s, 4518 unknowns,
+    the fill falls 4.6 M → 0.92 M and the factorisation 9×, notes §28).  A singular M (a
+    free mode ``_constrained`` did not catch) raises ValueError, as an ill-posed problem."""
+    try:
+        return splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True})
+    except RuntimeError as e:                          # SuperLU: "Factor is exactly singular"
+        raise ValueError(f"bundle_adjust: the normal equations are singular ({e})") from None
 
 
 def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
@@ -206,7 +220,7 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         g = A.T @ (r * np.sqrt(w)[:, None]).ravel()
         Hd = sp.diags(H.diagonal())
         while True:                     # Levenberg-Marquardt: a step that lowers ρ
-            lu = splu((H + lam * Hd).tocsc(), permc_spec="MMD_AT_PLUS_A")
+            lu = _factor(H + lam * Hd)
             lam_used = lam
             dx = -lu.solve(g)
             th = dx[:n_pose].reshape(K - 1, 6)
@@ -229,7 +243,7 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         if done:
             break
     if lu is None or lam_used > 1e-3:   # the covariance: the last factorisation, unless
-        lu = splu(H, permc_spec="MMD_AT_PLUS_A")      # damped beyond 1e-3 of the diagonal
+        lu = _factor(H)                               # damped beyond 1e-3 of the diagonal
     w = np.minimum(1.0, np.sqrt(gate / np.maximum(d2, 1e-12)))
     dof = max(1, 3 * (N + T) - n_unk)
     cov: dict[int, np.ndarray] = {}

@@ -213,3 +213,20 @@ def test_skew_of_a_stack_is_the_stack_of_skews_and_the_cross_product():
     assert S.shape == (5, 3, 3)
     assert np.allclose(np.einsum("nij,nj->ni", S, b), np.cross(a, b), atol=1e-15)
     assert all(np.array_equal(S[k], skew(a[k])) for k in range(5))
+
+
+def test_normal_equations_factor_without_pivoting_solves_and_refuses_a_singular_matrix():
+    """``_factor`` (diagonal pivots, for the positive definite normal matrix) solves a
+    sparse SPD system as scipy's spsolve does; a singular one (a free mode) is a ValueError
+    naming bundle_adjust, which the tracker takes for an ill-posed adjustment."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+    from estimators.map_adjust import _factor
+    rng = np.random.default_rng(2)
+    A = sp.random(300, 120, density=0.05, random_state=3, format="csr") + sp.eye(300, 120)
+    H = (A.T @ A).tocsc()
+    b = rng.normal(size=120)
+    np.testing.assert_allclose(_factor(H).solve(b), spsolve(H, b), rtol=1e-10, atol=1e-12)
+    keep = sp.diags(np.r_[np.ones(7), 0.0, np.ones(112)])      # unknown 7 left free
+    with pytest.raises(ValueError, match="bundle_adjust.*singular"):
+        _factor((keep @ H @ keep).tocsc())
