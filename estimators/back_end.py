@@ -790,7 +790,7 @@ class BackEnd:
                 keeps.append(keep)
                 X.append(np.array([tr.points[ids[k]].mean for k in keep]))
         fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
-                          [r.w[k] for r, k in zip(recs, keeps)]) if recs else []
+                          [r.w[k] for r, k in zip(recs, keeps)])
         use = [j for j, fit in enumerate(fits) if fit is not None]
         if not use or self.kf is None:
             return False

@@ -107,8 +107,10 @@ def rigid_fits(A: list[np.ndarray], B: list[np.ndarray], w: list[np.ndarray] | N
     M = U S Vᵀ (the optimum QUEST finds, here for all sets in one batched SVD).  None for
     a set whose V is nearly collinear (second singular value ≤ 5 % of the first) or whose
     W has fewer than two vectors of non-zero weight."""
+    if not A:
+        return []
     n = np.array([len(a) for a in A])
-    m, width = len(A), int(n.max()) if len(A) else 0
+    m, width = len(A), int(n.max())
     P, Q, wt = np.zeros((m, width, 3)), np.zeros((m, width, 3)), np.zeros((m, width))
     for k in range(m):
         P[k, :n[k]], Q[k, :n[k]] = A[k], B[k]

@@ -33,8 +33,9 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
 # what the images of a rendered run do not depend on: a run whose scenario differs only
 # here resumes its images and estimates afresh.  "section.key" names one key of a section.
 # run.duration_s: the truth is integrated from t = 0 with steps that do not depend on the
-# end time (only the last step is cut short: 1e-14 m and rad at the old end), so a longer
-# run renders only the frames past the old end and a shorter one reads the first frames
+# end time (only the last steps differ: 150 s against 300 s, ≤ 1.1e-11 m in the relative
+# position, 2e-13 in the attitude quaternion), so a longer run renders only the frames
+# past the old end and a shorter one reads the first frames
 NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
                  "run.duration_s")
 
