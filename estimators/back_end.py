@@ -777,7 +777,7 @@ class BackEnd:
         started from: the adjustment holds the first keyframe, the frame it was set in.
         Returns False (the KF kept, to follow the move) when no record can be formed or
         the filter fails on the way."""
-        if self._kf_start is None or self.assumed_com is None:
+        if self._kf_start is None or self.assumed_com is None or self.kf is None:
             return False
         b0, P_bb = self._kf_start
         tr, F = self.tracker, self.kf_filter
@@ -792,7 +792,7 @@ class BackEnd:
         fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
                           [r.w[k] for r, k in zip(recs, keeps)])
         use = [j for j, fit in enumerate(fits) if fit is not None]
-        if not use or self.kf is None:
+        if not use:
             return False
         C = np.array([recs[j].R_lvlh_from_cam @ fits[j][0] for j in use])          # eq. (14)
         z = np.array([c @ (X[j].mean(axis=0) - self.assumed_com)                    # eq. (17)

@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from estimators.attitude import quest, quest_weights, triad
 from estimators.map_adjust import Keyframe, bundle_adjust
 from estimators.rotations import (dcm_from_quat, quat_from_dcm, quat_from_rotvec,
-                                  rotvec_from_quat, skew)
+                                  rotation_from_profile, rotvec_from_quat, skew)
 from estimators.stereo_frame import StereoFrame
 
 FD_STEP_M = 1e-6          # finite-difference step for attitude sensitivities [m]
@@ -104,7 +104,7 @@ def rigid_fits(A: list[np.ndarray], B: list[np.ndarray], w: list[np.ndarray] | N
     Wahba's problem (eq. 8) on the vectors V, W from the two weighted centroids with
     weights w |V||W|, so that the attitude profile Σ a Ŵ V̂ᵀ is the unnormalised
     cross-covariance M = Σ w W Vᵀ; its optimum R = U diag(1, 1, det U Vᵀ) Vᵀ from
-    M = U S Vᵀ (the optimum QUEST finds, here for all sets in one batched SVD).  None for
+    M = U S Vᵀ (``rotation_from_profile``, for all sets in one batched SVD).  None for
     a set whose V is nearly collinear (second singular value ≤ 5 % of the first) or whose
     W has fewer than two vectors of non-zero weight."""
     if not A:
@@ -123,9 +123,7 @@ def rigid_fits(A: list[np.ndarray], B: list[np.ndarray], w: list[np.ndarray] | N
     sv = np.linalg.svd(V, compute_uv=False)
     a = wt * np.linalg.norm(V, axis=2) * np.linalg.norm(W, axis=2)
     ok = (sv[:, 1] > 0.05 * sv[:, 0]) & (np.sum(a > 0.0, axis=1) >= 2)
-    U, _, Vt = np.linalg.svd(np.einsum("kn,kni,knj->kij", wt, W, V))
-    U[:, :, 2] *= np.where(np.linalg.det(U @ Vt) < 0.0, -1.0, 1.0)[:, None]  # proper
-    R = U @ Vt
+    R = rotation_from_profile(np.einsum("kn,kni,knj->kij", wt, W, V))
     t = cB - np.einsum("kij,kj->ki", R, cA)
     return [(R[k], t[k]) if ok[k] else None for k in range(m)]
 
@@ -544,7 +542,7 @@ class FeatureFrameTracker:
         ``CLOSURE_GAP_S``.  RANSAC (:func:`_register`, module constants): a triplet of
         young points, each paired with a random old point within ``CLOSURE_SEARCH_M`` that
         keeps its distances to the earlier pairs' old points (within 2 ``CLOSURE_TOL_M``),
-        gives a rigid transform (``rigid_fit``, the rigid fit's QUEST); its inliers are the
+        gives a rigid transform (``rigid_fit``, Wahba's problem by SVD); its inliers are the
         young points whose transformed coordinates lie within ``CLOSURE_TOL_M`` of an old
         point; the best is refitted on its inliers.
         Accepted (module constants), the map moves by ``CLOSURE_GAIN`` × the registered

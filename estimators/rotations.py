@@ -23,6 +23,15 @@ def skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-y, x, o], -1)], -2)
 
 
+def rotation_from_profile(M: np.ndarray) -> np.ndarray:
+    """The rotation R (..., 3, 3) maximising tr(Rᵀ M) for attitude profile matrices M
+    (..., 3, 3) = Σ a W Vᵀ: Wahba's problem (eq. 8) by SVD, R = U diag(1, 1, det U Vᵀ) Vᵀ
+    from M = U S Vᵀ — the optimum QUEST finds, for a whole stack at once."""
+    U, _, Vt = np.linalg.svd(M)
+    U[..., :, 2] *= np.where(np.linalg.det(U @ Vt) < 0.0, -1.0, 1.0)[..., None]   # proper
+    return U @ Vt
+
+
 def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product p ⊗ q of scalar-first quaternions, (…, 4) arrays."""
     pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]

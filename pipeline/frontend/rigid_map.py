@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimators.rotations import rotation_from_profile
+
 
 def floor_cov(p_cam: np.ndarray, along_m: float, across_m: float | None = None) -> np.ndarray:
     """(N, 3, 3) floor covariance [m²] of points p_cam (N, 3) [m]: ``along_m`` along each
@@ -34,10 +36,7 @@ def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
     w = np.ones(len(A)) if w is None else np.asarray(w, float)
     w = w / w.sum()
     ca, cb = w @ A, w @ B
-    H = (A - ca).T @ ((B - cb) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ S @ U.T
+    R = rotation_from_profile(((B - cb) * w[:, None]).T @ (A - ca))   # Σ w (b − cb)(a − ca)ᵀ
     return R, cb - R @ ca
 
 
