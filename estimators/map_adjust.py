@@ -36,8 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
+from scipy.spatial.transform import Rotation
 
-from estimators.rotations import dcm_from_quat, quat_from_rotvec, skew
+from estimators.rotations import skew
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,9 @@ class Adjustment:
     index -> (3, 3) [rad², feat0 axes] the rotation's covariance against the held first
     keyframe; iterations : Levenberg-Marquardt steps taken; chi2_per_dof : Σ w d² over the
     observations and twins / (3 (N + T) − unknowns) at the solution (w the Huber weights);
-    n_obs : observations used; n_down : residuals whose Huber weight is below one.
+    n_obs : observations used; n_down : residuals whose Huber weight is below one;
+    n_unknowns : 6 per free keyframe + 3 per point; factor_nnz : entries of the last
+    factorisation's L and U (its fill).
     """
 
     R_cam_from_feat0: np.ndarray
@@ -78,6 +81,8 @@ class Adjustment:
     chi2_per_dof: float
     n_obs: int
     n_down: int
+    n_unknowns: int = 0
+    factor_nnz: int = 0
 
 
 def _spread(P: np.ndarray) -> float:
@@ -109,15 +114,22 @@ def _constrained(kk: np.ndarray, ids: np.ndarray, p: np.ndarray,
         use = new
 
 
-def _factor(M: sp.spmatrix):
-    """SuperLU of the normal matrix M, symmetric positive definite: the minimum-degree
-    ordering of Mᵀ + M with the diagonal as pivot (no row interchanges, which would undo the
-    ordering's sparsity; not needed for a positive definite matrix: at 150 s, 4518 unknowns,
-    the fill falls 4.6 M → 0.92 M and the factorisation 9×, notes §28).  A singular M (a
-    free mode ``_constrained`` did not catch) raises ValueError, as an ill-posed problem."""
+PIVOTING = ("diagonal", "partial")
+
+
+def _factor(M: sp.spmatrix, pivoting: str = "diagonal"):
+    """SuperLU of the normal matrix M, symmetric positive definite, in the minimum-degree
+    ordering of Mᵀ + M.  ``pivoting`` "diagonal": the diagonal as pivot (no row
+    interchanges, which would undo the ordering's sparsity; not needed for a positive
+    definite matrix: at 150 s, 4518 unknowns, the fill falls 4.6 M → 0.92 M and the
+    factorisation 9×, notes §28); "partial": SuperLU's default threshold partial pivoting
+    (the reference ``satpose bench`` times it against).  A singular M (a free mode
+    ``_constrained`` did not catch) raises ValueError, as an ill-posed problem."""
+    opts = ({"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.0,
+             "options": {"SymmetricMode": True}} if pivoting == "diagonal"
+            else {"permc_spec": "MMD_AT_PLUS_A"})
     try:
-        return splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                    options={"SymmetricMode": True})
+        return splu(M.tocsc(), **opts)
     except RuntimeError as e:                          # SuperLU: "Factor is exactly singular"
         raise ValueError(f"bundle_adjust: the normal equations are singular ({e})") from None
 
@@ -126,7 +138,8 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
                   floor_m: float, gate: float, iterations: int = 10, tol_m: float = 1e-5,
                   cov_keyframes: list[int] | None = None,
                   min_spread_m: float = 0.05,
-                  twins: list[tuple[int, int, float]] | None = None) -> Adjustment:
+                  twins: list[tuple[int, int, float]] | None = None,
+                  pivoting: str = "diagonal") -> Adjustment:
     """Adjust the keyframes' poses and the points seen in them (module doc).
 
     keyframes : ids already in the names wanted (duplicates within a keyframe removed by the
@@ -140,8 +153,11 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
     twins : (id a, id b, σ [m]) — two ids taken for one corner, a loop closure's pairs:
     a residual (X_a − X_b) / σ per axis, under the same Huber weight (a pair that is two
     neighbouring corners pulls with a bounded force; ids not in the adjustment are
-    ignored).
+    ignored); pivoting : the factorisation's (:func:`_factor`; "partial" is the slower
+    reference, the same solution).
     """
+    if pivoting not in PIVOTING:
+        raise ValueError(f"bundle_adjust: pivoting must be one of {PIVOTING}, not {pivoting!r}")
     kk = np.concatenate([np.full(len(f.ids), k) for k, f in enumerate(keyframes)])
     ids = np.concatenate([np.asarray(f.ids, int) for f in keyframes])
     p = np.concatenate([np.asarray(f.p_cam, float).reshape(-1, 3) for f in keyframes])
@@ -220,13 +236,12 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         g = A.T @ (r * np.sqrt(w)[:, None]).ravel()
         Hd = sp.diags(H.diagonal())
         while True:                     # Levenberg-Marquardt: a step that lowers ρ
-            lu = _factor(H + lam * Hd)
+            lu = _factor(H + lam * Hd, pivoting)
             lam_used = lam
             dx = -lu.solve(g)
             th = dx[:n_pose].reshape(K - 1, 6)
             R1 = R.copy()
-            for k in range(1, K):
-                R1[k] = dcm_from_quat(quat_from_rotvec(th[k - 1, :3])) @ R[k]
+            R1[1:] = Rotation.from_rotvec(th[:, :3]).as_matrix() @ R[1:]
             o1 = o.copy()
             o1[1:] += th[:, 3:]
             X1 = X + dx[n_pose:].reshape(J, 3)
@@ -243,7 +258,7 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
         if done:
             break
     if lu is None or lam_used > 1e-3:   # the covariance: the last factorisation, unless
-        lu = _factor(H)                               # damped beyond 1e-3 of the diagonal
+        lu = _factor(H, pivoting)                     # damped beyond 1e-3 of the diagonal
     w = np.minimum(1.0, np.sqrt(gate / np.maximum(d2, 1e-12)))
     dof = max(1, 3 * (N + T) - n_unk)
     cov: dict[int, np.ndarray] = {}
@@ -266,4 +281,5 @@ def bundle_adjust(keyframes: list[Keyframe], X0_feat0: dict[int, np.ndarray],
                       X_feat0={int(i): X[j].copy() for j, i in enumerate(uid)},
                       cov_rot_feat0=cov, iterations=it,
                       chi2_per_dof=float(np.sum(w * d2) / dof), n_obs=int(N),
-                      n_down=int(np.sum(w < 1.0)))
+                      n_down=int(np.sum(w < 1.0)), n_unknowns=int(n_unk),
+                      factor_nnz=int(lu.L.nnz + lu.U.nnz) if lu is not None else 0)

@@ -3,8 +3,12 @@
 Stages: the synthetic 300 s paper run (truth, measurer, back end), one rendered stereo pair
 (first pair with kernel compilation against later pairs, and the kernels compiled after the
 first), the front end on those images, and the same pairs with the other pixel sampler
-(``render.sampler``: independent against multijitter, notes §21).  Ratios are taken inside
-this one run, so a noisy shared machine shifts numerator and denominator alike.
+(``render.sampler``: independent against multijitter, notes §21); the rendered mode's back
+end at a map adjustment, on synthetic problems of a long run's size: the bundle adjustment
+of the map with diagonal pivots against SuperLU's partial pivoting (notes §28), and the KF
+re-filter of every record's rigid fit and update in one batch against record by record
+(notes §27–28).  Ratios are taken inside this one run, so a noisy shared machine shifts
+numerator and denominator alike.
 """
 
 from __future__ import annotations
@@ -84,6 +88,129 @@ def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3,
             "front_end_pair_s": float(np.mean(front_s))}
 
 
+def _map_problem(n_keyframes: int, n_points: int, rng: np.random.Generator,
+                 window: float = 0.08, turns: float = 2.5):
+    """A bundle adjustment of the size and shape the 150 s rendered set reaches (notes
+    §28: 464 keyframes, 580 points, 16 points per keyframe, tracks of contiguous
+    keyframes that come back a revolution later): ``n_points`` corners on the faces of a
+    2 m cube turning ``turns`` times about a tilted axis 10 m in front of the camera over
+    ``n_keyframes`` keyframes.  A corner is seen while its face is towards the camera and
+    the turn is within its own ``window`` (a fraction of a revolution, at a random phase),
+    with a stereo-like covariance (3 mm across, 15 mm along the line of sight), by
+    keyframes mapped with poses that a random walk (0.05° and 1 mm per keyframe) has
+    drifted.  The map frame's origin is a corner of the cube, as Σf,0's is a feature
+    (eq. 4), which couples the poses' rotations and origins as in the tracker's problems,
+    so that partial pivoting interchanges rows — less than on the tracker's own matrices:
+    here it fills 1.2–1.6× as much as the diagonal pivots and factorises in about the same
+    time, on the 150 s set's matrix at 150 s it filled 5× and took 9× as long (notes §28).
+    Returns the keyframes."""
+    from scipy.spatial.transform import Rotation
+
+    from estimators.map_adjust import Keyframe
+    face = rng.integers(0, 6, n_points)
+    X = rng.uniform(-1.0, 1.0, (n_points, 3))
+    normal = np.zeros((n_points, 3))
+    sign = np.where(face % 2, 1.0, -1.0)
+    X[np.arange(n_points), face // 2] = sign
+    normal[np.arange(n_points), face // 2] = sign
+    phase = rng.uniform(0.0, 1.0, n_points)
+    axis = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    o = np.array([0.05, -0.02, 10.0])
+    c0 = np.array([-1.0, -1.0, 1.0])                                  # Σf,0's origin
+    cov = np.diag([0.003, 0.003, 0.015]) ** 2
+    L = np.linalg.cholesky(cov)
+    drift = Rotation.identity()
+    shift = np.zeros(3)
+    keyframes = []
+    for k in range(n_keyframes):
+        turn = turns * k / n_keyframes
+        R = Rotation.from_rotvec(2 * np.pi * turn * axis).as_matrix()
+        ids = np.flatnonzero((normal @ (R.T @ np.array([0.0, 0.0, -1.0])) > 0.2)
+                             & ((turn - phase) % 1.0 < window))
+        p = X[ids] @ R.T + o + rng.normal(size=(len(ids), 3)) @ L.T
+        if k:
+            drift = Rotation.from_rotvec(np.deg2rad(0.05) * rng.normal(size=3)) * drift
+            shift = shift + rng.normal(0.0, 0.001, 3)
+        keyframes.append(Keyframe(0.3 * k, ids, p, np.repeat(cov[None], len(ids), 0),
+                                  drift.as_matrix() @ R, o + R @ c0 + shift))
+    return keyframes
+
+
+def bench_map_adjust(n_keyframes: int = 464, n_points: int = 580, seed: int = 0) -> dict:
+    """``bundle_adjust`` of :func:`_map_problem` (one adjustment at a loop closure late in
+    a long run) with diagonal pivots and with partial pivoting, side by side: wall time,
+    the factorisation's fill, and how far apart the two solutions are (they solve the same
+    normal equations)."""
+    from estimators.feature_frame import ADJUST_FLOOR_M, ADJUST_ITERATIONS, RIGID_GATE
+    from estimators.map_adjust import bundle_adjust
+    keyframes = _map_problem(n_keyframes, n_points, np.random.default_rng(seed))
+    out = {"keyframes": n_keyframes, "points": n_points}
+    adj = {}
+    for piv in ("diagonal", "partial"):
+        t0 = time.perf_counter()
+        a = bundle_adjust(keyframes, {}, ADJUST_FLOOR_M, RIGID_GATE, ADJUST_ITERATIONS,
+                          pivoting=piv)
+        out[f"{piv}_s"] = time.perf_counter() - t0
+        out[f"{piv}_factor_nnz"] = a.factor_nnz
+        adj[piv] = a
+    a, b = adj["diagonal"], adj["partial"]
+    out.update(unknowns=a.n_unknowns, iterations=a.iterations,
+               partial_over_diagonal=out["partial_s"] / out["diagonal_s"],
+               max_point_diff_m=max(float(np.abs(a.X_feat0[i] - b.X_feat0[i]).max())
+                                    for i in a.X_feat0))
+    return out
+
+
+def bench_refilter(n_records: int = 3000, per_record: int = 16, seed: int = 0) -> dict:
+    """The KF re-filter's work at one map adjustment late in a 300 s run: ``n_records``
+    updates at 10 Hz, each a rigid fit of ``per_record`` points and a predict/update with
+    the bias states; batched (``rigid_fits`` + ``TranslationalKF.filter_records``)
+    against record by record (``rigid_fit`` + ``predict`` / ``update``), and the largest
+    difference of the two final states."""
+    from scipy.spatial.transform import Rotation
+
+    from estimators.feature_frame import rigid_fit, rigid_fits
+    from estimators.translational import TranslationalKF
+    rng = np.random.default_rng(seed)
+    n_rad_s = np.sqrt(3.986004418e14 / 6.7e6**3)
+    t = 0.1 * np.arange(n_records)
+    R_rec = Rotation.from_rotvec(np.outer(np.radians(5.0) * t, [0.3, 0.2, 1.0])).as_matrix()
+    X = [rng.uniform(-1.0, 1.0, (per_record, 3)) for _ in t]
+    B = [x @ r.T + [0.0, 0.0, 10.0] + rng.normal(0.0, 0.003, x.shape) for x, r in zip(X, R_rec)]
+    w = [rng.uniform(0.5, 2.0, per_record) for _ in t]
+    t0 = time.perf_counter()
+    fits_b = rigid_fits(X, B, w)
+    fit_batch_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fits_1 = [rigid_fit(x, b, ww) for x, b, ww in zip(X, B, w)]
+    fit_one_s = time.perf_counter() - t0
+    C = np.array([f[0].T for f in fits_b])
+    z = np.array([0.05, -9.7, 0.1]) + rng.normal(0.0, 0.01, (n_records, 3))
+    R = np.repeat((1e-4 * np.eye(3))[None], n_records, 0)
+    kf = TranslationalKF(n_rad_s, 1e-8 * np.eye(9), 1e-4 * np.eye(3),
+                         bias_sigma_m=0.004, bias_tau_s=20.0)
+    x0, P0 = np.r_[0.0, -9.9, 0.0, 0, 0, 0, 0.1, 0.2, 0.3], 1e-2 * np.eye(9)
+    t0 = time.perf_counter()
+    f = kf.filter_records(kf.start(t[0], x0, P0), t, z, C, R, C)
+    kf_batch_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s = kf.start(t[0], x0, P0)
+    for k in range(n_records):
+        if t[k] > s.t:
+            s = kf.predict(s, t[k] - s.t)
+        s = kf.update(s, z[k], C[k], R[k])[0]
+    kf_one_s = time.perf_counter() - t0
+    return {"records": n_records, "points_per_record": per_record,
+            "fits_batch_s": fit_batch_s, "fits_one_by_one_s": fit_one_s,
+            "fits_ratio": fit_one_s / fit_batch_s,
+            "fits_max_diff": max(float(np.abs(a[0] - b[0]).max())
+                                 for a, b in zip(fits_b, fits_1)),
+            "kf_batch_s": kf_batch_s, "kf_one_by_one_s": kf_one_s,
+            "kf_ratio": kf_one_s / kf_batch_s,
+            "kf_max_state_diff": float(max(np.abs(f.x - s.x).max(),
+                                           np.abs(f.beta - s.beta).max()))}
+
+
 def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 3,
               out: Path | None = None, echo=print) -> dict:
     """Measure everything, print the table, optionally write JSON to ``out``."""
@@ -94,6 +221,8 @@ def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 
         res["render_other_sampler"] = bench_render(scn, resolution, spp, pairs, sampler=other)
     except ScenarioError as exc:          # a count the other sampler's strata cannot hold
         res["render_other_sampler"] = {"sampler": other, "skipped": str(exc)}
+    res["map_adjust"] = bench_map_adjust()
+    res["refilter"] = bench_refilter()
     res["peak_rss_mb"] = _peak_rss_mb()
     s, r = res["synthetic"], res["render"]
     rows = [
@@ -113,6 +242,20 @@ def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 
     else:
         rows.append((f"render, later pair, {o['sampler']} sampler", f"{o['pair_s']:.2f} s",
                      f"{o['pair_s'] / r['pair_s']:.2f}x the {r['sampler']} sampler"))
+    m, f = res["map_adjust"], res["refilter"]
+    rows += [
+        (f"map adjustment, {m['keyframes']} keyframes, {m['unknowns']} unknowns",
+         f"{m['diagonal_s']:.2f} s", f"diagonal pivots, {m['diagonal_factor_nnz'] / 1e6:.2f} M "
+         f"in L+U, {m['iterations']} steps"),
+        ("  with partial pivoting", f"{m['partial_s']:.2f} s",
+         f"{m['partial_over_diagonal']:.1f}x, {m['partial_factor_nnz'] / 1e6:.2f} M in L+U, "
+         f"points within {m['max_point_diff_m']:.0e} m"),
+        (f"KF re-filter, {f['records']} records: rigid fits", f"{f['fits_batch_s']:.3f} s",
+         f"batched; one by one {f['fits_one_by_one_s']:.2f} s ({f['fits_ratio']:.0f}x)"),
+        ("  predict/update", f"{f['kf_batch_s']:.3f} s",
+         f"one loop; per record {f['kf_one_by_one_s']:.2f} s ({f['kf_ratio']:.1f}x), "
+         f"states within {f['kf_max_state_diff']:.0e}"),
+    ]
     rows.append(("peak memory (RSS)", f"{res['peak_rss_mb']:.0f} MB", ""))
     w = max(len(a) for a, _, _ in rows)
     for a, b, c in rows:

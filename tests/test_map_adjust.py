@@ -230,3 +230,23 @@ def test_normal_equations_factor_without_pivoting_solves_and_refuses_a_singular_
     keep = sp.diags(np.r_[np.ones(7), 0.0, np.ones(112)])      # unknown 7 left free
     with pytest.raises(ValueError, match="bundle_adjust.*singular"):
         _factor((keep @ H @ keep).tocsc())
+
+
+def test_partial_pivoting_finds_the_same_adjustment_with_more_fill():
+    """``satpose bench``'s reference: SuperLU's partial pivoting solves the same normal
+    equations as the diagonal pivots (the same poses and points to rounding), on a map
+    whose frame origin is a corner (eq. 4), which couples rotations and origins so that
+    rows are interchanged and the factor fills more.  An unknown pivoting is refused."""
+    from pipeline.bench import _map_problem
+    kfs = _map_problem(150, 300, np.random.default_rng(4), window=0.15, turns=1.5)
+    a = bundle_adjust(kfs, {}, 0.003, 16.27, 10)
+    b = bundle_adjust(kfs, {}, 0.003, 16.27, 10, pivoting="partial")
+    assert len(a.X_feat0) > 100 and a.X_feat0.keys() == b.X_feat0.keys()
+    assert max(np.abs(a.X_feat0[i] - b.X_feat0[i]).max() for i in a.X_feat0) < 1e-9
+    np.testing.assert_allclose(a.R_cam_from_feat0, b.R_cam_from_feat0, atol=1e-10)
+    assert a.iterations == b.iterations
+    assert b.factor_nnz > 1.1 * a.factor_nnz > 0
+    n_free = (a.n_unknowns - 3 * len(a.X_feat0)) / 6
+    assert n_free == int(n_free) and 100 < n_free < 150
+    with pytest.raises(ValueError, match="pivoting"):
+        bundle_adjust(kfs, {}, 0.003, 16.27, 10, pivoting="none")
