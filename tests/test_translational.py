@@ -161,3 +161,15 @@ def test_filter_records_is_predict_and_update_in_turn():
             np.testing.assert_allclose(f.P_beta, s.P_beta, rtol=0, atol=1e-15)
         else:
             assert f.beta is None
+
+
+def test_bench_refilter_times_two_ways_that_agree():
+    """``satpose bench``'s re-filter stage: the batched fits and filter give the record-by-
+    record ones (the fits exactly, the final state to rounding), and both take time."""
+    from pipeline.bench import bench_refilter
+    r = bench_refilter(n_records=60, per_record=6)
+    assert r["records"] == 60
+    assert r["fits_max_diff"] == 0.0
+    assert r["kf_max_state_diff"] < 1e-12
+    assert min(r["fits_batch_s"], r["fits_one_by_one_s"], r["kf_batch_s"],
+               r["kf_one_by_one_s"]) > 0.0
