@@ -184,7 +184,7 @@ def bench_refilter(n_records: int = 3000, per_record: int = 16, seed: int = 0) -
     t0 = time.perf_counter()
     fits_1 = [rigid_fit(x, b, ww) for x, b, ww in zip(X, B, w)]
     fit_one_s = time.perf_counter() - t0
-    C = np.array([f[0].T for f in fits_b])
+    C = np.array([f[0].T for f in fits_b])        # eq. (17)'s C_t^o: any turning rotations
     z = np.array([0.05, -9.7, 0.1]) + rng.normal(0.0, 0.01, (n_records, 3))
     R = np.repeat((1e-4 * np.eye(3))[None], n_records, 0)
     kf = TranslationalKF(n_rad_s, 1e-8 * np.eye(9), 1e-4 * np.eye(3),
