@@ -116,13 +116,24 @@ class TranslationalKF:
             self._cache[dt] = (Phi, 0.5 * (Q + Q.T))        # exactly symmetric (BLAS order)
         return self._cache[dt]
 
+    def _bias_step(self, dt: float) -> tuple[float, float]:
+        """The bias's Gauss–Markov step over dt [s], exact: β ← f β, σ² added (1 − f²) σ_b²."""
+        f = np.exp(-dt / self.bias_tau_s)
+        return f, (1.0 - f * f) * self.bias_sigma_m**2
+
+    @staticmethod
+    def _stacked(s: KFState) -> tuple[np.ndarray, np.ndarray]:
+        """The state [x, β] (12,) and its covariance (12, 12) of a state carrying the bias."""
+        return (np.concatenate([s.x, s.beta]),
+                np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]]))
+
     def predict(self, s: KFState, dt: float) -> KFState:
         Phi, Q = self.discretise(dt)                                        # eq. (24)
         P = check_pd(Phi @ s.P @ Phi.T + Q, f"kf predict t={s.t + dt:.3f}s")
         if s.beta is None:
             return KFState(t=s.t + dt, x=Phi @ s.x, P=P)
-        f = np.exp(-dt / self.bias_tau_s)                         # Gauss–Markov, exact
-        P_beta = f * f * s.P_beta + (1.0 - f * f) * self.bias_sigma_m**2 * np.eye(3)
+        f, q = self._bias_step(dt)
+        P_beta = f * f * s.P_beta + q * np.eye(3)
         return KFState(t=s.t + dt, x=Phi @ s.x, P=P, beta=f * s.beta,
                        P_xbeta=f * Phi @ s.P_xbeta, P_beta=P_beta)
 
@@ -135,8 +146,7 @@ class TranslationalKF:
         again at every map adjustment); P is checked once, at the end.  No predict where
         t[k] equals the time reached."""
         nb = 0 if s.beta is None else 3
-        x = s.x if s.beta is None else np.concatenate([s.x, s.beta])
-        P = s.P if s.beta is None else np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]])
+        x, P = (s.x, s.P) if s.beta is None else self._stacked(s)
         I, n = np.eye(9 + nb), 9 + nb
         Phi_a, Q_a = np.eye(n), np.zeros((n, n))
         H, Hg = np.zeros((3, n)), np.zeros((3, n))
@@ -149,9 +159,9 @@ class TranslationalKF:
             if dt != 0.0:                                                    # eq. (24)
                 Phi_a[:9, :9], Q_a[:9, :9] = self.discretise(dt)
                 if nb:
-                    f = np.exp(-dt / self.bias_tau_s)
+                    f, q = self._bias_step(dt)
                     Phi_a[9:, 9:] = f * np.eye(3)
-                    Q_a[9:, 9:] = (1.0 - f * f) * self.bias_sigma_m**2 * np.eye(3)
+                    Q_a[9:, 9:] = q * np.eye(3)
                 x = Phi_a @ x
                 P = Phi_a @ P @ Phi_a.T + Q_a
                 P = 0.5 * (P + P.T)
@@ -186,7 +196,7 @@ class TranslationalKF:
             dx, P, inn = linear_update(s.P, H_gain, R, z - H @ s.x, where)
             return KFState(t=s.t, x=s.x + dx, P=P), inn
         # the twelve states [x, β]: z = [H, I] [x; β] + ε
-        Pa = np.block([[s.P, s.P_xbeta], [s.P_xbeta.T, s.P_beta]])
+        _, Pa = self._stacked(s)
         dx, Pa, inn = linear_update(Pa, np.hstack([H_gain, np.eye(3)]), R,
                                     z - H @ s.x - s.beta, where)
         return KFState(t=s.t, x=s.x + dx[:9], P=Pa[:9, :9], beta=s.beta + dx[9:],
