@@ -202,6 +202,12 @@ class BackEndConfig:
     kf_refilter : with ``map_adjust``: when the map is adjusted, the KF is run again over
         every update it has made, eq. (17) formed anew from the adjusted coordinates
         (``BackEnd._refilter_kf``), instead of following the map's rigid move
+    rot_refilter : with ``map_adjust``: when the map is adjusted and the record has grown by
+        ``rot_refilter_growth`` since the last time, the EKF and UKF are run again from
+        their start over every attitude update they have made, each attitude re-fitted to
+        the adjusted coordinates (``BackEnd._refilter_rot``)
+    rot_refilter_growth : the record's relative growth between two rotational re-filters
+        (0: at every adjustment); the cost of one grows with the run's length
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
@@ -229,6 +235,8 @@ class BackEndConfig:
     loop_closure: bool = False
     map_adjust: bool = False
     kf_refilter: bool = False
+    rot_refilter: bool = False
+    rot_refilter_growth: float = 0.25
     map_drift_consider: bool = False
 
 
@@ -247,6 +255,21 @@ class _KFRecord:
     R_lvlh_from_cam: np.ndarray
     R_kf: np.ndarray | None
     C_gain: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _RotRecord:
+    """One attitude update of the EKF/UKF as it was made (``rot_refilter``): what forms
+    the measured attitude again from the map as it stands later.  ids (N,) the fit's
+    points; p_cam (N, 3) [m] their observations; w (N,) the rigid fit's weights;
+    R_cam_from_eci (3, 3); R_rot (3, 3) [rad²] or None (the filters' fixed noise)."""
+
+    t: float
+    ids: np.ndarray
+    p_cam: np.ndarray
+    w: np.ndarray
+    R_cam_from_eci: np.ndarray
+    R_rot: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -410,6 +433,11 @@ class BackEnd:
         self._refilter = cfg.kf_refilter and self.tracker.map_adjust
         self._kf_log: list[_KFRecord] = []
         self._kf_start: tuple[np.ndarray, np.ndarray] | None = None
+        # rot_refilter: every attitude update as made; the record's length at the last one
+        self._rot_refilter = cfg.rot_refilter and self.tracker.map_adjust \
+            and cfg.initial_state is None
+        self._rot_log: list[_RotRecord] = []
+        self._rot_refiltered_n = 0
         if cfg.com_prior not in ("paper", "extent"):
             raise ValueError(f"com_prior must be 'paper' or 'extent', got {cfg.com_prior!r}")
         s0 = cfg.initial_state
@@ -557,6 +585,11 @@ class BackEnd:
                 self._kf_log.append(_KFRecord(
                     t, np.array(used, int), np.array([obs[i] for i in used]), rho_i,
                     np.ones(len(used)) if w is None else w, R_lvlh_from_cam, R_kf, C_gain))
+            if self._rot_refilter:
+                w = self.tracker._weights(used)
+                self._rot_log.append(_RotRecord(
+                    t, np.array(used, int), np.array([obs[i] for i in used]),
+                    np.ones(len(used)) if w is None else w, R_cam_from_eci, R_rot))
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             if rigid and self.kf is not None:
                 self._drift_lever = r.mean(axis=0) + self.kf.x[6:9]
@@ -642,6 +675,8 @@ class BackEnd:
             P = T @ st.P @ T.T
             P[0:3, 0:3] += lc.cov_theta
             setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))
+        if lc.R_map is not None and self._rot_refilter:
+            self._refilter_rot()             # the EKF/UKF formed anew in the adjusted map
         if lc.R_map is not None and self._refilter and self._refilter_kf():
             return                           # the KF formed anew in the adjusted map
         if lc.R_map is not None:            # map adjustment: the body as a whole moved so
@@ -811,6 +846,70 @@ class BackEnd:
         self.kf = kf
         self.b0, self.P_bb = b0.copy(), P_bb.copy()
         self._kf_S = np.zeros((9, 6))
+        return True
+
+    def _refilter_rot(self) -> bool:
+        """``rot_refilter``: the map was just adjusted; run the EKF and UKF again from their
+        start over every attitude update they have made, each attitude the weighted rigid
+        fit of its observations to the adjusted coordinates (``rigid_fits``, one batch).
+
+        Why: the inertia ratios carry no process noise, so they keep whatever the first
+        minute's attitudes taught them.  Those came from a young map, whose coordinate errors
+        stay while their points are in view: the rigid fit's error is correlated over
+        seconds (2 s means scatter 2.2× what white noise would give) and comes back with the
+        revolution.  The filters take it for white noise and settle on ratios 2–5σ off
+        (notes §30).  Fitted to the adjusted map the same observations give attitudes with
+        less of that error.  The stated noise of each update is kept as it was, the start-up
+        line fit (``_attitude_fit``) is formed again from the re-fitted first attitudes, and
+        the per-step process noise is the filter's own (``_q_rot``).  The filters' result
+        replaces the online ones, which followed the points in view; a filter that fails on
+        the way, or a record that cannot be formed, keeps them (returns False).
+        Runs when the record has grown by ``rot_refilter_growth`` since the last time."""
+        cfg = self.cfg
+        n = len(self._rot_log)
+        if not self._rot_started or n < (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n:
+            return False
+        self._rot_refiltered_n = n
+        tr = self.tracker
+        recs, X, keeps = [], [], []
+        for rec in self._rot_log:
+            ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
+            keep = [k for k, i in enumerate(ids) if i in tr.points]
+            if len(keep) >= 3:
+                recs.append(rec)
+                keeps.append(keep)
+                X.append(np.array([tr.points[ids[k]].mean for k in keep]))
+        fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
+                          [r.w[k] for r, k in zip(recs, keeps)])
+        use = [j for j, fit in enumerate(fits) if fit is not None]
+        n_init = max(2, cfg.omega_init_frames)
+        if len(use) <= n_init:
+            return False
+        q = [quat_from_dcm(recs[j].R_cam_from_eci.T @ fits[j][0]) for j in use]   # eq. (26)
+        t = [recs[j].t for j in use]
+        buffer, self._att_buffer = self._att_buffer, list(zip(t[:n_init], q[:n_init]))
+        q_end, omega, P_fit = self._attitude_fit()                # the start-up, re-formed
+        self._att_buffer = buffer
+        r0 = np.asarray(cfg.rotation.inertia_ratios0, float)
+        states = {"ekf": RotState.from_parts(t[n_init - 1], qconj(q_end), omega, r0,
+                                             self.P0_rot + P_fit)}
+        states["ukf"] = states["ekf"]
+        try:
+            for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
+                st = states[name]
+                for k in range(n_init, len(use)):
+                    dt = t[k] - st.t
+                    st = filt.predict(st, dt, self._q_rot(st, dt))
+                    st = filt.update(st, q[k], recs[use[k]].R_rot)[0]
+                states[name] = st
+        except (CovarianceError, np.linalg.LinAlgError):
+            return False                                          # the online filters kept
+        for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
+            online = getattr(self, name)
+            if online is None:                        # a filter that stopped stays stopped
+                continue
+            st, dt = states[name], online.t - states[name].t    # 0 unless this frame's
+            setattr(self, name, filt.predict(st, dt, self._q_rot(st, dt)) if dt > 1e-9 else st)
         return True
 
     def _rot_step(self, t: float, q_meas: np.ndarray, R_rot) -> tuple[float, float]:

@@ -223,6 +223,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         loop_closure=method == "rigid" and est.loop_closure,
                         map_adjust=method == "rigid" and est.map_adjust,
                         kf_refilter=method == "rigid" and est.kf_refilter,
+                        rot_refilter=method == "rigid" and est.rotation_refilter,
+                        rot_refilter_growth=est.rotation_refilter_growth,
                         map_drift_consider=method == "rigid" and est.map_drift_consider)
     return BackEnd(cfg)
 

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from estimators.rotational import ratios_from_inertia
 from estimators.rotations import attitude_error, dcm_from_quat, quat_from_dcm
@@ -578,6 +579,65 @@ def test_kf_refilter_undoes_what_a_shifted_generation_taught_the_kf(paper, paper
     assert np.allclose(bad.b0, good.b0) and np.allclose(bad.P_bb, good.P_bb)
 
 
+def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, paper_truth):
+    """BackEnd._refilter_rot (estimation.rotation_refilter): the body-fixed cloud of the KF
+    re-filter's test, two back ends on the same frames.  In one, half the map is turned by
+    0.4° at 3 s (a generation mapped with a wrong attitude, inside the rigid gate), which
+    its fits then read as an attitude step that the rate and ratios learn; set back to the
+    other's map, the re-filter brings its EKF and UKF to the other's re-filtered ones.  On an unchanged map the re-filter reproduces the online
+    filters (each attitude re-fitted to nearly the coordinates it was measured with)."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.rotational import qconj, qlog, qmul
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(5)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
+    ids = np.arange(30)
+    frames = [_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.02) for k in range(80)]
+    poses = chaser_poses(paper_truth)
+
+    def back_end():
+        return BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                                     attitude_method="rigid", noise_mode="propagated",
+                                     omega_init_frames=15, loop_closure=True,
+                                     map_adjust=True, rot_refilter=True))
+    good, bad = back_end(), back_end()
+    turn = Rotation.from_rotvec(np.radians(0.4) * np.array([0.6, -0.8, 0.0])).as_matrix()
+    for k, f in enumerate(frames):
+        good.step(f, poses[k])
+        if k == 30:                       # half the map turned 0.4° about its centroid
+            pts = bad.tracker.points
+            c = np.mean([pts[i].mean for i in range(15, 30)], axis=0)
+            for i in range(15, 30):
+                pts[i].mean = c + turn @ (pts[i].mean - c)
+        bad.step(f, poses[k])
+    angle = lambda a, b: np.degrees(np.linalg.norm(qlog(qmul(qconj(a.x[0:4]), b.x[0:4]))))
+    online = {name: getattr(good, name) for name in ("ekf", "ukf")}
+    off = {name: np.abs(getattr(bad, name).x[4:] - online[name].x[4:]).max()
+           for name in ("ekf", "ukf")}
+    off_deg = {name: angle(getattr(bad, name), online[name]) for name in ("ekf", "ukf")}
+    assert min(off.values()) > 0.1 and min(off_deg.values()) > 0.05   # the turned half
+    assert good._refilter_rot()
+    for name, st in online.items():
+        new = getattr(good, name)
+        assert new.t == st.t
+        assert angle(new, st) < 0.01                                    # [deg]
+        assert np.allclose(new.x[4:7], st.x[4:7], atol=2e-5)            # [rad/s]
+        sig = np.sqrt(np.diag(st.P))
+        assert np.all(np.abs(new.x[7:12] - st.x[7:12]) < 0.05 * sig[6:11])
+        assert np.allclose(np.sqrt(np.diag(new.P)), np.sqrt(np.diag(st.P)), rtol=0.05)
+    for i, m in good.tracker.points.items():
+        bad.tracker.points[i].mean = m.mean.copy()
+    assert bad._refilter_rot()
+    for name in ("ekf", "ukf"):
+        b, g = getattr(bad, name), getattr(good, name)
+        assert angle(b, g) < 0.01 * off_deg[name]
+        assert np.abs(b.x[4:] - g.x[4:]).max() < 0.01 * off[name]
+    # the record must grow by rot_refilter_growth before the next one
+    assert not good._refilter_rot()
+
+
 def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):
     """estimation.kf_refilter: on in rendered rigid mode with the map adjustment; off with
     the key off, without map_adjust or loop_closure, or with TRIAD/QUEST attitude."""
@@ -589,3 +649,22 @@ def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):
     for key in ("estimation.kf_refilter", "estimation.map_adjust", "estimation.loop_closure"):
         off = on.with_overrides(**{key: False})
         assert not build_back_end(off, None, [], "rendered")._refilter
+
+
+def test_rotation_refilter_key_reaches_the_rendered_back_end_with_map_adjust_only(paper,
+                                                                                 paper_truth):
+    """estimation.rotation_refilter: on in rendered rigid mode with the map adjustment (the
+    scenario's default); off with the key off, without map_adjust or loop_closure, with
+    TRIAD/QUEST attitude, and in synthetic mode (the filters start from the truth's state)."""
+    from pipeline.estimation import build_back_end
+    be = build_back_end(paper, None, [], "rendered")
+    assert be._rot_refilter and be.cfg.rot_refilter_growth == 0.25
+    quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered")._rot_refilter
+    for key in ("estimation.rotation_refilter", "estimation.map_adjust",
+                "estimation.loop_closure"):
+        off = paper.with_overrides(**{key: False})
+        assert not build_back_end(off, None, [], "rendered")._rot_refilter
+    frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
+    rigid = paper.with_overrides(**{"estimation.attitude_method": "rigid"})
+    assert not build_back_end(rigid, paper_truth, frames, "synthetic")._rot_refilter
