@@ -403,6 +403,37 @@ def test_emission_falls_back_to_the_nearest_gate_failures_below_three_points(rig
     assert list(frame.ids) == [0, 1] and fe.timing.counters["emit_fallback"] == 0
 
 
+def test_emission_makes_up_three_points_with_young_tracks_only_when_they_suffice(rig):
+    """emit_young_fallback: two confirmed tracks pass, the rest are young (rigid-fit inliers
+    for 1-4 of the 5 frames n_confirm asks): the longest-confirmed young one that passes the
+    gates makes up the third point (not the one failing the row gate, not the newest); with
+    one confirmed track and one young one nothing is added (still a gap), nor with the key
+    off."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    g = np.random.default_rng(7).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
+    frames_in = {0: 9, 1: 9, 2: 2, 3: 4, 4: 3}
+    dv = {0: 0.0, 1: 0.0, 2: 0.0, 3: 0.9, 4: 0.0}       # 3 fails the row gate [px]
+
+    def emitted(cfg, ids):
+        fe = FrontEnd(rig.to_json(), cfg)
+        n = 10_000                            # long histories: this frame's sample is noise
+        for i in ids:
+            fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
+                                 np.eye(3), np.zeros(3))
+        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
+                            uv_r=np.array([180.0 + 20 * i, 250.0]),
+                            inlier_frames=frames_in[i], m2_now=1.0, m2_stated=1.0,
+                            ncc_sum=0.99 * n, ncc_n=n, dv_sum=dv[i] * n) for i in ids]
+        fe._inlier_now, fe._n_fits = set(ids), 10
+        frame, _ = fe._emit(0.0, g, g)
+        return list(frame.ids), fe.timing.counters["emit_young"]
+
+    assert emitted(FrontEndConfig(), range(5)) == ([0, 1, 4], 1)
+    assert emitted(FrontEndConfig(), [0, 2]) == ([0], 0)
+    assert emitted(replace(FrontEndConfig(), emit_young_fallback=False), range(5)) == ([0, 1], 0)
+
+
 def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(rig):
     """emit_gate_stated: inside the map's floor (m2_now below emit_gate) but 20 > 16.27
     with the stated covariance alone (the end of a sliding track): held back; with the gate

@@ -205,6 +205,10 @@ class FrontEndConfig:
                                          # rigid-fit inliers nearest to passing them make up
                                          # this many (a gap is worse for the filters than a
                                          # frame with one doubtful point; 0: never)
+    emit_young_fallback: bool = True     # still fewer than emit_min_points: tracks not yet
+                                         # confirmed (rigid-fit inliers now, passing every
+                                         # other gate) make them up, longest-confirmed first
+                                         # (seed 23, 512², a 5-frame gap at 249 s: notes §30)
     offset_search_px: float = 1.5        # that offset is searched in +-this [px] ...
     offset_step_px: float = 0.25         # ... on this grid, then a parabola through the peak
     max_outlier_frames: int = 2          # consecutive rigid-fit outliers -> track dropped

@@ -99,7 +99,7 @@ class Timing:
                                                     "dropped_outliers": 0, "map_resets": 0,
                                                     "dropped_drifting": 0, "lost_klt": 0,
                                                     "lost_refine": 0, "klt_fallback": 0,
-                                                    "emit_fallback": 0})
+                                                    "emit_fallback": 0, "emit_young": 0})
 
     def per_frame(self) -> dict[str, float]:
         n = max(self.frames, 1)
@@ -499,6 +499,19 @@ class FrontEnd:
             rest = sorted((tr for tr in rigid if excess(tr) > 0.0), key=excess)
             out += rest[:cfg.emit_min_points - len(out)]
             self.timing.counters["emit_fallback"] += 1
+        if len(out) < cfg.emit_min_points and cfg.emit_young_fallback:
+            # still too few (the confirmed points have turned out of view together): the
+            # tracks not yet confirmed that are rigid-fit inliers now and pass every other
+            # gate, longest-confirmed first, when they make up emit_min_points — the back
+            # end then bridges on them instead of losing the frame (notes §30)
+            young = sorted((tr for tr in self.tracks
+                            if tr.seen and tr.id in self._inlier_now and tr.id in self.map
+                            and 1 <= tr.inlier_frames < need and tr.m2_now <= cfg.emit_gate
+                            and tr.m2_stated <= cfg.emit_gate_stated and excess(tr) == 0.0),
+                           key=lambda tr: (-tr.inlier_frames, tr.m2_now))
+            if len(out) + len(young) >= cfg.emit_min_points:
+                out += young[:cfg.emit_min_points - len(out)]
+                self.timing.counters["emit_young"] += 1
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)
