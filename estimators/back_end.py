@@ -95,6 +95,11 @@ from estimators.stereo_frame import ChaserPose, RigGeometry, StereoFrame
 from estimators.translational import KFState, TranslationalKF, measurement_matrix
 
 
+# the rotational re-filter's innovation gate, χ²(3) 99.9 %: a record whose attitude re-fitted
+# to the adjusted map the filter cannot hold is left out (``BackEnd._refilter_rot``)
+REFILTER_NIS_GATE = 16.27
+
+
 @dataclass(frozen=True)
 class KFTuning:
     """Section 6: P1,0 = P0_diag I9, Q1 = Q_diag I9 (ηηᵀ of eq. 21), R1 = R_diag_m2 I3 [m²].
@@ -861,7 +866,12 @@ class BackEnd:
         (notes §30).  Fitted to the adjusted map the same observations give attitudes with
         less of that error.  The stated noise of each update is kept as it was, the start-up
         line fit (``_attitude_fit``) is formed again from the re-fitted first attitudes, and
-        the per-step process noise is the filter's own (``_q_rot``).  The filters' result
+        the per-step process noise is the filter's own (``_q_rot``).  A re-fitted attitude
+        whose innovation fails ``REFILTER_NIS_GATE`` is left out: a record of 3–6 points,
+        fitted to coordinates the adjustment moved, can be tens of degrees off, which its
+        stated noise (set for the map it was measured on) does not cover; on seed 23 such
+        records took the ratios 0.07–0.14 off (notes §30).  The online filters have no
+        such gate: there, the outlier test of the rigid fit itself (``_rigid_gated``) acts.  The filters' result
         replaces the online ones, which followed the points in view; a filter that fails on
         the way, or a record that cannot be formed, keeps them (returns False).
         Runs when the record has grown by ``rot_refilter_growth`` since the last time."""
@@ -900,7 +910,9 @@ class BackEnd:
                 for k in range(n_init, len(use)):
                     dt = t[k] - st.t
                     st = filt.predict(st, dt, self._q_rot(st, dt))
-                    st = filt.update(st, q[k], recs[use[k]].R_rot)[0]
+                    new, inno = filt.update(st, q[k], recs[use[k]].R_rot)
+                    if inno.nis <= REFILTER_NIS_GATE:
+                        st = new
                 states[name] = st
         except (CovarianceError, np.linalg.LinAlgError):
             return False                                          # the online filters kept

@@ -638,6 +638,52 @@ def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, 
     assert not good._refilter_rot()
 
 
+def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, paper_truth,
+                                                                        monkeypatch):
+    """REFILTER_NIS_GATE: one record in the middle of the re-filter's history re-fitted 5°
+    off (what a 3-point record on moved coordinates can give) is left out, and the filters
+    come out as without it.  With the gate open the same record breaks the re-filter (its
+    covariance stops being positive definite), which then keeps the filters it had."""
+    import estimators.back_end as back_end_module
+    from dataclasses import replace as dc_replace
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.rotational import qconj, qlog, qmul
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(5)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (30, 3))
+    frames = [_cloud_frame(rig, paper_truth, k, X, np.arange(30), rng, 0.02)
+              for k in range(60)]
+    poses = chaser_poses(paper_truth)
+    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                               attitude_method="rigid", noise_mode="propagated",
+                               omega_init_frames=15, loop_closure=True, map_adjust=True,
+                               rot_refilter=True))
+    for k, f in enumerate(frames):
+        be.step(f, poses[k])
+
+    def refiltered(log):
+        be._rot_log, be._rot_refiltered_n = log, 0
+        ok = be._refilter_rot()
+        return be.ukf if ok else None
+    clean = refiltered(list(be._rot_log))
+    j = 40
+    rec = be._rot_log[j]
+    c = rec.p_cam.mean(axis=0)
+    turn = Rotation.from_rotvec(np.radians(5.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    bad = list(be._rot_log)
+    bad[j] = dc_replace(rec, p_cam=c + (rec.p_cam - c) @ turn.T)
+    angle = lambda a, b: np.degrees(np.linalg.norm(qlog(qmul(qconj(a.x[0:4]), b.x[0:4]))))
+    gated = refiltered(bad)
+    assert angle(gated, clean) < 1e-3                                   # [deg]
+    assert np.abs(gated.x[4:7] - clean.x[4:7]).max() < 1e-5            # [rad/s]
+    sig = np.sqrt(np.diag(clean.P))
+    assert np.all(np.abs(gated.x[7:12] - clean.x[7:12]) < 0.05 * sig[6:11])
+    monkeypatch.setattr(back_end_module, "REFILTER_NIS_GATE", np.inf)
+    assert refiltered(bad) is None and be.ukf is gated
+
+
 def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):
     """estimation.kf_refilter: on in rendered rigid mode with the map adjustment; off with
     the key off, without map_adjust or loop_closure, or with TRIAD/QUEST attitude."""
