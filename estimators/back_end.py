@@ -246,11 +246,12 @@ class BackEndConfig:
 
 
 @dataclass(frozen=True)
-class _KFRecord:
-    """One KF update as it was made (``kf_refilter``): what forms eq. (17) again from the
-    map as it stands later.  ids (N,) the fit's points; p_cam (N, 3) [m] their
-    observations; rho (N, 3) [m, LVLH] eq. (16); w (N,) the rigid fit's weights;
-    R_lvlh_from_cam (3, 3); R_kf (3, 3) [m²] or None, C_gain (3, 3) or None as passed."""
+class _Record:
+    """One update of the filters as it was made (``kf_refilter``, ``rot_refilter``): what
+    forms eq. (17) and the measured attitude again from the map as it stands later.  ids
+    (N,) the fit's points; p_cam (N, 3) [m] their observations; rho (N, 3) [m, LVLH] eq.
+    (16); w (N,) the rigid fit's weights; R_lvlh_from_cam, R_cam_from_eci (3, 3); R_kf
+    (3, 3) [m²], C_gain (3, 3) and R_rot (3, 3) [rad²] as passed, or None."""
 
     t: float
     ids: np.ndarray
@@ -260,19 +261,6 @@ class _KFRecord:
     R_lvlh_from_cam: np.ndarray
     R_kf: np.ndarray | None
     C_gain: np.ndarray | None
-
-
-@dataclass(frozen=True)
-class _RotRecord:
-    """One attitude update of the EKF/UKF as it was made (``rot_refilter``): what forms
-    the measured attitude again from the map as it stands later.  ids (N,) the fit's
-    points; p_cam (N, 3) [m] their observations; w (N,) the rigid fit's weights;
-    R_cam_from_eci (3, 3); R_rot (3, 3) [rad²] or None (the filters' fixed noise)."""
-
-    t: float
-    ids: np.ndarray
-    p_cam: np.ndarray
-    w: np.ndarray
     R_cam_from_eci: np.ndarray
     R_rot: np.ndarray | None
 
@@ -434,14 +422,13 @@ class BackEnd:
         self._drift_lever = np.zeros(3)
         # ∂x̂_kf/∂δ (9, 3) of the frame chain's frozen error (kf_chain_sensitivity_update)
         self._kf_S: np.ndarray | None = None
-        # kf_refilter: every KF update as made, and the b prior it started from
+        # kf_refilter, rot_refilter: every update as made (_log); the b prior the KF started
+        # from; the log's length at the last rotational re-filter
         self._refilter = cfg.kf_refilter and self.tracker.map_adjust
-        self._kf_log: list[_KFRecord] = []
-        self._kf_start: tuple[np.ndarray, np.ndarray] | None = None
-        # rot_refilter: every attitude update as made; the record's length at the last one
         self._rot_refilter = cfg.rot_refilter and self.tracker.map_adjust \
             and cfg.initial_state is None
-        self._rot_log: list[_RotRecord] = []
+        self._log: list[_Record] = []
+        self._kf_start: tuple[np.ndarray, np.ndarray] | None = None
         self._rot_refiltered_n = 0
         if cfg.com_prior not in ("paper", "extent"):
             raise ValueError(f"com_prior must be 'paper' or 'extent', got {cfg.com_prior!r}")
@@ -585,16 +572,12 @@ class BackEnd:
                 remapped = self.tracker.remap_after_reframe
                 arm = fr.origin_feat0 - self.assumed_com if remapped else r.mean(axis=0)
                 M = kf_chain_residual_jacobian(C, arm + b_hat, remapped)
-            if self._refilter:
+            if self._refilter or self._rot_refilter:
                 w = self.tracker._weights(used)
-                self._kf_log.append(_KFRecord(
+                self._log.append(_Record(
                     t, np.array(used, int), np.array([obs[i] for i in used]), rho_i,
-                    np.ones(len(used)) if w is None else w, R_lvlh_from_cam, R_kf, C_gain))
-            if self._rot_refilter:
-                w = self.tracker._weights(used)
-                self._rot_log.append(_RotRecord(
-                    t, np.array(used, int), np.array([obs[i] for i in used]),
-                    np.ones(len(used)) if w is None else w, R_cam_from_eci, R_rot))
+                    np.ones(len(used)) if w is None else w, R_lvlh_from_cam, R_kf, C_gain,
+                    R_cam_from_eci, R_rot))
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             if rigid and self.kf is not None:
                 self._drift_lever = r.mean(axis=0) + self.kf.x[6:9]
@@ -820,17 +803,8 @@ class BackEnd:
         if self._kf_start is None or self.assumed_com is None or self.kf is None:
             return False
         b0, P_bb = self._kf_start
-        tr, F = self.tracker, self.kf_filter
-        recs, X, keeps = [], [], []
-        for rec in self._kf_log:
-            ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
-            keep = [k for k, i in enumerate(ids) if i in tr.points]
-            if len(keep) >= 3:                  # (the coords' covariances are not needed)
-                recs.append(rec)
-                keeps.append(keep)
-                X.append(np.array([tr.points[ids[k]].mean for k in keep]))
-        fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
-                          [r.w[k] for r, k in zip(recs, keeps)])
+        F = self.kf_filter
+        recs, keeps, X, fits = self._refit_log()
         use = [j for j, fit in enumerate(fits) if fit is not None]
         if not use:
             return False
@@ -853,6 +827,24 @@ class BackEnd:
         self._kf_S = np.zeros((9, 6))
         return True
 
+    def _refit_log(self) -> tuple[list[_Record], list[list[int]], list[np.ndarray], list]:
+        """Every logged update's observations fitted to the map as it stands: (the records
+        with at least three points still mapped (under their aliases), those points' row
+        indices, their coordinates (N, 3) [m, feat0], the weighted rigid fits
+        (R_cam_from_feat0, origin) or None), the fits in one batch (``rigid_fits``)."""
+        tr = self.tracker
+        recs, keeps, X = [], [], []
+        for rec in self._log:
+            ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
+            keep = [k for k, i in enumerate(ids) if i in tr.points]
+            if len(keep) >= 3:                  # (the coords' covariances are not needed)
+                recs.append(rec)
+                keeps.append(keep)
+                X.append(np.array([tr.points[ids[k]].mean for k in keep]))
+        fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
+                          [r.w[k] for r, k in zip(recs, keeps)])
+        return recs, keeps, X, fits
+
     def _refilter_rot(self) -> bool:
         """``rot_refilter``: the map was just adjusted; run the EKF and UKF again from their
         start over every attitude update they have made, each attitude the weighted rigid
@@ -871,26 +863,16 @@ class BackEnd:
         fitted to coordinates the adjustment moved, can be tens of degrees off, which its
         stated noise (set for the map it was measured on) does not cover; on seed 23 such
         records took the ratios 0.07–0.14 off (notes §30).  The online filters have no
-        such gate: there, the outlier test of the rigid fit itself (``_rigid_gated``) acts.  The filters' result
-        replaces the online ones, which followed the points in view; a filter that fails on
-        the way, or a record that cannot be formed, keeps them (returns False).
+        such gate: there, the outlier test of the rigid fit itself (``_rigid_gated``) acts.
+        The result replaces the online filters, which followed the points in view; a
+        failure on the way, or too few records, keeps them (returns False).
         Runs when the record has grown by ``rot_refilter_growth`` since the last time."""
         cfg = self.cfg
-        n = len(self._rot_log)
+        n = len(self._log)
         if not self._rot_started or n < (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n:
             return False
         self._rot_refiltered_n = n
-        tr = self.tracker
-        recs, X, keeps = [], [], []
-        for rec in self._rot_log:
-            ids = [tr.alias.get(int(i), int(i)) for i in rec.ids]
-            keep = [k for k, i in enumerate(ids) if i in tr.points]
-            if len(keep) >= 3:
-                recs.append(rec)
-                keeps.append(keep)
-                X.append(np.array([tr.points[ids[k]].mean for k in keep]))
-        fits = rigid_fits(X, [r.p_cam[k] for r, k in zip(recs, keeps)],
-                          [r.w[k] for r, k in zip(recs, keeps)])
+        recs, _, _, fits = self._refit_log()
         use = [j for j, fit in enumerate(fits) if fit is not None]
         n_init = max(2, cfg.omega_init_frames)
         if len(use) <= n_init:

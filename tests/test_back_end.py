@@ -664,15 +664,15 @@ def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, 
         be.step(f, poses[k])
 
     def refiltered(log):
-        be._rot_log, be._rot_refiltered_n = log, 0
+        be._log, be._rot_refiltered_n = log, 0
         ok = be._refilter_rot()
         return be.ukf if ok else None
-    clean = refiltered(list(be._rot_log))
+    clean = refiltered(list(be._log))
     j = 40
-    rec = be._rot_log[j]
+    rec = be._log[j]
     c = rec.p_cam.mean(axis=0)
     turn = Rotation.from_rotvec(np.radians(5.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
-    bad = list(be._rot_log)
+    bad = list(be._log)
     bad[j] = dc_replace(rec, p_cam=c + (rec.p_cam - c) @ turn.T)
     angle = lambda a, b: np.degrees(np.linalg.norm(qlog(qmul(qconj(a.x[0:4]), b.x[0:4]))))
     gated = refiltered(bad)
