@@ -531,6 +531,27 @@ def test_measurement_bias_keys_reach_the_rendered_kf_only(paper, paper_truth):
     assert build_back_end(paper, paper_truth, frames, "synthetic").kf_filter.bias_sigma_m == 0.0
 
 
+def _cloud_back_ends(paper, paper_truth, n_frames, **flags):
+    """The re-filter tests' body-fixed cloud (30 points within ±0.8 m, 0.02 px noise):
+    (frames, chaser poses, back_end) with back_end() a rigid back end with propagated noise,
+    loop closure, map adjustment and ``flags``."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(5)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
+    frames = [_cloud_frame(rig, paper_truth, k, X, np.arange(30), rng, 0.02)
+              for k in range(n_frames)]
+
+    def back_end():
+        return BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                                     attitude_method="rigid", noise_mode="propagated",
+                                     omega_init_frames=15, loop_closure=True,
+                                     map_adjust=True, **flags))
+    return frames, chaser_poses(paper_truth), back_end
+
+
 def test_kf_refilter_undoes_what_a_shifted_generation_taught_the_kf(paper, paper_truth):
     """BackEnd._refilter_kf (estimation.kf_refilter): a body-fixed cloud seen for 8 s by two
     back ends on the same frames.  In one, half the map is shifted by 25 mm at 3 s (what a
@@ -538,21 +559,7 @@ def test_kf_refilter_undoes_what_a_shifted_generation_taught_the_kf(paper, paper
     millimetres; set back to the other's map, the re-filter brings its b and ρ to the
     other's re-filtered ones, and on an unchanged map the re-filter reproduces the online
     KF (the records hold what eq. (17) needs)."""
-    from estimators.back_end import BackEnd, BackEndConfig
-    from pipeline.estimation import mean_motion
-    from pipeline.rig import StereoRig
-    rng = np.random.default_rng(5)
-    rig = StereoRig.from_config(paper.camera)
-    X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
-    ids = np.arange(30)
-    frames = [_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.02) for k in range(80)]
-    poses = chaser_poses(paper_truth)
-
-    def back_end():
-        return BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
-                                     attitude_method="rigid", noise_mode="propagated",
-                                     omega_init_frames=15, loop_closure=True,
-                                     map_adjust=True, kf_refilter=True))
+    frames, poses, back_end = _cloud_back_ends(paper, paper_truth, 80, kf_refilter=True)
     good, bad = back_end(), back_end()
     shift = np.array([0.025, -0.015, 0.02])
     for k, f in enumerate(frames):
@@ -586,22 +593,8 @@ def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, 
     its fits then read as an attitude step that the rate and ratios learn; set back to the
     other's map, the re-filter brings its EKF and UKF to the other's re-filtered ones.  On an unchanged map the re-filter reproduces the online
     filters (each attitude re-fitted to nearly the coordinates it was measured with)."""
-    from estimators.back_end import BackEnd, BackEndConfig
     from estimators.rotational import qconj, qlog, qmul
-    from pipeline.estimation import mean_motion
-    from pipeline.rig import StereoRig
-    rng = np.random.default_rng(5)
-    rig = StereoRig.from_config(paper.camera)
-    X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
-    ids = np.arange(30)
-    frames = [_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.02) for k in range(80)]
-    poses = chaser_poses(paper_truth)
-
-    def back_end():
-        return BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
-                                     attitude_method="rigid", noise_mode="propagated",
-                                     omega_init_frames=15, loop_closure=True,
-                                     map_adjust=True, rot_refilter=True))
+    frames, poses, back_end = _cloud_back_ends(paper, paper_truth, 80, rot_refilter=True)
     good, bad = back_end(), back_end()
     turn = Rotation.from_rotvec(np.radians(0.4) * np.array([0.6, -0.8, 0.0])).as_matrix()
     for k, f in enumerate(frames):
@@ -646,20 +639,9 @@ def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, 
     covariance stops being positive definite), which then keeps the filters it had."""
     import estimators.back_end as back_end_module
     from dataclasses import replace as dc_replace
-    from estimators.back_end import BackEnd, BackEndConfig
     from estimators.rotational import qconj, qlog, qmul
-    from pipeline.estimation import mean_motion
-    from pipeline.rig import StereoRig
-    rng = np.random.default_rng(5)
-    rig = StereoRig.from_config(paper.camera)
-    X = rng.uniform(-0.8, 0.8, (30, 3))
-    frames = [_cloud_frame(rig, paper_truth, k, X, np.arange(30), rng, 0.02)
-              for k in range(60)]
-    poses = chaser_poses(paper_truth)
-    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
-                               attitude_method="rigid", noise_mode="propagated",
-                               omega_init_frames=15, loop_closure=True, map_adjust=True,
-                               rot_refilter=True))
+    frames, poses, back_end = _cloud_back_ends(paper, paper_truth, 60, rot_refilter=True)
+    be = back_end()
     for k, f in enumerate(frames):
         be.step(f, poses[k])
 
