@@ -864,9 +864,14 @@ class BackEnd:
         stated noise (set for the map it was measured on) does not cover; on seed 23 such
         records took the ratios 0.07–0.14 off (notes §30).  The online filters have no
         such gate: there, the outlier test of the rigid fit itself (``_rigid_gated``) acts.
-        The result replaces the online filters, which followed the points in view; a
-        failure on the way, or too few records, keeps them (returns False).
-        Runs when the record has grown by ``rot_refilter_growth`` since the last time."""
+        Each filter's result replaces its online state, which followed the points in view;
+        a filter that fails on the way keeps its online state, one that had stopped stays
+        stopped, and too few records keep both (returns False when none was replaced).
+        One predict per record: across a frame without one (a bridge, a record with fewer
+        than three points still mapped) the constant floor of the process noise is added
+        once, where the online filter added it per frame.  Runs when the record has grown
+        by ``rot_refilter_growth`` since the last attempt.  The start-up's first attitudes
+        are not gated."""
         cfg = self.cfg
         n = len(self._log)
         if not self._rot_started or n < (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n:
@@ -886,25 +891,26 @@ class BackEnd:
         states = {"ekf": RotState.from_parts(t[n_init - 1], qconj(q_end), omega, r0,
                                              self.P0_rot + P_fit)}
         states["ukf"] = states["ekf"]
-        try:
-            for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
-                st = states[name]
+        done = {}
+        for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
+            online = getattr(self, name)
+            if online is None:                        # a filter that stopped stays stopped
+                continue
+            st = states[name]
+            try:
                 for k in range(n_init, len(use)):
                     dt = t[k] - st.t
                     st = filt.predict(st, dt, self._q_rot(st, dt))
                     new, inno = filt.update(st, q[k], recs[use[k]].R_rot)
                     if inno.nis <= REFILTER_NIS_GATE:
                         st = new
-                states[name] = st
-        except (CovarianceError, np.linalg.LinAlgError):
-            return False                                          # the online filters kept
-        for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
-            online = getattr(self, name)
-            if online is None:                        # a filter that stopped stays stopped
-                continue
-            st, dt = states[name], online.t - states[name].t    # 0 unless this frame's
-            setattr(self, name, filt.predict(st, dt, self._q_rot(st, dt)) if dt > 1e-9 else st)
-        return True
+                dt = online.t - st.t                  # 0 unless this frame's record is out
+                done[name] = filt.predict(st, dt, self._q_rot(st, dt)) if dt > 1e-9 else st
+            except (CovarianceError, np.linalg.LinAlgError):
+                pass                                  # this one's online state is kept
+        for name, st in done.items():
+            setattr(self, name, st)
+        return bool(done)
 
     def _rot_step(self, t: float, q_meas: np.ndarray, R_rot) -> tuple[float, float]:
         cfg = self.cfg

@@ -593,6 +593,7 @@ def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, 
     its fits then read as an attitude step that the rate and ratios learn; set back to the
     other's map, the re-filter brings its EKF and UKF to the other's re-filtered ones.  On an unchanged map the re-filter reproduces the online
     filters (each attitude re-fitted to nearly the coordinates it was measured with)."""
+    from dataclasses import replace as dc_replace
     from estimators.rotational import qconj, qlog, qmul
     frames, poses, back_end = _cloud_back_ends(paper, paper_truth, 80, rot_refilter=True)
     good, bad = back_end(), back_end()
@@ -629,14 +630,27 @@ def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, 
         assert np.abs(b.x[4:] - g.x[4:]).max() < 0.01 * off[name]
     # the record must grow by rot_refilter_growth before the next one
     assert not good._refilter_rot()
+    # an adjustment's closure re-filters the EKF/UKF (_follow_closure), once the log has
+    # grown; a closure that only moved the recent part (no R_map) does not
+    from estimators.feature_frame import LoopClosure
+    I3, z3 = np.eye(3), np.zeros(3)
+    moved_only = LoopClosure(8.0, I3, z3, 10, 10, 10, 1e-12 * I3, 1e-12 * I3, z3, 10)
+    for cl, expect in ((moved_only, 80), (dc_replace(moved_only, R_map=I3, t_map=z3), 100)):
+        for k in range(80, 100):
+            good._log.append(good._log[-1])
+        good._rot_refiltered_n = 80
+        good._follow_closure(cl)
+        assert good._rot_refiltered_n == expect
+        del good._log[80:]
 
 
 def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, paper_truth,
                                                                         monkeypatch):
     """REFILTER_NIS_GATE: one record in the middle of the re-filter's history re-fitted 5°
-    off (what a 3-point record on moved coordinates can give) is left out, and the filters
-    come out as without it.  With the gate open the same record breaks the re-filter (its
-    covariance stops being positive definite), which then keeps the filters it had."""
+    off (what a 3-point record on moved coordinates can give) is left out, and both filters
+    come out as without it.  With the gate open the same record either throws a filter off
+    or breaks its re-filter (its covariance stops being positive definite), which then
+    keeps the state it had."""
     import estimators.back_end as back_end_module
     from dataclasses import replace as dc_replace
     from estimators.rotational import qconj, qlog, qmul
@@ -648,8 +662,9 @@ def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, 
     def refiltered(log):
         be._log, be._rot_refiltered_n = log, 0
         ok = be._refilter_rot()
-        return be.ukf if ok else None
-    clean = refiltered(list(be._log))
+        return ok, {name: getattr(be, name) for name in ("ekf", "ukf")}
+    ok, clean = refiltered(list(be._log))
+    assert ok
     j = 40
     rec = be._log[j]
     c = rec.p_cam.mean(axis=0)
@@ -657,13 +672,17 @@ def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, 
     bad = list(be._log)
     bad[j] = dc_replace(rec, p_cam=c + (rec.p_cam - c) @ turn.T)
     angle = lambda a, b: np.degrees(np.linalg.norm(qlog(qmul(qconj(a.x[0:4]), b.x[0:4]))))
-    gated = refiltered(bad)
-    assert angle(gated, clean) < 1e-3                                   # [deg]
-    assert np.abs(gated.x[4:7] - clean.x[4:7]).max() < 1e-5            # [rad/s]
-    sig = np.sqrt(np.diag(clean.P))
-    assert np.all(np.abs(gated.x[7:12] - clean.x[7:12]) < 0.05 * sig[6:11])
+    ok, gated = refiltered(bad)
+    assert ok
+    for name, st in gated.items():
+        assert angle(st, clean[name]) < 1e-3                            # [deg]
+        assert np.abs(st.x[4:7] - clean[name].x[4:7]).max() < 1e-5     # [rad/s]
+        sig = np.sqrt(np.diag(clean[name].P))
+        assert np.all(np.abs(st.x[7:12] - clean[name].x[7:12]) < 0.05 * sig[6:11])
     monkeypatch.setattr(back_end_module, "REFILTER_NIS_GATE", np.inf)
-    assert refiltered(bad) is None and be.ukf is gated
+    _, opened = refiltered(bad)
+    for name, st in opened.items():
+        assert st is gated[name] or angle(st, clean[name]) > 0.05
 
 
 def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):

@@ -462,7 +462,10 @@ class FrontEnd:
         ``emit_offset_max_px`` and a mean rectified row difference v_left − v_right of at
         most ``emit_dv_max_px`` in magnitude [full-resolution px, not scaled with the
         width up to 1024 px: the bound is set by the corner noise, which is not; above, by
-        a depth mismatch (``FrontEndConfig.appearance_bound_px``)]."""
+        a depth mismatch (``FrontEndConfig.appearance_bound_px``)].  With fewer than
+        ``emit_min_points`` passing, two fallbacks make them up: the confirmed rigid-fit
+        inliers nearest to passing the appearance gates, then (``emit_young_fallback``)
+        unconfirmed inliers that pass every other gate, longest-confirmed first."""
         cfg, W = self.cfg, self.rig.width
         seen = [tr for tr in self.tracks if tr.seen]
         if seen:
