@@ -663,9 +663,11 @@ class BackEnd:
             P = T @ st.P @ T.T
             P[0:3, 0:3] += lc.cov_theta
             setattr(self, name, RotState(t=st.t, x=x, P=0.5 * (P + P.T)))
+        # the log re-fitted once for both re-filters (the KF's always runs on an adjustment)
+        refit = self._refit_log() if lc.R_map is not None and self._refilter else None
         if lc.R_map is not None and self._rot_refilter:
-            self._refilter_rot()             # the EKF/UKF formed anew in the adjusted map
-        if lc.R_map is not None and self._refilter and self._refilter_kf():
+            self._refilter_rot(refit)        # the EKF/UKF formed anew in the adjusted map
+        if lc.R_map is not None and self._refilter and self._refilter_kf(refit):
             return                           # the KF formed anew in the adjusted map
         if lc.R_map is not None:            # map adjustment: the body as a whole moved so
             D, d = lc.R_map, lc.t_map        # (notes §25: b 30 / 39 / 22 -> 5 / 10 / 2 mm)
@@ -781,7 +783,7 @@ class BackEnd:
             P0 = P0 + J @ P_bb @ J.T
         return x0, P0
 
-    def _refilter_kf(self) -> bool:
+    def _refilter_kf(self, refit: tuple | None = None) -> bool:
         """``kf_refilter``: the map was just adjusted; run the KF again over every update it
         has made, from its start, with eq. (17) formed anew from the adjusted coordinates.
 
@@ -799,12 +801,13 @@ class BackEnd:
         and the gain's attitude are kept as they were.  The b prior is the one the KF
         started from: the adjustment holds the first keyframe, the frame it was set in.
         Returns False (the KF kept, to follow the move) when no record can be formed or
-        the filter fails on the way."""
+        the filter fails on the way.  ``refit``: :meth:`_refit_log`'s result when the
+        caller has it."""
         if self._kf_start is None or self.assumed_com is None or self.kf is None:
             return False
         b0, P_bb = self._kf_start
         F = self.kf_filter
-        recs, keeps, X, fits = self._refit_log()
+        recs, keeps, X, fits = self._refit_log() if refit is None else refit
         use = [j for j, fit in enumerate(fits) if fit is not None]
         if not use:
             return False
@@ -845,7 +848,7 @@ class BackEnd:
                           [r.w[k] for r, k in zip(recs, keeps)])
         return recs, keeps, X, fits
 
-    def _refilter_rot(self) -> bool:
+    def _refilter_rot(self, refit: tuple | None = None) -> bool:
         """``rot_refilter``: the map was just adjusted; run the EKF and UKF again from their
         start over every attitude update they have made, each attitude the weighted rigid
         fit of its observations to the adjusted coordinates (``rigid_fits``, one batch).
@@ -871,32 +874,26 @@ class BackEnd:
         than three points still mapped) the constant floor of the process noise is added
         once, where the online filter added it per frame.  Runs when the record has grown
         by ``rot_refilter_growth`` since the last attempt.  The start-up's first attitudes
-        are not gated."""
+        are not gated.  ``refit``: :meth:`_refit_log`'s result when the caller has it."""
         cfg = self.cfg
         n = len(self._log)
         if not self._rot_started or n < (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n:
             return False
         self._rot_refiltered_n = n
-        recs, _, _, fits = self._refit_log()
+        recs, _, _, fits = self._refit_log() if refit is None else refit
         use = [j for j, fit in enumerate(fits) if fit is not None]
         n_init = max(2, cfg.omega_init_frames)
         if len(use) <= n_init:
             return False
         q = [quat_from_dcm(recs[j].R_cam_from_eci.T @ fits[j][0]) for j in use]   # eq. (26)
         t = [recs[j].t for j in use]
-        buffer, self._att_buffer = self._att_buffer, list(zip(t[:n_init], q[:n_init]))
-        q_end, omega, P_fit = self._attitude_fit()                # the start-up, re-formed
-        self._att_buffer = buffer
-        r0 = np.asarray(cfg.rotation.inertia_ratios0, float)
-        states = {"ekf": RotState.from_parts(t[n_init - 1], qconj(q_end), omega, r0,
-                                             self.P0_rot + P_fit)}
-        states["ukf"] = states["ekf"]
+        start = self._start_from(list(zip(t[:n_init], q[:n_init])))   # the start-up, re-formed
         done = {}
         for name, filt in (("ekf", self.ekf_filter), ("ukf", self.ukf_filter)):
             online = getattr(self, name)
             if online is None:                        # a filter that stopped stays stopped
                 continue
-            st = states[name]
+            st = start
             try:
                 for k in range(n_init, len(use)):
                     dt = t[k] - st.t
@@ -925,9 +922,7 @@ class BackEnd:
                 self._att_buffer.append((t, q_meas))
                 if len(self._att_buffer) < max(2, cfg.omega_init_frames):
                     return np.nan, np.nan
-                q_end, omega, P_fit = self._attitude_fit()
-                self.ekf = RotState.from_parts(t, qconj(q_end), omega, ratios0,
-                                               self.P0_rot + P_fit)
+                self.ekf = self._start_from(self._att_buffer)
                 self.ukf = self.ekf
                 self._rot_started = True
                 return np.nan, np.nan
@@ -942,7 +937,17 @@ class BackEnd:
             nis.append(np.nan if out is None else out[1].nis)
         return nis[0], nis[1]
 
-    def _attitude_fit(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _start_from(self, buffer: list[tuple[float, np.ndarray]]) -> RotState:
+        """The rotational filters' start at the last buffered time (rendered mode): the line
+        fit's attitude and rate (``_attitude_fit``), the tuning's initial ratios, P0 plus
+        the fit's covariance."""
+        q_end, omega, P_fit = self._attitude_fit(buffer)
+        return RotState.from_parts(buffer[-1][0], qconj(q_end), omega,
+                                   np.asarray(self.cfg.rotation.inertia_ratios0, float),
+                                   self.P0_rot + P_fit)
+
+    def _attitude_fit(self, buffer: list[tuple[float, np.ndarray]]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start-up of the rotational filters from the buffered attitudes (rendered mode).
 
         θ_k = log(q_0⁻¹ ⊗ q_k) (tgt axes, q = q_eci_from_tgt) is fitted per axis by least
@@ -956,8 +961,8 @@ class BackEnd:
         Returns q_eci_from_tgt at the last time (4,), ω_tgt (3,) [rad/s] and P_fit (11, 11)
         [rad², rad²/s²] (attitude–rate block only) to add to P0.
         """
-        ts = np.array([b[0] for b in self._att_buffer])
-        qs = np.array([b[1] for b in self._att_buffer])
+        ts = np.array([b[0] for b in buffer])
+        qs = np.array([b[1] for b in buffer])
         tau = ts - ts[0]
         th = qlog(qmul(qconj(qs[0])[None, :], qs))                          # (N, 3) [rad]
         N = len(tau)

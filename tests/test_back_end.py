@@ -135,7 +135,7 @@ def test_rendered_start_up_fits_the_rate_through_noisy_attitudes():
         be._att_buffer = [(0.1 * k, qmul(qmul(q0, qexp(w * 0.1 * k)),
                                         qexp(rng.normal(0, np.deg2rad(1.5), 3))))
                           for k in range(15)]
-        q_end, omega, P = be._attitude_fit()
+        q_end, omega, P = be._attitude_fit(be._att_buffer)
         e = omega - w
         errs.append(e)
         d2.append(e @ np.linalg.solve(P[3:6, 3:6], e))

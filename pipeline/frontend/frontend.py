@@ -483,10 +483,13 @@ class FrontEnd:
         need = cfg.n_confirm if self._n_fits >= cfg.n_confirm else cfg.n_confirm_startup
         off_max = cfg.appearance_bound_px(cfg.emit_offset_max_px, W)
         dv_max = cfg.appearance_bound_px(cfg.emit_dv_max_px, W)
-        rigid = [tr for tr in self.tracks
-                 if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-                 and tr.inlier_frames >= max(need, 1) and tr.m2_now <= cfg.emit_gate
-                 and tr.m2_stated <= cfg.emit_gate_stated]
+
+        def holds(tr: _Track) -> bool:
+            """Seen, a rigid-fit inlier of the map now, inside both map residual gates."""
+            return (tr.seen and tr.id in self._inlier_now and tr.id in self.map
+                    and tr.m2_now <= cfg.emit_gate and tr.m2_stated <= cfg.emit_gate_stated)
+
+        rigid = [tr for tr in self.tracks if holds(tr) and tr.inlier_frames >= max(need, 1)]
 
         def excess(tr: _Track) -> float:
             """How far the track's means miss the appearance gates [-, px] (0: passes)."""
@@ -507,10 +510,8 @@ class FrontEnd:
             # tracks not yet confirmed that are rigid-fit inliers now and pass every other
             # gate, longest-confirmed first, when they make up emit_min_points — the back
             # end then bridges on them instead of losing the frame (notes §30)
-            young = sorted((tr for tr in self.tracks
-                            if tr.seen and tr.id in self._inlier_now and tr.id in self.map
-                            and 1 <= tr.inlier_frames < need and tr.m2_now <= cfg.emit_gate
-                            and tr.m2_stated <= cfg.emit_gate_stated and excess(tr) == 0.0),
+            young = sorted((tr for tr in self.tracks if holds(tr)
+                            and 1 <= tr.inlier_frames < need and excess(tr) == 0.0),
                            key=lambda tr: (-tr.inlier_frames, tr.m2_now))
             if len(out) + len(young) >= cfg.emit_min_points:
                 out += young[:cfg.emit_min_points - len(out)]
