@@ -208,11 +208,14 @@ class BackEndConfig:
         every update it has made, eq. (17) formed anew from the adjusted coordinates
         (``BackEnd._refilter_kf``), instead of following the map's rigid move
     rot_refilter : with ``map_adjust``: when the map is adjusted and the record has grown by
-        ``rot_refilter_growth`` since the last time, the EKF and UKF are run again from
+        ``rot_refilter_growth`` since the last time, or the adjustment moved the points in
+        view by ``rot_refilter_min_move_deg`` or more, the EKF and UKF are run again from
         their start over every attitude update they have made, each attitude re-fitted to
         the adjusted coordinates (``BackEnd._refilter_rot``)
     rot_refilter_growth : the record's relative growth between two rotational re-filters
         (0: at every adjustment); the cost of one grows with the run's length
+    rot_refilter_min_move_deg : [deg] an adjustment that moves the points in view this much
+        re-filters whatever the growth (inf: never)
     map_drift_consider : attitude method "rigid" only: report the EKF/UKF covariance with
         the map frame's drift against Σf,0 as a consider term
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
@@ -242,6 +245,7 @@ class BackEndConfig:
     kf_refilter: bool = False
     rot_refilter: bool = False
     rot_refilter_growth: float = 0.25
+    rot_refilter_min_move_deg: float = np.inf
     map_drift_consider: bool = False
 
 
@@ -647,7 +651,9 @@ class BackEnd:
         matched points' centroid c, ``cov_t``) is added to the attitude block and, through
         the lever arm o_t − c, to b's (small at the gain applied; a heuristic inflation).
         The TRIAD/QUEST diagnostic frames of the rigid method are not moved: their attitude
-        (estimates.csv triad_q / quest_q) is off by the corrections applied."""
+        (estimates.csv triad_q / quest_q) is off by the corrections applied.  After a map
+        adjustment the re-filters may form the filters anew instead of these turns
+        (``_refilter_rot``, ``_refilter_kf``)."""
         D, d = lc.R, lc.t
         o_r = self.assumed_com
         q_DT = quat_from_dcm(D.T)
@@ -666,7 +672,8 @@ class BackEnd:
         # the log re-fitted once for both re-filters (the KF's always runs on an adjustment)
         refit = self._refit_log() if lc.R_map is not None and self._refilter else None
         if lc.R_map is not None and self._rot_refilter:
-            self._refilter_rot(refit)        # the EKF/UKF formed anew in the adjusted map
+            moved = np.degrees(np.arccos(np.clip(0.5 * (np.trace(lc.R) - 1.0), -1.0, 1.0)))
+            self._refilter_rot(refit, moved)   # the EKF/UKF formed anew in the adjusted map
         if lc.R_map is not None and self._refilter and self._refilter_kf(refit):
             return                           # the KF formed anew in the adjusted map
         if lc.R_map is not None:            # map adjustment: the body as a whole moved so
@@ -848,7 +855,7 @@ class BackEnd:
                           [r.w[k] for r, k in zip(recs, keeps)])
         return recs, keeps, X, fits
 
-    def _refilter_rot(self, refit: tuple | None = None) -> bool:
+    def _refilter_rot(self, refit: tuple | None = None, moved_deg: float = 0.0) -> bool:
         """``rot_refilter``: the map was just adjusted; run the EKF and UKF again from their
         start over every attitude update they have made, each attitude the weighted rigid
         fit of its observations to the adjusted coordinates (``rigid_fits``, one batch).
@@ -873,11 +880,20 @@ class BackEnd:
         One predict per record: across a frame without one (a bridge, a record with fewer
         than three points still mapped) the constant floor of the process noise is added
         once, where the online filter added it per frame.  Runs when the record has grown
-        by ``rot_refilter_growth`` since the last attempt.  The start-up's first attitudes
-        are not gated.  ``refit``: :meth:`_refit_log`'s result when the caller has it."""
+        by ``rot_refilter_growth`` since the last attempt, or when the adjustment moved the
+        points in view by ``moved_deg`` ≥ ``rot_refilter_min_move_deg``: otherwise the
+        filters follow that move (``_follow_closure``), as if their attitude had matched
+        those points' map axes before it.  It lags them: where the view's points drifted
+        over the last seconds the filter had followed part of the drift, and turning it by
+        the whole correction overshoots (512², seed 2014, 131.4 s: the view's error against
+        Σf,0 fell 0.54° → 0.14°, the UKF's rose 0.18° → 0.76°; notes §31).  The larger the
+        move, the larger that error can be.  The start-up's first attitudes are not gated.
+        ``refit``: :meth:`_refit_log`'s result when the caller has it."""
         cfg = self.cfg
         n = len(self._log)
-        if not self._rot_started or n < (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n:
+        due = (n >= (1.0 + cfg.rot_refilter_growth) * self._rot_refiltered_n
+               or moved_deg >= cfg.rot_refilter_min_move_deg)
+        if not self._rot_started or not due:
             return False
         self._rot_refiltered_n = n
         recs, _, _, fits = self._refit_log() if refit is None else refit

@@ -225,6 +225,7 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         kf_refilter=method == "rigid" and est.kf_refilter,
                         rot_refilter=method == "rigid" and est.rotation_refilter,
                         rot_refilter_growth=est.rotation_refilter_growth,
+                        rot_refilter_min_move_deg=est.rotation_refilter_min_move_deg,
                         map_drift_consider=method == "rigid" and est.map_drift_consider)
     return BackEnd(cfg)
 

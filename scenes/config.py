@@ -276,9 +276,11 @@ class EstimationConfig(_Model):
     kf_refilter: bool = True
     # with map_adjust: an adjustment runs the EKF and UKF again over their attitude updates
     # so far, each attitude re-fitted to the adjusted map, when the record has grown by
-    # rotation_refilter_growth since the last time (estimators/back_end.py, _refilter_rot)
+    # rotation_refilter_growth since the last time, or the adjustment moved the points in
+    # view by rotation_refilter_min_move_deg or more (estimators/back_end.py, _refilter_rot)
     rotation_refilter: bool = True
     rotation_refilter_growth: NonNegFloat = 0.25
+    rotation_refilter_min_move_deg: NonNegFloat = 0.2
     # "rigid" attitude only: the EKF/UKF covariance, and the KF's b block, are reported with
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
     # map_drift_cov; estimators/back_end.py)

@@ -642,6 +642,17 @@ def test_rotation_refilter_forms_the_filters_again_from_the_adjusted_map(paper, 
         good._follow_closure(cl)
         assert good._rot_refiltered_n == expect
         del good._log[80:]
+    # before the growth is due, an adjustment that moves the view by
+    # rot_refilter_min_move_deg or more re-filters, a smaller move does not
+    good.cfg = dc_replace(good.cfg, rot_refilter_min_move_deg=0.2)
+    for deg, expect in ((0.1, 80), (0.3, 85)):
+        R = Rotation.from_rotvec(np.radians(deg) * np.array([0.0, 0.0, 1.0])).as_matrix()
+        for k in range(80, 85):
+            good._log.append(good._log[-1])
+        good._rot_refiltered_n = 80
+        good._follow_closure(dc_replace(moved_only, R=R, R_map=I3, t_map=z3))
+        assert good._rot_refiltered_n == expect
+        del good._log[80:]
 
 
 def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, paper_truth,
@@ -706,6 +717,7 @@ def test_rotation_refilter_key_reaches_the_rendered_back_end_with_map_adjust_onl
     from pipeline.estimation import build_back_end
     be = build_back_end(paper, None, [], "rendered")
     assert be._rot_refilter and be.cfg.rot_refilter_growth == 0.25
+    assert be.cfg.rot_refilter_min_move_deg == 0.2
     quest = paper.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
     assert not build_back_end(quest, None, [], "rendered")._rot_refilter
     for key in ("estimation.rotation_refilter", "estimation.map_adjust",
