@@ -531,8 +531,8 @@ def test_measurement_bias_keys_reach_the_rendered_kf_only(paper, paper_truth):
     assert build_back_end(paper, paper_truth, frames, "synthetic").kf_filter.bias_sigma_m == 0.0
 
 
-def _cloud_back_ends(paper, paper_truth, n_frames, **flags):
-    """The re-filter tests' body-fixed cloud (30 points within ±0.8 m, 0.02 px noise):
+def _cloud_back_ends(paper, paper_truth, n_frames, noise_px=0.02, **flags):
+    """The re-filter tests' body-fixed cloud (30 points within ±0.8 m, ``noise_px`` noise):
     (frames, chaser poses, back_end) with back_end() a rigid back end with propagated noise,
     loop closure, map adjustment and ``flags``."""
     from estimators.back_end import BackEnd, BackEndConfig
@@ -541,7 +541,7 @@ def _cloud_back_ends(paper, paper_truth, n_frames, **flags):
     rng = np.random.default_rng(5)
     rig = StereoRig.from_config(paper.camera)
     X = rng.uniform(-0.8, 0.8, (30, 3))                                   # [m], body
-    frames = [_cloud_frame(rig, paper_truth, k, X, np.arange(30), rng, 0.02)
+    frames = [_cloud_frame(rig, paper_truth, k, X, np.arange(30), rng, noise_px)
               for k in range(n_frames)]
 
     def back_end():
@@ -694,6 +694,54 @@ def test_rotation_refilter_leaves_out_an_attitude_the_filter_cannot_hold(paper, 
     _, opened = refiltered(bad)
     for name, st in opened.items():
         assert st is gated[name] or angle(st, clean[name]) > 0.05
+
+
+def test_a_large_adjustment_move_refilters_the_filters_that_lag_the_view(paper, paper_truth):
+    """estimation.rotation_refilter_min_move_deg: the body-fixed cloud (0.5 px), two back
+    ends on the same frames.  In one the whole map drifts 0.02° a frame over 3-6 s (a sparse
+    phase's drift), and its filters follow it with a lag.  An adjustment sets the map back
+    (the view moves 0.6°): turning the filters by that move (``_follow_closure`` below the
+    threshold) leaves them off by the lag; above it, the re-filter gives the other back
+    end's filters re-filtered on its own map (notes §31)."""
+    import copy
+    from dataclasses import replace as dc_replace
+    from estimators.feature_frame import LoopClosure, rigid_fit
+    from estimators.rotational import qconj, qlog, qmul
+    frames, poses, back_end = _cloud_back_ends(paper, paper_truth, 60, noise_px=0.5,
+                                               rot_refilter=True, rot_refilter_min_move_deg=0.2)
+    good, bad = back_end(), back_end()
+    step = Rotation.from_rotvec(np.radians(0.02) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    for k, f in enumerate(frames):
+        good.step(f, poses[k])
+        if k >= 30:
+            pts = bad.tracker.points
+            c = np.mean([m.mean for m in pts.values()], axis=0)
+            for m in pts.values():
+                m.mean = c + step @ (m.mean - c)
+        bad.step(f, poses[k])
+    ids = sorted(good.tracker.points)
+    A = np.array([bad.tracker.points[i].mean for i in ids])
+    for i in ids:
+        bad.tracker.points[i].mean = good.tracker.points[i].mean.copy()
+    D, d = rigid_fit(A, np.array([good.tracker.points[i].mean for i in ids]))
+    I3, z3 = np.eye(3), np.zeros(3)
+    lc = LoopClosure(6.0, D, d, 10, 10, 10, 1e-12 * I3, 1e-12 * I3, A.mean(axis=0), 30,
+                     R_map=D, t_map=d)
+    assert good._refilter_rot()                       # the target: its own map, re-filtered
+    turned = copy.deepcopy(bad)
+    turned.cfg = dc_replace(turned.cfg, rot_refilter_min_move_deg=np.inf)
+    for be in (bad, turned):
+        be._rot_refiltered_n = len(be._log)           # the growth is not due
+        be._follow_closure(lc)
+    assert bad._rot_refiltered_n == len(bad._log)
+    angle = lambda a, b: np.degrees(np.linalg.norm(qlog(qmul(qconj(a.x[0:4]), b.x[0:4]))))
+    for name in ("ekf", "ukf"):
+        target, lagged, new = (getattr(be, name) for be in (good, turned, bad))
+        lag = angle(lagged, target)
+        lag_rate = np.abs(lagged.x[4:7] - target.x[4:7]).max()
+        assert lag > 0.05 and lag_rate > 1e-3         # [deg], [rad/s]
+        assert angle(new, target) < 0.02 * lag
+        assert np.abs(new.x[4:7] - target.x[4:7]).max() < 0.02 * lag_rate
 
 
 def test_kf_refilter_key_reaches_the_back_end_with_map_adjust_only(paper):
