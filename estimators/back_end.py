@@ -672,8 +672,7 @@ class BackEnd:
         # the log re-fitted once for both re-filters (the KF's always runs on an adjustment)
         refit = self._refit_log() if lc.R_map is not None and self._refilter else None
         if lc.R_map is not None and self._rot_refilter:
-            moved = np.degrees(np.arccos(np.clip(0.5 * (np.trace(lc.R) - 1.0), -1.0, 1.0)))
-            self._refilter_rot(refit, moved)   # the EKF/UKF formed anew in the adjusted map
+            self._refilter_rot(refit, lc.angle_deg)   # the EKF/UKF formed anew in the map
         if lc.R_map is not None and self._refilter and self._refilter_kf(refit):
             return                           # the KF formed anew in the adjusted map
         if lc.R_map is not None:            # map adjustment: the body as a whole moved so

@@ -286,8 +286,13 @@ class LoopClosure:
     R_map: np.ndarray | None = None
     t_map: np.ndarray | None = None
 
+    @property
+    def angle_deg(self) -> float:
+        """[deg] the angle of R: how far the points in view turned."""
+        return _angle_deg(self.R)
+
     def to_json(self) -> dict:
-        return {"t": self.t_s, "angle_deg": _angle_deg(self.R),
+        return {"t": self.t_s, "angle_deg": self.angle_deg,
                 "shift_m": [float(v) for v in self.t],
                 "inliers": self.n_inliers, "in_view": self.n_young, "old": self.n_old,
                 "moved": self.n_moved,
