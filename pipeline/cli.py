@@ -126,12 +126,17 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
               help="render only the frames k with k mod N = K-1 (1 <= K <= N); N processes "
                    "or machines with --shard 1/N .. N/N and one --out render the sequence "
                    "in parallel, byte for byte as one process would")
+@click.option("--start", "start_s", type=click.FloatRange(min=0.0), default=0.0,
+              show_default=True, metavar="S",
+              help="render only the frames at t >= S [s] (with --duration: a window of the "
+                   "run); the frames before are rendered by a later call without --start, "
+                   "or by 'satpose run --mode rendered' on the same --out")
 @click.option("--threads", type=click.IntRange(min=1), default=None, metavar="T",
               help="drjit (Mitsuba LLVM) threads [default: every core]; keep shards on one "
                    "machine x threads <= cores")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_user_errors
-def render(config, duration, seed, sets, out, shard, threads, quiet):
+def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
     """Render the stereo image sequence with labels (no estimation).
 
     Resumable: frames whose images exist are skipped.  After sharded renders, running
@@ -140,6 +145,7 @@ def render(config, duration, seed, sets, out, shard, threads, quiet):
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_render_seed{scn.run.seed}"
     shard_kn = _parse_shard(shard, scn)
+    _check_start(start_s, scn)
     from pipeline.llvm_check import require_llvm
     require_llvm()
     if threads is not None:
@@ -155,9 +161,10 @@ def render(config, duration, seed, sets, out, shard, threads, quiet):
     truth = simulate_truth(scn)
     write_truth(truth, out)
     timing = render_sequence(scn, truth, out, seed=scn.run.seed, progress=not quiet,
-                             shard=shard_kn)
+                             shard=shard_kn, start_s=start_s)
     if not quiet:
         what = "" if shard_kn == (1, 1) else f" (shard {shard})"
+        what += f" from {start_s:g} s" if start_s > 0 else ""
         _log(f"rendered {timing['frames_rendered']} stereo pairs{what}, "
              f"{timing['frames_on_disk']} of {timing['frames_total']} on disk; {timing}")
     click.echo(str(out))
@@ -178,6 +185,15 @@ def _parse_shard(text: str, scn: Scenario) -> tuple[int, int]:
     except ValueError as exc:
         raise InputError(f"--{exc}") from None
     return kn
+
+
+def _check_start(start_s: float, scn: Scenario) -> None:
+    """--start S: InputError naming the option and the fix."""
+    from pipeline.render_run import check_start
+    try:
+        check_start(start_s, scn)
+    except ValueError as exc:
+        raise InputError(f"--{exc}") from None
 
 
 @main.command()

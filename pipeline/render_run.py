@@ -9,7 +9,9 @@ resumed sequence equals an uninterrupted one.  For the same reason the frames ca
 split between processes or machines (``shard`` K/N renders the frames k with
 k mod N = K − 1) writing into one directory: the union is the sequence one process would
 have rendered, byte for byte.  Auto-exposure chains each frame's exposure to the last
-image, so it renders in one shard only.
+image, so it renders in one shard only, and from the first frame.  ``start_s`` renders
+only the frames from that time on (a window of the run: a lighting event at full
+resolution); a later render into the same directory fills in the frames before.
 
 :func:`iter_render` yields frame by frame (the rendered-mode run consumes PNGs as they
 appear); :func:`render_sequence` drives it with a progress bar and returns the timing.
@@ -80,18 +82,38 @@ def check_shard(shard: tuple[int, int], scn: Scenario) -> None:
                          f"render.sensor.auto_exposure=false")
 
 
+def check_start(start_s: float, scn: Scenario) -> None:
+    """Raise ValueError unless a render may begin at ``start_s`` [s]: within the run,
+    and, after 0, frames independent of each other (no auto-exposure)."""
+    if not 0.0 <= start_s <= scn.run.duration_s:
+        raise ValueError(f"start {start_s:g} s: expected 0 <= start <= run.duration_s "
+                         f"({scn.run.duration_s:g} s)")
+    if start_s > 0.0 and scn.render.sensor.auto_exposure:
+        raise ValueError(f"start {start_s:g} s: render.sensor.auto_exposure = true sets "
+                         f"each frame's exposure from the previous image, so a render "
+                         f"cannot begin after the first frame; leave the start out or set "
+                         f"render.sensor.auto_exposure=false")
+
+
 def in_shard(index: int, shard: tuple[int, int]) -> bool:
     """Whether frame ``index`` belongs to shard (K, N): index mod N = K − 1."""
     return index % shard[1] == shard[0] - 1
 
 
+def wanted(index: int, t: float, shard: tuple[int, int], start_s: float) -> bool:
+    """Whether this render is to draw frame ``index`` at t [s]: in ``shard`` and at
+    t ≥ ``start_s`` (to a microsecond: t is k·dt in floating point)."""
+    return in_shard(index, shard) and t >= start_s - 1e-6
+
+
 def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                 renderer: TargetRenderer | None = None,
                 keep_radiance: bool = False,
-                shard: tuple[int, int] = (1, 1)) -> Iterator[RenderedFrame]:
-    """Render (or skip, if done) every truth frame of ``shard`` (:func:`in_shard`);
-    yields each frame once it is on disk (with its radiance images if ``keep_radiance``),
-    and the other shards' frames that are already on disk as skipped ones.
+                shard: tuple[int, int] = (1, 1),
+                start_s: float = 0.0) -> Iterator[RenderedFrame]:
+    """Render (or skip, if done) every truth frame of ``shard`` (:func:`in_shard`) at
+    t ≥ ``start_s`` [s]; yields each frame once it is on disk (with its radiance images if
+    ``keep_radiance``), and the other frames that are already on disk as skipped ones.
 
     labels.json is (re)written when the generator finishes or is closed, for the frames
     reached so far that are on disk (with several shards, the last one to finish writes
@@ -99,6 +121,7 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
     for every frame).
     """
     check_shard(shard, scn)
+    check_start(start_s, scn)
     out_dir = Path(out_dir)
     renderer = renderer or TargetRenderer(scn)
     rig, cam_cfg, s_cfg = renderer.rig, scn.camera, scn.render.sensor
@@ -115,8 +138,8 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             paths = image_paths(out_dir, k)
             meta_path = out_dir / "images" / "meta" / f"{frame_name(k)}.json"
             done = all(p.exists() for p in paths.values()) and meta_path.exists()
-            if not done and not in_shard(k, shard):
-                continue                        # another shard's frame, not rendered yet
+            if not done and not wanted(k, truth.t[k], shard, start_s):
+                continue                        # another shard's frame, or before the start
             lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                  truth.sun_cam[k], bool(truth.eclipse[k]))
             if done:
@@ -158,32 +181,35 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
 
 
 def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
-                    progress: bool = True, shard: tuple[int, int] = (1, 1)) -> dict:
-    """Write the whole sequence, or the frames of ``shard`` (K, N); returns the timing
-    block for metrics.json.
+                    progress: bool = True, shard: tuple[int, int] = (1, 1),
+                    start_s: float = 0.0) -> dict:
+    """Write the whole sequence, or the frames of ``shard`` (K, N) at t ≥ ``start_s``
+    [s]; returns the timing block for metrics.json.
 
     s_per_stereo_pair is the mean Mitsuba time of a pair after the first (compiling)
     frame; jit_misses_after_first_frame must be 0 (kernels compiled once).
-    frames_skipped counts the shard's frames found on disk, frames_on_disk every frame of
-    the sequence that is.
+    frames_skipped counts the frames of this render (shard and start) found on disk,
+    frames_on_disk every frame of the sequence that is.
     """
     from tqdm import tqdm
 
     check_shard(shard, scn)
+    check_start(start_s, scn)
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     renderer = TargetRenderer(scn)
     load_s = time.perf_counter() - t0
     rendered = []
-    n_shard = sum(in_shard(k, shard) for k in range(len(truth)))
+    n_shard = sum(wanted(k, truth.t[k], shard, start_s) for k in range(len(truth)))
     on_disk = 0
     bar = tqdm(total=n_shard, desc="render", unit="pair", disable=not progress)
     try:
-        for f in iter_render(scn, truth, out_dir, seed, renderer=renderer, shard=shard):
+        for f in iter_render(scn, truth, out_dir, seed, renderer=renderer, shard=shard,
+                             start_s=start_s):
             on_disk += 1
             if not f.skipped:
                 rendered.append(f)
-            if in_shard(f.index, shard):
+            if wanted(f.index, f.t, shard, start_s):
                 bar.update(1)
     finally:
         bar.close()
@@ -192,7 +218,7 @@ def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             "render_s": float(sum(f.render_s for f in rendered)),
             "frames_rendered": len(rendered), "frames_skipped": n_shard - len(rendered),
             "frames_on_disk": on_disk, "frames_total": len(truth),
-            "shard": f"{shard[0]}/{shard[1]}",
+            "shard": f"{shard[0]}/{shard[1]}", "start_s": float(start_s),
             "first_pair_s": rendered[0].render_s if rendered else None,
             "s_per_stereo_pair": float(np.mean(steady)) if steady else None,
             "jit_misses_after_first_frame": int(sum(f.jit_misses for f in rendered[1:])),

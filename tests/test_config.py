@@ -153,6 +153,17 @@ def test_render_shards_refuse_auto_exposure(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("args, msg", [
+    (["--start", "-1"], "x>=0"),
+    (["--duration", "2", "--start", "3"], "0 <= start <= run.duration_s"),
+    (["--start", "1", "--set", "render.sensor.auto_exposure=true"],
+     "render.sensor.auto_exposure")])
+def test_bad_render_start_is_one_error_and_writes_nothing(tmp_path, args, msg):
+    res = CliRunner().invoke(main, ["render", *args, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and msg in res.output and "--start" in res.output, res.output
+    assert "Traceback" not in res.output and not (tmp_path / "o").exists()
+
+
 def test_rendered_dir_resumes_when_only_the_estimation_changed(paper, tmp_path):
     """The images do not depend on the estimation, evaluation or Monte Carlo settings or on
     the duration: a run that changes only those reuses them (and estimates afresh); a

@@ -206,6 +206,48 @@ def test_a_longer_run_renders_only_the_frames_past_the_old_end(tmp_path):
             assert one.read_bytes() == ext.read_bytes(), (cam, k)
 
 
+def test_a_window_then_the_rest_renders_the_sequence_byte_for_byte(tmp_path):
+    """A render from t = 0.3 s draws frames 3 and 4 only and labels those; a later render
+    without a start fills in frames 0-2, and the directory equals one render's."""
+    import json
+    from pipeline.render_run import render_sequence
+    from pipeline.truth import simulate_truth
+    scn = small(48, 2)
+    truth5 = simulate_truth(SCN, t=np.arange(5) * 0.1)
+    render_sequence(scn, truth5, tmp_path / "one", seed=8, progress=False)
+    w = render_sequence(scn, truth5, tmp_path / "win", seed=8, progress=False, start_s=0.3)
+    assert (w["frames_rendered"], w["frames_on_disk"], w["start_s"]) == (2, 2, 0.3)
+    assert sorted(p.name for p in (tmp_path / "win/images/left").glob("*.png")) == [
+        "000003.png", "000004.png"]
+    lab = json.loads((tmp_path / "win/labels.json").read_text())
+    assert [f["frame"] for f in lab["frames"]] == [3, 4]
+    rest = render_sequence(scn, truth5, tmp_path / "win", seed=8, progress=False)
+    assert (rest["frames_rendered"], rest["frames_skipped"]) == (3, 2)
+    for cam in ("left", "right"):
+        for k in range(5):
+            one, win = (tmp_path / d / "images" / cam / f"{k:06d}.png" for d in ("one", "win"))
+            assert one.read_bytes() == win.read_bytes(), (cam, k)
+    assert (json.loads((tmp_path / "win/labels.json").read_text())
+            == json.loads((tmp_path / "one/labels.json").read_text()))
+
+
+def test_render_start_is_checked():
+    """--start: inside the run, and only from the first frame with auto-exposure."""
+    from pipeline.render_run import check_start, wanted
+    check_start(0.0, SCN)
+    check_start(SCN.run.duration_s, SCN)
+    for bad in (-0.1, SCN.run.duration_s + 1.0):
+        with pytest.raises(ValueError, match="0 <= start <= run.duration_s"):
+            check_start(bad, SCN)
+    ae = SCN.with_overrides(**{"render.sensor.auto_exposure": True})
+    check_start(0.0, ae)
+    with pytest.raises(ValueError, match="render.sensor.auto_exposure"):
+        check_start(0.5, ae)
+    t = np.arange(7) * 0.1                      # 0.30000000000000004 is frame 3's time
+    assert [k for k in range(7) if wanted(k, t[k], (1, 2), 0.3)] == [4, 6]
+    assert [k for k in range(7) if wanted(k, t[k], (1, 1), 0.3)] == [3, 4, 5, 6]
+
+
 def test_shard_spec_and_auto_exposure_are_checked():
     from pipeline.render_run import check_shard, in_shard
     check_shard((3, 3), SCN)
