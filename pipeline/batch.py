@@ -94,9 +94,14 @@ def load_sweep(path: str | Path) -> Sweep:
     file, the case and the key)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"{path}: sweep file not found") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a text (UTF-8) file; a sweep is a .toml file "
+                            f"(README, 'satpose batch')") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read sweep file: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     unknown = set(data) - SWEEP_KEYS
@@ -115,6 +120,10 @@ def load_sweep(path: str | Path) -> Sweep:
     base_path = Path(data["config"])
     if not base_path.is_absolute():
         base_path = path.parent / base_path
+    if not base_path.is_file():
+        raise _err(path, "key 'config'", f"{base_path}: no such scenario file (the path is "
+                   f"relative to the sweep file; e.g. config = \"scenes/paper2014.toml\" "
+                   f"for a sweep in the repository root)")
     base = load_scenario(base_path)
     common = data.get("set", {})
     grid = data.get("grid", {})
@@ -137,7 +146,7 @@ def load_sweep(path: str | Path) -> Sweep:
         over = {k: v for k, v in c.items() if k != "name"}
         raw.append((c.get("name"), f"[[case]] #{j + 1}", over))
     if not raw:
-        raw.append((None, "the base scenario", {}))
+        raw.append((None, "[set]" if common else "the base scenario", {}))
     cases, names = [], set()
     for i, (name, where, over) in enumerate(raw):
         name = str(name) if name is not None else f"case-{i:03d}"

@@ -226,7 +226,8 @@ def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 
     res["peak_rss_mb"] = _peak_rss_mb()
     s, r = res["synthetic"], res["render"]
     rows = [
-        ("synthetic run, 300 s at 10 Hz", f"{s['wall_s']:.2f} s", f"{s['frames_per_s']:.0f} frames/s"),
+        (f"synthetic run, {scn.run.duration_s:g} s at {scn.run.camera_rate_hz:g} Hz",
+         f"{s['wall_s']:.2f} s", f"{s['frames_per_s']:.0f} frames/s"),
         ("  of which back end", f"{s['estimation_s']:.2f} s",
          f"{s['estimation_s'] / s['wall_s']:.0%} of the run"),
         (f"render, first pair {r['resolution_px']}² {r['spp']} spp", f"{r['first_pair_s']:.2f} s",

@@ -7,13 +7,16 @@ prints a traceback.
 
 from __future__ import annotations
 
+import errno
 import functools
+import os
 import sys
 from pathlib import Path
 
 import click
 
 from pipeline import __version__
+from pipeline.io import RunFileError
 from scenes.config import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -23,15 +26,30 @@ class InputError(Exception):
     """A user error that is not a scenario-file error (bad run directory, option...)."""
 
 
+# an OSError with one of these is a path the user named that cannot be used (exit 2);
+# any other (a full disk, an I/O error) is the machine's (exit 1)
+_PATH_ERRNOS = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.EACCES,
+                errno.EPERM, errno.EROFS, errno.ENAMETOOLONG}
+
+
 def _user_errors(fn):
-    """Turn ScenarioError / InputError into one message and exit code 2."""
+    """Turn ScenarioError / InputError into one message and exit code 2, and an OSError
+    (a path that cannot be read or written) into one message naming the path, exit 2 for
+    the user's path and 1 for the machine (SATPOSE_DEBUG=1 shows the traceback)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ScenarioError, InputError) as exc:
+        except (ScenarioError, InputError, RunFileError) as exc:
             click.echo(f"satpose: {exc}", err=True)
             sys.exit(EXIT_BAD_INPUT)
+        except OSError as exc:
+            if os.environ.get("SATPOSE_DEBUG"):
+                raise
+            where = exc.filename if exc.filename is not None else ""
+            what = exc.strerror or str(exc)
+            click.echo(f"satpose: {where}: {what}" if where else f"satpose: {what}", err=True)
+            sys.exit(EXIT_BAD_INPUT if exc.errno in _PATH_ERRNOS else 1)
         except RuntimeError as exc:
             if "LLVM" in str(exc):
                 click.echo(f"satpose: {exc}", err=True)
@@ -50,7 +68,10 @@ def _parse_sets(pairs: tuple[str, ...]) -> dict:
             raise InputError(f"--set {pair!r}: expected KEY=VALUE, e.g. run.seed=3")
         try:
             over[key.strip()] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
+        except tomllib.TOMLDecodeError as exc:
+            if value.strip()[:1] in ("[", "{", '"', "'"):   # meant as an array, table, string
+                raise InputError(f"--set {pair!r}: the value is not valid TOML ({exc}), "
+                                 f"e.g. render.resolution_px=[512,512]") from None
             over[key.strip()] = value          # a bare string, e.g. estimation.attitude_method=quest
     return over
 
@@ -152,9 +173,11 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
         import drjit as dr
         dr.set_thread_count(threads)
     from pipeline.render_run import render_sequence
-    from pipeline.run import check_resumable, resolve, write_scenario, write_truth
+    from pipeline.run import (check_render_dir, check_resumable, resolve, write_scenario,
+                              write_truth)
     from pipeline.truth import simulate_truth
     scn = resolve(scn, "render", str(config))
+    check_render_dir(out)
     check_resumable(scn, out)
     out.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, out)
@@ -219,7 +242,8 @@ def report(run_dir, compare_to):
 @config_opt
 @click.option("--resolution", type=click.IntRange(min=16), default=512, show_default=True,
               help="render width and height [px] for the render stage")
-@click.option("--spp", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--spp", type=click.IntRange(min=1), default=16, show_default=True,
+              help="samples per pixel of the timed render")
 @click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
               metavar="FILE", help="also write the figures as JSON")
 @_user_errors
@@ -228,6 +252,9 @@ def bench(config, resolution, spp, out):
     the render with the other pixel sampler."""
     from pipeline.bench import run_bench
     from pipeline.llvm_check import require_llvm
+    if out is not None and not out.parent.is_dir():       # before minutes of measuring
+        raise InputError(f"--out {out}: {out.parent} is not a directory; create it or "
+                         f"choose another FILE")
     require_llvm()
     run_bench(load_scenario(config), resolution=resolution, spp=spp, out=out, echo=click.echo)
 
@@ -236,12 +263,13 @@ def bench(config, resolution, spp, out):
 @config_opt
 @click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
               help="number of seeded runs")
-@click.option("--first-seed", type=int, default=None, help="default: the scenario's run.seed")
-@click.option("--initial", "initial", type=click.Choice(["drawn", "paper"]), default="drawn",
-              show_default=True,
+@click.option("--first-seed", type=click.IntRange(min=0), default=None,
+              help="default: the scenario's run.seed")
+@click.option("--initial", "initial", type=click.Choice(["drawn", "paper"]), default=None,
               help="initial estimates: 'drawn' per seed from each filter's P0 around the truth "
                    "(the textbook NEES test), or the paper's fixed initial errors "
-                   "(sets montecarlo.initial_estimate)")
+                   "(sets montecarlo.initial_estimate; default: 'drawn', or the value a "
+                   "--set of that key gives)")
 @duration_opt
 @set_opt
 @out_opt
@@ -251,11 +279,17 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
 
     Each seed draws new measurement noise; with --initial drawn (default) also a new
     initial estimation error e ~ N(0, P0) of every filter (the inertia ratios conditioned
-    on a rigid body).  Resumable: seeds whose run directory is complete are not run again."""
+    on a rigid body).  Resumable: seeds whose run directory is complete are not run again.
+    Exit code 1 when a seed failed (the others are still averaged)."""
     from pipeline.montecarlo import monte_carlo
     from pipeline.run import run_scenario
     from tqdm import tqdm
-    scn = _load(config, duration, None, sets + (f"montecarlo.initial_estimate={initial}",))
+    # the option, else a --set of the key, else the textbook test ("drawn")
+    if initial is None and not any(p.partition("=")[0].strip() == "montecarlo.initial_estimate"
+                                   for p in sets):
+        initial = "drawn"
+    initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
+    scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run")
 
@@ -269,6 +303,9 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
         res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed, on_seed=done)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    except RuntimeError as exc:                     # every seed failed: nothing to average
+        click.echo(f"satpose: {exc}", err=True)
+        sys.exit(1)
     finally:
         bar.close()
     for name, f in res["filters"].items():
@@ -279,6 +316,12 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
         _log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
              f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
     click.echo(str(out / "consistency.json"))
+    if res["failed_runs"]:
+        f = res["failed_runs"]
+        click.echo(f"satpose: {len(f)} of {res['n_requested']} runs failed and are left out "
+                   f"(first, seed {f[0]['seed']}: {f[0]['error']}); see "
+                   f"{out / 'consistency.md'}", err=True)
+        sys.exit(1)
 
 
 @main.command()

@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from estimators.attitude import triad
-from pipeline.io import read_csv, write_json
+from pipeline.io import RunFileError, read_csv, read_json, read_npz, write_json
 from scenes.config import Scenario, load_scenario
 
 CONVERGED_POS_MM = 10.0      # |position error| per axis after convergence [mm]
@@ -269,24 +269,33 @@ def load_run(run_dir: str | Path) -> RunData:
     run_dir = Path(run_dir)
     for name in ("scenario.toml", "truth.csv", "estimates.csv", "feature_map.json"):
         if not (run_dir / name).exists():
-            raise FileNotFoundError(f"{run_dir}: missing {name} (is this a satpose run "
-                                    f"directory? `satpose run --out DIR` writes one)")
+            raise RunFileError(f"{run_dir}: missing {name} (is this a satpose run "
+                               f"directory? `satpose run --out DIR` writes one)")
     scn = load_scenario(run_dir / "scenario.toml")
     labels_path = run_dir / "labels.json"
     meta = getattr(scn, "meta", None)
-    mode = "rendered" if labels_path.exists() else (getattr(meta, "mode", None) or "synthetic")
-    cov = None
-    if (run_dir / "covariances.npz").exists():
-        with np.load(run_dir / "covariances.npz") as z:
-            cov = {k: z[k] for k in z.files}
+    # the scenario says which mode wrote the estimates; directories without it (older
+    # ones, a render alone: "render") are rendered when they have labels
+    mode = getattr(meta, "mode", None)
+    if mode not in ("synthetic", "rendered"):
+        mode = "rendered" if labels_path.exists() else "synthetic"
+    cov = read_npz(run_dir / "covariances.npz") if (run_dir / "covariances.npz").exists() else None
     meas = read_csv(run_dir / "measurements.csv") if (run_dir / "measurements.csv").exists() else None
-    timing = (json.loads((run_dir / "timing.json").read_text())
-              if (run_dir / "timing.json").exists() else None)
-    labels = load_labels(labels_path) if labels_path.exists() else None
-    return RunData(run_dir, scn, mode, read_csv(run_dir / "truth.csv"),
-                   read_csv(run_dir / "estimates.csv"),
-                   cov, json.loads((run_dir / "feature_map.json").read_text()), meas,
-                   labels, timing)
+    timing = read_json(run_dir / "timing.json") if (run_dir / "timing.json").exists() else None
+    labels = None
+    if mode == "rendered" and labels_path.exists():
+        try:
+            labels = load_labels(labels_path)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunFileError(f"{labels_path}: unreadable (not JSON: {exc}); `satpose "
+                               f"render --out {run_dir}` writes it again") from None
+    est, truth = (read_csv(run_dir / n) for n in ("estimates.csv", "truth.csv"))
+    for name, table in (("estimates.csv", est), ("truth.csv", truth)):
+        if "t" not in table or len(table["t"]) == 0:
+            raise RunFileError(f"{run_dir / name}: no rows (or no 't' column); re-run the "
+                               f"run that wrote it")
+    return RunData(run_dir, scn, mode, truth, est, cov,
+                   read_json(run_dir / "feature_map.json"), meas, labels, timing)
 
 
 def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:

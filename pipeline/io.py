@@ -65,12 +65,54 @@ def write_csv(path: str | Path, columns: Sequence[str], rows: np.ndarray,
                    header=",".join(columns), comments="")
 
 
+class RunFileError(ValueError):
+    """A file of a run directory that cannot be read as satpose wrote it (cut short,
+    edited, or another program's); the message names the file and the fix."""
+
+
+def _unreadable(path: Path, why: str) -> RunFileError:
+    return RunFileError(f"{path}: unreadable ({why}); was it cut short or edited? Re-run "
+                        f"the command that wrote it")
+
+
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Column name -> (N,) array of a CSV written by :func:`write_csv`."""
+    """Column name -> (N,) array of a CSV written by :func:`write_csv`.  Raises
+    RunFileError naming the file when it is not such a CSV."""
     path = Path(path)
-    with open(path) as fh:
-        header = fh.readline().strip().split(",")
-        has_rows = bool(fh.readline().strip())
-    data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
-            else np.zeros((0, len(header))))          # a header only: no rows (no warning)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            header = fh.readline().strip().split(",")
+            has_rows = bool(fh.readline().strip())
+        if header == [""]:
+            raise _unreadable(path, "empty file, no header")
+        data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
+                else np.zeros((0, len(header))))      # a header only: no rows (no warning)
+    except UnicodeDecodeError:
+        raise _unreadable(path, "not a text file") from None
+    except ValueError as exc:
+        if isinstance(exc, RunFileError):
+            raise
+        raise _unreadable(path, str(exc).split(";")[0]) from None   # numpy's advice aside
+    if data.shape[1] != len(header):
+        raise _unreadable(path, f"{data.shape[1]} columns under a header of {len(header)}")
     return {name: data[:, k] for k, name in enumerate(header)}
+
+
+def read_json(path: str | Path):
+    """The JSON value in ``path``; RunFileError naming the file when it is not JSON."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _unreadable(path, f"not JSON: {exc}") from None
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Name -> array of an .npz archive; RunFileError naming the file when it is not one."""
+    import zipfile
+    path = Path(path)
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, EOFError) as exc:
+        raise _unreadable(path, f"not an .npz archive: {exc}") from None

@@ -104,7 +104,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     run_fn(scn_with_seed, run_dir) must leave truth.csv, estimates.csv, covariances.npz,
     feature_map.json and scenario.toml in run_dir.  Seeds are first_seed … first_seed+N−1
     (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
-    holds estimates.csv and covariances.npz is not run again.  A run_fn that raises (e.g. a
+    holds all of those files is not run again.  A run_fn that raises (e.g. a
     filter whose covariance stops being positive definite) is listed in ``failed_runs``
     and left out of the averages; N is the number of runs that finished (per step, of those
     with a value there: a filter that stopped leaves NaN, :func:`_stats`).
@@ -123,7 +123,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     run_dirs, seeds, failed = [], [], []
     for seed in range(seed0, seed0 + n_seeds):
         run_dir = out_dir / f"seed_{seed:06d}"
-        done = (run_dir / "estimates.csv").exists() and (run_dir / "covariances.npz").exists()
+        done = all((run_dir / n).exists() for n in ("scenario.toml", "truth.csv", "estimates.csv",
+                                                    "covariances.npz", "feature_map.json"))
         seed_scn = scn.with_overrides(**{"run.seed": seed})
         if resume and done and not same_scenario(run_dir, seed_scn):
             raise ValueError(f"{run_dir}: holds a run of another scenario; choose another "

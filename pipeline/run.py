@@ -7,6 +7,7 @@ report.md; rendered mode adds images/, camera.json and labels.json.
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 from typing import Callable, Literal
@@ -71,6 +72,56 @@ def check_resumable(scn: Scenario, run_dir: Path) -> None:
                             f"scenario.toml); choose another --out or remove that directory")
 
 
+# what a run derives from its measurements: a run into an existing run directory removes
+# them first, so that none of an earlier run's is left beside this one's (with --no-report,
+# or when this run stops early); the images, labels, glints and camera.json stay (they
+# depend only on the scenario's image part, check_resumable)
+DERIVED = ("measurements.csv", "estimates.csv", "covariances.npz", "feature_map.json",
+           "front_end.json", "timing.json", "metrics.json", "report.md", "figures")
+
+
+def prepare_run_dir(run_dir: Path) -> None:
+    """Make ``run_dir`` ready for a run: refuse an existing directory that holds files but
+    is not a satpose run directory (no scenario.toml: a run would write among them), and
+    remove an earlier run's DERIVED files.  Raises ScenarioError naming the directory."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ScenarioError(f"{run_dir}: exists and is not a directory; choose another --out")
+    if not run_dir.is_dir():
+        return
+    if not (run_dir / "scenario.toml").is_file() and any(run_dir.iterdir()):
+        raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
+                            f"scenario.toml); choose a new or empty --out")
+    for name in DERIVED:
+        path = run_dir / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
+def check_render_dir(run_dir: Path) -> None:
+    """Refuse to render into ``run_dir`` when it is not a directory, holds files but is
+    not a satpose run directory, or holds a synthetic run (rendering would replace its
+    scenario.toml and truth.csv under its estimates).  Raises ScenarioError."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ScenarioError(f"{run_dir}: exists and is not a directory; choose another --out")
+    if not run_dir.is_dir():
+        return
+    path = run_dir / "scenario.toml"
+    if not path.is_file():
+        if any(run_dir.iterdir()):
+            raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
+                                f"scenario.toml); choose a new or empty --out")
+        return
+    try:
+        mode = load_scenario(path).meta.mode
+    except ScenarioError:
+        mode = ""
+    if mode == "synthetic" and (run_dir / "estimates.csv").exists():
+        raise ScenarioError(f"{run_dir}: holds a synthetic run; rendering into it would leave "
+                            f"its estimates beside another truth.csv; choose another --out")
+
+
 def write_scenario(scn: Scenario, run_dir: Path) -> None:
     write_text(run_dir / "scenario.toml", tomli_w.dumps(scenario_to_dict(scn)))
 
@@ -95,6 +146,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     from pipeline.estimation import refuse_drawn_outside_synthetic
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     check_resumable(scn, run_dir)
+    prepare_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, run_dir)
     rng = np.random.default_rng(scn.run.seed)

@@ -36,10 +36,21 @@ class _Model(BaseModel):
                               validate_default=True)
 
 
+MAX_FRAMES = 10_000_000          # a run's frames (arrays of this length are allocated)
+
+
 class RunConfig(_Model):
-    seed: int = 0
-    duration_s: PosFloat
-    camera_rate_hz: PosFloat
+    seed: Annotated[int, Field(ge=0)] = 0          # numpy's generators take no negative seed
+    duration_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+    camera_rate_hz: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+    @model_validator(mode="after")
+    def _frames(self) -> "RunConfig":
+        n = self.duration_s * self.camera_rate_hz
+        if n >= MAX_FRAMES:
+            raise ValueError(f"duration_s × camera_rate_hz = {n:.3g} frames; at most "
+                             f"{MAX_FRAMES:.0e} (every frame is held in memory)")
+        return self
 
     @property
     def dt_s(self) -> float:
@@ -445,9 +456,23 @@ class Scenario(_Model):
         return self
 
     def with_overrides(self, **dotted) -> "Scenario":
-        """Return a copy with dotted keys replaced, e.g. ``{"run.seed": 3}``; re-validated."""
+        """Return a copy with dotted keys replaced, e.g. ``{"run.seed": 3}``; re-validated.
+
+        A table value sets the keys it holds (``{"run": {"seed": 3}}`` is ``run.seed``),
+        not the whole table; a plain value for a table is refused naming its keys."""
         data = self.model_dump()
+        flat: dict = {}
+
+        def expand(key, value):
+            if isinstance(value, dict):
+                for k, v in value.items():
+                    expand(f"{key}.{k}", v)
+            else:
+                flat[key] = value
+
         for key, value in dotted.items():
+            expand(key, value)
+        for key, value in flat.items():
             node = data
             *head, last = key.split(".")
             for part in head:
@@ -456,6 +481,10 @@ class Scenario(_Model):
                 node = node[part]
             if not isinstance(node, dict) or last not in node:
                 raise ScenarioError(f"override {key!r}: no such key")
+            if isinstance(node[last], dict):
+                keys = ", ".join(f"{key}.{k}" for k in list(node[last])[:3])
+                raise ScenarioError(f"override {key!r}: a table of keys ({keys}, ...), not "
+                                    f"one value; set one of its keys")
             node[last] = value
         return scenario_from_dict(data, source="<overrides>")
 
@@ -491,7 +520,10 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file.  Raises ScenarioError naming file and key."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a text (UTF-8) file; pass --config PATH to a "
+                            f"scenario .toml, e.g. {PAPER_SCENARIO}") from None
     except FileNotFoundError:
         raise ScenarioError(f"{path}: scenario file not found (pass --config PATH to an "
                             f"existing .toml, e.g. {PAPER_SCENARIO})") from None

@@ -1,0 +1,177 @@
+"""Bad input and reused directories at the command line: one message naming the file, key
+or option, exit code 2 (1 for a failed seed), no traceback, and no earlier run's files left
+beside a new run's."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+
+SHORT = ["--duration", "0.3"]
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def bad(res, *words):
+    """Exit code 2, every word in the message, no traceback."""
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    for w in words:
+        assert w in res.output, (w, res.output)
+
+
+@pytest.fixture(scope="module")
+def synthetic_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "syn"
+    res = invoke("run", *SHORT, "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def copy_run(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize("args, key", [
+    (["--seed", "-1"], "run.seed"),
+    (["--duration", "inf"], "run.duration_s"),
+    (["--duration", "1e12"], "at most 1e+07"),
+    (["--set", "run.camera_rate_hz=nan"], "run.camera_rate_hz")])
+def test_bad_run_values_are_one_error_and_write_nothing(tmp_path, args, key):
+    for cmd in ("run", "render"):
+        res = invoke(cmd, *args, "--out", tmp_path / cmd)
+        bad(res, key)
+        assert not (tmp_path / cmd).exists()
+
+
+def test_a_binary_config_or_sweep_is_named(tmp_path):
+    blob = tmp_path / "image.png"
+    blob.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00")
+    bad(invoke("run", "--config", blob, "--out", tmp_path / "o"), str(blob), "UTF-8")
+    bad(invoke("batch", blob, "--out", tmp_path / "b"), str(blob), "UTF-8")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_sweep_naming_a_missing_base_scenario_names_its_key(tmp_path):
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('config = "nope.toml"\n')
+    bad(invoke("batch", sweep, "--out", tmp_path / "b"), "key 'config'", "nope.toml",
+        "relative to the sweep file")
+
+
+def test_an_out_path_under_a_file_is_one_error(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    for cmd in ("run", "render"):
+        bad(invoke(cmd, *SHORT, "--out", tmp_path / "afile" / "sub"), "afile")
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_a_non_run_directory_is_refused_untouched(tmp_path):
+    d = tmp_path / "mine"
+    d.mkdir()
+    (d / "notes.txt").write_text("keep")
+    for cmd in ("run", "render"):
+        bad(invoke(cmd, *SHORT, "--out", d), str(d), "not a satpose run directory")
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt"]
+
+
+def test_a_rerun_leaves_none_of_the_earlier_runs_products(synthetic_run, tmp_path):
+    """A run into a run directory, without a report, leaves no earlier metrics, report or
+    figures beside its own estimates (they would describe another run)."""
+    d = copy_run(synthetic_run, tmp_path / "again")
+    (d / "front_end.json").write_text("{}")              # as a rendered run leaves it
+    assert (d / "metrics.json").is_file() and (d / "figures").is_dir()
+    res = invoke("run", *SHORT, "--seed", "5", "--no-report", "-q", "--out", d)
+    assert res.exit_code == 0, res.output
+    for name in ("metrics.json", "report.md", "figures", "front_end.json"):
+        assert not (d / name).exists(), name
+    assert (d / "estimates.csv").is_file() and "seed = 5" in (d / "scenario.toml").read_text()
+
+
+def test_the_mode_is_the_scenarios_not_the_labels(synthetic_run, tmp_path):
+    """A synthetic run in a directory that still holds a render's labels is evaluated
+    as synthetic (meta.mode), not as a rendered run with those labels."""
+    from pipeline.evaluate import load_run
+    d = copy_run(synthetic_run, tmp_path / "lab")
+    (d / "labels.json").write_text(json.dumps({"frames": []}))
+    assert load_run(d).mode == "synthetic"
+
+
+def test_rendering_into_a_synthetic_run_is_refused(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "syn")
+    before = (d / "truth.csv").read_bytes()
+    bad(invoke("render", *SHORT, "--out", d), "holds a synthetic run")
+    assert (d / "truth.csv").read_bytes() == before and not (d / "images").exists()
+
+
+def _cut(path, keep):
+    data = path.read_bytes()
+    path.write_bytes(data[:keep if keep >= 0 else len(data) + keep])
+
+
+@pytest.mark.parametrize("name, keep, words", [
+    ("estimates.csv", -40, ["estimates.csv", "unreadable", "columns"]),
+    ("estimates.csv", 0, ["estimates.csv", "empty file"]),
+    ("truth.csv", -40, ["truth.csv", "unreadable"]),
+    ("feature_map.json", 30, ["feature_map.json", "not JSON"]),
+    ("covariances.npz", 100, ["covariances.npz", "not an .npz"])])
+def test_a_cut_short_run_file_is_named_by_report(synthetic_run, tmp_path, name, keep, words):
+    d = copy_run(synthetic_run, tmp_path / "cut")
+    _cut(d / name, keep)
+    bad(invoke("report", d), *words)
+
+
+def test_a_header_only_estimates_file_is_named(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "hdr")
+    head = (d / "estimates.csv").read_text().splitlines()[0]
+    (d / "estimates.csv").write_text(head + "\n")
+    bad(invoke("report", d), "estimates.csv", "no rows")
+
+
+def test_bench_checks_its_out_file_before_measuring(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    bad(invoke("bench", "--out", tmp_path / "afile" / "b.json"), "--out", "not a directory")
+
+
+def test_montecarlo_reports_a_failed_seed_with_exit_code_1(tmp_path, monkeypatch):
+    """One seed's run raises: the others are averaged, stderr names the failure, exit 1."""
+    import pipeline.run as run_mod
+    real = run_mod.run_scenario
+
+    def flaky(scn, *a, **k):
+        if scn.run.seed == 4:
+            raise FloatingPointError("P not positive definite at step 3")
+        return real(scn, *a, **k)
+
+    monkeypatch.setattr(run_mod, "run_scenario", flaky)
+    res = invoke("montecarlo", "--seeds", "2", "--first-seed", "3", *SHORT,
+                 "--out", tmp_path / "mc")
+    assert res.exit_code == 1, res.output
+    assert "1 of 2 runs failed" in res.output and "seed 4" in res.output
+    assert "Traceback" not in res.output
+    got = json.loads((tmp_path / "mc" / "consistency.json").read_text())
+    assert got["seeds"] == [3] and got["failed_runs"][0]["seed"] == 4
+
+
+def test_montecarlo_keeps_the_initial_estimate_a_set_gives(tmp_path):
+    res = invoke("montecarlo", "--seeds", "1", *SHORT, "--set",
+                 "montecarlo.initial_estimate=paper", "--out", tmp_path / "mc")
+    assert res.exit_code == 0, res.output
+    got = json.loads((tmp_path / "mc" / "consistency.json").read_text())
+    assert got["initial_estimate"] == "paper"
+    bad(invoke("montecarlo", "--first-seed", "-1", "--out", tmp_path / "m2"), "--first-seed")
+
+
+def test_a_set_value_that_is_not_toml_is_named():
+    bad(invoke("run", "--set", "render.resolution_px=[64,64", "--out", "/nonexistent/x"),
+        "--set", "not valid TOML")
+    bad(invoke("run", "--set", "run=3", "--out", "/nonexistent/x"), "override 'run'",
+        "a table of keys")
