@@ -1,8 +1,8 @@
 """The ``satpose`` command line.
 
 Exit codes: 0 success, 1 a failure of the program or the machine (e.g. no usable LLVM),
-2 bad input (scenario file, key, option) with one message naming it.  A user error never
-prints a traceback.
+2 bad input (scenario file, key, option) with one message naming it, 130 interrupted
+(Ctrl-C; every command resumes).  A user error never prints a traceback.
 """
 
 from __future__ import annotations
@@ -50,6 +50,9 @@ def _user_errors(fn):
             what = exc.strerror or str(exc)
             click.echo(f"satpose: {where}: {what}" if where else f"satpose: {what}", err=True)
             sys.exit(EXIT_BAD_INPUT if exc.errno in _PATH_ERRNOS else 1)
+        except KeyboardInterrupt:                # files are written atomically: resumable
+            click.echo("\nsatpose: interrupted; the same command resumes", err=True)
+            sys.exit(130)
         except RuntimeError as exc:
             if "LLVM" in str(exc):
                 click.echo(f"satpose: {exc}", err=True)

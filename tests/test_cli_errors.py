@@ -175,3 +175,15 @@ def test_a_set_value_that_is_not_toml_is_named():
         "--set", "not valid TOML")
     bad(invoke("run", "--set", "run=3", "--out", "/nonexistent/x"), "override 'run'",
         "a table of keys")
+
+
+def test_an_interrupt_is_exit_code_130_without_a_traceback(tmp_path, monkeypatch):
+    import pipeline.run as run_mod
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_mod, "run_scenario", interrupted)
+    res = invoke("run", *SHORT, "--out", tmp_path / "o")
+    assert res.exit_code == 130 and "interrupted" in res.output, res.output
+    assert "Traceback" not in res.output
