@@ -48,7 +48,7 @@ from typing import Callable, Literal
 
 from pipeline.io import write_text
 from pipeline.run import check_resumable, resolve, same_scenario
-from scenes.config import Scenario, ScenarioError, load_scenario
+from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
 SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
 
@@ -154,7 +154,8 @@ def load_sweep(path: str | Path) -> Sweep:
             raise _err(path, where, f"case name {name!r} must be unique, without '/' and "
                        "not start with '.'")
         names.add(name)
-        overrides = {**common, **over}
+        # dotted first: a case's run.seed must not drop a [set] run.duration_s
+        overrides = {**flatten_overrides(common), **flatten_overrides(over)}
         try:
             scn = base.with_overrides(**overrides) if overrides else base
         except ScenarioError as exc:

@@ -17,7 +17,8 @@ import click
 
 from pipeline import __version__
 from pipeline.io import RunFileError
-from scenes.config import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
+from scenes.config import (PAPER_SCENARIO, Scenario, ScenarioError, flatten_overrides,
+                           load_scenario)
 
 EXIT_BAD_INPUT = 2
 
@@ -288,8 +289,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
     from pipeline.run import run_scenario
     from tqdm import tqdm
     # the option, else a --set of the key, else the textbook test ("drawn")
-    if initial is None and not any(p.partition("=")[0].strip() == "montecarlo.initial_estimate"
-                                   for p in sets):
+    if initial is None and "montecarlo.initial_estimate" not in flatten_overrides(
+            _parse_sets(sets)):
         initial = "drawn"
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)

@@ -30,6 +30,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is not None and Path(exc.filename) == tmp:
+            exc.filename, exc.filename2 = str(path), None       # the file the user knows
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -17,7 +17,7 @@ import numpy as np
 from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
                                json_safe, run_series)
 from pipeline.estimation import attitude_and_noise
-from pipeline.io import read_csv, write_json, write_text
+from pipeline.io import RunFileError, read_csv, write_json, write_text
 from pipeline.plots import FIGURES, make_figures
 from scenes.config import Scenario, load_scenario
 
@@ -364,8 +364,8 @@ def _load_others(compare_to) -> dict[str, dict]:
         p = Path(p)
         mp = p / "metrics.json" if p.is_dir() else p
         if not mp.exists():
-            raise FileNotFoundError(f"{mp}: no metrics.json to compare with (run `satpose "
-                                    f"report {p}` first)")
+            raise RunFileError(f"{mp}: no metrics.json to compare with (run `satpose "
+                               f"report {p}` first)")
         out[str(label)] = json.loads(mp.read_text())
     return out
 

@@ -80,17 +80,46 @@ DERIVED = ("measurements.csv", "estimates.csv", "covariances.npz", "feature_map.
            "front_end.json", "timing.json", "metrics.json", "report.md", "figures")
 
 
-def prepare_run_dir(run_dir: Path) -> None:
-    """Make ``run_dir`` ready for a run: refuse an existing directory that holds files but
-    is not a satpose run directory (no scenario.toml: a run would write among them), and
-    remove an earlier run's DERIVED files.  Raises ScenarioError naming the directory."""
+def _written_scenario(run_dir: Path) -> Scenario | None:
+    """run_dir/scenario.toml when satpose wrote it (resolve() records the version there; a
+    scenario file a user keeps under that name has none), else None."""
+    path = run_dir / "scenario.toml"
+    if not path.is_file():
+        return None
+    try:
+        scn = load_scenario(path)
+    except ScenarioError:
+        return None
+    return scn if scn.meta.satpose_version else None
+
+
+def _holds_files(run_dir: Path) -> bool:
+    """Whether run_dir holds anything but the temporaries of atomic writes in flight (a
+    shard that started a moment earlier, or one killed while writing)."""
+    return any(not (p.name.startswith(".") and ".tmp" in p.name) for p in run_dir.iterdir())
+
+
+def _usable_dir(run_dir: Path) -> Scenario | None:
+    """The satpose scenario of ``run_dir`` (None: a new or empty directory); raises
+    ScenarioError when run_dir is a file, or a directory with files that satpose did not
+    write (a run would write among them, and remove what it takes for its own)."""
     if run_dir.exists() and not run_dir.is_dir():
         raise ScenarioError(f"{run_dir}: exists and is not a directory; choose another --out")
     if not run_dir.is_dir():
-        return
-    if not (run_dir / "scenario.toml").is_file() and any(run_dir.iterdir()):
+        return None
+    scn = _written_scenario(run_dir)
+    if scn is None and _holds_files(run_dir):
         raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
-                            f"scenario.toml); choose a new or empty --out")
+                            f"scenario.toml written by satpose); choose a new or empty --out")
+    return scn
+
+
+def prepare_run_dir(run_dir: Path) -> None:
+    """Make ``run_dir`` ready for a run: refuse a directory that holds files satpose did not
+    write (:func:`_usable_dir`), and remove an earlier run's DERIVED files.  Raises
+    ScenarioError naming the directory."""
+    if _usable_dir(run_dir) is None:
+        return
     for name in DERIVED:
         path = run_dir / name
         if path.is_dir() and not path.is_symlink():
@@ -100,26 +129,19 @@ def prepare_run_dir(run_dir: Path) -> None:
 
 
 def check_render_dir(run_dir: Path) -> None:
-    """Refuse to render into ``run_dir`` when it is not a directory, holds files but is
-    not a satpose run directory, or holds a synthetic run (rendering would replace its
-    scenario.toml and truth.csv under its estimates).  Raises ScenarioError."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ScenarioError(f"{run_dir}: exists and is not a directory; choose another --out")
-    if not run_dir.is_dir():
+    """Refuse to render into ``run_dir`` when it is not a directory, holds files satpose did
+    not write (:func:`_usable_dir`), or holds a finished run: rendering rewrites
+    scenario.toml and truth.csv, which would then not be those of its estimates.  Raises
+    ScenarioError."""
+    scn = _usable_dir(run_dir)
+    if scn is None or not (run_dir / "estimates.csv").exists():
         return
-    path = run_dir / "scenario.toml"
-    if not path.is_file():
-        if any(run_dir.iterdir()):
-            raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
-                                f"scenario.toml); choose a new or empty --out")
-        return
-    try:
-        mode = load_scenario(path).meta.mode
-    except ScenarioError:
-        mode = ""
-    if mode == "synthetic" and (run_dir / "estimates.csv").exists():
+    if scn.meta.mode == "synthetic":
         raise ScenarioError(f"{run_dir}: holds a synthetic run; rendering into it would leave "
                             f"its estimates beside another truth.csv; choose another --out")
+    raise ScenarioError(f"{run_dir}: holds a finished run (estimates.csv); `satpose run --mode "
+                        f"rendered --out {run_dir}` renders what is missing and estimates "
+                        f"again, or choose another --out")
 
 
 def write_scenario(scn: Scenario, run_dir: Path) -> None:

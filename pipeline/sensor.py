@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.io import atomic_path
+from pipeline.io import RunFileError, atomic_path
 from scenes.config import SensorConfig
 
 PLANCK_J_S = 6.62607015e-34
@@ -124,7 +124,9 @@ def read_png(path: str | Path, bit_depth: int) -> np.ndarray:
     """(H, W) uint16 DN of a PNG written by :func:`write_png`."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise OSError(f"cannot read image {path}")
+        raise RunFileError(f"{path}: cannot read the image (missing, cut short or not a "
+                           f"PNG); delete it and render again (a render redraws a missing "
+                           f"frame)")
     return img.astype(np.uint16) >> png_shift(bit_depth)
 
 

@@ -461,18 +461,7 @@ class Scenario(_Model):
         A table value sets the keys it holds (``{"run": {"seed": 3}}`` is ``run.seed``),
         not the whole table; a plain value for a table is refused naming its keys."""
         data = self.model_dump()
-        flat: dict = {}
-
-        def expand(key, value):
-            if isinstance(value, dict):
-                for k, v in value.items():
-                    expand(f"{key}.{k}", v)
-            else:
-                flat[key] = value
-
-        for key, value in dotted.items():
-            expand(key, value)
-        for key, value in flat.items():
+        for key, value in flatten_overrides(dotted).items():
             node = data
             *head, last = key.split(".")
             for part in head:
@@ -487,6 +476,24 @@ class Scenario(_Model):
                                     f"one value; set one of its keys")
             node[last] = value
         return scenario_from_dict(data, source="<overrides>")
+
+
+def flatten_overrides(over: dict) -> dict:
+    """Dotted key -> value of overrides whose values may be tables: ``{"run": {"seed":
+    3}}`` (TOML's ``run.seed = 3`` inside a table) is ``{"run.seed": 3}``; later keys win,
+    so two tables that set different keys of one section both keep theirs."""
+    flat: dict = {}
+
+    def expand(key, value):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                expand(f"{key}.{k}", v)
+        else:
+            flat[key] = value
+
+    for key, value in over.items():
+        expand(key, value)
+    return flat
 
 
 def _format_errors(err: ValidationError, source: str) -> str:

@@ -140,3 +140,15 @@ def test_the_eclipse_sweep_enters_the_shadow_at_20_s():
     ae = sw.cases[1].scenario.render.sensor
     assert ae.auto_exposure and ae.exposure_max_s == 0.002
     assert not scn.render.sensor.auto_exposure
+
+
+def test_dotted_keys_of_set_and_case_tables_both_hold(tmp_path):
+    """TOML's run.duration_s = ... under [set] and run.seed = ... under [[case]] are nested
+    tables: the case's must not replace the [set] one."""
+    from pipeline.batch import load_sweep
+    from scenes.config import PAPER_SCENARIO
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\n[set]\nrun.duration_s = 0.3\n'
+                     f'[[case]]\nname = "a"\nrun.seed = 1\n')
+    (case,) = load_sweep(sweep).cases
+    assert (case.scenario.run.seed, case.scenario.run.duration_s) == (1, 0.3)

@@ -44,7 +44,7 @@ def copy_run(src, dst):
     (["--seed", "-1"], "run.seed"),
     (["--duration", "inf"], "run.duration_s"),
     (["--duration", "1e12"], "at most 1e+07"),
-    (["--set", "run.camera_rate_hz=nan"], "run.camera_rate_hz")])
+    (["--set", "run.camera_rate_hz=inf"], "run.camera_rate_hz")])
 def test_bad_run_values_are_one_error_and_write_nothing(tmp_path, args, key):
     for cmd in ("run", "render"):
         res = invoke(cmd, *args, "--out", tmp_path / cmd)
@@ -81,6 +81,47 @@ def test_a_non_run_directory_is_refused_untouched(tmp_path):
     for cmd in ("run", "render"):
         bad(invoke(cmd, *SHORT, "--out", d), str(d), "not a satpose run directory")
     assert sorted(p.name for p in d.iterdir()) == ["notes.txt"]
+
+
+def test_a_users_scenario_file_does_not_make_a_run_directory(tmp_path):
+    """A directory where a user keeps a scenario as scenario.toml beside their own figures
+    is not one satpose wrote (no meta.satpose_version): refused, nothing removed."""
+    import shutil
+    from scenes.config import PAPER_SCENARIO
+    d = tmp_path / "proj"
+    (d / "figures").mkdir(parents=True)
+    (d / "figures" / "fig1.png").write_bytes(b"png")
+    (d / "report.md").write_text("mine")
+    shutil.copy(PAPER_SCENARIO, d / "scenario.toml")
+    bad(invoke("run", "--config", d / "scenario.toml", *SHORT, "--no-report", "--out", d),
+        "not a satpose run directory")
+    assert (d / "figures" / "fig1.png").is_file() and (d / "report.md").read_text() == "mine"
+
+
+def test_another_writers_temporary_does_not_make_a_directory_foreign(tmp_path):
+    """A shard that started a moment earlier leaves only its atomic write's temporary:
+    the directory still counts as new."""
+    from pipeline.run import check_render_dir, prepare_run_dir
+    d = tmp_path / "o"
+    d.mkdir()
+    (d / ".scenario.toml.k2j3.tmp.toml").write_text("")
+    check_render_dir(d)
+    prepare_run_dir(d)
+    (d / "stray.txt").write_text("x")
+    with pytest.raises(Exception, match="not a satpose run directory"):
+        prepare_run_dir(d)
+
+
+def test_rendering_into_a_finished_rendered_run_is_refused(tmp_path):
+    from pipeline.run import check_render_dir, resolve, write_scenario
+    from scenes.config import PAPER_SCENARIO, ScenarioError, load_scenario
+    d = tmp_path / "rr"
+    d.mkdir()
+    write_scenario(resolve(load_scenario(PAPER_SCENARIO), "rendered"), d)
+    check_render_dir(d)                         # images only so far: rendering resumes
+    (d / "estimates.csv").write_text("t\n0\n")
+    with pytest.raises(ScenarioError, match="holds a finished run"):
+        check_render_dir(d)
 
 
 def test_a_rerun_leaves_none_of_the_earlier_runs_products(synthetic_run, tmp_path):
@@ -127,6 +168,25 @@ def test_a_cut_short_run_file_is_named_by_report(synthetic_run, tmp_path, name, 
     d = copy_run(synthetic_run, tmp_path / "cut")
     _cut(d / name, keep)
     bad(invoke("report", d), *words)
+
+
+def test_a_csv_whose_rows_miss_a_column_is_named(tmp_path):
+    from pipeline.io import RunFileError, read_csv
+    p = tmp_path / "x.csv"
+    p.write_text("t,a,b\n0,1\n1,2\n")
+    with pytest.raises(RunFileError, match="2 columns under a header of 3"):
+        read_csv(p)
+    p.write_text("t\n0.5\n")                   # one column, one row: a table of one
+    assert read_csv(p)["t"].tolist() == [0.5]
+
+
+def test_a_corrupt_image_is_named_with_the_fix(tmp_path):
+    from pipeline.io import RunFileError
+    from pipeline.sensor import read_png
+    p = tmp_path / "000003.png"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n cut")
+    with pytest.raises(RunFileError, match="000003.png: cannot read the image.*render again"):
+        read_png(p, 12)
 
 
 def test_a_header_only_estimates_file_is_named(synthetic_run, tmp_path):
