@@ -294,6 +294,10 @@ def load_run(run_dir: str | Path) -> RunData:
         if "t" not in table or len(table["t"]) == 0:
             raise RunFileError(f"{run_dir / name}: no rows (or no 't' column); re-run the "
                                f"run that wrote it")
+    if est["t"][-1] < truth["t"][-1] - 1e-6:        # a run writes both over its frames
+        raise RunFileError(f"{run_dir / 'estimates.csv'}: ends at {est['t'][-1]:g} s, "
+                           f"truth.csv at {truth['t'][-1]:g} s; was it cut short? Re-run "
+                           f"the run that wrote it")
     return RunData(run_dir, scn, mode, truth, est, cov,
                    read_json(run_dir / "feature_map.json"), meas, labels, timing)
 
@@ -945,7 +949,8 @@ def _truth_index(t_truth: np.ndarray, t_est: np.ndarray, tol_s: float = 1e-6) ->
     j = np.clip(np.searchsorted(t_truth, t_est - tol_s), 0, len(t_truth) - 1)
     if np.any(np.abs(t_truth[j] - t_est) > tol_s):
         bad = float(t_est[np.argmax(np.abs(t_truth[j] - t_est))])
-        raise ValueError(f"estimates.csv time {bad} s has no truth sample in truth.csv")
+        raise RunFileError(f"estimates.csv time {bad} s has no truth sample in truth.csv "
+                           f"(were they written by two runs?); re-run the run")
     return j
 
 

@@ -189,6 +189,13 @@ def test_a_corrupt_image_is_named_with_the_fix(tmp_path):
         read_png(p, 12)
 
 
+def test_estimates_cut_at_a_line_boundary_are_named(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "short")
+    lines = (d / "estimates.csv").read_text().splitlines(keepends=True)
+    (d / "estimates.csv").write_text("".join(lines[:-1]))          # the last frame lost
+    bad(invoke("report", d), "estimates.csv", "ends at 0.2 s", "truth.csv at 0.3 s")
+
+
 def test_a_header_only_estimates_file_is_named(synthetic_run, tmp_path):
     d = copy_run(synthetic_run, tmp_path / "hdr")
     head = (d / "estimates.csv").read_text().splitlines()[0]
