@@ -281,7 +281,9 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     for case in sweep.cases:
         run_dir = out_dir / case.name
         if _done(case, sweep.mode, run_dir):
-            status[case.name] = {"status": "done", "wall_s": None, "error": ""}
+            tpath = run_dir / "timing.json"         # the wall time of the run that did it
+            wall = json.loads(tpath.read_text()).get("wall_s") if tpath.is_file() else None
+            status[case.name] = {"status": "done", "wall_s": wall, "error": ""}
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:
             if (run_dir / "images").is_dir():

@@ -105,6 +105,9 @@ def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
     assert ran == ["noisy"]
     assert (out / "case-000" / "metrics.json").stat().st_mtime_ns == stamp
     assert all(r["status"] == "done" for r in rows)
+    # a skipped case keeps the wall time of the run that did it
+    t000 = json.loads((out / "case-000" / "timing.json").read_text())["wall_s"]
+    assert {r["case"]: r["wall_s"] for r in rows}["case-000"] == t000 > 0
     # a changed sweep reruns the case whose scenario changed
     sw2 = load_sweep(_write(tmp_path, text.replace("[1, 2]", "[1, 3]"), "sweep2.toml"))
     ran.clear()
