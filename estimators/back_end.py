@@ -707,9 +707,14 @@ class BackEnd:
         Attitude from the UKF's prediction, Ĉ = C_t^o = R_lvlh_from_cam R̂_cam_from_feat0;
         position from the KF's predicted measurement ẑ = H x̂ = ρ̂ − Ĉ b̂ (eq. 17: the
         combination the KF is measured on, so the best-known one), hence for each point
-        r_i = Ĉᵀ (ẑ + ρ_i) and X_i = o_r + r_i.  Nothing happens before the filters run
-        (start-up: the tracker waits for three mapped points as before)."""
+        r_i = Ĉᵀ (ẑ + ρ_i) and X_i = o_r + r_i.  Before the filters run (start-up) the
+        attitude is the start-up line fit's through the attitudes buffered so far, carried to
+        t (:meth:`_startup_prediction`): a cold start whose few points turn out of view, or
+        lie on one line, before ``omega_init_frames`` attitudes would otherwise never
+        measure again; with fewer than two buffered attitudes nothing happens."""
         ref = self._rot_reference()
+        if ref is None:
+            ref = self._startup_prediction(float(frame.t))
         if ref is None or self.kf is None or self.assumed_com is None:
             return
         C = R_lvlh_from_cam @ R_cam_from_eci @ dcm_from_quat(ref.q_eci_from_tgt)  # Ĉ, eq. 14
@@ -720,6 +725,20 @@ class BackEnd:
         rho_i = self._rho_points(np.asarray(frame.p_cam, float), chaser)
         X = self.assumed_com + (z_hat + rho_i) @ C                        # o_r + Ĉᵀ(ẑ + ρ_i)
         self.tracker.bridge(frame.ids, X, frame.t, self._map_drift + ref.P[0:3, 0:3])
+
+    def _startup_prediction(self, t: float) -> RotState | None:
+        """Before the rotational filters start: the start-up line fit through the buffered
+        attitudes (:meth:`_start_from`, P0 plus the fit's covariance) predicted to t [s] by
+        the UKF's model, or None with fewer than two buffered attitudes or if the
+        prediction fails."""
+        if len(self._att_buffer) < 2:
+            return None
+        st = self._start_from(self._att_buffer)
+        dt = t - st.t
+        try:
+            return self.ukf_filter.predict(st, dt, self._q_rot(st, dt)) if dt > 0 else st
+        except CovarianceError:
+            return None
 
     def _guarded(self, name: str, t: float, update):
         """update() -> the filter's new state; on CovarianceError the filter stops (None)

@@ -240,6 +240,39 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
     assert np.abs(err[t_all >= 3.0]).max() < 0.5
 
 
+def test_a_cold_start_bridges_a_gap_before_the_filters_run(paper, paper_truth):
+    """The same switch from points A to points B, but at 1.0 s: 10 attitudes, fewer than the
+    15 the start-up line fit waits for.  The bridge from that line fit carries the map to
+    B, so the measurements resume at once, the rotational filters start, and the UKF
+    attitude is within 1° of the truth over its last second (0.09° seen); without it
+    nothing is measured after 1 s and the filters never run."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(11)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (40, 3))                                   # [m], body
+    A, B = np.arange(20), np.arange(20, 40)
+    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                               attitude_method="rigid", noise_mode="propagated",
+                               omega_init_frames=15))
+    poses = chaser_poses(paper_truth)
+    k_meas, err = [], []
+    R_fb = None
+    for k in range(50):
+        ids = A if paper_truth.t[k] < 1.0 - 1e-9 else B
+        e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.2), poses[k])
+        R_fb = _feat0_from_body(be, X) if R_fb is None else R_fb
+        if e.frame_k >= 0:
+            k_meas.append(k)
+        if e.ukf is not None:
+            q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
+            err.append(np.rad2deg(attitude_error(e.ukf.q_tgt_from_eci, q_true)))
+    assert all(k in k_meas for k in range(11, 50))                     # resumes at once
+    assert be.feature_map()["bridges"][0]["t"] == pytest.approx(1.0)
+    assert len(err) >= 20 and np.abs(np.array(err)[-10:]).max() < 1.0
+
+
 def test_chain_consider_covariance_is_the_state_seen_from_a_turned_frame():
     """A state re-expressed in feat0' (R_cam_from_feat0' = R_cam_from_feat0 exp([δ×]), exact
     rotations) differs from the original by e = state_residual; with chain_cov = δ δᵀ the
