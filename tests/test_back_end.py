@@ -196,14 +196,11 @@ def _feat0_from_body(be, X):
     return triad(X[o], X[x], X[q]).T
 
 
-@pytest.mark.parametrize("method", ["rigid", "triad"])
-def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth, method):
-    """Body-fixed cloud on the paper's truth: points A are seen up to 5 s, then only points
-    B, never seen before (every mapped point out of view at once).  Without a bridge the
-    tracker can never measure again; with it (FeatureFrameTracker.bridge from the filters'
-    prediction) the measurements resume on the next frame, the UKF attitude does not jump
-    across the switch (mean error moves ≤ 0.3°; 0.04-0.16° seen) and stays ≤ 0.5° off the
-    truth (0.14° rigid, 0.23° TRIAD seen)."""
+def _switch_run(paper, paper_truth, method: str, t_switch: float, n_frames: int):
+    """A back end on a body-fixed cloud over the paper's truth: points A (20) are seen up
+    to ``t_switch`` [s], then only points B (20), never seen before.  Returns the back end,
+    its last step, the frames with an attitude, and the UKF's attitude error [°] with its
+    times [s]."""
     from estimators.back_end import BackEnd, BackEndConfig
     from pipeline.estimation import mean_motion
     from pipeline.rig import StereoRig
@@ -217,9 +214,9 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
     poses = chaser_poses(paper_truth)
     err, t_all, k_meas = [], [], []
     R_fb = None
-    for k in range(100):
+    for k in range(n_frames):
         t = paper_truth.t[k]
-        ids = A if t < 5.0 - 1e-9 else B
+        ids = A if t < t_switch - 1e-9 else B
         e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.2), poses[k])
         R_fb = _feat0_from_body(be, X) if R_fb is None else R_fb
         if e.frame_k >= 0:
@@ -228,12 +225,23 @@ def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth,
             q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
             err.append(np.rad2deg(attitude_error(e.ukf.q_tgt_from_eci, q_true)))
             t_all.append(t)
+    return be, e, k_meas, np.array(err).reshape(-1, 3), np.array(t_all)
+
+
+@pytest.mark.parametrize("method", ["rigid", "triad"])
+def test_back_end_bridges_a_gap_with_no_mapped_point_in_view(paper, paper_truth, method):
+    """Body-fixed cloud on the paper's truth: points A are seen up to 5 s, then only points
+    B, never seen before (every mapped point out of view at once).  Without a bridge the
+    tracker can never measure again; with it (FeatureFrameTracker.bridge from the filters'
+    prediction) the measurements resume on the next frame, the UKF attitude does not jump
+    across the switch (mean error moves ≤ 0.3°; 0.04-0.16° seen) and stays ≤ 0.5° off the
+    truth (0.14° rigid, 0.23° TRIAD seen)."""
+    be, e, k_meas, err, t_all = _switch_run(paper, paper_truth, method, 5.0, 100)
     assert 51 in k_meas and all(k in k_meas for k in range(52, 100))     # resumes at once
     if method == "triad":           # the re-established frame's consider term, every filter
         assert e.kf_P_consider is not None and e.ukf_P_consider is not None
     assert be.feature_map()["bridges"] and be.feature_map()["bridges"][0]["t"] == \
         pytest.approx(5.0)
-    err, t_all = np.array(err), np.array(t_all)
     before = err[(t_all >= 3.0) & (t_all < 5.0)].mean(0)
     after = err[(t_all >= 5.5) & (t_all < 7.5)].mean(0)
     assert np.abs(before - after).max() < 0.3
@@ -246,31 +254,10 @@ def test_a_cold_start_bridges_a_gap_before_the_filters_run(paper, paper_truth):
     B, so the measurements resume at once, the rotational filters start, and the UKF
     attitude is within 1° of the truth over its last second (0.09° seen); without it
     nothing is measured after 1 s and the filters never run."""
-    from estimators.back_end import BackEnd, BackEndConfig
-    from pipeline.estimation import mean_motion
-    from pipeline.rig import StereoRig
-    rng = np.random.default_rng(11)
-    rig = StereoRig.from_config(paper.camera)
-    X = rng.uniform(-0.8, 0.8, (40, 3))                                   # [m], body
-    A, B = np.arange(20), np.arange(20, 40)
-    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
-                               attitude_method="rigid", noise_mode="propagated",
-                               omega_init_frames=15))
-    poses = chaser_poses(paper_truth)
-    k_meas, err = [], []
-    R_fb = None
-    for k in range(50):
-        ids = A if paper_truth.t[k] < 1.0 - 1e-9 else B
-        e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.2), poses[k])
-        R_fb = _feat0_from_body(be, X) if R_fb is None else R_fb
-        if e.frame_k >= 0:
-            k_meas.append(k)
-        if e.ukf is not None:
-            q_true = quat_from_dcm(R_fb @ dcm_from_quat(paper_truth.q_body_from_eci[k]))
-            err.append(np.rad2deg(attitude_error(e.ukf.q_tgt_from_eci, q_true)))
+    be, _, k_meas, err, _ = _switch_run(paper, paper_truth, "rigid", 1.0, 50)
     assert all(k in k_meas for k in range(11, 50))                     # resumes at once
     assert be.feature_map()["bridges"][0]["t"] == pytest.approx(1.0)
-    assert len(err) >= 20 and np.abs(np.array(err)[-10:]).max() < 1.0
+    assert len(err) >= 20 and np.abs(err[-10:]).max() < 1.0
 
 
 def test_chain_consider_covariance_is_the_state_seen_from_a_turned_frame():
