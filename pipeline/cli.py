@@ -277,8 +277,9 @@ def bench(config, resolution, spp, out):
 @duration_opt
 @set_opt
 @out_opt
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar or NEES lines")
 @_user_errors
-def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
+def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet):
     """Synthetic Monte Carlo: average NEES/NIS of KF, EKF, UKF against 95 % χ² bands.
 
     Each seed draws new measurement noise; with --initial drawn (default) also a new
@@ -295,7 +296,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
-    bar = tqdm(total=n_seeds, desc="monte carlo", unit="run")
+    bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
+    log = (lambda s: None) if quiet else _log
 
     def run_fn(s, run_dir):
         run_scenario(s, "synthetic", run_dir, progress=False, report=False, source=str(config))
@@ -315,9 +317,9 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out):
     for name, f in res["filters"].items():
         ne = f["nees"]
         if ne["average"] is None:
-            _log(f"{name}: no estimates inside its evaluation window (is --duration too short?)")
+            log(f"{name}: no estimates inside its evaluation window (is --duration too short?)")
             continue
-        _log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
+        log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
              f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
     click.echo(str(out / "consistency.json"))
     if res["failed_runs"]:

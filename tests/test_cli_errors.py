@@ -230,8 +230,9 @@ def test_montecarlo_reports_a_failed_seed_with_exit_code_1(tmp_path, monkeypatch
 
 def test_montecarlo_keeps_the_initial_estimate_a_set_gives(tmp_path):
     res = invoke("montecarlo", "--seeds", "1", *SHORT, "--set",
-                 "montecarlo.initial_estimate=paper", "--out", tmp_path / "mc")
+                 "montecarlo.initial_estimate=paper", "-q", "--out", tmp_path / "mc")
     assert res.exit_code == 0, res.output
+    assert res.output.strip() == str(tmp_path / "mc" / "consistency.json")   # -q: the path
     got = json.loads((tmp_path / "mc" / "consistency.json").read_text())
     assert got["initial_estimate"] == "paper"
     bad(invoke("montecarlo", "--first-seed", "-1", "--out", tmp_path / "m2"), "--first-seed")
