@@ -225,7 +225,7 @@ def load_labels(path: str | Path) -> Labels:
     "visible"}, …]}}}, …]}``.  A flat layout (``"frames": [{"frame", "corners": [{"id",
     "p_body_m", "uv_left", "uv_right", "visible_left", "visible_right"}]}]``) is also read.
     """
-    data = json.loads(Path(path).read_text())
+    data = read_json(path)
     frames = data["frames"] if isinstance(data, dict) else data
     header = data.get("model", {}).get("corners", []) if isinstance(data, dict) else []
     model = {int(c["id"]): c["position_body_m"] for c in header}
@@ -282,13 +282,7 @@ def load_run(run_dir: str | Path) -> RunData:
     cov = read_npz(run_dir / "covariances.npz") if (run_dir / "covariances.npz").exists() else None
     meas = read_csv(run_dir / "measurements.csv") if (run_dir / "measurements.csv").exists() else None
     timing = read_json(run_dir / "timing.json") if (run_dir / "timing.json").exists() else None
-    labels = None
-    if mode == "rendered" and labels_path.exists():
-        try:
-            labels = load_labels(labels_path)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise RunFileError(f"{labels_path}: unreadable (not JSON: {exc}); `satpose "
-                               f"render --out {run_dir}` writes it again") from None
+    labels = load_labels(labels_path) if mode == "rendered" and labels_path.exists() else None
     est, truth = (read_csv(run_dir / n) for n in ("estimates.csv", "truth.csv"))
     for name, table in (("estimates.csv", est), ("truth.csv", truth)):
         if "t" not in table or len(table["t"]) == 0:

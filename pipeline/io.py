@@ -88,15 +88,14 @@ def read_csv(path: str | Path) -> dict[str, np.ndarray]:
         with open(path, encoding="utf-8") as fh:
             header = fh.readline().strip().split(",")
             has_rows = bool(fh.readline().strip())
-        if header == [""]:
-            raise _unreadable(path, "empty file, no header")
-        data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
-                else np.zeros((0, len(header))))      # a header only: no rows (no warning)
     except UnicodeDecodeError:
         raise _unreadable(path, "not a text file") from None
+    if header == [""]:
+        raise _unreadable(path, "empty file, no header")
+    try:
+        data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
+                else np.zeros((0, len(header))))      # a header only: no rows (no warning)
     except ValueError as exc:
-        if isinstance(exc, RunFileError):
-            raise
         raise _unreadable(path, str(exc).split(";")[0]) from None   # numpy's advice aside
     if data.shape[1] != len(header):
         raise _unreadable(path, f"{data.shape[1]} columns under a header of {len(header)}")
