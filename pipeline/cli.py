@@ -83,11 +83,15 @@ def _parse_sets(pairs: tuple[str, ...]) -> dict:
 def _load(config: Path, duration: float | None, seed: int | None,
           sets: tuple[str, ...] = ()) -> Scenario:
     scn = load_scenario(config)
-    over = _parse_sets(sets)
-    if duration is not None:
-        over["run.duration_s"] = duration
-    if seed is not None:
-        over["run.seed"] = seed
+    over = flatten_overrides(_parse_sets(sets))
+    for option, key, value in (("--duration", "run.duration_s", duration),
+                               ("--seed", "run.seed", seed)):
+        if value is None:
+            continue
+        if key in over and over[key] != value:
+            raise InputError(f"{option} {value:g} and --set {key}={over[key]!r} disagree: "
+                             f"give one of them")
+        over[key] = value
     return scn.with_overrides(**over) if over else scn
 
 

@@ -245,6 +245,19 @@ def test_a_set_value_that_is_not_toml_is_named():
         "a table of keys")
 
 
+def test_an_option_and_a_set_that_disagree_are_one_error(tmp_path):
+    for args, words in ((["--duration", "0.3", "--set", "run.duration_s=5"],
+                         ("--duration 0.3", "run.duration_s=5")),
+                        (["--seed", "3", "--set", "run={seed = 4}"], ("--seed 3", "run.seed=4"))):
+        for cmd in ("run", "render"):
+            bad(invoke(cmd, *args, "--out", tmp_path / cmd), *words, "disagree")
+            assert not (tmp_path / cmd).exists()
+    res = invoke("run", "--duration", "0.3", "--set", "run.duration_s=0.3", "-q", "--no-report",
+                 "--out", tmp_path / "same")
+    assert res.exit_code == 0, res.output
+    assert "duration_s = 0.3" in (tmp_path / "same" / "scenario.toml").read_text()
+
+
 def test_an_interrupt_is_exit_code_130_without_a_traceback(tmp_path, monkeypatch):
     import pipeline.run as run_mod
 
