@@ -46,11 +46,25 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _window_limits(y: list[np.ndarray], win: np.ndarray) -> tuple[float, float]:
-    vals = np.concatenate([np.abs(v[win]).ravel() for v in y])
-    vals = vals[np.isfinite(vals)]
-    top = 1.15 * vals.max() if len(vals) and vals.max() > 0 else 1.0
-    return -top, top
+def _error_limits(errs: list[np.ndarray], sigs: list[np.ndarray], mask: np.ndarray,
+                  spread: float = 3.0) -> tuple[float, bool]:
+    """(half height, clipped) of an error axis over the samples ``mask``. The axis holds the
+    errors and the ±3σ bounds, unless a bound peaks more than ``spread`` times above the
+    errors and the bound's median (a consider term where few points are in view, the
+    start's P0): scaled to such a peak the axis would flatten the errors it is there to
+    show, so it is then cut at the errors or the bound's median, whichever is larger."""
+    def finite(parts):
+        v = np.concatenate([np.abs(p[mask]).ravel() for p in parts]) if parts else np.zeros(0)
+        return v[np.isfinite(v)]
+    err, bound = finite(errs), 3 * finite(sigs)
+    e = err.max() if len(err) else 0.0
+    if len(bound) == 0:
+        return (1.15 * e if e > 0 else 1.0), False
+    base = max(e, float(np.median(bound)))
+    if bound.max() <= spread * base:
+        top = max(e, bound.max())
+        return (1.15 * top if top > 0 else 1.0), False
+    return 1.15 * base, True
 
 
 def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray | None, str]],
@@ -58,12 +72,14 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
     """3 rows (x, y, z) × 2 columns (whole run, window) of errors with dashed ±3σ bounds.
 
     curves: (label, err (N, 3), sig (N, 3) or None, colour), already in display units.
+    An axis whose bound peaks far above its errors is cut (:func:`_error_limits`) and says
+    how far the bound goes.
     """
-    win = (t >= window[0]) & (t <= window[1])
+    spans = (np.ones(len(t), bool), (t >= window[0]) & (t <= window[1]))
     with _style():
         fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex="col")
         for i, a in enumerate("xyz"):
-            for col in range(2):
+            for col, span in enumerate(spans):
                 ax = axes[i, col]
                 for label, err, sig, color in curves:
                     ax.plot(t, err[:, i], color=color, label=f"{label} error")
@@ -74,15 +90,24 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                 ax.set_ylabel(f"{quantity} {a} [{unit}]")
                 if col == 1:
                     ax.set_xlim(*window)
-                    ys = [c[1][:, i] for c in curves] + [3 * c[2][:, i] for c in curves
-                                                         if c[2] is not None]
-                    ax.set_ylim(*_window_limits(ys, win))
+                sigs = [c[2][:, i] for c in curves if c[2] is not None]
+                top, clipped = _error_limits([c[1][:, i] for c in curves], sigs, span)
+                if col == 1 or clipped:       # the whole run otherwise scales itself
+                    ax.set_ylim(-top, top)
+                if clipped:
+                    peak = max(np.nanmax(3 * sg[span]) for sg in sigs
+                               if np.isfinite(sg[span]).any())
+                    ax.text(0.01, 0.03, f"±3σ off-scale, up to {peak:.3g} {unit}",
+                            transform=ax.transAxes, va="bottom", fontsize=7, color="0.3",
+                            bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
         axes[0, 0].set_title("whole run")
         axes[0, 1].set_title(f"window {window[0]:g}-{window[1]:g} s")
-        axes[0, 0].legend(loc="upper right", ncol=2)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels),
+                   bbox_to_anchor=(0.5, 0.955), frameon=False)
         for ax in axes[-1]:
             ax.set_xlabel("time [s]")
-        fig.suptitle(title)
+        fig.suptitle(title, y=0.995)
         return _save(fig, path)
 
 

@@ -149,3 +149,26 @@ def test_lighting_summary_without_matched_shadowed_corners():
                     "is matched 0.0 % of the time against 27.0 % for lit corners (too few "
                     "matched to compare their pixel error).")
     assert _lighting_summary({}, None) == []
+
+
+def test_an_error_axis_is_cut_only_where_a_bound_dwarfs_the_errors(tmp_path):
+    from matplotlib.image import imread
+    from pipeline.plots import _error_figure, _error_limits
+    t = np.linspace(0.0, 100.0, 1001)
+    err = 0.5 * np.sin(t / 7.0)
+    sig = np.full_like(t, 0.3)
+    every = np.ones(len(t), bool)
+    top, cut = _error_limits([err], [sig], every)
+    assert not cut and top == pytest.approx(1.15 * 0.9)          # the whole bound: 3σ = 0.9
+    spike = sig.copy()
+    spike[400:450] = 8.0                                           # a sparse phase's consider term
+    top, cut = _error_limits([err], [spike], every)
+    assert cut and top == pytest.approx(1.15 * 0.9)               # the bound's median, not 24
+    top, cut = _error_limits([err], [spike], t > 50.0)             # a window after the spike
+    assert not cut and top == pytest.approx(1.15 * 0.9)
+    top, cut = _error_limits([3 * err], [spike], every)            # errors above the median bound
+    assert cut and top == pytest.approx(1.15 * 1.5, rel=1e-4)
+    e3, s3 = np.column_stack([err] * 3), np.column_stack([spike] * 3)
+    path = _error_figure(tmp_path / "f.png", t, [("UKF", e3, s3, "C0")], "deg", "δθ", "test",
+                         (50.0, 100.0))
+    assert imread(path).shape[0] > 500
