@@ -157,11 +157,18 @@ def _mass_centre(path: Path, s: Series) -> Path:
 
 
 def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, float]) -> Path:
+    """The ratios with their ±3σ bands over the run (top) and, where the truth is known,
+    their errors over the Table 3 window (bottom), where a few hundredths are what is read."""
     r = s.rot[f]
     est, sig = r["ratios"], r["ratios_sig"]
     true = s.truth.ratios_tgt
+    known = bool(np.all(np.isfinite(true)))
+    win = (s.t >= window[0]) & (s.t <= window[1])
     with _style():
-        fig, ax = plt.subplots(figsize=(8, 4.5))
+        if known and win.any():
+            fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(8, 6.5), height_ratios=(2, 1))
+        else:
+            fig, ax = plt.subplots(figsize=(8, 4.5))
         for i, n in enumerate(RATIO_NAMES):
             c = f"C{i}"
             ax.plot(s.t, est[:, i], color=c, label=f"{n}/Ixx")
@@ -170,13 +177,26 @@ def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, fl
             if np.isfinite(true[i]):
                 ax.axhline(true[i], color=c, ls="--", lw=0.8)
         ax.axvspan(*window, color="0.85", alpha=0.5, lw=0, label="Table 3 window")
-        if np.all(np.isfinite(true)):
+        if known:
             ax.set_ylim(true.min() - 0.6, true.max() + 0.6)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("inertia ratio [-]")
         ax.legend(loc="upper right", ncol=3)
         ax.set_title(f"Fig. {fig_no}: inertia ratios, {f.upper()} (Σf,0 axes; dashed: truth, "
                      "band ±3σ)")
+        if known and win.any():
+            err = est - true
+            for i in range(len(RATIO_NAMES)):
+                ax_e.plot(s.t[win], err[win, i], color=f"C{i}")
+            ax_e.axhline(0.0, color="k", lw=0.6)
+            top, _ = _error_limits([err[:, i] for i in range(len(RATIO_NAMES))], [], win)
+            ax_e.set_ylim(-top, top)
+            ax_e.set_xlim(*window)
+            ax_e.set_xlabel("time [s]")
+            ax_e.set_ylabel("estimate − truth [-]")
+            ax_e.set_title(f"errors over the Table 3 window, {window[0]:g}-{window[1]:g} s "
+                           "(colours as above)")
+        fig.tight_layout()
         return _save(fig, path)
 
 
