@@ -207,13 +207,20 @@ def _nees(path: Path, s: Series) -> Path:
         fig, axes = plt.subplots(len(series), 1, figsize=(8, 6.5), sharex=True)
         for ax, (name, v, dof, c) in zip(axes, series):
             lo, hi = chi2_band(dof)
-            ax.semilogy(s.t, v, color=c, lw=0.7, label=f"{name} NEES")
-            ax.axhline(dof, color="k", ls="-", lw=0.6, label=f"dof = {dof}")
-            ax.axhspan(lo, hi, color="g", alpha=0.12, label="95 % χ² band, 1 run")
+            ax.semilogy(s.t, v, color=c, lw=0.7)
+            ax.axhline(dof, color="k", ls="-", lw=0.6)
+            ax.axhspan(lo, hi, color="g", alpha=0.12)
             ax.set_ylabel(f"{name} NEES [-]")
-            ax.legend(loc="upper right", ncol=3)
+            ax.set_title(f"{name}: {dof} states",
+                         loc="left", fontsize=8)
+        handles = [plt.Line2D([], [], color="0.4", lw=0.7, label="NEES"),
+                   plt.Line2D([], [], color="k", lw=0.6, label="its dof (the states)"),
+                   plt.Rectangle((0, 0), 1, 1, color="g", alpha=0.12,
+                                 label="95 % χ² band, 1 run")]
+        fig.legend(handles=handles, loc="upper center", ncol=3, bbox_to_anchor=(0.5, 0.955),
+                   frameon=False)
         axes[-1].set_xlabel("time [s]")
-        fig.suptitle("Normalised estimation error squared (single run)")
+        fig.suptitle("Normalised estimation error squared (single run)", y=0.995)
         return _save(fig, path)
 
 
