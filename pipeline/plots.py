@@ -97,7 +97,8 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                 if clipped:
                     peak = max(np.nanmax(3 * sg[span]) for sg in sigs
                                if np.isfinite(sg[span]).any())
-                    ax.text(0.01, 0.03, f"±3σ off-scale, up to {peak:.3g} {unit}",
+                    amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
+                    ax.text(0.01, 0.03, f"±3σ off-scale, up to {amount} {unit}",
                             transform=ax.transAxes, va="bottom", fontsize=7, color="0.3",
                             bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
         axes[0, 0].set_title("whole run")
