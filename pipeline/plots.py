@@ -252,6 +252,7 @@ def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
     with _style():
         fig, ax = plt.subplots(figsize=(7, 7))
         ax.imshow(img, cmap="gray", vmin=0, vmax=np.quantile(img, 0.999) or 1.0)
+        ax.grid(False)
         if run.labels is not None:
             lab = (run.labels.frame == frame) & run.labels.vis_left
             ax.scatter(*run.labels.uv_left[lab].T, s=40, facecolors="none", edgecolors="lime",
@@ -275,13 +276,14 @@ def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
         for x, y, i in zip(u, v, ids):
             ax.annotate(str(int(i)), (x, y), xytext=(4, 4), textcoords="offset points",
                         color="yellow", fontsize=6)
-        if len(u):
-            pad = 80
-            ax.set_xlim(u.min() - pad, u.max() + pad)
-            ax.set_ylim(v.max() + pad, v.min() - pad)
+        H, W = img.shape[:2]
+        if len(u):                     # the detections with a margin, inside the image
+            pad = 0.1 * max(H, W)
+            ax.set_xlim(max(u.min() - pad, -0.5), min(u.max() + pad, W - 0.5))
+            ax.set_ylim(min(v.max() + pad, H - 0.5), max(v.min() - pad, -0.5))
         ax.set_xlabel("u [px]")
         ax.set_ylabel("v [px]")
-        ax.legend(loc="lower right")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, frameon=False)
         ax.set_title(f"Detections over left image, frame {frame} (t = "
                      f"{run.meas['t'][rows][0] if rows.any() else float('nan'):.1f} s)")
         return _save(fig, path)
