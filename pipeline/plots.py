@@ -132,28 +132,53 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int) -> Pa
         return _save(fig, path)
 
 
-def _mass_centre(path: Path, s: Series) -> Path:
+def _mass_centre(path: Path, s: Series, window: tuple[float, float]) -> Path:
+    """b against the truth over the run (left) and its error over ``window`` (right, the
+    steady state's window: millimetres are read there)."""
     b = 1e3 * s.b_est
     sig = 1e3 * s.b_sig
+    win = (s.t >= window[0]) & (s.t <= window[1])
     with _style():
-        fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+        fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex="col")
         for i, a in enumerate("xyz"):
-            ax = axes[i]
-            ax.plot(s.t, b[:, i], color=AXIS_COLORS[i], label="estimate")
-            ax.plot(s.t, b[:, i] + 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7,
-                    label="±3σ")
-            ax.plot(s.t, b[:, i] - 3 * sig[:, i], color=AXIS_COLORS[i], ls="--", lw=0.7)
-            bt = 1e3 * s.truth.b_tgt[i]
-            if np.isfinite(bt):
-                ax.axhline(bt, color="k", lw=0.8, label="true")
-                fin = b[np.isfinite(b[:, i]), i]
-                lo = min(bt - 60, fin.min() if len(fin) else bt) - 5
-                hi = max(bt + 60, fin.max() if len(fin) else bt) + 5
-                ax.set_ylim(lo, hi)
+            ax, ax_e = axes[i]
+            c = AXIS_COLORS[i]
+            ax.plot(s.t, b[:, i], color=c, label="estimate")
+            ax.plot(s.t, b[:, i] + 3 * sig[:, i], color=c, ls="--", lw=0.7, label="±3σ")
+            ax.plot(s.t, b[:, i] - 3 * sig[:, i], color=c, ls="--", lw=0.7)
             ax.set_ylabel(f"b {a} [mm]")
-        axes[0].legend(loc="upper right", ncol=3)
-        axes[-1].set_xlabel("time [s]")
-        fig.suptitle("Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)")
+            bt = 1e3 * s.truth.b_tgt[i]
+            if not np.isfinite(bt):
+                ax_e.set_visible(False)
+                continue
+            ax.axhline(bt, color="k", lw=0.8, label="true")
+            fin = b[np.isfinite(b[:, i]), i]
+            lo = min(bt - 60, fin.min() if len(fin) else bt) - 5
+            hi = max(bt + 60, fin.max() if len(fin) else bt) + 5
+            ax.set_ylim(lo, hi)
+            err = b[:, i] - bt
+            ax_e.plot(s.t, err, color=c)
+            ax_e.plot(s.t, 3 * sig[:, i], color=c, ls="--", lw=0.7)
+            ax_e.plot(s.t, -3 * sig[:, i], color=c, ls="--", lw=0.7)
+            ax_e.axhline(0.0, color="k", lw=0.6)
+            ax_e.set_xlim(*window)
+            if win.any():
+                top, clipped = _error_limits([err], [sig[:, i]], win)
+                ax_e.set_ylim(-top, top)
+                if clipped:
+                    ax_e.text(0.01, 0.03, "±3σ off-scale, up to "
+                              f"{np.nanmax(3 * sig[win, i]):.0f} mm", transform=ax_e.transAxes,
+                              va="bottom", fontsize=7, color="0.3",
+                              bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+            ax_e.set_ylabel(f"error {a} [mm]")
+        axes[0, 0].set_title("estimate, whole run")
+        axes[0, 1].set_title(f"estimate − truth, {window[0]:g}-{window[1]:g} s")
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels),
+                   bbox_to_anchor=(0.5, 0.955), frameon=False)
+        for ax in axes[-1]:
+            ax.set_xlabel("time [s]")
+        fig.suptitle("Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)", y=0.995)
         return _save(fig, path)
 
 
@@ -306,7 +331,7 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
                            "mm", "δρ", "Fig. 5: relative position error (target LVLH)", tr_win),
              _error_figure(out / FIGURES[3], t, [("KF", 1e3 * s.vel_err, 1e3 * s.vel_sig, "C0")],
                            "mm/s", "δρ̇", "Fig. 6: relative velocity error (target LVLH)", tr_win),
-             _mass_centre(out / FIGURES[4], s)]
+             _mass_centre(out / FIGURES[4], s, rot_win)]
     deg = np.rad2deg
     paths.append(_error_figure(
         out / FIGURES[5], t, [(f.upper(), deg(s.rot[f]["att_err"]), deg(s.rot[f]["att_sig"]),
