@@ -31,6 +31,7 @@ FIGURES = ("fig03_triad_attitude_error.png", "fig04_quest_attitude_error.png",
            "fig05_position_error.png", "fig06_velocity_error.png", "fig07_mass_centre.png",
            "fig08_attitude_error_ekf_ukf.png", "fig09_rate_error_ekf_ukf.png",
            "fig10_inertia_ratios_ekf.png", "fig11_inertia_ratios_ukf.png", "nees.png")
+RIGID_FIGURE = "rigid_attitude_error.png"     # rendered mode: the filters' attitude measurement
 
 
 @contextmanager
@@ -112,7 +113,10 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
         return _save(fig, path)
 
 
-def _attitude_determination(path: Path, s: Series, name: str, fig_no: int) -> Path:
+def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None) -> Path:
+    """Single-frame attitude errors with ±3 sample σ; the robust σ (1.4826 × the median
+    absolute deviation) beside it, since a few frames with few points can set the sample σ.
+    Where such frames lie beyond 9 sample σ the axis is cut and says how many."""
     err = np.rad2deg(getattr(s, f"{name}_err"))
     ok = np.all(np.isfinite(err), axis=1)
     with _style():
@@ -121,13 +125,27 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int) -> Pa
             ax = axes[i]
             ax.plot(s.t, err[:, i], color=AXIS_COLORS[i], lw=0.7)
             if ok.sum() > 1:
-                sd = err[ok, i].std(ddof=1)
+                e = err[ok, i]
+                sd = e.std(ddof=1)
+                robust = 1.4826 * np.median(np.abs(e - np.median(e)))
                 ax.axhline(3 * sd, color="k", ls=":", lw=0.7)
                 ax.axhline(-3 * sd, color="k", ls=":", lw=0.7)
-                ax.text(0.01, 0.9, f"σ = {sd:.3f}°", transform=ax.transAxes, va="top")
+                ax.text(0.01, 0.9, f"σ = {sd:.3f}°, robust σ = {robust:.3f}°",
+                        transform=ax.transAxes, va="top")
+                if np.abs(e).max() > 9 * sd:          # outlier frames would set the scale
+                    top = 1.15 * max(3 * sd, 6 * robust)
+                    out = np.abs(e) > top
+                    if out.any():
+                        ax.set_ylim(-top, top)
+                        ax.text(0.01, 0.03, f"{out.sum()} frame(s) off-scale, up to "
+                                f"{np.abs(e).max():.0f}°", transform=ax.transAxes,
+                                va="bottom", fontsize=7, color="0.3",
+                                bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
             ax.set_ylabel(f"δθ {a} [deg]")
         axes[-1].set_xlabel("time [s]")
-        fig.suptitle(f"Fig. {fig_no}: attitude determination error, {name.upper()} "
+        label = "rigid fit of the mapped points" if name == "rigid" else name.upper()
+        prefix = f"Fig. {fig_no}: " if fig_no is not None else ""
+        fig.suptitle(f"{prefix}attitude determination error, {label} "
                      "(q_tgt_from_eci, tgt axes; dotted ±3 sample σ)")
         return _save(fig, path)
 
@@ -344,6 +362,8 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     paths.append(_inertia(out / FIGURES[7], s, "ekf", 10, tuple(ev.inertia_window_s)))
     paths.append(_inertia(out / FIGURES[8], s, "ukf", 11, tuple(ev.inertia_window_s)))
     paths.append(_nees(out / FIGURES[9], s))
+    if np.isfinite(s.rigid_err).all(axis=1).sum() > 1:
+        paths.append(_attitude_determination(out / RIGID_FIGURE, s, "rigid", None))
     det = detections_figure(run, out / "detections.png", assoc)
     if det is not None:
         paths.append(det)

@@ -18,12 +18,14 @@ from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_m
                                json_safe, run_series)
 from pipeline.estimation import attitude_and_noise
 from pipeline.io import RunFileError, read_csv, write_json, write_text
-from pipeline.plots import FIGURES, make_figures
+from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
 from scenes.config import Scenario, load_scenario
 
 CAPTIONS = {
     FIGURES[0]: "Fig. 3 — TRIAD attitude-determination error (single frame, tgt axes)",
     FIGURES[1]: "Fig. 4 — QUEST attitude-determination error (single frame, tgt axes)",
+    RIGID_FIGURE: "Rigid-fit attitude-determination error: the rendered mode's measurement "
+                  "for the filters (single frame, tgt axes)",
     FIGURES[2]: "Fig. 5 — KF relative-position error with ±3σ",
     FIGURES[3]: "Fig. 6 — KF relative-velocity error with ±3σ",
     FIGURES[4]: "Fig. 7 — mass-centre offset estimate with ±3σ and truth",

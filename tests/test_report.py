@@ -172,3 +172,20 @@ def test_an_error_axis_is_cut_only_where_a_bound_dwarfs_the_errors(tmp_path):
     path = _error_figure(tmp_path / "f.png", t, [("UKF", e3, s3, "C0")], "deg", "δθ", "test",
                          (50.0, 100.0))
     assert imread(path).shape[0] > 500
+
+
+def test_the_rigid_fit_gets_its_figure_where_a_run_has_one(tmp_path, small):
+    from pipeline.io import read_csv, write_csv
+    from pipeline.plots import RIGID_FIGURE
+    scn, truth = small
+    make_fake_run(tmp_path / "syn", scn, truth)
+    build_report(tmp_path / "syn")
+    assert not (tmp_path / "syn" / "figures" / RIGID_FIGURE).exists()   # no rigid fit: none
+    _fake_rendered(tmp_path / "ren", scn, truth)
+    est = read_csv(tmp_path / "ren" / "estimates.csv")
+    for a in "wxyz":                               # the rigid fit measured what TRIAD did
+        est[f"rigid_q_{a}"] = est[f"triad_q_{a}"]
+    write_csv(tmp_path / "ren" / "estimates.csv", list(est), np.column_stack(list(est.values())))
+    text = build_report(tmp_path / "ren").read_text()
+    assert (tmp_path / "ren" / "figures" / RIGID_FIGURE).stat().st_size > 10_000
+    assert f"figures/{RIGID_FIGURE}" in text
