@@ -89,7 +89,7 @@ def _load(config: Path, duration: float | None, seed: int | None,
         if value is None:
             continue
         if key in over and over[key] != value:
-            raise InputError(f"{option} {value:g} and --set {key}={over[key]!r} disagree: "
+            raise InputError(f"{option} {value} and --set {key}={over[key]!r} disagree: "
                              f"give one of them")
         over[key] = value
     return scn.with_overrides(**over) if over else scn
@@ -294,8 +294,15 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     from pipeline.run import run_scenario
     from tqdm import tqdm
     # the option, else a --set of the key, else the textbook test ("drawn")
-    if initial is None and "montecarlo.initial_estimate" not in flatten_overrides(
-            _parse_sets(sets)):
+    given = flatten_overrides(_parse_sets(sets))
+    if "run.seed" in given:
+        raise InputError(f"--set run.seed={given['run.seed']!r}: a Monte Carlo runs the seeds "
+                         f"--first-seed … --first-seed + --seeds - 1; give --first-seed instead")
+    key = "montecarlo.initial_estimate"
+    if initial is not None and key in given and given[key] != initial:
+        raise InputError(f"--initial {initial} and --set {key}={given[key]!r} disagree: "
+                         f"give one of them")
+    if initial is None and key not in given:
         initial = "drawn"
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)

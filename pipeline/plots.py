@@ -31,7 +31,7 @@ FIGURES = ("fig03_triad_attitude_error.png", "fig04_quest_attitude_error.png",
            "fig05_position_error.png", "fig06_velocity_error.png", "fig07_mass_centre.png",
            "fig08_attitude_error_ekf_ukf.png", "fig09_rate_error_ekf_ukf.png",
            "fig10_inertia_ratios_ekf.png", "fig11_inertia_ratios_ukf.png", "nees.png")
-RIGID_FIGURE = "rigid_attitude_error.png"     # rendered mode: the filters' attitude measurement
+RIGID_FIGURE = "rigid_attitude_error.png"     # where the filters take the rigid fit (rendered mode)
 
 
 @contextmanager
@@ -62,7 +62,7 @@ def _error_limits(errs: list[np.ndarray], sigs: list[np.ndarray], mask: np.ndarr
     if len(bound) == 0:
         return (1.15 * e if e > 0 else 1.0), False
     base = max(e, float(np.median(bound)))
-    if bound.max() <= spread * base:
+    if base == 0.0 or bound.max() <= spread * base:
         top = max(e, bound.max())
         return (1.15 * top if top > 0 else 1.0), False
     return 1.15 * base, True
@@ -113,10 +113,24 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
         return _save(fig, path)
 
 
+def _determination_limits(e: np.ndarray) -> tuple[float, float, int] | None:
+    """(low, high, frames outside) of a single-frame error axis whose outlier frames — more
+    than 9 sample σ from the median — would set its scale; None where there are none. The
+    axis is then the median ± 1.15 × max(3 sample σ, 6 robust σ)."""
+    sd = e.std(ddof=1)
+    mid = np.median(e)
+    robust = 1.4826 * np.median(np.abs(e - mid))
+    if sd == 0.0 or np.abs(e - mid).max() <= 9 * sd:
+        return None
+    half = 1.15 * max(3 * sd, 6 * robust)
+    return mid - half, mid + half, int(np.sum(np.abs(e - mid) > half))
+
+
 def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None) -> Path:
     """Single-frame attitude errors with ±3 sample σ; the robust σ (1.4826 × the median
     absolute deviation) beside it, since a few frames with few points can set the sample σ.
-    Where such frames lie beyond 9 sample σ the axis is cut and says how many."""
+    Where such frames lie far out the axis is cut and says how many
+    (:func:`_determination_limits`)."""
     err = np.rad2deg(getattr(s, f"{name}_err"))
     ok = np.all(np.isfinite(err), axis=1)
     with _style():
@@ -132,15 +146,13 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None
                 ax.axhline(-3 * sd, color="k", ls=":", lw=0.7)
                 ax.text(0.01, 0.9, f"σ = {sd:.3f}°, robust σ = {robust:.3f}°",
                         transform=ax.transAxes, va="top")
-                if np.abs(e).max() > 9 * sd:          # outlier frames would set the scale
-                    top = 1.15 * max(3 * sd, 6 * robust)
-                    out = np.abs(e) > top
-                    if out.any():
-                        ax.set_ylim(-top, top)
-                        ax.text(0.01, 0.03, f"{out.sum()} frame(s) off-scale, up to "
-                                f"{np.abs(e).max():.0f}°", transform=ax.transAxes,
-                                va="bottom", fontsize=7, color="0.3",
-                                bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+                cut = _determination_limits(e)
+                if cut is not None and cut[2]:
+                    ax.set_ylim(cut[0], cut[1])
+                    worst = e[np.argmax(np.abs(e - np.median(e)))]
+                    ax.text(0.01, 0.03, f"{cut[2]} frame(s) off-scale, the farthest at "
+                            f"{worst:.3g}°", transform=ax.transAxes, va="bottom", fontsize=7,
+                            color="0.3", bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
             ax.set_ylabel(f"δθ {a} [deg]")
         axes[-1].set_xlabel("time [s]")
         label = "rigid fit of the mapped points" if name == "rigid" else name.upper()
@@ -184,8 +196,10 @@ def _mass_centre(path: Path, s: Series, window: tuple[float, float]) -> Path:
                 top, clipped = _error_limits([err], [sig[:, i]], win)
                 ax_e.set_ylim(-top, top)
                 if clipped:
-                    ax_e.text(0.01, 0.03, "±3σ off-scale, up to "
-                              f"{np.nanmax(3 * sig[win, i]):.0f} mm", transform=ax_e.transAxes,
+                    peak = np.nanmax(3 * sig[win, i])
+                    amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
+                    ax_e.text(0.01, 0.03, f"±3σ off-scale, up to {amount} mm",
+                              transform=ax_e.transAxes,
                               va="bottom", fontsize=7, color="0.3",
                               bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
             ax_e.set_ylabel(f"error {a} [mm]")
@@ -245,7 +259,7 @@ def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, fl
 
 
 def _nees(path: Path, s: Series) -> Path:
-    series = [("KF", s.kf_nees, 9, "k")] + [(f.upper(), s.rot[f]["nees"], 11, FILTER_COLORS[f])
+    series = [("KF", s.kf_nees, 9, "C4")] + [(f.upper(), s.rot[f]["nees"], 11, FILTER_COLORS[f])
                                             for f in FILTERS]
     with _style():
         fig, axes = plt.subplots(len(series), 1, figsize=(8, 6.5), sharex=True)
@@ -362,7 +376,9 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     paths.append(_inertia(out / FIGURES[7], s, "ekf", 10, tuple(ev.inertia_window_s)))
     paths.append(_inertia(out / FIGURES[8], s, "ukf", 11, tuple(ev.inertia_window_s)))
     paths.append(_nees(out / FIGURES[9], s))
-    if np.isfinite(s.rigid_err).all(axis=1).sum() > 1:
+    from pipeline.estimation import attitude_and_noise
+    if (attitude_and_noise(run.scn, run.mode)[0] == "rigid"      # what the filters took
+            and np.isfinite(s.rigid_err).all(axis=1).sum() > 1):
         paths.append(_attitude_determination(out / RIGID_FIGURE, s, "rigid", None))
     det = detections_figure(run, out / "detections.png", assoc)
     if det is not None:

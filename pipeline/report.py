@@ -24,8 +24,8 @@ from scenes.config import Scenario, load_scenario
 CAPTIONS = {
     FIGURES[0]: "Fig. 3 — TRIAD attitude-determination error (single frame, tgt axes)",
     FIGURES[1]: "Fig. 4 — QUEST attitude-determination error (single frame, tgt axes)",
-    RIGID_FIGURE: "Rigid-fit attitude-determination error: the rendered mode's measurement "
-                  "for the filters (single frame, tgt axes)",
+    RIGID_FIGURE: "Rigid-fit attitude-determination error: the measurement the filters take "
+                  "in this run (single frame, tgt axes)",
     FIGURES[2]: "Fig. 5 — KF relative-position error with ±3σ",
     FIGURES[3]: "Fig. 6 — KF relative-velocity error with ±3σ",
     FIGURES[4]: "Fig. 7 — mass-centre offset estimate with ±3σ and truth",

@@ -252,6 +252,10 @@ def test_an_option_and_a_set_that_disagree_are_one_error(tmp_path):
         for cmd in ("run", "render"):
             bad(invoke(cmd, *args, "--out", tmp_path / cmd), *words, "disagree")
             assert not (tmp_path / cmd).exists()
+    bad(invoke("montecarlo", "--initial", "paper", "--set", "montecarlo.initial_estimate=drawn",
+               "--out", tmp_path / "mc"), "--initial paper", "disagree")
+    bad(invoke("montecarlo", "--set", "run.seed=5", "--out", tmp_path / "mc"), "--first-seed")
+    assert not (tmp_path / "mc").exists()
     res = invoke("run", "--duration", "0.3", "--set", "run.duration_s=0.3", "-q", "--no-report",
                  "--out", tmp_path / "same")
     assert res.exit_code == 0, res.output

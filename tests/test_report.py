@@ -178,14 +178,33 @@ def test_the_rigid_fit_gets_its_figure_where_a_run_has_one(tmp_path, small):
     from pipeline.io import read_csv, write_csv
     from pipeline.plots import RIGID_FIGURE
     scn, truth = small
+
+    def with_rigid_fit(run_dir):                   # the rigid fit measured what TRIAD did
+        est = read_csv(run_dir / "estimates.csv")
+        for a in "wxyz":
+            est[f"rigid_q_{a}"] = est[f"triad_q_{a}"]
+        write_csv(run_dir / "estimates.csv", list(est), np.column_stack(list(est.values())))
+
     make_fake_run(tmp_path / "syn", scn, truth)
+    with_rigid_fit(tmp_path / "syn")
     build_report(tmp_path / "syn")
-    assert not (tmp_path / "syn" / "figures" / RIGID_FIGURE).exists()   # no rigid fit: none
+    assert not (tmp_path / "syn" / "figures" / RIGID_FIGURE).exists()   # the filters took TRIAD
     _fake_rendered(tmp_path / "ren", scn, truth)
-    est = read_csv(tmp_path / "ren" / "estimates.csv")
-    for a in "wxyz":                               # the rigid fit measured what TRIAD did
-        est[f"rigid_q_{a}"] = est[f"triad_q_{a}"]
-    write_csv(tmp_path / "ren" / "estimates.csv", list(est), np.column_stack(list(est.values())))
+    with_rigid_fit(tmp_path / "ren")
     text = build_report(tmp_path / "ren").read_text()
     assert (tmp_path / "ren" / "figures" / RIGID_FIGURE).stat().st_size > 10_000
     assert f"figures/{RIGID_FIGURE}" in text
+
+
+def test_a_determination_axis_is_cut_about_the_median_only_for_outlier_frames():
+    from pipeline.plots import _determination_limits
+    rng = np.random.default_rng(5)
+    biased = 0.5 + 0.05 * rng.standard_normal(1000)
+    assert _determination_limits(biased) is None                 # a bias is no outlier
+    assert _determination_limits(np.full(50, 0.3)) is None       # nor a constant
+    spiky = biased.copy()
+    spiky[[100, 600]] = [40.0, -90.0]                              # two frames with 3 points
+    lo, hi, n_out = _determination_limits(spiky)
+    assert n_out == 2
+    assert lo < biased.min() and hi > biased.max()               # the bulk stays in view
+    assert hi - lo < 30.0
