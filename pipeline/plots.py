@@ -47,6 +47,27 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _note(ax, text: str) -> None:
+    """A small grey note in an axis's lower left (what runs off its scale)."""
+    ax.text(0.01, 0.03, text, transform=ax.transAxes, va="bottom", fontsize=7, color="0.3",
+            bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+
+
+def _off_scale(ax, peak: float, unit: str) -> None:
+    amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
+    _note(ax, f"±3σ off-scale, up to {amount} {unit}")
+
+
+def _panels_legend_and_title(fig, axes, title: str) -> None:
+    """One legend (the first panel's entries) above a 3 × 2 grid, time on the bottom row."""
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(labels),
+               bbox_to_anchor=(0.5, 0.955), frameon=False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title, y=0.995)
+
+
 def _error_limits(errs: list[np.ndarray], sigs: list[np.ndarray], mask: np.ndarray,
                   spread: float = 3.0) -> tuple[float, bool]:
     """(half height, clipped) of an error axis over the samples ``mask``. The axis holds the
@@ -98,18 +119,10 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                 if clipped:
                     peak = max(np.nanmax(3 * sg[span]) for sg in sigs
                                if np.isfinite(sg[span]).any())
-                    amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
-                    ax.text(0.01, 0.03, f"±3σ off-scale, up to {amount} {unit}",
-                            transform=ax.transAxes, va="bottom", fontsize=7, color="0.3",
-                            bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+                    _off_scale(ax, peak, unit)
         axes[0, 0].set_title("whole run")
         axes[0, 1].set_title(f"window {window[0]:g}-{window[1]:g} s")
-        handles, labels = axes[0, 0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper center", ncol=len(labels),
-                   bbox_to_anchor=(0.5, 0.955), frameon=False)
-        for ax in axes[-1]:
-            ax.set_xlabel("time [s]")
-        fig.suptitle(title, y=0.995)
+        _panels_legend_and_title(fig, axes, title)
         return _save(fig, path)
 
 
@@ -150,9 +163,7 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None
                 if cut is not None and cut[2]:
                     ax.set_ylim(cut[0], cut[1])
                     worst = e[np.argmax(np.abs(e - np.median(e)))]
-                    ax.text(0.01, 0.03, f"{cut[2]} frame(s) off-scale, the farthest at "
-                            f"{worst:.3g}°", transform=ax.transAxes, va="bottom", fontsize=7,
-                            color="0.3", bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+                    _note(ax, f"{cut[2]} frame(s) off-scale, the farthest at {worst:.3g}°")
             ax.set_ylabel(f"δθ {a} [deg]")
         axes[-1].set_xlabel("time [s]")
         label = "rigid fit of the mapped points" if name == "rigid" else name.upper()
@@ -196,21 +207,11 @@ def _mass_centre(path: Path, s: Series, window: tuple[float, float]) -> Path:
                 top, clipped = _error_limits([err], [sig[:, i]], win)
                 ax_e.set_ylim(-top, top)
                 if clipped:
-                    peak = np.nanmax(3 * sig[win, i])
-                    amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
-                    ax_e.text(0.01, 0.03, f"±3σ off-scale, up to {amount} mm",
-                              transform=ax_e.transAxes,
-                              va="bottom", fontsize=7, color="0.3",
-                              bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
+                    _off_scale(ax_e, np.nanmax(3 * sig[win, i]), "mm")
             ax_e.set_ylabel(f"error {a} [mm]")
         axes[0, 0].set_title("estimate, whole run")
         axes[0, 1].set_title(f"estimate − truth, {window[0]:g}-{window[1]:g} s")
-        handles, labels = axes[0, 0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper center", ncol=len(labels),
-                   bbox_to_anchor=(0.5, 0.955), frameon=False)
-        for ax in axes[-1]:
-            ax.set_xlabel("time [s]")
-        fig.suptitle("Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)", y=0.995)
+        _panels_legend_and_title(fig, axes, "Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)")
         return _save(fig, path)
 
 
