@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
                                run_series)
+from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
 DPI = 150
@@ -270,8 +271,7 @@ def _nees(path: Path, s: Series) -> Path:
             ax.axhline(dof, color="k", ls="-", lw=0.6)
             ax.axhspan(lo, hi, color="g", alpha=0.12)
             ax.set_ylabel(f"{name} NEES [-]")
-            ax.set_title(f"{name}: {dof} states",
-                         loc="left", fontsize=8)
+            ax.set_title(f"{name}: {dof} states", loc="left", fontsize=8)
         handles = [plt.Line2D([], [], color="0.4", lw=0.7, label="NEES"),
                    plt.Line2D([], [], color="k", lw=0.6, label="its dof (the states)"),
                    plt.Rectangle((0, 0), 1, 1, color="g", alpha=0.12,
@@ -377,7 +377,6 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     paths.append(_inertia(out / FIGURES[7], s, "ekf", 10, tuple(ev.inertia_window_s)))
     paths.append(_inertia(out / FIGURES[8], s, "ukf", 11, tuple(ev.inertia_window_s)))
     paths.append(_nees(out / FIGURES[9], s))
-    from pipeline.estimation import attitude_and_noise
     if (attitude_and_noise(run.scn, run.mode)[0] == "rigid"      # what the filters took
             and np.isfinite(s.rigid_err).all(axis=1).sum() > 1):
         paths.append(_attitude_determination(out / RIGID_FIGURE, s, "rigid", None))
