@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
-from pipeline.io import write_text
+from pipeline.io import read_json, write_text
 from pipeline.run import check_resumable, resolve, same_scenario
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
@@ -220,7 +220,7 @@ def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[d
         row = {"case": case.name, "status": st["status"], "wall_s": st["wall_s"],
                "error": st["error"]}
         mpath = out_dir / case.name / "metrics.json"
-        m = json.loads(mpath.read_text()) if st["status"] == "done" and mpath.is_file() else {}
+        m = read_json(mpath) if st["status"] == "done" and mpath.is_file() else {}
         for col, path, idx in SUMMARY_METRICS:
             row[col] = _metric(m, path, idx)
         rows.append(row)
@@ -282,7 +282,7 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
         run_dir = out_dir / case.name
         if _done(case, sweep.mode, run_dir):
             tpath = run_dir / "timing.json"         # the wall time of the run that did it
-            wall = json.loads(tpath.read_text()).get("wall_s") if tpath.is_file() else None
+            wall = read_json(tpath).get("wall_s") if tpath.is_file() else None
             status[case.name] = {"status": "done", "wall_s": wall, "error": ""}
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:

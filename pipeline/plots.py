@@ -127,13 +127,18 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
         return _save(fig, path)
 
 
+def _robust_sigma(e: np.ndarray) -> float:
+    """1.4826 × the median absolute deviation: σ of a Gaussian, untouched by a few outliers."""
+    return float(1.4826 * np.median(np.abs(e - np.median(e))))
+
+
 def _determination_limits(e: np.ndarray) -> tuple[float, float, int] | None:
     """(low, high, frames outside) of a single-frame error axis whose outlier frames — more
     than 9 sample σ from the median — would set its scale; None where there are none. The
     axis is then the median ± 1.15 × max(3 sample σ, 6 robust σ)."""
     sd = e.std(ddof=1)
     mid = np.median(e)
-    robust = 1.4826 * np.median(np.abs(e - mid))
+    robust = _robust_sigma(e)
     if sd == 0.0 or np.abs(e - mid).max() <= 9 * sd:
         return None
     half = 1.15 * max(3 * sd, 6 * robust)
@@ -155,7 +160,7 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None
             if ok.sum() > 1:
                 e = err[ok, i]
                 sd = e.std(ddof=1)
-                robust = 1.4826 * np.median(np.abs(e - np.median(e)))
+                robust = _robust_sigma(e)
                 ax.axhline(3 * sd, color="k", ls=":", lw=0.7)
                 ax.axhline(-3 * sd, color="k", ls=":", lw=0.7)
                 ax.text(0.01, 0.9, f"σ = {sd:.3f}°, robust σ = {robust:.3f}°",
