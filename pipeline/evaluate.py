@@ -44,7 +44,6 @@ the signs of the rate and ratio parts are flipped there; the KF NEES uses [ρ̂�
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -387,14 +386,14 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
     path = run_dir / "glints.npz"
     if not path.exists():
         return None
-    with np.load(path) as z:
-        frames, c = z["frames"], int(z["cell_px"])
-        packed = {"left": z["left"], "right": z["right"]}
-        shape = [int(x) for x in z["image_shape"]]
+    z = read_npz(path)
+    frames, c = z["frames"], int(z["cell_px"])
+    packed = {"left": z["left"], "right": z["right"]}
+    shape = [int(x) for x in z["image_shape"]]
     w = -(-shape[1] // c)                              # cells per row
     cam = run_dir / "camera.json"
     if cam.exists():
-        data = json.loads(cam.read_text())
+        data = read_json(cam)
         if [data.get("height"), data.get("width")] != shape:
             return None
     asked = np.unique(np.concatenate([np.asarray(q[0], int) for q in queries] or [[]]))
@@ -1314,7 +1313,7 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         m["front_end"] = front_end_metrics(run, assoc)
         fe_file = Path(run.run_dir) / "front_end.json"
         if fe_file.exists():             # the front end's own bookkeeping (pipeline/rendered.py)
-            m["front_end"]["bookkeeping"] = json.loads(fe_file.read_text())
+            m["front_end"]["bookkeeping"] = read_json(fe_file)
     if run.warnings:
         m["warnings"] = sorted(set(run.warnings))
     return m

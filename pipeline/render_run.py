@@ -28,7 +28,7 @@ from typing import Iterator
 import numpy as np
 
 from pipeline import sensor as snr
-from pipeline.io import atomic_path, write_json, write_text
+from pipeline.io import atomic_path, read_json, write_json, write_text
 from pipeline.labels import CornerLabeller, frame_to_json, model_json
 from pipeline.render import TargetRenderer, jit_misses
 from pipeline.truth import Truth
@@ -143,7 +143,7 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                  truth.sun_cam[k], bool(truth.eclipse[k]))
             if done:
-                meta = json.loads(meta_path.read_text())
+                meta = read_json(meta_path)
                 exposure = meta["exposure_s"]
                 frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids,
                                             exposure_s=exposure))

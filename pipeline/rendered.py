@@ -7,7 +7,6 @@ world) and, afterwards, the evaluator; never the front end or the estimators.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -16,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import sensor as snr
-from pipeline.io import atomic_path, write_json
+from pipeline.io import atomic_path, read_json, write_json
 from pipeline.frontend import FrontEnd
 from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
 from pipeline.render_run import iter_render
@@ -50,7 +49,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             if not f.skipped:
                 rendered.append(f)
             if front_end is None:       # camera.json exists once the first frame is written
-                camera = json.loads((run_dir / "camera.json").read_text())
+                camera = read_json(run_dir / "camera.json")
                 front_end = FrontEnd(camera, rng=rng)
             left = snr.read_png(f.png["left"], bit_depth)
             right = snr.read_png(f.png["right"], bit_depth)

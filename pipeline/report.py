@@ -8,7 +8,6 @@ sibling, or the paper's fixed noise against the propagated one).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Mapping
 
@@ -17,7 +16,7 @@ import numpy as np
 from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
                                json_safe, run_series)
 from pipeline.estimation import attitude_and_noise
-from pipeline.io import RunFileError, read_csv, write_json, write_text
+from pipeline.io import RunFileError, read_csv, read_json, write_json, write_text
 from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
 from scenes.config import Scenario, load_scenario
 
@@ -368,7 +367,7 @@ def _load_others(compare_to) -> dict[str, dict]:
         if not mp.exists():
             raise RunFileError(f"{mp}: no metrics.json to compare with (run `satpose "
                                f"report {p}` first)")
-        out[str(label)] = json.loads(mp.read_text())
+        out[str(label)] = read_json(mp)
     return out
 
 
@@ -534,7 +533,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     consistency: a Monte Carlo ``consistency.json`` to include.
     """
     run_dir = Path(run_dir)
-    m = metrics if metrics is not None else json.loads((run_dir / "metrics.json").read_text())
+    m = metrics if metrics is not None else read_json(run_dir / "metrics.json")
     others = _load_others(compare_to)
     scn = load_scenario(run_dir / "scenario.toml")
     noise = stated_setup_noise(scn, mean_feature_depth(run_dir, scn))
@@ -572,7 +571,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              _nees_table(m, n_frames), "\n"]
     cons = Path(consistency) if consistency else run_dir / "consistency.json"
     if cons.exists():
-        parts.append(consistency_section(json.loads(cons.read_text())))
+        parts.append(consistency_section(read_json(cons)))
     parts.append(_front_end_section(m, others))
     parts.append(_eclipse_section(m))
     fm = m.get("feature_map")

@@ -170,6 +170,33 @@ def test_a_cut_short_run_file_is_named_by_report(synthetic_run, tmp_path, name, 
     bad(invoke("report", d), *words)
 
 
+@pytest.fixture(scope="module")
+def rendered_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "ren"
+    res = invoke("run", "--mode", "rendered", "--duration", "0.2", "--set",
+                 "render.resolution_px=[96,96]", "-q", "--no-report", "--out", out)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("name, keep, words", [
+    ("camera.json", 100, ["camera.json", "not JSON"]),
+    ("front_end.json", 1, ["front_end.json", "not JSON"]),
+    ("glints.npz", 100, ["glints.npz", "not an .npz"])])
+def test_a_cut_short_rendered_run_file_is_named_by_report(rendered_run, tmp_path, name, keep,
+                                                          words):
+    d = copy_run(rendered_run, tmp_path / "cut")
+    _cut(d / name, keep)
+    bad(invoke("report", d), *words)
+
+
+def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
+    other = copy_run(synthetic_run, tmp_path / "other")
+    assert invoke("report", other).exit_code == 0
+    _cut(other / "metrics.json", 1)
+    bad(invoke("report", synthetic_run, "--compare-to", other), "metrics.json", "not JSON")
+
 def test_a_csv_whose_rows_miss_a_column_is_named(tmp_path):
     from pipeline.io import RunFileError, read_csv
     p = tmp_path / "x.csv"
