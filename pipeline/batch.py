@@ -46,8 +46,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
-from pipeline.io import read_json, write_text
-from pipeline.run import check_resumable, resolve, same_scenario
+from pipeline.io import RunFileError, read_json, write_text
+from pipeline.run import check_group_dir, check_resumable, resolve, same_scenario
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
 SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
@@ -164,10 +164,23 @@ def load_sweep(path: str | Path) -> Sweep:
     return Sweep(path, mode, outputs, cases)
 
 
+BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
+
+
 def _done(case: Case, mode: str, run_dir: Path) -> bool:
-    """Whether run_dir holds this case's finished run (its metrics.json, same scenario)."""
-    return ((run_dir / "metrics.json").is_file()
-            and same_scenario(run_dir, resolve(case.scenario, mode)))
+    """Whether run_dir holds this case's finished run: its metrics.json, the same scenario,
+    and the metrics.json and timing.json read (one cut short or edited: the case runs
+    again)."""
+    if not ((run_dir / "metrics.json").is_file()
+            and same_scenario(run_dir, resolve(case.scenario, mode))):
+        return False
+    try:
+        for name in ("metrics.json", "timing.json"):
+            if (run_dir / name).is_file():
+                read_json(run_dir / name)
+    except RunFileError:
+        return False
+    return True
 
 
 def _worker_init(threads: int, rendered: bool) -> None:
@@ -270,8 +283,13 @@ def write_summary(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[
 def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
               on_case: Callable[[str, dict], None] = lambda name, st: None) -> list[dict]:
     """Run every case of ``sweep`` not already done into ``out_dir``; returns the summary
-    rows (also written to summary.csv / summary.md after every finished case)."""
+    rows (also written to summary.csv / summary.md after every finished case).  ``out_dir``
+    must be new, empty or an earlier batch's (:func:`pipeline.run.check_group_dir`: its
+    summary files, and run directories of these or earlier cases)."""
     out_dir = Path(out_dir)
+    names = {c.name for c in sweep.cases}
+    check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or (
+        p.is_dir() and (p.name in names or (p / "scenario.toml").is_file())))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text(out_dir / "cases.csv", _csv([{"case": c.name,
                                              "overrides": json.dumps(c.overrides, sort_keys=True)}

@@ -25,6 +25,7 @@ cross-covariances.
 
 from __future__ import annotations
 
+import re
 import warnings
 from pathlib import Path
 from typing import Callable
@@ -36,12 +37,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
-from pipeline.io import atomic_path, write_json, write_text  # noqa: E402
-from pipeline.run import same_scenario  # noqa: E402
+from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
+from pipeline.run import check_group_dir, same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
 NIS_DOF = 3
+OUTPUTS = ("consistency.json", "consistency.png", "consistency.md")
+SEED_DIR = re.compile(r"seed_\d{6}")
 # (name, first, last + 1) of each filter's error state: KF [ρ, ρ̇, b]; EKF/UKF [δθ, δω, δI]
 BLOCKS = {"kf": (("position", 0, 3), ("velocity", 3, 6), ("mass_centre", 6, 9)),
           "rot": (("attitude", 0, 3), ("rate", 3, 6), ("inertia", 6, 11))}
@@ -104,7 +107,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     run_fn(scn_with_seed, run_dir) must leave truth.csv, estimates.csv, covariances.npz,
     feature_map.json and scenario.toml in run_dir.  Seeds are first_seed … first_seed+N−1
     (default: the scenario's seed onward); with ``resume`` a seed whose run directory already
-    holds all of those files is not run again.  A run_fn that raises (e.g. a
+    holds all of those files is not run again, unless one of them does not read (cut short
+    or edited: RunFileError), when it runs again.  ``out_dir`` must be new, empty or an
+    earlier Monte Carlo's (:func:`pipeline.run.check_group_dir`).  A run_fn that raises (e.g. a
     filter whose covariance stops being positive definite) is listed in ``failed_runs``
     and left out of the averages; N is the number of runs that finished (per step, of those
     with a value there: a filter that stopped leaves NaN, :func:`_stats`).
@@ -114,6 +119,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     if n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
     out_dir = Path(out_dir)
+    check_group_dir(out_dir, "Monte Carlo",
+                    lambda p: p.name in OUTPUTS or (p.is_dir() and SEED_DIR.fullmatch(p.name)))
     seed0 = scn.run.seed if first_seed is None else first_seed
     names = ["kf", *FILTERS]
     nees_all = {f: [] for f in names}
@@ -129,9 +136,16 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         if resume and done and not same_scenario(run_dir, seed_scn):
             raise ValueError(f"{run_dir}: holds a run of another scenario; choose another "
                              f"--out or remove that directory")
-        if not (resume and done):
+        loaded = None
+        if resume and done:
+            try:
+                loaded = run_series(run_dir)
+            except RunFileError:           # a file cut short or edited: run the seed again
+                loaded = None
+        if loaded is None:
             try:
                 run_fn(seed_scn, run_dir)
+                loaded = run_series(run_dir)
             except Exception as exc:       # a diverged filter is a result, not a crash
                 failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
                 if on_seed is not None:
@@ -139,7 +153,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
                 continue
         if on_seed is not None:
             on_seed(seed)
-        run, s, _ = run_series(run_dir)
+        run, s, _ = loaded
         if t is None:
             t = s.t
         elif len(s.t) != len(t) or np.max(np.abs(s.t - t)) > 1e-6:

@@ -114,6 +114,28 @@ def _usable_dir(run_dir: Path) -> Scenario | None:
     return scn
 
 
+def check_group_dir(out_dir: Path, what: str, ours: Callable[[Path], bool]) -> None:
+    """Refuse the --out of a command that writes one run directory per seed or case under
+    it (``what``: "Monte Carlo", "batch") when it is a file, one run's directory, or holds
+    entries ``ours`` (a path under out_dir -> bool) does not claim: the command would write
+    among them, and a report of that run would take its consistency.json.  Raises
+    ScenarioError naming the directory and the fix."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ScenarioError(f"{out_dir}: exists and is not a directory; choose another --out")
+    if not out_dir.is_dir():
+        return
+    if _written_scenario(out_dir) is not None:
+        raise ScenarioError(f"{out_dir}: holds one run (its scenario.toml); a {what} writes a "
+                            f"run directory per {'seed' if what == 'Monte Carlo' else 'case'} "
+                            f"under its --out; choose a new or empty --out")
+    foreign = sorted(p.name for p in out_dir.iterdir()
+                     if not ours(p) and not (p.name.startswith(".") and ".tmp" in p.name))
+    if foreign:
+        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+        raise ScenarioError(f"{out_dir}: holds {foreign[0]!r}{more}, which a {what} does not "
+                            f"write; choose a new or empty --out")
+
+
 def prepare_run_dir(run_dir: Path) -> None:
     """Make ``run_dir`` ready for a run: refuse a directory that holds files satpose did not
     write (:func:`_usable_dir`), and remove an earlier run's DERIVED files.  Raises

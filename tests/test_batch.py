@@ -113,6 +113,12 @@ def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
     ran.clear()
     run_batch(sw2, out, workers=1)
     assert ran == ["case-001"]
+    # a case whose metrics.json was cut short runs again; the others are kept
+    mpath = out / "case-000" / "metrics.json"
+    mpath.write_text(mpath.read_text()[:20])
+    ran.clear()
+    rows = run_batch(sw2, out, workers=1)
+    assert ran == ["case-000"] and all(r["status"] == "done" for r in rows)
 
 
 def test_the_example_sweep_is_valid():

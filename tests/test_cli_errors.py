@@ -235,6 +235,25 @@ def test_bench_checks_its_out_file_before_measuring(tmp_path):
     bad(invoke("bench", "--out", tmp_path / "afile" / "b.json"), "--out", "not a directory")
 
 
+def test_montecarlo_and_batch_refuse_a_run_directory_and_a_foreign_one(synthetic_run,
+                                                                       tmp_path):
+    from scenes.config import PAPER_SCENARIO
+    d = copy_run(synthetic_run, tmp_path / "run")
+    before = sorted(p.name for p in d.iterdir())
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\n[set]\n'
+                     f'"run.duration_s" = 0.3\n[grid]\n"run.seed" = [1]\n')
+    bad(invoke("montecarlo", "--seeds", "1", *SHORT, "--out", d), str(d), "holds one run")
+    bad(invoke("batch", sweep, "--out", d), str(d), "holds one run")
+    assert sorted(p.name for p in d.iterdir()) == before
+    f = tmp_path / "foreign"
+    f.mkdir()
+    (f / "important.txt").write_text("data")
+    bad(invoke("montecarlo", "--seeds", "1", *SHORT, "--out", f), "important.txt")
+    bad(invoke("batch", sweep, "--out", f), "important.txt")
+    assert [p.name for p in f.iterdir()] == ["important.txt"]
+
+
 def test_montecarlo_reports_a_failed_seed_with_exit_code_1(tmp_path, monkeypatch):
     """One seed's run raises: the others are averaged, stderr names the failure, exit 1."""
     import pipeline.run as run_mod

@@ -14,6 +14,7 @@ from pipeline.montecarlo import monte_carlo
 from pipeline.plots import FIGURES
 from pipeline.report import build_report, predicted_triad_sigma_deg, stated_setup_noise
 from pipeline.truth import simulate_truth
+from scenes.config import ScenarioError
 from test_evaluate import _fake_rendered, make_fake_run, small_scenario
 
 
@@ -99,6 +100,29 @@ def test_monte_carlo_consistency(tmp_path, small):
     assert not bad["filters"]["ukf"]["nees"]["inside"]
     assert all(b["average"] > b["band"][1] for b in bad["filters"]["kf"]["blocks"].values())
     assert bad["filters"]["kf"]["nees"]["frac_steps_inside_band"] < 0.2
+
+
+def test_monte_carlo_refuses_a_foreign_out_and_runs_a_damaged_seed_again(tmp_path, small):
+    scn, truth = small
+    ran = []
+
+    def run_fn(s, d):
+        ran.append(s.run.seed)
+        make_fake_run(d, s, truth, rng=np.random.default_rng(s.run.seed))
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "important.txt").write_text("data")
+    with pytest.raises(ScenarioError, match="important.txt"):
+        monte_carlo(scn, 2, foreign, run_fn, first_seed=0)
+    assert [p.name for p in foreign.iterdir()] == ["important.txt"] and not ran
+    out = tmp_path / "mc"
+    monte_carlo(scn, 2, out, run_fn, first_seed=0)
+    est = out / "seed_000001" / "estimates.csv"
+    est.write_bytes(est.read_bytes()[:-40])                       # cut short mid-row
+    ran.clear()
+    c = monte_carlo(scn, 2, out, run_fn, first_seed=0)
+    assert ran == [1] and c["seeds"] == [0, 1] and not c["failed_runs"]
 
 
 def test_monte_carlo_band_counts_only_the_runs_with_a_value():
