@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 1 a failure of the program or the machine (e.g. no usable LLVM),
 2 bad input (scenario file, key, option) with one message naming it, 130 interrupted
-(Ctrl-C; every command resumes).  A user error never prints a traceback.
+(Ctrl-C) and 143 terminated (SIGTERM, e.g. a batch scheduler's kill); every command
+resumes.  A user error never prints a traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import errno
 import functools
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -25,6 +27,14 @@ EXIT_BAD_INPUT = 2
 
 class InputError(Exception):
     """A user error that is not a scenario-file error (bad run directory, option...)."""
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, as Ctrl-C is (files are written atomically)."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
 
 
 # an OSError with one of these is a path the user named that cannot be used (exit 2);
@@ -51,9 +61,11 @@ def _user_errors(fn):
             what = exc.strerror or str(exc)
             click.echo(f"satpose: {where}: {what}" if where else f"satpose: {what}", err=True)
             sys.exit(EXIT_BAD_INPUT if exc.errno in _PATH_ERRNOS else 1)
-        except KeyboardInterrupt:                # files are written atomically: resumable
-            click.echo("\nsatpose: interrupted; the same command resumes", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as exc:         # files are written atomically: resumable
+            term = isinstance(exc, _Terminated)
+            click.echo(f"\nsatpose: {'terminated' if term else 'interrupted'}; the same "
+                       f"command resumes", err=True)
+            sys.exit(128 + signal.SIGTERM if term else 130)
         except RuntimeError as exc:
             if "LLVM" in str(exc):
                 click.echo(f"satpose: {exc}", err=True)
@@ -117,6 +129,7 @@ out_opt = click.option("--out", type=click.Path(path_type=Path, file_okay=False)
 def main():
     """satpose: stereo relative pose, mass-centre and inertia estimation of a tumbling
     non-cooperative satellite (Yu et al. 2014), with rendered images in the loop."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
 
 
 @main.command()
@@ -180,6 +193,10 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
     if threads is not None:
         import drjit as dr
         dr.set_thread_count(threads)
+        cores = os.cpu_count() or 1
+        if threads > cores:
+            _log(f"--threads {threads} is more than this machine's {cores} cores: the "
+                 f"threads contend and the render slows (keep shards x threads <= cores)")
     from pipeline.render_run import render_sequence
     from pipeline.run import (check_render_dir, check_resumable, resolve, write_scenario,
                               write_truth)
@@ -196,8 +213,12 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
     if not quiet:
         what = "" if shard_kn == (1, 1) else f" (shard {shard})"
         what += f" from {start_s:g} s" if start_s > 0 else ""
-        _log(f"rendered {timing['frames_rendered']} stereo pairs{what}, "
-             f"{timing['frames_on_disk']} of {timing['frames_total']} on disk; {timing}")
+        pair = timing["s_per_stereo_pair"]
+        _log(f"rendered {timing['frames_rendered']} stereo pairs{what} in "
+             f"{timing['wall_s']:.1f} s" + (f" ({pair:.2f} s a pair)" if pair else "")
+             + f", {timing['frames_on_disk']} of {timing['frames_total']} on disk "
+             f"({timing['resolution_px'][0]}×{timing['resolution_px'][1]} px, "
+             f"{timing['spp']} spp)")
     click.echo(str(out))
 
 

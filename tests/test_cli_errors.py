@@ -318,3 +318,22 @@ def test_an_interrupt_is_exit_code_130_without_a_traceback(tmp_path, monkeypatch
     res = invoke("run", *SHORT, "--out", tmp_path / "o")
     assert res.exit_code == 130 and "interrupted" in res.output, res.output
     assert "Traceback" not in res.output
+
+
+def test_sigterm_is_exit_code_143_and_says_the_command_resumes(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import pipeline.run as run_mod
+
+    def terminated(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)        # what a scheduler's kill sends
+
+    old = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(run_mod, "run_scenario", terminated)
+    try:
+        res = invoke("run", *SHORT, "--out", tmp_path / "o")
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert res.exit_code == 143 and "terminated; the same command resumes" in res.output
+    assert "Traceback" not in res.output
