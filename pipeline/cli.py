@@ -258,13 +258,21 @@ def report(run_dir, compare_to):
     for d in [run_dir] + ([compare_to] if compare_to else []):
         for name in ("scenario.toml", "truth.csv", "estimates.csv"):
             if not (d / name).is_file():
+                fix = (f"it holds a render: 'satpose run --mode rendered --config "
+                       f"{d / 'scenario.toml'} --out {d}' estimates from its images"
+                       if (d / "images").is_dir() and (d / "scenario.toml").is_file()
+                       else f"create one with 'satpose run --out {d}'")
                 raise InputError(f"{d}: missing {name} — is this a satpose run directory? "
-                                 f"(create one with 'satpose run --out {d}')")
+                                 f"({fix})")
     load_scenario(run_dir / "scenario.toml")
+    from pipeline.io import read_json
     from pipeline.report import build_report
     if compare_to and not (compare_to / "metrics.json").is_file():
         build_report(compare_to)              # the sibling's metrics are needed beside ours
-    click.echo(str(build_report(run_dir, compare_to=compare_to)))
+    path = build_report(run_dir, compare_to=compare_to)
+    for w in read_json(run_dir / "metrics.json").get("warnings", []):
+        _log(f"warning: {w}")
+    click.echo(str(path))
 
 
 @main.command()

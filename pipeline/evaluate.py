@@ -263,6 +263,16 @@ def load_labels(path: str | Path) -> Labels:
                   np.array(vl), np.array(vr), np.array(li), kinds)
 
 
+# what a rendered run's evaluation takes from each of its other files, when there
+RENDERED_FILES = (
+    ("measurements.csv", "the front-end figures and the mass-centre prior's check are"),
+    ("labels.json", "the front-end figures (pixel error, match and false-match rates, "
+                    "lighting) are"),
+    ("glints.npz", "the glint figures are"),
+    ("camera.json", "the glint figures' image-size check is"),
+    ("front_end.json", "the front end's bookkeeping is"))
+
+
 def load_run(run_dir: str | Path) -> RunData:
     """Read every file of a run directory that the evaluation uses."""
     run_dir = Path(run_dir)
@@ -291,8 +301,10 @@ def load_run(run_dir: str | Path) -> RunData:
         raise RunFileError(f"{run_dir / 'estimates.csv'}: ends at {est['t'][-1]:g} s, "
                            f"truth.csv at {truth['t'][-1]:g} s; was it cut short? Re-run "
                            f"the run that wrote it")
+    warn = [f"{name} missing: {what} left out" for name, what in RENDERED_FILES
+            if mode == "rendered" and not (run_dir / name).exists()]
     return RunData(run_dir, scn, mode, truth, est, cov,
-                   read_json(run_dir / "feature_map.json"), meas, labels, timing)
+                   read_json(run_dir / "feature_map.json"), meas, labels, timing, warn)
 
 
 def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:

@@ -191,6 +191,24 @@ def test_a_cut_short_rendered_run_file_is_named_by_report(rendered_run, tmp_path
     bad(invoke("report", d), *words)
 
 
+@pytest.mark.render
+def test_a_rendered_run_without_its_labels_is_reported_with_a_warning(rendered_run, tmp_path):
+    d = copy_run(rendered_run, tmp_path / "nolabels")
+    (d / "labels.json").unlink()
+    res = invoke("report", d)
+    assert res.exit_code == 0, res.output
+    assert "warning: labels.json missing: the front-end figures" in res.output
+    assert "front_end" not in json.loads((d / "metrics.json").read_text())
+
+
+@pytest.mark.render
+def test_report_on_a_render_alone_says_how_to_estimate_from_it(rendered_run, tmp_path):
+    d = copy_run(rendered_run, tmp_path / "render_only")
+    for name in ("estimates.csv", "covariances.npz", "feature_map.json"):
+        (d / name).unlink()
+    bad(invoke("report", d), "missing estimates.csv", "it holds a render",
+        f"--config {d / 'scenario.toml'} --out {d}")
+
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
     other = copy_run(synthetic_run, tmp_path / "other")
     assert invoke("report", other).exit_code == 0
