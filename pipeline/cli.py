@@ -150,8 +150,12 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
-    from pipeline.run import run_scenario
+    from pipeline.run import resolve, run_scenario, scenario_difference
     log = (lambda s: None) if quiet else _log
+    if (out / "estimates.csv").is_file():        # a finished run is replaced: say what differs
+        diff = scenario_difference(out, resolve(scn, mode, str(config)))
+        if diff is not None:
+            log(f"{out}: replacing the run there, of another scenario ({diff})")
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
                           source=str(config), log=log)
     log(f"done in {timing['wall_s']:.1f} s")

@@ -20,8 +20,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
-                               dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+                                   dir=path.parent)
+    except OSError as exc:                 # e.g. a read-only directory: name the file meant
+        exc.filename, exc.filename2 = str(path), None
+        raise
     os.close(fd)
     tmp = Path(tmp)
     umask = os.umask(0)
@@ -32,7 +36,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        if exc.filename is not None and Path(exc.filename) == tmp:
+        if exc.filename is None or Path(exc.filename) == tmp:   # a full disk names none
             exc.filename, exc.filename2 = str(path), None       # the file the user knows
         raise
     except BaseException:

@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
-from pipeline.run import check_group_dir, same_scenario  # noqa: E402
+from pipeline.run import check_group_dir, scenario_difference  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
@@ -133,9 +133,10 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         done = all((run_dir / n).exists() for n in ("scenario.toml", "truth.csv", "estimates.csv",
                                                     "covariances.npz", "feature_map.json"))
         seed_scn = scn.with_overrides(**{"run.seed": seed})
-        if resume and done and not same_scenario(run_dir, seed_scn):
-            raise ValueError(f"{run_dir}: holds a run of another scenario; choose another "
-                             f"--out or remove that directory")
+        diff = scenario_difference(run_dir, seed_scn) if resume and done else None
+        if diff is not None:
+            raise ValueError(f"{run_dir}: holds a run of another scenario ({diff}); choose "
+                             f"another --out or remove that directory")
         loaded = None
         if resume and done:
             try:

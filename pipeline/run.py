@@ -41,20 +41,39 @@ NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
                  "run.duration_s")
 
 
-def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta",)) -> bool:
-    """Whether run_dir/scenario.toml is this scenario, the sections or "section.key" keys
-    ``ignore`` (default: the [meta] block) aside."""
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def scenario_difference(run_dir: Path, scn: Scenario,
+                        ignore: tuple[str, ...] = ("meta",)) -> str | None:
+    """None when run_dir/scenario.toml is this scenario, the sections or "section.key" keys
+    ``ignore`` (default: the [meta] block) aside; else what differs, for a message: the
+    first key that does, as "key = old there, new here" (and how many more)."""
     try:
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
-        return False
-    a, b = old.model_dump(), scn.model_dump()
-    for name in ignore:
-        if "." in name:
-            section, key = name.split(".", 1)
-            a[section].pop(key, None)
-            b[section].pop(key, None)
-    return all(a[k] == b[k] for k in a if k not in ignore)
+        return "its scenario.toml does not read"
+    a, b = _flat(old.model_dump()), _flat(scn.model_dump())
+
+    def kept(key: str) -> bool:
+        return not any(key == n or key.startswith(n + ".") for n in ignore)
+    diff = [k for k in sorted(set(a) | set(b)) if kept(k) and a.get(k) != b.get(k)]
+    if not diff:
+        return None
+    more = f", and {len(diff) - 1} more key{'s' * (len(diff) > 2)}" if len(diff) > 1 else ""
+    return f"{diff[0]} = {a.get(diff[0])!r} there, {b.get(diff[0])!r} here{more}"
+
+
+def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta",)) -> bool:
+    """Whether run_dir/scenario.toml is this scenario (:func:`scenario_difference`)."""
+    return scenario_difference(run_dir, scn, ignore) is None
 
 
 def check_resumable(scn: Scenario, run_dir: Path) -> None:
@@ -67,9 +86,10 @@ def check_resumable(scn: Scenario, run_dir: Path) -> None:
     """
     if not (run_dir / "images").is_dir() or not (run_dir / "scenario.toml").is_file():
         return
-    if not same_scenario(run_dir, scn, ignore=NOT_IN_IMAGES):
-        raise ScenarioError(f"{run_dir}: holds images of another scenario (see its "
-                            f"scenario.toml); choose another --out or remove that directory")
+    diff = scenario_difference(run_dir, scn, ignore=NOT_IN_IMAGES)
+    if diff is not None:
+        raise ScenarioError(f"{run_dir}: holds images of another scenario ({diff}); choose "
+                            f"another --out or remove that directory")
 
 
 # what a run derives from its measurements: a run into an existing run directory removes

@@ -355,3 +355,28 @@ def test_sigterm_is_exit_code_143_and_says_the_command_resumes(tmp_path, monkeyp
         signal.signal(signal.SIGTERM, old)
     assert res.exit_code == 143 and "terminated; the same command resumes" in res.output
     assert "Traceback" not in res.output
+
+
+def test_a_read_only_directory_or_a_full_disk_names_the_file_meant(tmp_path, monkeypatch):
+    import errno
+    import pathlib
+
+    import pipeline.io as io
+
+    def read_only(*a, dir=None, **k):          # mkstemp names its own temporary
+        raise OSError(errno.EROFS, "Read-only file system", f"{dir}/.scenario.toml.x.tmp")
+
+    monkeypatch.setattr(io.tempfile, "mkstemp", read_only)
+    bad(invoke("run", *SHORT, "-q", "--out", tmp_path / "ro"),
+        f"{tmp_path / 'ro' / 'scenario.toml'}: Read-only file system")
+    monkeypatch.undo()
+
+    def full(self, *a, **k):                   # a write to a full disk names no file
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pathlib.Path, "write_text", full)
+    res = invoke("run", *SHORT, "-q", "--out", tmp_path / "full")
+    monkeypatch.undo()
+    assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+    assert f"{tmp_path / 'full' / 'scenario.toml'}: No space left on device" in res.output
+    assert not list((tmp_path / "full").glob(".*tmp*"))       # no temporary left behind

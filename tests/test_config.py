@@ -135,6 +135,7 @@ def test_rendered_dir_of_another_scenario_is_not_resumed(paper, tmp_path):
     (tmp_path / "images").mkdir()
     res = CliRunner().invoke(main, ["render", "--seed", "2", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "another scenario" in res.output, res.output
+    assert "run.seed = 1 there, 2 here" in res.output        # names what differs
 
 
 @pytest.mark.parametrize("shard, msg", [("2", "expected K/N"), ("a/b", "expected K/N"),
