@@ -40,7 +40,6 @@ import json
 import os
 import time
 import tomllib
-import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -210,7 +209,9 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
         return {"status": "done", "wall_s": time.perf_counter() - t0, "error": ""}
     except Exception as exc:                       # recorded; the batch goes on
         (run_dir / "metrics.json").unlink(missing_ok=True)
-        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        # a user error is its message (it names the key or file); anything else its class
+        last = (str(exc) if isinstance(exc, (ScenarioError, RunFileError))
+                else f"{type(exc).__name__}: {exc}")
         return {"status": "failed", "wall_s": time.perf_counter() - t0, "error": last}
 
 

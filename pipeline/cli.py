@@ -111,6 +111,21 @@ def _log(msg: str) -> None:
     click.echo(f"satpose: {msg}", err=True)
 
 
+def _check_windows(scn: Scenario, log) -> None:
+    """Say so when the run ends before an evaluation window starts (its figures will be
+    empty in the report): the windows are the paper's 20 s / 50-300 s / 200-250 s unless
+    the scenario sets them (evaluation.*)."""
+    ev, T = scn.evaluation, scn.run.duration_s
+    late = [f"{key} from {start:g} s" for key, start in (
+        ("evaluation.convergence_s", ev.convergence_s),
+        ("evaluation.rotation_window_s", ev.rotation_window_s[0]),
+        ("evaluation.inertia_window_s", ev.inertia_window_s[0])) if start >= T]
+    if late:
+        log(f"run.duration_s = {T:g} s ends before {', '.join(late)}: those figures will be "
+            f"empty; set the windows with --set (e.g. "
+            f"evaluation.rotation_window_s=[{T / 2:g},{T:g}])")
+
+
 config_opt = click.option("--config", "config", type=click.Path(path_type=Path),
                           default=PAPER_SCENARIO, show_default=True,
                           help="scenario TOML file")
@@ -147,6 +162,7 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
+    _check_windows(scn, (lambda s: None) if quiet else _log)
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
@@ -293,6 +309,8 @@ def bench(config, resolution, spp, out):
     the render with the other pixel sampler."""
     from pipeline.bench import run_bench
     from pipeline.llvm_check import require_llvm
+    if out is not None and out.parent.is_dir() and not os.access(out.parent, os.W_OK):
+        raise InputError(f"--out {out}: {out.parent} is not writable; choose another --out")
     if out is not None and not out.parent.is_dir():       # before minutes of measuring
         raise InputError(f"--out {out}: {out.parent} is not a directory; create it or "
                          f"choose another FILE")
@@ -340,6 +358,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
+    _check_windows(scn, (lambda s: None) if quiet else _log)
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
     log = (lambda s: None) if quiet else _log
 

@@ -85,7 +85,7 @@ def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
     monkeypatch.undo()
     by = {r["case"]: r for r in rows}
     assert by["case-000"]["status"] == by["case-001"]["status"] == "done"
-    assert by["noisy"]["status"] == "failed" and "disk full" in by["noisy"]["error"]
+    assert by["noisy"]["status"] == "failed" and by["noisy"]["error"] == "RuntimeError: disk full"
     assert not (out / "noisy" / "metrics.json").exists()
     # the summary carries each case's own metrics
     m = json.loads((out / "case-001" / "metrics.json").read_text())

@@ -380,3 +380,15 @@ def test_a_read_only_directory_or_a_full_disk_names_the_file_meant(tmp_path, mon
     assert res.exit_code == 1 and "Traceback" not in res.output, res.output
     assert f"{tmp_path / 'full' / 'scenario.toml'}: No space left on device" in res.output
     assert not list((tmp_path / "full").glob(".*tmp*"))       # no temporary left behind
+
+
+def test_a_run_that_ends_before_the_evaluation_windows_says_so(tmp_path):
+    res = invoke("run", *SHORT, "--no-report", "--out", tmp_path / "short")
+    assert res.exit_code == 0, res.output
+    assert ("run.duration_s = 0.3 s ends before evaluation.convergence_s from 20 s, "
+            "evaluation.rotation_window_s from 50 s, evaluation.inertia_window_s from 200 s"
+            in res.output)
+    res = invoke("run", "--duration", "1", "--set", "evaluation.convergence_s=0.5",
+                 "--set", "evaluation.rotation_window_s=[0.5,1]", "--set",
+                 "evaluation.inertia_window_s=[0.5,1]", "--no-report", "--out", tmp_path / "ok")
+    assert res.exit_code == 0 and "ends before" not in res.output, res.output
