@@ -174,7 +174,7 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
             log(f"{out}: replacing the run there, of another scenario ({diff})")
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
                           source=str(config), log=log)
-    log(f"done in {timing['wall_s']:.1f} s")
+    log(f"done in {timing['wall_s'] + timing.get('report_s', 0.0):.1f} s")
     click.echo(str(out / "report.md") if not no_report else str(out))
 
 
@@ -331,7 +331,9 @@ def bench(config, resolution, spp, out):
                    "--set of that key gives)")
 @duration_opt
 @set_opt
-@out_opt
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              metavar="DIR", help="Monte Carlo directory: a run directory per seed under it "
+                                  "(default outputs/<config name>_montecarlo)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar or NEES lines")
 @_user_errors
 def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet):

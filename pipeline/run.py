@@ -249,7 +249,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     if report:
         from pipeline.report import build_report
         log("report: metrics, figures")
+        t0 = time.perf_counter()
         build_report(run_dir)
-    timing["wall_s"] = time.perf_counter() - t_start
-    write_json(run_dir / "timing.json", timing)
+        # wall_s stays the run's, as metrics.json (written by the report) gives it
+        timing["report_s"] = time.perf_counter() - t0
+        write_json(run_dir / "timing.json", timing)
     return timing

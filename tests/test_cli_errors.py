@@ -392,3 +392,9 @@ def test_a_run_that_ends_before_the_evaluation_windows_says_so(tmp_path):
                  "--set", "evaluation.rotation_window_s=[0.5,1]", "--set",
                  "evaluation.inertia_window_s=[0.5,1]", "--no-report", "--out", tmp_path / "ok")
     assert res.exit_code == 0 and "ends before" not in res.output, res.output
+
+
+def test_metrics_and_timing_give_one_wall_time_and_the_report_its_own(synthetic_run):
+    t = json.loads((synthetic_run / "timing.json").read_text())
+    m = json.loads((synthetic_run / "metrics.json").read_text())["timing"]
+    assert m["wall_s"] == t["wall_s"] and t["report_s"] > 0
