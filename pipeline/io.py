@@ -84,6 +84,26 @@ def _unreadable(path: Path, why: str) -> RunFileError:
                         f"the command that wrote it")
 
 
+def _first_bad_line(path: Path, n_cols: int) -> str | None:
+    """Where a CSV that numpy cannot read goes wrong, as "line N[, column C]: what" with
+    lines counted from 1 as an editor does (numpy's own rows count from 0 or 1 by kind)."""
+    with open(path, encoding="utf-8") as fh:
+        next(fh, None)
+        for i, line in enumerate(fh, start=2):
+            if not line.strip():
+                continue
+            fields = line.strip().split(",")
+            if len(fields) != n_cols:
+                n = len(fields)
+                return f"line {i}: {n} column{'s' * (n != 1)} under a header of {n_cols}"
+            for j, x in enumerate(fields, start=1):
+                try:
+                    float(x)
+                except ValueError:
+                    return f"line {i}, column {j}: {x.strip()!r} is not a number"
+    return None
+
+
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
     """Column name -> (N,) array of a CSV written by :func:`write_csv`.  Raises
     RunFileError naming the file when it is not such a CSV."""
@@ -100,7 +120,8 @@ def read_csv(path: str | Path) -> dict[str, np.ndarray]:
         data = (np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2) if has_rows
                 else np.zeros((0, len(header))))      # a header only: no rows (no warning)
     except ValueError as exc:
-        raise _unreadable(path, str(exc).split(";")[0]) from None   # numpy's advice aside
+        why = _first_bad_line(path, len(header)) or str(exc).split(";")[0]
+        raise _unreadable(path, why) from None
     if data.shape[1] != len(header):
         raise _unreadable(path, f"{data.shape[1]} columns under a header of {len(header)}")
     return {name: data[:, k] for k, name in enumerate(header)}

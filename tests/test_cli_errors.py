@@ -223,6 +223,13 @@ def test_a_csv_whose_rows_miss_a_column_is_named(tmp_path):
         read_csv(p)
     p.write_text("t\n0.5\n")                   # one column, one row: a table of one
     assert read_csv(p)["t"].tolist() == [0.5]
+    # the line as an editor counts it, whichever way the row is bad
+    p.write_text("t,a\n0,1\n1,2\n2,3\n3,x\n")
+    with pytest.raises(RunFileError, match="line 5, column 2: 'x' is not a number"):
+        read_csv(p)
+    p.write_text("t,a\n0,1\n1,2\n2\n3,4\n")
+    with pytest.raises(RunFileError, match="line 4: 1 column under a header of 2"):
+        read_csv(p)
 
 
 def test_a_corrupt_image_is_named_with_the_fix(tmp_path):
