@@ -265,7 +265,6 @@ def load_labels(path: str | Path) -> Labels:
 
 # what a rendered run's evaluation takes from each of its other files, when there
 RENDERED_FILES = (
-    ("measurements.csv", "the front-end figures and the mass-centre prior's check are"),
     ("labels.json", "the front-end figures (pixel error, match and false-match rates, "
                     "lighting) are"),
     ("glints.npz", "the glint figures are"),
@@ -288,6 +287,10 @@ def load_run(run_dir: str | Path) -> RunData:
     mode = getattr(meta, "mode", None)
     if mode not in ("synthetic", "rendered"):
         mode = "rendered" if labels_path.exists() else "synthetic"
+    if mode == "rendered" and not (run_dir / "measurements.csv").exists():
+        raise RunFileError(f"{run_dir}: missing measurements.csv, from which a rendered run's "
+                           f"evaluation takes the filters' frame (the tracks' body points); "
+                           f"`satpose run --mode rendered --out {run_dir}` writes it again")
     cov = read_npz(run_dir / "covariances.npz") if (run_dir / "covariances.npz").exists() else None
     meas = read_csv(run_dir / "measurements.csv") if (run_dir / "measurements.csv").exists() else None
     timing = read_json(run_dir / "timing.json") if (run_dir / "timing.json").exists() else None

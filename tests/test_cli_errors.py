@@ -405,3 +405,12 @@ def test_metrics_and_timing_give_one_wall_time_and_the_report_its_own(synthetic_
     t = json.loads((synthetic_run / "timing.json").read_text())
     m = json.loads((synthetic_run / "metrics.json").read_text())["timing"]
     assert m["wall_s"] == t["wall_s"] and t["report_s"] > 0
+
+
+@pytest.mark.render
+def test_a_rendered_run_without_its_measurements_is_refused_with_the_fix(rendered_run,
+                                                                          tmp_path):
+    d = copy_run(rendered_run, tmp_path / "nomeas")
+    (d / "measurements.csv").unlink()
+    bad(invoke("report", d), "missing measurements.csv",
+        f"satpose run --mode rendered --out {d}")
