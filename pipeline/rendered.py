@@ -65,6 +65,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     finally:
         frames.close()
         bar.close()
+    log(f"render: {len(rendered)} pairs rendered, {len(records) - len(rendered)} resumed from "
+        f"the images on disk")
     log(f"front end: {np.mean([len(r.frame.ids) for r in records]):.1f} points per frame")
     if front_end is not None and glints:
         write_glints(run_dir / "glints.npz", glints, front_end.cfg.win(GLINT_CELL_PX,
