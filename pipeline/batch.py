@@ -286,10 +286,11 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     """Run every case of ``sweep`` not already done into ``out_dir``; returns the summary
     rows (also written to summary.csv / summary.md after every finished case).  ``out_dir``
     must be new, empty or an earlier batch's (:func:`pipeline.run.check_group_dir`: its
-    summary files, and run directories of these or earlier cases)."""
+    summary files, run directories of these or earlier cases, the sweep file itself)."""
     out_dir = Path(out_dir)
     names = {c.name for c in sweep.cases}
-    check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or (
+    own = Path(sweep.path).resolve()              # a sweep file kept beside its results
+    check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
         p.is_dir() and (p.name in names or (p / "scenario.toml").is_file())))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text(out_dir / "cases.csv", _csv([{"case": c.name,

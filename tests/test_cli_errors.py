@@ -277,6 +277,11 @@ def test_montecarlo_and_batch_refuse_a_run_directory_and_a_foreign_one(synthetic
     bad(invoke("montecarlo", "--seeds", "1", *SHORT, "--out", f), "important.txt")
     bad(invoke("batch", sweep, "--out", f), "important.txt")
     assert [p.name for p in f.iterdir()] == ["important.txt"]
+    own = tmp_path / "own"                     # a sweep kept beside its results is no stranger
+    own.mkdir()
+    (own / "sw.toml").write_text(sweep.read_text())
+    res = invoke("batch", own / "sw.toml", "-q", "--out", own)
+    assert res.exit_code == 0 and (own / "summary.md").is_file(), res.output
 
 
 def test_montecarlo_reports_a_failed_seed_with_exit_code_1(tmp_path, monkeypatch):
