@@ -325,8 +325,9 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     else:
         import multiprocessing as mp
         ctx = mp.get_context("spawn")            # no forked drjit / OpenCV thread pools
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(threads, rendered)) as pool:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                   initargs=(threads, rendered))
+        try:
             futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name): c
                        for c in todo}
             for fut in as_completed(futures):
@@ -334,4 +335,12 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
                 status[case.name] = fut.result()
                 rows = write_summary(sweep, out_dir, status)
                 on_case(case.name, status[case.name])
+        except BaseException:
+            # Ctrl-C or SIGTERM: stop now rather than run the queued cases to the end (a
+            # rerun resumes: every finished case has its metrics.json)
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     return rows

@@ -13,6 +13,7 @@ import functools
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
@@ -111,19 +112,22 @@ def _log(msg: str) -> None:
     click.echo(f"satpose: {msg}", err=True)
 
 
-def _check_windows(scn: Scenario, log) -> None:
+def _check_windows(scn: Scenario, log, inertia: bool = True) -> None:
     """Say so when the run ends before an evaluation window starts (its figures will be
-    empty in the report): the windows are the paper's 20 s / 50-300 s / 200-250 s unless
-    the scenario sets them (evaluation.*)."""
+    empty): the windows are the paper's 20 s / 50-300 s / 200-250 s unless the scenario
+    sets them (evaluation.*); ``inertia``: the inertia window counts (not in montecarlo)."""
     ev, T = scn.evaluation, scn.run.duration_s
-    late = [f"{key} from {start:g} s" for key, start in (
-        ("evaluation.convergence_s", ev.convergence_s),
-        ("evaluation.rotation_window_s", ev.rotation_window_s[0]),
-        ("evaluation.inertia_window_s", ev.inertia_window_s[0])) if start >= T]
+    windows = [("evaluation.convergence_s", ev.convergence_s),
+               ("evaluation.rotation_window_s", ev.rotation_window_s[0])]
+    if inertia:
+        windows.append(("evaluation.inertia_window_s", ev.inertia_window_s[0]))
+    late = [(key, start) for key, start in windows if start >= T]
     if late:
-        log(f"run.duration_s = {T:g} s ends before {', '.join(late)}: those figures will be "
-            f"empty; set the windows with --set (e.g. "
-            f"evaluation.rotation_window_s=[{T / 2:g},{T:g}])")
+        fix = ", ".join(f"{key}={T / 2:g}" if key.endswith("convergence_s")
+                        else f"{key}=[{T / 2:g},{T:g}]" for key, _ in late)
+        log(f"run.duration_s = {T:g} s ends before "
+            f"{', '.join(f'{key} from {start:g} s' for key, start in late)}: those figures "
+            f"will be empty; set the windows with --set, e.g. {fix}")
 
 
 config_opt = click.option("--config", "config", type=click.Path(path_type=Path),
@@ -144,7 +148,8 @@ out_opt = click.option("--out", type=click.Path(path_type=Path, file_okay=False)
 def main():
     """satpose: stereo relative pose, mass-centre and inertia estimation of a tumbling
     non-cooperative satellite (Yu et al. 2014), with rendered images in the loop."""
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    if threading.current_thread() is threading.main_thread():   # (not when embedded)
+        signal.signal(signal.SIGTERM, _on_sigterm)
 
 
 @main.command()
@@ -166,12 +171,8 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
-    from pipeline.run import resolve, run_scenario, scenario_difference
+    from pipeline.run import run_scenario
     log = (lambda s: None) if quiet else _log
-    if (out / "estimates.csv").is_file():        # a finished run is replaced: say what differs
-        diff = scenario_difference(out, resolve(scn, mode, str(config)))
-        if diff is not None:
-            log(f"{out}: replacing the run there, of another scenario ({diff})")
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
                           source=str(config), log=log)
     log(f"done in {timing['wall_s'] + timing.get('report_s', 0.0):.1f} s")
@@ -213,7 +214,8 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
     if threads is not None:
         import drjit as dr
         dr.set_thread_count(threads)
-        cores = os.cpu_count() or 1
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
         if threads > cores:
             _log(f"--threads {threads} is more than this machine's {cores} cores: the "
                  f"threads contend and the render slows (keep shards x threads <= cores)")
@@ -360,7 +362,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
-    _check_windows(scn, (lambda s: None) if quiet else _log)
+    _check_windows(scn, (lambda s: None) if quiet else _log, inertia=False)
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
     log = (lambda s: None) if quiet else _log
 

@@ -87,9 +87,11 @@ def _unreadable(path: Path, why: str) -> RunFileError:
 def _first_bad_line(path: Path, n_cols: int) -> str | None:
     """Where a CSV that numpy cannot read goes wrong, as "line N[, column C]: what" with
     lines counted from 1 as an editor does (numpy's own rows count from 0 or 1 by kind)."""
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding="utf-8", errors="replace") as fh:
         next(fh, None)
         for i, line in enumerate(fh, start=2):
+            if "\ufffd" in line:
+                return f"line {i}: not UTF-8 text"
             if not line.strip():
                 continue
             fields = line.strip().split(",")

@@ -38,13 +38,13 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
-from pipeline.run import check_group_dir, scenario_difference  # noqa: E402
+from pipeline.run import UNREADABLE, check_group_dir, scenario_difference  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
 NIS_DOF = 3
 OUTPUTS = ("consistency.json", "consistency.png", "consistency.md")
-SEED_DIR = re.compile(r"seed_\d{6}")
+SEED_DIR = re.compile(r"seed_\d{6,}")             # f"seed_{seed:06d}"
 # (name, first, last + 1) of each filter's error state: KF [ρ, ρ̇, b]; EKF/UKF [δθ, δω, δI]
 BLOCKS = {"kf": (("position", 0, 3), ("velocity", 3, 6), ("mass_centre", 6, 9)),
           "rot": (("attitude", 0, 3), ("rate", 3, 6), ("inertia", 6, 11))}
@@ -134,6 +134,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
                                                     "covariances.npz", "feature_map.json"))
         seed_scn = scn.with_overrides(**{"run.seed": seed})
         diff = scenario_difference(run_dir, seed_scn) if resume and done else None
+        if diff == UNREADABLE:
+            raise ValueError(f"{run_dir}: {diff}; remove that directory and the same command "
+                             f"runs seed {seed} again")
         if diff is not None:
             raise ValueError(f"{run_dir}: holds a run of another scenario ({diff}); choose "
                              f"another --out or remove that directory")
@@ -146,12 +149,12 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         if loaded is None:
             try:
                 run_fn(seed_scn, run_dir)
-                loaded = run_series(run_dir)
             except Exception as exc:       # a diverged filter is a result, not a crash
                 failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
                 if on_seed is not None:
                     on_seed(seed)
                 continue
+            loaded = run_series(run_dir)
         if on_seed is not None:
             on_seed(seed)
         run, s, _ = loaded

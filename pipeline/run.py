@@ -41,6 +41,9 @@ NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
                  "run.duration_s")
 
 
+UNREADABLE = "its scenario.toml does not read (cut short or edited?)"
+
+
 def _flat(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -59,7 +62,7 @@ def scenario_difference(run_dir: Path, scn: Scenario,
     try:
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
-        return "its scenario.toml does not read"
+        return UNREADABLE
     a, b = _flat(old.model_dump()), _flat(scn.model_dump())
 
     def kept(key: str) -> bool:
@@ -87,6 +90,9 @@ def check_resumable(scn: Scenario, run_dir: Path) -> None:
     if not (run_dir / "images").is_dir() or not (run_dir / "scenario.toml").is_file():
         return
     diff = scenario_difference(run_dir, scn, ignore=NOT_IN_IMAGES)
+    if diff == UNREADABLE:
+        raise ScenarioError(f"{run_dir}: holds images, but {diff}; remove that directory "
+                            f"(or put its scenario.toml back) and run again")
     if diff is not None:
         raise ScenarioError(f"{run_dir}: holds images of another scenario ({diff}); choose "
                             f"another --out or remove that directory")
@@ -148,8 +154,8 @@ def check_group_dir(out_dir: Path, what: str, ours: Callable[[Path], bool]) -> N
         raise ScenarioError(f"{out_dir}: holds one run (its scenario.toml); a {what} writes a "
                             f"run directory per {'seed' if what == 'Monte Carlo' else 'case'} "
                             f"under its --out; choose a new or empty --out")
-    foreign = sorted(p.name for p in out_dir.iterdir()
-                     if not ours(p) and not (p.name.startswith(".") and ".tmp" in p.name))
+    foreign = sorted(p.name for p in out_dir.iterdir()          # hidden: .DS_Store, .nfs*,
+                     if not ours(p) and not p.name.startswith("."))  # temporaries in flight
     if foreign:
         more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
         raise ScenarioError(f"{out_dir}: holds {foreign[0]!r}{more}, which a {what} does not "
@@ -210,7 +216,11 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     from pipeline.estimation import refuse_drawn_outside_synthetic
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     check_resumable(scn, run_dir)
+    diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
+            else None)
     prepare_run_dir(run_dir)
+    if diff is not None:                 # a finished run is replaced: say what differs
+        log(f"{run_dir}: replacing the run there, of another scenario ({diff})")
     run_dir.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, run_dir)
     rng = np.random.default_rng(scn.run.seed)

@@ -209,11 +209,13 @@ def test_report_on_a_render_alone_says_how_to_estimate_from_it(rendered_run, tmp
     bad(invoke("report", d), "missing estimates.csv", "it holds a render",
         f"--config {d / 'scenario.toml'} --out {d}")
 
+
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
     other = copy_run(synthetic_run, tmp_path / "other")
     assert invoke("report", other).exit_code == 0
     _cut(other / "metrics.json", 1)
     bad(invoke("report", synthetic_run, "--compare-to", other), "metrics.json", "not JSON")
+
 
 def test_a_csv_whose_rows_miss_a_column_is_named(tmp_path):
     from pipeline.io import RunFileError, read_csv
@@ -229,6 +231,9 @@ def test_a_csv_whose_rows_miss_a_column_is_named(tmp_path):
         read_csv(p)
     p.write_text("t,a\n0,1\n1,2\n2\n3,4\n")
     with pytest.raises(RunFileError, match="line 4: 1 column under a header of 2"):
+        read_csv(p)
+    p.write_bytes(b"t,a\n" + b"0,1\n" * 5000 + b"1,\xff\n")   # past numpy's first block
+    with pytest.raises(RunFileError, match="line 5002: not UTF-8 text"):
         read_csv(p)
 
 
@@ -419,3 +424,26 @@ def test_a_rendered_run_without_its_measurements_is_refused_with_the_fix(rendere
     (d / "measurements.csv").unlink()
     bad(invoke("report", d), "missing measurements.csv",
         f"satpose run --mode rendered --out {d}")
+
+
+def test_a_group_directory_keeps_long_seed_names_hidden_files_and_names_a_bad_scenario(
+        tmp_path):
+    from pipeline.montecarlo import SEED_DIR
+    from pipeline.run import UNREADABLE, check_group_dir, scenario_difference
+    from scenes.config import PAPER_SCENARIO, load_scenario
+    d = tmp_path / "mc"
+    (d / "seed_1000000").mkdir(parents=True)              # f"seed_{seed:06d}" past 6 digits
+    (d / ".DS_Store").write_text("")                      # a file browser's, no stranger
+    check_group_dir(d, "Monte Carlo", lambda p: p.is_dir() and SEED_DIR.fullmatch(p.name))
+    (d / "seed_1000000" / "scenario.toml").write_text("[run")
+    assert scenario_difference(d / "seed_1000000", load_scenario(PAPER_SCENARIO)) == UNREADABLE
+
+
+def test_a_run_replacing_another_scenarios_run_says_what_differs(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "again")
+    res = invoke("run", *SHORT, "--seed", "9", "--no-report", "--out", d)
+    assert res.exit_code == 0, res.output
+    assert f"{d}: replacing the run there, of another scenario (run.seed = 2014 there, 9 here)" \
+        in res.output
+    res = invoke("run", *SHORT, "--seed", "9", "--no-report", "--out", d)   # the same: silent
+    assert res.exit_code == 0 and "replacing" not in res.output, res.output
