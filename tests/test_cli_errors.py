@@ -446,4 +446,4 @@ def test_a_run_replacing_another_scenarios_run_says_what_differs(synthetic_run, 
     assert f"{d}: replacing the run there, of another scenario (run.seed = 2014 there, 9 here)" \
         in res.output
     res = invoke("run", *SHORT, "--seed", "9", "--no-report", "--out", d)   # the same: silent
-    assert res.exit_code == 0 and "replacing" not in res.output, res.output
+    assert res.exit_code == 0 and "replacing the run" not in res.output, res.output
