@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
-from pipeline.run import UNREADABLE, check_group_dir, scenario_difference  # noqa: E402
+from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
@@ -133,13 +133,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         done = all((run_dir / n).exists() for n in ("scenario.toml", "truth.csv", "estimates.csv",
                                                     "covariances.npz", "feature_map.json"))
         seed_scn = scn.with_overrides(**{"run.seed": seed})
-        diff = scenario_difference(run_dir, seed_scn) if resume and done else None
-        if diff == UNREADABLE:
-            raise ValueError(f"{run_dir}: {diff}; remove that directory and the same command "
-                             f"runs seed {seed} again")
-        if diff is not None:
-            raise ValueError(f"{run_dir}: holds a run of another scenario ({diff}); choose "
-                             f"another --out or remove that directory")
+        if resume and done:
+            check_same_scenario(run_dir, seed_scn, "a run",
+                                f"the same command runs seed {seed} again", error=ValueError)
         loaded = None
         if resume and done:
             try:

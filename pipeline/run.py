@@ -89,13 +89,21 @@ def check_resumable(scn: Scenario, run_dir: Path) -> None:
     """
     if not (run_dir / "images").is_dir() or not (run_dir / "scenario.toml").is_file():
         return
-    diff = scenario_difference(run_dir, scn, ignore=NOT_IN_IMAGES)
+    check_same_scenario(run_dir, scn, "images", "run again", ignore=NOT_IN_IMAGES)
+
+
+def check_same_scenario(run_dir: Path, scn: Scenario, holds: str, rerun: str,
+                        ignore: tuple[str, ...] = ("meta",),
+                        error: type[Exception] = ScenarioError) -> None:
+    """Raise ``error`` naming run_dir when its scenario.toml does not read, or is another
+    scenario than ``scn`` (:func:`scenario_difference`, naming the key).  ``holds``: what
+    run_dir holds ("images", "a run"); ``rerun``: what follows its removal."""
+    diff = scenario_difference(run_dir, scn, ignore)
     if diff == UNREADABLE:
-        raise ScenarioError(f"{run_dir}: holds images, but {diff}; remove that directory "
-                            f"(or put its scenario.toml back) and run again")
+        raise error(f"{run_dir}: holds {holds}, but {diff}; remove that directory and {rerun}")
     if diff is not None:
-        raise ScenarioError(f"{run_dir}: holds images of another scenario ({diff}); choose "
-                            f"another --out or remove that directory")
+        raise error(f"{run_dir}: holds {holds} of another scenario ({diff}); choose another "
+                    f"--out or remove that directory")
 
 
 # what a run derives from its measurements: a run into an existing run directory removes
