@@ -166,20 +166,20 @@ def load_sweep(path: str | Path) -> Sweep:
 BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 
 
-def _done(case: Case, mode: str, run_dir: Path) -> bool:
-    """Whether run_dir holds this case's finished run: its metrics.json, the same scenario,
-    and the metrics.json and timing.json read (one cut short or edited: the case runs
-    again)."""
+def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
+    """This case's finished run in run_dir as a done status (with the wall time of the run
+    that did it), or None: no metrics.json, another scenario, or a metrics.json or
+    timing.json that does not read (cut short or edited: the case runs again)."""
     if not ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode))):
-        return False
+        return None
+    tpath = run_dir / "timing.json"
     try:
-        for name in ("metrics.json", "timing.json"):
-            if (run_dir / name).is_file():
-                read_json(run_dir / name)
+        read_json(run_dir / "metrics.json")
+        wall = read_json(tpath).get("wall_s") if tpath.is_file() else None
     except RunFileError:
-        return False
-    return True
+        return None
+    return {"status": "done", "wall_s": wall, "error": ""}
 
 
 def _worker_init(threads: int, rendered: bool) -> None:
@@ -300,10 +300,9 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     todo = []
     for case in sweep.cases:
         run_dir = out_dir / case.name
-        if _done(case, sweep.mode, run_dir):
-            tpath = run_dir / "timing.json"         # the wall time of the run that did it
-            wall = read_json(tpath).get("wall_s") if tpath.is_file() else None
-            status[case.name] = {"status": "done", "wall_s": wall, "error": ""}
+        done = _finished(case, sweep.mode, run_dir)
+        if done is not None:
+            status[case.name] = done
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:
             if (run_dir / "images").is_dir():

@@ -133,15 +133,14 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         done = all((run_dir / n).exists() for n in ("scenario.toml", "truth.csv", "estimates.csv",
                                                     "covariances.npz", "feature_map.json"))
         seed_scn = scn.with_overrides(**{"run.seed": seed})
+        loaded = None
         if resume and done:
             check_same_scenario(run_dir, seed_scn, "a run",
                                 f"the same command runs seed {seed} again", error=ValueError)
-        loaded = None
-        if resume and done:
             try:
                 loaded = run_series(run_dir)
             except RunFileError:           # a file cut short or edited: run the seed again
-                loaded = None
+                pass
         if loaded is None:
             try:
                 run_fn(seed_scn, run_dir)

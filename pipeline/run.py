@@ -20,7 +20,8 @@ from pipeline.io import write_csv, write_json, write_text
 from pipeline.rig import StereoRig
 from pipeline.synthetic import MEASUREMENT_COLUMNS, FrameRecord, chaser_poses, measure_sequence
 from pipeline.truth import Truth, simulate_truth
-from scenes.config import Scenario, ScenarioError, load_scenario, scenario_to_dict
+from scenes.config import (Scenario, ScenarioError, flatten_overrides, load_scenario,
+                           scenario_to_dict)
 
 Mode = Literal["synthetic", "rendered"]
 
@@ -44,16 +45,6 @@ NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
 UNREADABLE = "its scenario.toml does not read (cut short or edited?)"
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def scenario_difference(run_dir: Path, scn: Scenario,
                         ignore: tuple[str, ...] = ("meta",)) -> str | None:
     """None when run_dir/scenario.toml is this scenario, the sections or "section.key" keys
@@ -63,7 +54,7 @@ def scenario_difference(run_dir: Path, scn: Scenario,
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
         return UNREADABLE
-    a, b = _flat(old.model_dump()), _flat(scn.model_dump())
+    a, b = flatten_overrides(old.model_dump()), flatten_overrides(scn.model_dump())
 
     def kept(key: str) -> bool:
         return not any(key == n or key.startswith(n + ".") for n in ignore)
