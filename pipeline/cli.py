@@ -130,7 +130,17 @@ def _check_windows(scn: Scenario, log, inertia: bool = True) -> None:
             f"will be empty; set the windows with --set, e.g. {fix}")
 
 
-config_opt = click.option("--config", "config", type=click.Path(path_type=Path),
+class _Path(click.Path):
+    """click.Path that refuses an empty value: Path("") is the current directory, so
+    ``--out ""`` (an unset shell variable) would write a run into wherever one stands."""
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and not value.strip():
+            self.fail("is empty; give a path (an unset shell variable?)", param, ctx)
+        return super().convert(value, param, ctx)
+
+
+config_opt = click.option("--config", "config", type=_Path(path_type=Path),
                           default=PAPER_SCENARIO, show_default=True,
                           help="scenario TOML file")
 duration_opt = click.option("--duration", type=click.FloatRange(min=0, min_open=True),
@@ -139,7 +149,7 @@ seed_opt = click.option("--seed", type=int, default=None, metavar="N",
                         help="override run.seed")
 set_opt = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
                        help="override any scenario key (TOML value), repeatable")
-out_opt = click.option("--out", type=click.Path(path_type=Path, file_okay=False),
+out_opt = click.option("--out", type=_Path(path_type=Path, file_okay=False),
                        default=None, metavar="DIR", help="run directory (default under outputs/)")
 
 
@@ -271,8 +281,8 @@ def _check_start(start_s: float, scn: Scenario) -> None:
 
 
 @main.command()
-@click.argument("run_dir", type=click.Path(path_type=Path, file_okay=False))
-@click.option("--compare-to", type=click.Path(path_type=Path, file_okay=False), default=None,
+@click.argument("run_dir", type=_Path(path_type=Path, file_okay=False))
+@click.option("--compare-to", type=_Path(path_type=Path, file_okay=False), default=None,
               help="a sibling run (e.g. synthetic) to set beside this one")
 @_user_errors
 def report(run_dir, compare_to):
@@ -303,7 +313,7 @@ def report(run_dir, compare_to):
               help="render width and height [px] for the render stage")
 @click.option("--spp", type=click.IntRange(min=1), default=16, show_default=True,
               help="samples per pixel of the timed render")
-@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
+@click.option("--out", type=_Path(path_type=Path, dir_okay=False), default=None,
               metavar="FILE", help="also write the figures as JSON")
 @_user_errors
 def bench(config, resolution, spp, out):
@@ -333,7 +343,7 @@ def bench(config, resolution, spp, out):
                    "--set of that key gives)")
 @duration_opt
 @set_opt
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+@click.option("--out", type=_Path(path_type=Path, file_okay=False), default=None,
               metavar="DIR", help="Monte Carlo directory: a run directory per seed under it "
                                   "(default outputs/<config name>_montecarlo)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar or NEES lines")
@@ -388,7 +398,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
             continue
         log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
              f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
-    click.echo(str(out / "consistency.json"))
+    click.echo(str(out / "consistency.md"))
     if res["failed_runs"]:
         f = res["failed_runs"]
         click.echo(f"satpose: {len(f)} of {res['n_requested']} runs failed and are left out "
@@ -398,11 +408,11 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
 
 
 @main.command()
-@click.argument("sweep", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("sweep", type=_Path(path_type=Path, dir_okay=False))
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="cases run at once (worker processes); rendered cases get "
                    "cores // workers drjit threads each")
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+@click.option("--out", type=_Path(path_type=Path, file_okay=False), default=None,
               metavar="DIR", help="batch directory (default outputs/<sweep name>)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_user_errors

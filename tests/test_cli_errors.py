@@ -74,6 +74,17 @@ def test_an_out_path_under_a_file_is_one_error(tmp_path):
     assert (tmp_path / "afile").read_text() == "x"
 
 
+def test_an_empty_path_is_refused_not_taken_for_the_current_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sweep.toml").write_text('config = "x.toml"\n')
+    for args in (("run", *SHORT, "--out", ""), ("render", *SHORT, "--out", ""),
+                 ("montecarlo", "--seeds", "1", *SHORT, "--out", ""),
+                 ("batch", "sweep.toml", "--out", ""), ("report", ""),
+                 ("run", "--config", "", *SHORT), ("bench", "--out", "")):
+        bad(invoke(*args), "is empty")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.toml"]
+
+
 def test_a_non_run_directory_is_refused_untouched(tmp_path):
     d = tmp_path / "mine"
     d.mkdir()
@@ -313,7 +324,7 @@ def test_montecarlo_keeps_the_initial_estimate_a_set_gives(tmp_path):
     res = invoke("montecarlo", "--seeds", "1", *SHORT, "--set",
                  "montecarlo.initial_estimate=paper", "-q", "--out", tmp_path / "mc")
     assert res.exit_code == 0, res.output
-    assert res.output.strip() == str(tmp_path / "mc" / "consistency.json")   # -q: the path
+    assert res.output.strip() == str(tmp_path / "mc" / "consistency.md")   # -q: the path
     got = json.loads((tmp_path / "mc" / "consistency.json").read_text())
     assert got["initial_estimate"] == "paper"
     bad(invoke("montecarlo", "--first-seed", "-1", "--out", tmp_path / "m2"), "--first-seed")
