@@ -63,6 +63,8 @@ RIGID_GATE_CHI2 = float(chi2.ppf(0.999, 3))  # same body point as its track: Mah
 RIGID_ITERATIONS = 5         # re-takes of a track's mean over its rows inside the gate
 SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh … [m]
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
+SLIDE_TOL_PX = 2.0           # a row this far across the view from its track's median body
+                             # point (left image px) is not that point, whatever its σ says
 FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows [s]: the shortest that gives
 FE_MAX_WINDOWS = 12                     # at most this many over the run
 
@@ -460,6 +462,9 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     match_rate: labelled stereo matches / corners visible in both images, over all frames;
     unlabelled_point_rate: rows that are not labelled / all rows — information only: the
       front end legitimately tracks body-fixed points that are no labelled corner;
+    sliding_point_rate: rows more than SLIDE_TOL_PX across the view from their track's
+      median body point (:func:`across_view_offset_px`; no stated covariance enters) / all
+      rows, and across_view_offset_rms_px, the RMS of that offset;
     triangulation_err_rms_mm: RMS of |p_cam − p_true_cam| over the labelled rows
       (``triangulation_nees_mean`` ≈ 3 when the stated covariance is right).
     Label-free (:func:`track_points`, true pose):
@@ -486,6 +491,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     tp = track_points(run)
     false = ~tp.true_row
     off_surface = ~tp.valid_track[tp.track]
+    across = across_view_offset_px(run, tp)
+    slid = across > SLIDE_TOL_PX
     both = labels.vis_left & labels.vis_right
     n_visible = int(both.sum())
     matched = {(int(f), int(c)) for f, c in zip(meas["frame"][good], cl[good])}
@@ -514,7 +521,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     ids = meas["id"].astype(int)
     pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
-    windows = _front_end_windows(run.truth["t"], frames, good, false, n_feat, assoc)
+    windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc)
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
@@ -559,6 +566,10 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
         "n_off_surface": int(off_surface.sum()),
         "n_off_surface_tracks": int((~tp.valid_track).sum()),
         "unlabelled_point_rate": float((~good).mean()) if len(good) else None,
+        "sliding_point_rate": float(slid.mean()) if len(slid) else None,
+        "across_view_offset_rms_px": (float(np.sqrt(np.mean(across ** 2)))
+                                      if len(across) else None),
+        "slide_tol_px": SLIDE_TOL_PX,
         "n_points": int(len(false)),
         "surface_distance_rms_mm": (float(1e3 * np.sqrt(np.mean(tp.surface_dist ** 2)))
                                     if len(false) else None),
@@ -613,7 +624,7 @@ def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
 
 
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
-                       n_feat: np.ndarray, assoc: dict) -> list[dict]:
+                       slid: np.ndarray, n_feat: np.ndarray, assoc: dict) -> list[dict]:
     """The front end's figures per phase of the run (where it loses points or matches):
     windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS."""
     t = np.asarray(t, float)
@@ -636,6 +647,7 @@ def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, fals
                     "points_per_frame": float(rows.sum() / n),
                     "labelled_per_frame": float(g.sum() / n),
                     "false_match_rate": float(false[rows].mean()) if rows.any() else None,
+                    "sliding_point_rate": float(slid[rows].mean()) if rows.any() else None,
                     "pixel_err_rms_px": _pixel_err_rms(assoc, g),
                     "frames_with_fewer_than_3_features": int((np.asarray(n_feat)[k] < 3).sum())})
     return out
@@ -779,6 +791,36 @@ def track_points(run: RunData) -> TrackPoints:
                              mean_body=mean, cov_mean=cov_mean, mean_surface_dist=m_dist,
                              mean_surface_sigma=m_sig, on_surface=on_surface, n_rigid=n_rigid)
     return run.tracks
+
+
+def across_view_offset_px(run: RunData, tp: TrackPoints) -> np.ndarray:
+    """(R,) [px] how far each row lies across the line of sight from its track's point.
+
+    The track's point is the component-wise median of its rows' body points (true pose,
+    :func:`track_points`), robust to a track that steps to a neighbouring junction part
+    of the way.  Both are brought into the left camera with the row's frame's true pose and
+    projected, ``f_px · ‖(x, y)/z − (x̄, ȳ)/z̄‖``: the offset in the image, in which the
+    triangulation's depth error has no part.  No stated covariance enters, so front ends
+    whose covariances differ compare fairly on it (notes §34: at 2048² the stated σ was
+    2.5× wide, so the χ² false-match test passed rows that had slid).  A track of one row
+    has offset 0.
+    """
+    from pipeline.rig import StereoRig
+    meas = run.meas
+    if not len(tp.track):
+        return np.zeros(0)
+    order = np.argsort(tp.track, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(tp.track[order]) != 0])
+    med = np.empty((len(tp.track_ids), 3))
+    for grp in np.split(order, starts[1:]):
+        med[tp.track[grp[0]]] = np.median(tp.p_body[grp], axis=0)
+    frames = meas["frame"].astype(int)
+    R_cb = _R_cam_from_body(run.truth, run.scn)[frames]
+    p_com = np.column_stack([run.truth[f"p_com_cam_{a}_m"] for a in AXES])[frames]
+    q = np.einsum("nij,nj->ni", R_cb, med[tp.track]) + p_com
+    p = np.column_stack([meas[f"{a}_cam"] for a in AXES])
+    f_px = StereoRig.from_config(run.scn.camera, run.scn.render.resolution_px).focal_px
+    return f_px * np.linalg.norm(p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:], axis=1)
 
 
 def frame_as_built(run: RunData, tp: TrackPoints) -> tuple[np.ndarray, np.ndarray]:

@@ -425,6 +425,10 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             ("false-match rate (of points to estimators; not its track's body point, "
              "or track off the surface)", "false_match_rate", "≤ 0.01"),
             ("points on no labelled corner (information)", "unlabelled_point_rate", "—"),
+            ("points off their track's point across the view (covariance-free; information)",
+             "sliding_point_rate", "—"),
+            ("offset across the view from the track's point RMS [px]",
+             "across_view_offset_rms_px", "—"),
             ("triangulation error RMS, labelled corners [mm]", "triangulation_err_rms_mm", "—"),
             ("distance to the true surface RMS, all points [mm]", "surface_distance_rms_mm",
              "—"),
@@ -470,11 +474,13 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
     win = fe.get("windows") or []
     wrows = [[f"{_fmt(w['t0_s'])}–{_fmt(w['t1_s'])}", _fmt(w["points_per_frame"]),
               _fmt(w["labelled_per_frame"]), _fmt(w["false_match_rate"]),
+              _fmt(w.get("sliding_point_rate")),
               _fmt(w["pixel_err_rms_px"]), str(w["frames_with_fewer_than_3_features"])]
              for w in win]
     wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.\n\n"
             + _table(["window [s]", "points / frame", "labelled / frame", "false-match rate",
-                      "pixel error RMS [px]", "frames with < 3"], wrows) if wrows else "")
+                      "off their track", "pixel error RMS [px]", "frames with < 3"], wrows)
+            if wrows else "")
     bk = (fe.get("bookkeeping") or {}).get("counters") or {}
     btext = ("\nFront-end bookkeeping (front_end.json): " + ", ".join(
         f"{k.replace('_', ' ')} {v}" for k, v in bk.items())
@@ -490,7 +496,11 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"its track (χ²(3) 99.9 % gate on its covariance) or its track's mean point lies "
             f"more than {_fmt(fe.get('surface_tol_mm'))} mm and 3σ off the target's surface "
             f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
-            f"{fe.get('n_points', '—')}).\n\n"
+            f"{fe.get('n_points', '—')}).  That test trusts the stated covariance; the "
+            f"points off their track's point are those more than "
+            f"{_fmt(fe.get('slide_tol_px'))} px across the view from the median body point "
+            f"of their track (true pose, no covariance), a check on it: a point off its "
+            f"track that is not called false had a stated covariance too wide to tell.\n\n"
             + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
             + ltab + ktab + wtab + btext + "\n")
 

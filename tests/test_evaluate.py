@@ -588,6 +588,53 @@ def test_track_points_body_fixed_shadow_and_off_surface(tmp_path, small):
                                            & (run.meas["frame"] == WRONG_DEPTH[0]))[0]]
 
 
+def test_across_view_offset_counts_a_slide_not_a_depth_error(tmp_path, small):
+    """The covariance-free check: a row shifted 5 px across the view is off its track's
+    point, the wrong-depth row (3 % too far, along its ray) is not, though the χ² test
+    calls it false; the shadow sliding over the face is, the body-fixed off-surface
+    track is not."""
+    from pipeline.evaluate import across_view_offset_px, load_run
+    scn, truth = small
+    n_rows = _fake_rendered(tmp_path, scn, truth)
+    meas = read_csv(tmp_path / "measurements.csv")
+    f_px = StereoRig.from_config(scn.camera, scn.render.resolution_px).focal_px
+    moved = int(np.flatnonzero((meas["id"] == 102) & (meas["frame"] == 3))[0])
+    meas["x_cam"][moved] += 10.0 * meas["z_cam"][moved] / f_px        # 10 px to the right
+    write_csv(tmp_path / "measurements.csv", list(meas), np.column_stack(list(meas.values())))
+    run = load_run(tmp_path)
+    tp = track_points(run)
+    off = across_view_offset_px(run, tp)
+    # the corner tracks' ±[1, 2, 3] mm: √5 mm across the view at 9.4 m, f = 7812 px,
+    # 1.9 px about the track's median
+    lateral = f_px * np.sqrt(5e-6) / 9.393
+    corner = (tp.ids >= 101) & (tp.ids <= 106)
+    others = corner & (np.arange(n_rows) != moved)
+    assert off[others].max() < 1.3 * lateral
+    assert 10.0 - 1.3 * lateral < off[moved] < 10.0 + 1.3 * lateral
+    # the wrong-depth row: as far off as its track's row of the frame before (same sign
+    # of the error, the pose 0.5 s on), the 3 % along its ray not counted
+    frame, fid = WRONG_DEPTH
+    wrong, before = (np.flatnonzero((tp.ids == 100 + fid) & (run.meas["frame"] == k))[0]
+                     for k in (frame, frame - 2))
+    assert not tp.rigid[wrong] and abs(off[wrong] - off[before]) < 0.1 * lateral
+    assert np.mean(off[tp.ids == SHADOW_ID] > 2.0 * lateral) > 0.8
+    assert off[tp.ids == OFF_SURFACE_ID].max() < 1.3 * lateral
+    m = evaluate_run(tmp_path)
+    fe = m["front_end"]
+    want = float(np.mean(off > fe["slide_tol_px"]))
+    assert fe["sliding_point_rate"] == pytest.approx(want, abs=1e-12)
+    assert fe["sliding_point_rate"] > 0.0
+    win = fe["windows"]
+    rows = np.array([w["points_per_frame"] * w["n_frames"] for w in win])
+    assert sum(r * w["sliding_point_rate"] for r, w in zip(rows, win)) == pytest.approx(
+        want * n_rows)
+    assert fe["across_view_offset_rms_px"] == pytest.approx(float(np.sqrt(np.mean(off**2))))
+    from pipeline.report import _fmt, write_report
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert (f"| points off their track's point across the view (covariance-free; "
+            f"information) | — | {_fmt(want)} |") in text
+
+
 def test_frame_truth_needs_no_labels(tmp_path, small):
     """A map whose frame ids have no rows (999): Σf,0 truth falls back to the fit of the
     map to the tracks' body points, with a warning — labels and false tracks in the map do
