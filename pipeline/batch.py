@@ -22,8 +22,12 @@ Cases are the grid's combinations (the first key varies slowest) followed by the
 cases; each runs into ``OUT/<name>/`` (default name ``case-NNN``) with
 :func:`pipeline.run.run_scenario`.  ``OUT/cases.csv`` lists every case's overrides,
 ``OUT/summary.csv`` and ``OUT/summary.md`` its status, wall time and headline metrics
-(:data:`SUMMARY_METRICS`).  Every case is validated before anything runs (a bad key names
-the sweep file, the case and the key).  A case whose directory already holds its
+(:data:`SUMMARY_METRICS`), and the value of every scenario key that differs between cases
+(:func:`sweep_keys`; summary.md lists the keys shared by all cases once, above its table).
+``wall_s`` is the run's, from its timing.json (as its metrics.json and report give it);
+``wall_with_report_s`` adds the metrics/report step (timing.json's ``report_s``).  Every
+case is validated before anything runs (a bad key names the sweep file, the case and the
+key).  A case whose directory already holds its
 metrics.json for the same scenario is not run again; an interrupted case starts again
 (a rendered one resumes its images frame by frame).  A case that fails is recorded with its
 error and the others go on.
@@ -163,23 +167,62 @@ def load_sweep(path: str | Path) -> Sweep:
     return Sweep(path, mode, outputs, cases)
 
 
+def _scenario_value(scn: Scenario, key: str):
+    node = scn
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def sweep_keys(sweep: Sweep) -> tuple[list[str], dict]:
+    """The dotted scenario keys the cases set: those whose (validated) value differs between
+    cases, in the order the sweep first sets them, and key -> value of those equal in all."""
+    keys = list(dict.fromkeys(k for c in sweep.cases for k in c.overrides))
+    varying, common = [], {}
+    for key in keys:
+        values = [_scenario_value(c.scenario, key) for c in sweep.cases]
+        if all(repr(v) == repr(values[0]) for v in values):
+            common[key] = values[0]
+        else:
+            varying.append(key)
+    return varying, common
+
+
+def _short_names(keys: list[str], taken: set[str]) -> dict[str, str]:
+    """Key -> its shortest dotted tail that no other key ends in and no column in taken is
+    (``camera.pixel_noise_px`` -> ``pixel_noise_px``, ``orbit.target.mean_anomaly_deg`` ->
+    ``target.mean_anomaly_deg`` beside the chaser's)."""
+    names = {}
+    for key in keys:
+        parts = key.split(".")
+        for n in range(1, len(parts) + 1):
+            short = ".".join(parts[-n:])
+            if short not in taken and not any(
+                    k != key and (k == short or k.endswith("." + short)) for k in keys):
+                break
+        names[key] = short
+    return names
+
+
 BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 
 
 def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
-    """This case's finished run in run_dir as a done status (with the wall time of the run
-    that did it), or None: no metrics.json, another scenario, or a metrics.json or
-    timing.json that does not read (cut short or edited: the case runs again)."""
+    """This case's finished run in run_dir as a done status (with the times of the run that
+    did it), or None: no metrics.json, another scenario, or a metrics.json or timing.json
+    that does not read (cut short or edited: the case runs again)."""
     if not ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode))):
         return None
     tpath = run_dir / "timing.json"
     try:
         read_json(run_dir / "metrics.json")
-        wall = read_json(tpath).get("wall_s") if tpath.is_file() else None
+        timing = read_json(tpath) if tpath.is_file() else {}
     except RunFileError:
         return None
-    return {"status": "done", "wall_s": wall, "error": ""}
+    wall, report = timing.get("wall_s"), timing.get("report_s")
+    return {"status": "done", "wall_s": wall, "error": "",
+            "wall_with_report_s": None if wall is None or report is None else wall + report}
 
 
 def _worker_init(threads: int, rendered: bool) -> None:
@@ -189,30 +232,39 @@ def _worker_init(threads: int, rendered: bool) -> None:
 
 
 def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
-    """Run one case (in a worker process); returns its summary row's status fields."""
+    """Run one case (in a worker process); returns its summary row's status fields: the
+    run's wall_s (timing.json's, as metrics.json and the report give it) and
+    wall_with_report_s, with the metrics/report step (recorded as timing.json's report_s,
+    as ``satpose run`` does; a failed case: the time until it failed)."""
     from pipeline.evaluate import compute_metrics, json_safe, run_series
     from pipeline.io import write_json
     from pipeline.report import build_report
     from pipeline.run import run_scenario
     t0 = time.perf_counter()
+    timing = {}
     # a stale metrics.json (an earlier scenario of this case) must not mark a run that is
     # interrupted from here on as done
     (run_dir / "metrics.json").unlink(missing_ok=True)
     try:
-        run_scenario(case.scenario, mode, run_dir, progress=False, report=False,
-                     source=f"batch case {case.name}")
+        timing = run_scenario(case.scenario, mode, run_dir, progress=False, report=False,
+                              source=f"batch case {case.name}")
+        t1 = time.perf_counter()
         if outputs == "report":
             build_report(run_dir)
         else:
             run, s, assoc = run_series(run_dir)
             write_json(run_dir / "metrics.json", json_safe(compute_metrics(run, s, assoc)))
-        return {"status": "done", "wall_s": time.perf_counter() - t0, "error": ""}
+        timing["report_s"] = time.perf_counter() - t1
+        write_json(run_dir / "timing.json", timing)
+        return {"status": "done", "wall_s": timing["wall_s"], "error": "",
+                "wall_with_report_s": timing["wall_s"] + timing["report_s"]}
     except Exception as exc:                       # recorded; the batch goes on
         (run_dir / "metrics.json").unlink(missing_ok=True)
         # a user error is its message (it names the key or file); anything else its class
         last = (str(exc) if isinstance(exc, (ScenarioError, RunFileError))
                 else f"{type(exc).__name__}: {exc}")
-        return {"status": "failed", "wall_s": time.perf_counter() - t0, "error": last}
+        return {"status": "failed", "wall_s": timing.get("wall_s"), "error": last,
+                "wall_with_report_s": time.perf_counter() - t0}
 
 
 def _metric(m: dict, path: str, index: int | None):
@@ -227,7 +279,10 @@ def _metric(m: dict, path: str, index: int | None):
 
 
 def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[dict]:
-    """One row per case: name, status, wall time, error and :data:`SUMMARY_METRICS`."""
+    """One row per case: name, status, wall time, error, :data:`SUMMARY_METRICS`, then
+    wall_with_report_s and the case's value of each key of :func:`sweep_keys` that differs
+    between cases (column: the dotted key)."""
+    varying, _ = sweep_keys(sweep)
     rows = []
     for case in sweep.cases:
         st = status.get(case.name, {"status": "pending", "wall_s": None, "error": ""})
@@ -237,6 +292,9 @@ def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[d
         m = read_json(mpath) if st["status"] == "done" and mpath.is_file() else {}
         for col, path, idx in SUMMARY_METRICS:
             row[col] = _metric(m, path, idx)
+        row["wall_with_report_s"] = st.get("wall_with_report_s")
+        for key in varying:
+            row[key] = _scenario_value(case.scenario, key)
         rows.append(row)
     return rows
 
@@ -253,11 +311,14 @@ def _csv(rows: list[dict]) -> str:
 
 
 def _markdown(sweep: Sweep, rows: list[dict]) -> str:
-    cols = ["case", "status", "wall_s", "com_err_final_x_mm", "com_err_final_y_mm",
-            "com_err_final_z_mm", "ukf_att_err_max_x_deg", "ukf_att_err_max_y_deg",
-            "ukf_att_err_max_z_deg", "ukf_nees_mean", "kf_nees_mean"]
+    cols = ["status", "wall_s", "wall_with_report_s", "com_err_final_x_mm",
+            "com_err_final_y_mm", "com_err_final_z_mm", "ukf_att_err_max_x_deg",
+            "ukf_att_err_max_y_deg", "ukf_att_err_max_z_deg", "ukf_nees_mean", "kf_nees_mean"]
     if sweep.mode == "rendered":
         cols += ["pixel_err_rms_px", "false_match_rate"]
+    varying, common = sweep_keys(sweep)
+    short = _short_names(varying, {"case", *cols})
+    cols = ["case", *varying, *cols]
 
     def fmt(v):
         if v is None or v == "":
@@ -265,8 +326,11 @@ def _markdown(sweep: Sweep, rows: list[dict]) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)
     lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "
-             "case holds every figure.", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+             "case holds every figure.  wall_s: the run, as its metrics.json and report give "
+             "it; wall_with_report_s: the run and its metrics/report.", ""]
+    if common:
+        lines += ["All cases: " + ", ".join(f"{k} = {fmt(v)}" for k, v in common.items()), ""]
+    lines += ["| " + " | ".join(short.get(c, c) for c in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:

@@ -161,3 +161,70 @@ def test_dotted_keys_of_set_and_case_tables_both_hold(tmp_path):
                      f'[[case]]\nname = "a"\nrun.seed = 1\n')
     (case,) = load_sweep(sweep).cases
     assert (case.scenario.run.seed, case.scenario.run.duration_s) == (1, 0.3)
+
+
+def _md_table(text):
+    """summary.md's table as a list of {column: cell} rows."""
+    lines = [ln for ln in text.splitlines() if ln.startswith("|")]
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
+    return [dict(zip(head, (c.strip() for c in ln.strip("|").split("|")))) for ln in lines[2:]]
+
+
+def test_summary_says_what_each_case_is(tmp_path):
+    """A column per key that differs between cases (its value in each, the base scenario's
+    where a case leaves it), the keys shared by all listed once above the table."""
+    from scenes.config import load_scenario
+    base = load_scenario(PAPER_SCENARIO)
+    sw = load_sweep(_write(tmp_path))
+    batch.write_summary(sw, tmp_path, {})                        # all pending: nothing runs
+    md = (tmp_path / "summary.md").read_text()
+    table = _md_table(md)
+    assert [(r["case"], r["seed"], r["attitude_method"], r["pixel_noise_px"]) for r in table] == [
+        ("case-000", "1", "triad", f"{base.camera.pixel_noise_px:.4g}"),
+        ("case-001", "1", "quest", f"{base.camera.pixel_noise_px:.4g}"),
+        ("case-002", "2", "triad", f"{base.camera.pixel_noise_px:.4g}"),
+        ("case-003", "2", "quest", f"{base.camera.pixel_noise_px:.4g}"),
+        ("noisy", str(base.run.seed), base.estimation.attitude_method, "1")]
+    assert "All cases: run.duration_s = 2" in md
+    assert not any("duration_s" in c for c in table[0])          # no column for a shared key
+    # summary.csv: the same values under the dotted keys, after its columns as they were
+    with open(tmp_path / "summary.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    old = ["case", "status", "wall_s", "error", *(c for c, _, _ in batch.SUMMARY_METRICS)]
+    assert reader.fieldnames[:len(old)] == old
+    assert [(r["run.seed"], r["camera.pixel_noise_px"]) for r in rows][3:] == [("2", "0.5"),
+                                                                                ("2014", "1.0")]
+    assert "run.duration_s" not in reader.fieldnames
+    # two keys with one last name keep as much of their path as tells them apart
+    two = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[[case]]\n'
+                           f'"orbit.target.mean_anomaly_deg" = 0.0\n'
+                           f'"orbit.chaser.mean_anomaly_deg" = -1e-4\n[[case]]\n'
+                           f'"orbit.target.mean_anomaly_deg" = 1.0\n'
+                           f'"orbit.chaser.mean_anomaly_deg" = 0.9999\n', "two.toml")
+    batch.write_summary(load_sweep(two), tmp_path, {})
+    md = (tmp_path / "summary.md").read_text()
+    assert [r["target.mean_anomaly_deg"] for r in _md_table(md)] == ["0", "1"]
+    assert [r["chaser.mean_anomaly_deg"] for r in _md_table(md)] == ["-0.0001", "0.9999"]
+    assert "All cases" not in md
+
+
+def test_summary_wall_s_is_the_runs_as_its_metrics_give_it(tmp_path):
+    """wall_s is timing.json's (the run without its metrics/report, as metrics.json and the
+    report give it), run or resumed; wall_with_report_s adds the metrics step."""
+    p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[set]\n"run.duration_s" = 1.0\n'
+                         f'[grid]\n"run.seed" = [1]\n')
+    out = tmp_path / "out"
+    for _ in range(2):                                           # run, then resume (skipped)
+        res = CliRunner().invoke(main, ["batch", str(p), "--out", str(out), "-q"])
+        assert res.exit_code == 0, res.output
+        timing = json.loads((out / "case-000" / "timing.json").read_text())
+        m = json.loads((out / "case-000" / "metrics.json").read_text())
+        with open(out / "summary.csv", newline="") as f:
+            (row,) = csv.DictReader(f)
+        assert float(row["wall_s"]) == timing["wall_s"] == m["timing"]["wall_s"] > 0
+        assert timing["report_s"] > 0
+        assert float(row["wall_with_report_s"]) == pytest.approx(
+            timing["wall_s"] + timing["report_s"], rel=1e-12)
+        (md,) = _md_table((out / "summary.md").read_text())
+        assert md["wall_s"] == f"{timing['wall_s']:.4g}"
