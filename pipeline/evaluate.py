@@ -1142,6 +1142,54 @@ def converged_time(t: np.ndarray, err: list[np.ndarray], tol: list[float]) -> fl
     return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
 
 
+def window_in_run(lo: float, hi: float, t: np.ndarray) -> list[float] | None:
+    """The part of the evaluation window [lo, hi] [s] the run's samples ``t`` cover:
+    [first sample ≥ lo, last sample ≤ hi], or None when no sample lies in it (a run that
+    ends before the window starts)."""
+    t = np.asarray(t, float)
+    inside = t[(t >= lo) & (t <= hi)]
+    return [float(inside[0]), float(inside[-1])] if len(inside) else None
+
+
+def _window_warnings(run: RunData, s: Series) -> list[str]:
+    """One sentence per evaluation window the run does not reach, or covers only in part
+    (its figures are then of that part)."""
+    ev, t = run.scn.evaluation, np.asarray(s.t, float)
+    if not len(t):
+        return []
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    out = []
+    for key, (lo, hi), what in (
+            ("evaluation.convergence_s", (ev.convergence_s, np.inf), "translation"),
+            ("evaluation.rotation_window_s", tuple(ev.rotation_window_s), "attitude and rate"),
+            ("evaluation.inertia_window_s", tuple(ev.inertia_window_s), "inertia-ratio")):
+        got = window_in_run(lo, hi, t)
+        span = f"{lo:g} s" if not np.isfinite(hi) else f"{lo:g}–{hi:g} s"
+        if got is None:
+            out.append(f"the run ({t[0]:g}–{t[-1]:g} s) ends before {key} ({span}) starts: "
+                       f"its {what} figures are empty")
+        elif np.isfinite(hi) and got[1] < hi - dt - 1e-9:
+            out.append(f"{key} is {span} but the run ends at {t[-1]:g} s: its {what} "
+                       f"figures are of {got[0]:g}–{got[1]:g} s only")
+    return out
+
+
+def _never_started(run: RunData, s: Series) -> list[str]:
+    """A sentence when the rotational filters never produced an estimate (rendered: the
+    start-up fit never had two attitudes to bridge, notes §33), naming what the front end
+    and the rigid fit had."""
+    if all(np.isfinite(s.rot[f]["att_err"]).any() for f in FILTERS):
+        return []
+    none = [f.upper() for f in FILTERS if not np.isfinite(s.rot[f]["att_err"]).any()]
+    n = len(s.t)
+    fit = int(np.all(np.isfinite(s.rigid_err), axis=1).sum())
+    feats = np.asarray(s.n_features, float)
+    return [f"the {' and the '.join(none)} never started: no attitude estimate in {n} "
+            f"frames (the rigid-body attitude held in {fit} of them, ≥ 3 features in "
+            f"{int(np.sum(feats >= 3))}); their figures are empty — a longer run, or "
+            f"another seed, lets the start-up fit see the target turn"]
+
+
 def _translation_metrics(s: Series, scn: Scenario) -> dict:
     conv_s = scn.evaluation.convergence_s
     win = s.t >= conv_s
@@ -1177,7 +1225,7 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
         "converged_tolerances": {"position_mm": CONVERGED_POS_MM,
                                  "velocity_mm_s": CONVERGED_VEL_MM_S, "com_mm": CONVERGED_COM_MM},
         "inside_3sigma_frac": float(np.mean(np.abs(e[ok]) <= 3 * sig[ok])) if ok.any() else None,
-        "window_s": [conv_s, float(s.t[-1])],
+        "window_s": window_in_run(conv_s, np.inf, s.t),
         "nees_mean": _nanmean(s.kf_nees[win]),
         "nees_dof": 9,
         "nis_mean": _nanmean(np.asarray(s.kf_nis)[win]),
@@ -1201,7 +1249,8 @@ def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
                                    if np.all(np.isfinite(s.truth.ratios_tgt)) else None),
            "nees_mean": _nanmean(r["nees"][win]), "nees_dof": 11,
            "nis_mean": _nanmean(np.asarray(r["nis"])[win]), "nis_dof": 3,
-           "window_s": [lo, hi], "inertia_window_s": [ilo, ihi]}
+           "window_s": window_in_run(lo, hi, s.t),
+           "inertia_window_s": window_in_run(ilo, ihi, s.t)}
     if len(ratios) and np.all(np.isfinite(s.truth.R_feat0_from_body)):
         mean = ratios.mean(axis=0)
         # Table 3 in body axes: rotate the estimated matrix back, J_b = Rᵀ J_f R
@@ -1371,8 +1420,9 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         fe_file = Path(run.run_dir) / "front_end.json"
         if fe_file.exists():             # the front end's own bookkeeping (pipeline/rendered.py)
             m["front_end"]["bookkeeping"] = read_json(fe_file)
-    if run.warnings:
-        m["warnings"] = sorted(set(run.warnings))
+    warnings = run.warnings + _window_warnings(run, s) + _never_started(run, s)
+    if warnings:
+        m["warnings"] = sorted(set(warnings))
     return m
 
 

@@ -155,15 +155,21 @@ def _acceptance(m: Mapping) -> str:
         if isinstance(v, Mapping):
             v = list(v.values())
         return float(np.max(np.abs(v)))
+    def over(path):                      # the window the figure is of, as the run covers it
+        w = _get(m, path)
+        return "(no sample in its window)" if w is None else f"over {w[0]:g}–{w[1]:g} s"
     checks = [("translation converged by 20 s [s]", _get(m, "translation.converged_s"), 20.0),
-              ("mass-centre error per axis [mm]", worst("translation.com_err_mm"), 10.0)]
+              (f"mass-centre error per axis, max {over('translation.window_s')} [mm]",
+               worst("translation.com_err_mm"), 10.0)]
     for f in FILTERS:
-        checks += [(f"{f.upper()} attitude error, rotation window [deg]",
+        win = over(f"rotation.{f}.window_s")
+        checks += [(f"{f.upper()} attitude error, max {win} [deg]",
                     worst(f"rotation.{f}.attitude_err_max_deg"), 0.5),
-                   (f"{f.upper()} rate error, rotation window [deg/s]",
+                   (f"{f.upper()} rate error, max {win} [deg/s]",
                     worst(f"rotation.{f}.omega_err_max_deg_s"), 0.1)]
     rendered = m.get("mode") == "rendered"
-    checks.append(("UKF inertia ratios vs truth, inertia window [-]",
+    checks.append((f"UKF inertia ratios vs truth, max "
+                   f"{over('rotation.ukf.inertia_window_s')} [-]",
                    worst("rotation.ukf.inertia_ratio_err_max"), 0.03 if rendered else 0.02))
     if rendered:
         checks += [("corner pixel error RMS [px]", _get(m, "front_end.pixel_err_rms_px"), 0.3),
@@ -178,7 +184,7 @@ def _acceptance(m: Mapping) -> str:
             continue
         rows.append([name, f"≤ {_fmt(lim)}", _fmt(v),
                      "—" if v is None else ("pass" if v <= lim else "FAIL")])
-    return _table(["requirement (issue 3" + (", 5" if rendered else "") + ")", "limit",
+    return _table(["requirement", "limit",
                    "this run", "result"], rows)
 
 
@@ -200,6 +206,7 @@ def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
         ("position error max [mm]", "translation.position_err_max_mm"),
         ("velocity error max [mm/s]", "translation.velocity_err_max_mm_s"),
         ("mass-centre error max [mm]", "translation.com_err_mm"),
+        ("mass-centre error at the end [mm] (not in paper)", "translation.com_err_final_mm"),
         ("translation converged [s]", "translation.converged_s"),
         ("UKF attitude error max [deg]", "rotation.ukf.attitude_err_max_deg"),
         ("EKF attitude error max [deg]", "rotation.ekf.attitude_err_max_deg"),
@@ -264,16 +271,36 @@ def _nees_table(m: Mapping, n_frames: dict[str, int]) -> str:
                    "verdict"], rows)
 
 
-def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
+def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None = None,
+                  noise_mode: str = "paper") -> str:
+    """The paper-versus-us paragraphs; ``reframes`` feature_map.json's (the chained frames
+    TRIAD moved to), ``noise_mode`` the back end's measurement-noise mode."""
     lines = []
     tri = _get(m, "attitude_determination.triad.std_deg")
     que = _get(m, "attitude_determination.quest.std_deg")
+    rig = _get(m, "attitude_determination.rigid.std_deg")
+    rendered = m.get("mode") == "rendered"
+    steps = [f"after {float(r['t']):g} s on the chained frame of points "
+             f"{', '.join(str(int(i)) for i in r['ids'])}" for r in reframes or [] if r.get("ids")]
+    chained = ("; ".join(steps) if len(steps) <= 3 else
+               f"on {len(steps)} chained frames in turn, {steps[0]} first and "
+               f"{steps[-1].replace('on the chained frame', 'on that')} last")
+    res_px = scn.render.resolution_px or scn.camera.resolution_px
+    measured = (f"The back end measures TRIAD σ {_fmt(tri)}° and QUEST σ {_fmt(que)}°"
+                + (f" (TRIAD {chained})" if chained else "") + "."
+                if tri is not None or que is not None else
+                f"This run's back end measures the attitude by the rigid fit of all mapped "
+                f"points instead: σ {_fmt(rig)}°.")
     paper_tri = np.mean(PAPER["attitude_determination"]["triad"]["std_deg"])
     sim = noise.get("triad_sim_sigma_deg")
     factor = (np.mean(sim) if sim else np.mean(tri) if tri else noise["triad_eq3_phi_deg"]) / paper_tri
     lines.append(
         f"- **TRIAD/QUEST σ.** With the paper's stated camera (f = {noise['focal_px']:.1f} px, "
-        f"B = {noise['baseline_m']:.2f} m, σ = {noise['sigma_px']:g} px) at the feature "
+        f"B = {noise['baseline_m']:.2f} m, σ = {noise['sigma_px']:g} px"
+        + (f" at {scn.camera.resolution_px[0]}×{scn.camera.resolution_px[1]}; this run "
+           f"renders {res_px[0]}×{res_px[1]} images and measures its own corner noise"
+           if rendered else "")
+        + f") at the feature "
         f"range {noise['range_m']:.2f} m, one point's depth σ is "
         f"{noise['sigma_depth_mm']:.1f} mm (lateral {noise['sigma_lateral_mm']:.2f} mm). Two "
         f"such errors tilt the TRIAD axis p1→p2 by ≈ {noise['triad_axis_tilt_deg']:.2f}° and "
@@ -281,9 +308,8 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
         f"Simulating single-frame TRIAD on points {list(scn.estimation.initial_frame_ids or [])} "
         f"over this run's geometry (project, add noise, triangulate, eq. 2; no back end) gives "
         f"σ = {_fmt(noise.get('triad_sim_sigma_deg'))}° per tgt axis — the set-up's own "
-        f"figure, several times the 0.27°/0.11°/0.26° the paper reports. The back end "
-        f"measures TRIAD σ {_fmt(tri)}° and QUEST σ {_fmt(que)}° (TRIAD after 10 s uses "
-        f"the chained frame of points 4, 2, 3). We do not tune the truth to match; "
+        f"figure, several times the 0.27°/0.11°/0.26° the paper reports. {measured} "
+        f"We do not tune the truth to match; "
         f"the paper's values would need ≈ {factor:.1f}× less depth noise than its stated "
         f"camera gives (e.g. σ ≈ {noise['sigma_px'] / factor:.2f} px, or a "
         f"{noise['baseline_m'] * factor:.1f} m baseline). Rotation about the line of sight is "
@@ -291,13 +317,21 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
         f"{noise['sigma_depth_mm'] / max(noise['sigma_lateral_mm'], 1e-12):.0f}× smaller than "
         f"the depth errors, so one axis is much better than the other two while that axis "
         f"stays near the line of sight; the tumble mixes the axes over the run.")
-    lines.append(
-        f"- **R1 of the KF.** The paper's R1 = {scn.estimation.kf.R_diag_m2:g} m² is "
-        f"σ = {noise['paper_R1_sigma_mm']:.0f} mm per axis: about one point's depth σ, but "
-        f"applied to the average of all tracked points (eq. 17) and to all three axes, so it "
-        f"overstates the lateral noise by ~{noise['sigma_depth_mm'] / max(noise['sigma_lateral_mm'], 1e-12):.0f}× "
-        f"and ignores the attitude error that eq. (17) multiplies by |r_i| ≈ 1 m. The NEES "
-        f"table says which way that tuning errs in this run.")
+    if noise_mode == "paper":
+        lines.append(
+            f"- **R1 of the KF.** The paper's R1 = {scn.estimation.kf.R_diag_m2:g} m² is "
+            f"σ = {noise['paper_R1_sigma_mm']:.0f} mm per axis: about one point's depth σ, "
+            f"but applied to the average of all tracked points (eq. 17) and to all three "
+            f"axes, so it overstates the lateral noise by "
+            f"~{noise['sigma_depth_mm'] / max(noise['sigma_lateral_mm'], 1e-12):.0f}× and "
+            f"ignores the attitude error that eq. (17) multiplies by |r_i| ≈ 1 m. The NEES "
+            f"table says which way that tuning errs in this run.")
+    else:
+        lines.append(
+            "- **R1 of the KF.** Not the paper's constant R1: this run propagates each "
+            "frame's measurement noise from its points' triangulation covariances and the "
+            "attitude's (measurement noise 'propagated'), so the NEES table tests that "
+            "propagation rather than a tuning.")
     pos = _get(m, "translation.position_err_max_mm")
     res = _get(m, "translation.eq17_residual_at_truth_rms_mm")
     if pos:
@@ -350,9 +384,17 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario) -> str:
     lines.append(
         "- **Convergence.** `converged_s` is the earliest time after which every axis of the "
         "position, velocity and mass-centre errors stays below 10 mm, 1 mm/s and 10 mm to the "
-        "end of the run (the paper does not define its '< 20 s'). The fraction of samples "
-        "inside the filter's own ±3σ is reported separately.")
+        "end of the run (the paper does not define its '< 20 s')."
+        + ("" if _get(m, "translation.inside_3sigma_frac") is None else
+           f" Of the KF's error samples after {scn.evaluation.convergence_s:g} s, "
+           f"{_pct(_get(m, 'translation.inside_3sigma_frac'))} lie inside its own ±3σ."))
     return "\n".join(lines) + "\n"
+
+
+def _reframes(run_dir: Path) -> list:
+    """feature_map.json's re-framings ([{t, ids}]); [] when the file or key is absent."""
+    path = run_dir / "feature_map.json"
+    return list((read_json(path).get("reframes") or [])) if path.exists() else []
 
 
 def _load_others(compare_to) -> dict[str, dict]:
@@ -501,7 +543,7 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"{_fmt(fe.get('slide_tol_px'))} px across the view from the median body point "
             f"of their track (true pose, no covariance), a check on it: a point off its "
             f"track that is not called false had a stated covariance too wide to tell.\n\n"
-            + _table(["metric", "required (issue 5)", "this run"] + list(others), rows)
+            + _table(["metric", "required", "this run"] + list(others), rows)
             + ltab + ktab + wtab + btext + "\n")
 
 
@@ -535,6 +577,18 @@ def _eclipse_section(m: Mapping) -> str:
                       "mass-centre RMS [mm]"], rows) + "\n")
 
 
+def _covered(m: Mapping, path: str, window, dt: float) -> str:
+    """" (no sample in it)" / " (here 50–60 s)" when the run covers an evaluation window
+    (metrics ``window_s``, clipped to the run's samples, ``dt`` apart) not at all or only in
+    part; "" when whole (``window`` None: open-ended, only the empty case is said)."""
+    got = _get(m, path)
+    if got is None:
+        return " (no sample in it)"
+    if window is not None and got[1] < window[1] - dt - 1e-9:
+        return f" (here {got[0]:g}–{got[1]:g} s)"
+    return ""
+
+
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,
                  consistency: str | Path | None = None) -> Path:
     """Write ``run_dir/report.md`` from its metrics.json (and figures); returns its path.
@@ -555,14 +609,18 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
                 "rot": int(np.sum((est_t >= ev.rotation_window_s[0])
                                   & (est_t <= ev.rotation_window_s[1])))}
     method, noise_mode = attitude_and_noise(scn, m.get("mode", "synthetic"))
+    dt = 1.0 / scn.run.camera_rate_hz
     parts = [f"# satpose report — `{run_dir.name}`\n",
              f"Mode **{m.get('mode')}**, seed {scn.run.seed}, {scn.run.duration_s:g} s at "
              f"{scn.run.camera_rate_hz:g} Hz; attitude measurement "
              f"{method.upper()}, measurement noise "
              f"'{noise_mode}'. Windows: translation from "
-             f"{ev.convergence_s:g} s, rotation {ev.rotation_window_s[0]:g}-"
-             f"{ev.rotation_window_s[1]:g} s, inertia {ev.inertia_window_s[0]:g}-"
-             f"{ev.inertia_window_s[1]:g} s. Paper: Yu et al. 2014, section 6.\n",
+             f"{ev.convergence_s:g} s{_covered(m, 'translation.window_s', None, dt)}, rotation "
+             f"{ev.rotation_window_s[0]:g}–{ev.rotation_window_s[1]:g} s"
+             f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, dt)}, inertia "
+             f"{ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s"
+             f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, dt)}. "
+             f"Paper: Yu et al. 2014, section 6.\n",
              *[f"**The {name.upper()} stopped at t = {f['t']:g} s** ({f['error']}); its "
                f"rows after that are empty and its figures cover the time before.\n"
                for name, f in sorted((m.get("filter_failures") or {}).items())],
@@ -570,14 +628,19 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              "Maxima are of |error| per axis over the window; σ are sample standard "
              "deviations over all frames with a measurement.\n",
              _paper_table(m, others),
-             "\n### Acceptance\n", _acceptance(m),
-             "\n### Table 3 — inertia ratios (UKF, window mean)\n",
+             "\n### Acceptance\n",
+             "The project's limits for the paper's scenario (the rendered mode's on "
+             "full-resolution images over the whole 300 s); each figure is over the window "
+             "the run covers, named in its row.\n", _acceptance(m),
+             "\n### Table 3 — inertia ratios (EKF and UKF, mean over the inertia window)\n",
              _table3(m, others), "\n", _table_tgt(m),
-             "\n## Why the numbers differ from the paper\n", _explanations(m, noise, scn),
+             "\n## Why the numbers differ from the paper\n",
+             _explanations(m, noise, scn, _reframes(run_dir), noise_mode),
              "\n## Consistency (this run)\n",
              "Time-averaged NEES/NIS over the windows against the 95 % χ² band of the average "
              "of that many independent samples (errors are correlated in time, so a single "
-             "run's band is only indicative; the Monte Carlo result below is the test).\n\n",
+             "run's band is only indicative; a Monte Carlo over seeds, `satpose montecarlo`, "
+             "is the test).\n\n",
              _nees_table(m, n_frames), "\n"]
     cons = Path(consistency) if consistency else run_dir / "consistency.json"
     if cons.exists():

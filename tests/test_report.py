@@ -232,3 +232,67 @@ def test_a_determination_axis_is_cut_about_the_median_only_for_outlier_frames():
     assert n_out == 2
     assert lo < biased.min() and hi > biased.max()               # the bulk stays in view
     assert hi - lo < 30.0
+
+
+def test_windows_the_run_does_not_cover_are_said_and_clipped(tmp_path, small):
+    """A 60 s run judged on the paper's 50–300 s and 200–250 s windows: the figures say
+    what part they are of, the report's header and acceptance rows name it, and the
+    warnings say which window is cut short or empty."""
+    scn, truth = small
+    scn = scn.with_overrides(**{"evaluation.rotation_window_s": [50.0, 300.0],
+                                "evaluation.inertia_window_s": [200.0, 250.0]})
+    make_fake_run(tmp_path, scn, truth)
+    text = build_report(tmp_path).read_text()
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    t_end = float(truth.t[-1])
+    assert m["rotation"]["ukf"]["window_s"] == [50.0, t_end]
+    assert m["rotation"]["ukf"]["inertia_window_s"] is None
+    assert m["translation"]["window_s"] == [5.0, t_end]
+    w = m["warnings"]
+    assert any("evaluation.rotation_window_s is 50–300 s" in x and f"50–{t_end:g} s only" in x
+               for x in w), w
+    assert any("ends before evaluation.inertia_window_s (200–250 s)" in x for x in w), w
+    assert not any("convergence_s" in x for x in w)
+    assert f"rotation 50–300 s (here 50–{t_end:g} s)" in text
+    assert "inertia 200–250 s (no sample in it)" in text
+    assert f"| UKF attitude error, max over 50–{t_end:g} s [deg] |" in text
+    assert "| UKF inertia ratios vs truth, max (no sample in its window) [-] | ≤ 0.02 | — |" in text
+    assert "## Warnings" in text
+
+
+def test_filters_that_never_started_are_said(tmp_path, small):
+    from pipeline.io import read_csv, write_csv
+    scn, truth = small
+    make_fake_run(tmp_path, scn, truth)
+    build_report(tmp_path)
+    assert not any("never started" in x for x in
+                   json.loads((tmp_path / "metrics.json").read_text()).get("warnings", []))
+    est = read_csv(tmp_path / "estimates.csv")
+    for k in est:
+        if k.startswith(("ekf_", "ukf_")):
+            est[k] = np.full_like(est[k], np.nan)
+    write_csv(tmp_path / "estimates.csv", list(est), np.column_stack(list(est.values())))
+    text = build_report(tmp_path).read_text()
+    w = json.loads((tmp_path / "metrics.json").read_text())["warnings"]
+    said = [x for x in w if "the EKF and the UKF never started" in x]
+    assert len(said) == 1 and f"no attitude estimate in {len(truth)} frames" in said[0]
+    assert said[0] in text
+
+
+def test_the_explanations_follow_the_run(tmp_path, small):
+    """The re-framing TRIAD went through is the feature map's, and the R1 paragraph is the
+    paper's constant only when the run used it."""
+    scn, truth = small
+    make_fake_run(tmp_path / "a", scn, truth)
+    fm = json.loads((tmp_path / "a" / "feature_map.json").read_text())
+    (tmp_path / "a" / "feature_map.json").write_text(json.dumps(
+        {**fm, "reframes": [{"t": 15.0, "ids": [5, 2, 3]}]}))
+    text = build_report(tmp_path / "a").read_text()
+    assert "(TRIAD after 15 s on the chained frame of points 5, 2, 3)" in text
+    assert "4, 2, 3" not in text
+    assert "The paper's R1 =" in text and "Not the paper's constant R1" not in text
+    prop = scn.with_overrides(**{"estimation.measurement_noise": "propagated"})
+    make_fake_run(tmp_path / "b", prop, truth)
+    text = build_report(tmp_path / "b").read_text()
+    assert "Not the paper's constant R1" in text and "The paper's R1 =" not in text
+    assert "chained frame" not in text
