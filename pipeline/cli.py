@@ -304,9 +304,7 @@ def report(run_dir, compare_to):
     load_scenario(run_dir / "scenario.toml")
     from pipeline.io import read_json
     from pipeline.report import build_report
-    if compare_to and not (compare_to / "metrics.json").is_file():
-        build_report(compare_to)              # the sibling's metrics are needed beside ours
-    path = build_report(run_dir, compare_to=compare_to)
+    path = build_report(run_dir, compare_to=compare_to)  # (the sibling is only read)
     for w in read_json(run_dir / "metrics.json").get("warnings", []):
         _log(f"warning: {w}")
     click.echo(str(path))

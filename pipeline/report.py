@@ -203,6 +203,9 @@ def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
         ("TRIAD σ [deg]", "attitude_determination.triad.std_deg"),
         ("QUEST σ [deg]", "attitude_determination.quest.std_deg"),
         ("rigid fit σ [deg] (not in paper)", "attitude_determination.rigid.std_deg"),
+        ("TRIAD mean error [deg] (not in paper)", "attitude_determination.triad.mean_deg"),
+        ("QUEST mean error [deg] (not in paper)", "attitude_determination.quest.mean_deg"),
+        ("rigid fit mean error [deg] (not in paper)", "attitude_determination.rigid.mean_deg"),
         ("position error max [mm]", "translation.position_err_max_mm"),
         ("velocity error max [mm/s]", "translation.velocity_err_max_mm_s"),
         ("mass-centre error max [mm]", "translation.com_err_mm"),
@@ -406,11 +409,49 @@ def _load_others(compare_to) -> dict[str, dict]:
     for label, p in compare_to.items():
         p = Path(p)
         mp = p / "metrics.json" if p.is_dir() else p
-        if not mp.exists():
-            raise RunFileError(f"{mp}: no metrics.json to compare with (run `satpose "
-                               f"report {p}` first)")
-        out[str(label)] = read_json(mp)
+        if mp.exists():
+            out[str(label)] = read_json(mp)
+        elif p.is_dir() and (p / "estimates.csv").is_file():
+            # evaluated here, nothing written into the other run's directory
+            run, s, assoc = run_series(p)
+            out[str(label)] = json_safe(compute_metrics(run, s, assoc))
+        else:
+            raise RunFileError(f"{mp}: no metrics.json to compare with, and {p} holds no "
+                               f"run to evaluate (run `satpose run --out {p}` first)")
     return out
+
+
+def _others_differ(compare_to, scn: Scenario) -> str:
+    """One sentence per run set beside this one: the scenario keys in which it differs
+    (its scenario.toml against this run's; the [meta] block aside), so that a column of
+    another duration, noise or window is not read as like for like."""
+    from scenes.config import flatten_overrides
+    if compare_to is None:
+        return ""
+    if isinstance(compare_to, (str, Path)):
+        compare_to = {Path(compare_to).name: compare_to}
+    here = flatten_overrides(scn.model_dump())
+    lines = []
+    for label, p in compare_to.items():
+        p = Path(p)
+        path = (p if p.is_dir() else p.parent) / "scenario.toml"
+        if not path.is_file():
+            continue
+        there = flatten_overrides(load_scenario(path).model_dump())
+        diff = [k for k in sorted(set(here) | set(there))
+                if not k.startswith("meta.") and here.get(k) != there.get(k)]
+        if not diff:
+            lines.append(f"`{label}` is this run's scenario.")
+            continue
+        shown = "; ".join(f"{k} = {_fmt_value(there.get(k))} there, "
+                          f"{_fmt_value(here.get(k))} here" for k in diff[:6])
+        more = f"; and {len(diff) - 6} more keys" if len(diff) > 6 else ""
+        lines.append(f"`{label}` differs from this run's scenario in {shown}{more}.")
+    return "\n".join(lines) + "\n" if lines else ""
+
+
+def _fmt_value(v) -> str:
+    return "—" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
 
 
 def _pct(x) -> str:
@@ -626,8 +667,9 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
                for name, f in sorted((m.get("filter_failures") or {}).items())],
              "## The paper's figures beside ours\n",
              "Maxima are of |error| per axis over the window; σ are sample standard "
-             "deviations over all frames with a measurement.\n",
-             _paper_table(m, others),
+             "deviations about the mean error (given below them) over all frames with a "
+             "measurement.\n",
+             _paper_table(m, others), _others_differ(compare_to, scn),
              "\n### Acceptance\n",
              "The project's limits for the paper's scenario (the rendered mode's on "
              "full-resolution images over the whole 300 s); each figure is over the window "

@@ -458,3 +458,18 @@ def test_a_run_replacing_another_scenarios_run_says_what_differs(synthetic_run, 
         in res.output
     res = invoke("run", *SHORT, "--seed", "9", "--no-report", "--out", d)   # the same: silent
     assert res.exit_code == 0 and "replacing the run" not in res.output, res.output
+
+
+def test_report_compare_to_reads_the_other_run_and_says_how_it_differs(synthetic_run, tmp_path):
+    other = tmp_path / "other"
+    res = invoke("run", "--duration", "0.5", "--no-report", "-q", "--out", other)
+    assert res.exit_code == 0, res.output
+    before = sorted(p.name for p in other.iterdir())
+    mine = copy_run(synthetic_run, tmp_path / "mine")
+    res = invoke("report", mine, "--compare-to", other)
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in other.iterdir()) == before       # nothing written there
+    text = (mine / "report.md").read_text()
+    assert "other (synthetic)" in text
+    assert "`other` differs from this run's scenario in run.duration_s = 0.5 there, 0.3 here" \
+        in text
