@@ -321,7 +321,8 @@ def report(run_dir, compare_to):
 @_user_errors
 def bench(config, resolution, spp, out):
     """Performance table: synthetic run, render pair (compile vs cached), front end,
-    the render with the other pixel sampler."""
+    the render with the other pixel sampler, a map adjustment at a loop closure (diagonal
+    against partial pivoting), the KF re-filter (batched against one by one), peak memory."""
     from pipeline.bench import run_bench
     from pipeline.llvm_check import require_llvm
     if out is not None and out.parent.is_dir() and not os.access(out.parent, os.W_OK):

@@ -715,18 +715,22 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
 
 def consistency_section(c: Mapping) -> str:
     """Markdown table of a Monte Carlo consistency.json."""
-    rows = []
+    rows, empty = [], []
     for name, blk in c.get("filters", {}).items():
+        win = blk.get("window_s")
+        win_txt = "—" if not win else f"{win[0]:g}–{win[1]:g}"
         for q in ("nees", "nis"):
             b = blk.get(q)
             if not b:
                 continue
             avg, (lo, hi) = b["average"], b["band"]
+            if avg is None and q == "nees":
+                empty.append(name.upper())
             cov = "P" if q == "nees" else "S = HPHᵀ + R"
             verdict = ("—" if avg is None else "consistent" if lo <= avg <= hi else
                        f"overconfident ({cov} too small)" if avg > hi
                        else f"conservative ({cov} too large)")
-            rows.append([name.upper(), q.upper(), str(b["dof"]), _fmt(avg),
+            rows.append([name.upper(), q.upper(), str(b["dof"]), win_txt, _fmt(avg),
                          f"{lo:.2f} – {hi:.2f}", _fmt(b["frac_steps_inside_band"]), verdict])
     block_rows = []
     for name, blk in c.get("filters", {}).items():
@@ -765,13 +769,20 @@ def consistency_section(c: Mapping) -> str:
             f"Initial estimates: {init_txt}.\n\n"
             f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "
             f"compared with chi2.ppf([0.025, 0.975], N·dof)/N; 'average' is its mean over "
-            f"the window, 'inside' whether that mean lies in the band.\n\n"
+            f"the filter's window (KF from evaluation.convergence_s, EKF and UKF over "
+            f"evaluation.rotation_window_s, as the runs cover them), judged against the "
+            f"band in 'verdict'; 'fraction of steps inside' is the share of the window's "
+            f"time steps whose ANEES or ANIS lies in the band.\n\n"
+            + (f"{' and '.join(empty)}: no estimate inside {'its' if len(empty) == 1 else 'their'} "
+               f"window (do the runs end before it starts?), so no average.\n\n"
+               if empty else "")
             + (f"**{len(c['failed_runs'])} of {c.get('n_requested')} runs failed** and are "
                f"left out: " + "; ".join(f"seed {f['seed']}: {f['error']}"
                                          for f in c["failed_runs"]) + "\n\n"
                if c.get("failed_runs") else "")
-            + _table(["filter", "statistic", "dof", "average", "95 % band (N runs)",
-                      "fraction of steps inside", "verdict"], rows) + "\n" + extra)
+            + _table(["filter", "statistic", "dof", "window [s]", "average",
+                      "95 % band (N runs)", "fraction of steps inside", "verdict"], rows)
+            + "\n" + extra)
 
 
 def build_report(run_dir: str | Path, compare_to=None,

@@ -296,3 +296,16 @@ def test_the_explanations_follow_the_run(tmp_path, small):
     text = build_report(tmp_path / "b").read_text()
     assert "Not the paper's constant R1" in text and "The paper's R1 =" not in text
     assert "chained frame" not in text
+
+
+def test_consistency_section_states_each_window_and_the_empty_filters():
+    from pipeline.report import consistency_section
+    stat = {"average": 9.5, "band": [4.86, 14.4], "dof": 9, "frac_steps_inside_band": 0.8}
+    none = {"average": None, "band": [6.35, 16.91], "dof": 11, "frac_steps_inside_band": None}
+    c = {"n_runs": 3, "measurement_noise": "paper", "initial_estimate": "drawn",
+         "filters": {"kf": {"nees": stat, "nis": {**stat, "dof": 3}, "window_s": [20.0, 30.0]},
+                     "ukf": {"nees": none, "nis": {**none, "dof": 3}, "window_s": None}}}
+    text = consistency_section(c)
+    assert "| KF | NEES | 9 | 20–30 | 9.5 | 4.86 – 14.40 | 0.8 | consistent |" in text
+    assert "| UKF | NEES | 11 | — | — |" in text
+    assert "UKF: no estimate inside its window" in text
