@@ -618,6 +618,24 @@ def _eclipse_section(m: Mapping) -> str:
                       "mass-centre RMS [mm]"], rows) + "\n")
 
 
+TIMING_LABELS = {
+    "wall_s": "the run, without the report [s]",
+    "render_s": "rendering [s]",
+    "front_end_s": "front end [s]",
+    "estimation_s": "back end: KF, EKF, UKF [s]",
+    "measure_s": "synthetic measurements [s]",
+    "report_s": "metrics, figures and report [s]",
+    "front_end_s_per_pair": "front end per stereo pair [s]",
+    "frames_rendered": "stereo pairs rendered by this run",
+    "first_pair_s": "first pair's render, kernels compiled [s]",
+    "s_per_stereo_pair": "render per later pair [s]",
+    "jit_misses_after_first_frame": "kernels compiled after the first pair",
+    "render_resolution_px": "render resolution [px]",
+    "spp": "samples per pixel",
+    "sampler": "pixel sampler",
+}
+
+
 def _covered(m: Mapping, path: str, window, dt: float) -> str:
     """" (no sample in it)" / " (here 50–60 s)" when the run covers an evaluation window
     (metrics ``window_s``, clipped to the run's samples, ``dt`` apart) not at all or only in
@@ -701,7 +719,9 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     tm = m.get("timing") or {}
     if any(v is not None for v in tm.values()):
         parts.append("## Timing\n\n" + _table(
-            ["stage", "seconds"], [[k, _fmt(v)] for k, v in tm.items() if v is not None]) + "\n")
+            ["stage", "value", "key (timing.json)"],
+            [[TIMING_LABELS.get(k, k.replace("_", " ")), _fmt(v), f"`{k}`"]
+             for k, v in tm.items() if v is not None]) + "\n")
     if m.get("warnings"):
         parts.append("## Warnings\n\n" + "\n".join(f"- {w}" for w in m["warnings"]) + "\n\n")
     parts.append("## Figures\n\n")
