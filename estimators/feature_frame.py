@@ -383,12 +383,20 @@ def largest_triangle(ids: np.ndarray, pts: np.ndarray) -> tuple[int, int, int] |
 class FeatureFrameTracker:
     """Builds, maps and re-establishes the target feature frame frame by frame.
 
-    initial_ids : (origin, x, plane) ids for Σf,0 or None (largest triangle)
+    initial_ids : (origin, x, plane) ids for Σf,0 or None (largest triangle of the first
+        frame with START_POINTS points, or with three after START_WAIT_FRAMES such frames)
     reframe_ids : ids for the first re-established frame or None (largest triangle)
     min_samples : how many averaged samples a point needs to help define a new frame
     remap_after_reframe : methods "triad"/"quest": restart the averages at a reframe
         (:meth:`_restart_map`)
     """
+
+    # Σf,0 on the largest triangle waits for a frame with this many points, for at most
+    # START_WAIT_FRAMES frames with three or more: a map of three points deadlocks when
+    # one flickers out on the next frame — two mapped points hold no fit, and no fit maps
+    # the others (a 3 s run at 256², its first frame with 3 points, never measured again)
+    START_POINTS = 5
+    START_WAIT_FRAMES = 10
 
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
                  reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
@@ -428,6 +436,7 @@ class FeatureFrameTracker:
         self.map_adjust = map_adjust
         self.keyframes: list[Keyframe] = []
         self._mapped_frames = 0             # frames mapped since the first (keyframe choice)
+        self._start_waited = 0              # frames with ≥ 3 points before Σf,0 (_build_feat0)
         self.adjustments: list[dict] = []   # one entry per adjustment (feature_map.json)
         self.twins: dict[tuple[int, int], float] = {}   # (young, old) id -> σ [m] (_twin)
 
@@ -732,6 +741,9 @@ class FeatureFrameTracker:
     def _build_feat0(self, obs: dict[int, np.ndarray], t: float) -> bool:
         ids = self.initial_ids
         if ids is None:
+            if len(obs) < self.START_POINTS and self._start_waited < self.START_WAIT_FRAMES:
+                self._start_waited += len(obs) >= 3
+                return False
             keys = np.array(sorted(obs))
             ids = largest_triangle(keys, np.array([obs[i] for i in keys]))
             if ids is None:

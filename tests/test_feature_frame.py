@@ -432,3 +432,29 @@ def test_rigid_fits_in_one_batch_agree_with_quest_and_scipy_and_refuse_degenerat
         assert Rotation.from_matrix(s.as_matrix().T @ R).magnitude() < 1e-9
         np.testing.assert_allclose(R @ cA + t, cB, atol=1e-12)
     assert sum(f is not None for f in fits) == 60
+
+
+def test_a_first_frame_of_three_points_does_not_deadlock_the_map():
+    """The first frame sees three points and the next ones two of them at a time beside
+    new ones (a 256² start): Σf,0 waits for a frame with START_POINTS points, so the map
+    holds enough of them to fit every later frame (built on the three, it never measured
+    again).  With a view of three points only, it starts after START_WAIT_FRAMES frames."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.0, 1.0, (30, 3))
+    c = np.array([0.0, 0.0, 10.0])
+    w = np.deg2rad([4.0, 2.0, 1.0])
+    views = [[0, 1, 2], [1, 2, 5, 6, 7, 8, 9], [0, 2, 5, 6, 7, 8, 9, 10],
+             [0, 1, 5, 6, 8, 9, 10, 11]] + [[5, 6, 7, 8, 9, 10, 11, 12]] * 6
+    tr = FeatureFrameTracker(method="rigid")
+    out = []
+    for k, ids in enumerate(views):
+        R = Rotation.from_rotvec(w * 0.1 * k).as_matrix()
+        out.append(tr.process(_cloud_frame(0.1 * k, np.array(ids), X, R, c, 0.002, rng)))
+    assert out[0] is None and all(m is not None for m in out[1:])
+    assert tr.frames[0].t == pytest.approx(0.1)
+    few = FeatureFrameTracker(method="rigid")
+    got = [few.process(_cloud_frame(0.1 * k, np.array([0, 1, 2]), X, np.eye(3), c, 0.002, rng))
+           for k in range(FeatureFrameTracker.START_WAIT_FRAMES + 2)]
+    first = next(k for k, m in enumerate(got) if m is not None)
+    assert first == FeatureFrameTracker.START_WAIT_FRAMES
