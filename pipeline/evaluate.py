@@ -1167,10 +1167,10 @@ def _window_warnings(run: RunData, s: Series) -> list[str]:
         span = f"{lo:g} s" if not np.isfinite(hi) else f"{lo:g}–{hi:g} s"
         if got is None:
             out.append(f"the run ({t[0]:g}–{t[-1]:g} s) ends before {key} ({span}) starts: "
-                       f"its {what} figures are empty")
+                       f"its {what} metrics are empty (the figures show the whole run)")
         elif np.isfinite(hi) and got[1] < hi - dt - 1e-9:
             out.append(f"{key} is {span} but the run ends at {t[-1]:g} s: its {what} "
-                       f"figures are of {got[0]:g}–{got[1]:g} s only")
+                       f"metrics and figures are of {got[0]:g}–{got[1]:g} s only")
     return out
 
 

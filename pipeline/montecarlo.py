@@ -212,28 +212,50 @@ def _nanmean_window(values: np.ndarray, window: np.ndarray) -> float | None:
 
 
 def consistency_figure(result: dict, path: Path) -> Path:
-    """ANEES and ANIS of each filter against their N-run 95 % χ² bands."""
+    """ANEES and ANIS of each filter against their N-run 95 % χ² bands, with the window
+    each is averaged over shaded (``window_s``) and its mean drawn across it."""
+    from pipeline.plots import WINDOW_SHADE, plain_log_ticks, plain_number
     t = np.asarray(result["t"])
     names = list(result["filters"])
-    with plt.rc_context({"font.size": 9, "axes.grid": True, "grid.alpha": 0.3}):
-        fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.2 * len(names)), sharex=True,
-                                 squeeze=False)
+    with plt.rc_context({"font.size": 9, "axes.grid": True, "grid.alpha": 0.3,
+                         "axes.titlesize": 8, "legend.fontsize": 8}):
+        fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.3 * len(names) + 0.6),
+                                 sharex=True, squeeze=False)
         for i, name in enumerate(names):
+            window = result["filters"][name].get("window_s")
             for j, q in enumerate(("nees", "nis")):
                 b = result["filters"][name][q]
                 ax = axes[i, j]
-                ax.semilogy(t, b["per_step"], lw=0.7, color="C0")
+                ax.semilogy(t, b["per_step"], lw=0.7, color="C0", label="average over the runs")
                 ax.axhspan(*b["band"], color="g", alpha=0.15,
                            label=f"95 % band, N = {result['n_runs']}")
-                ax.axhline(b["dof"], color="k", lw=0.6)
+                ax.axhline(b["dof"], color="k", lw=0.6, label="dof")
+                if window is not None:
+                    ax.axvspan(*window, **WINDOW_SHADE, zorder=0, label="averaged window")
+                    if b.get("average") is not None:
+                        ax.hlines(b["average"], *window, color="C3", ls="--", lw=1.0,
+                                  label="window mean")
+                    where = f"window {window[0]:g}–{window[1]:g} s"
+                    if b.get("average") is not None:
+                        lo, hi = (plain_number(v) for v in b["band"])
+                        where += f": mean {plain_number(b['average'])}, band {lo}–{hi}"
+                else:
+                    where = "no steps in its evaluation window"
+                ax.set_title(f"{name.upper()} A{q.upper()} ({b['dof']} dof), {where}",
+                             loc="left")
+                plain_log_ticks(ax)
                 ax.set_ylabel(f"{name.upper()} A{q.upper()} [-]")
-                if i == 0:
-                    ax.legend(loc="upper right")
         for ax in axes[-1]:
             ax.set_xlabel("time [s]")
+        seen = {}
+        for ax in axes.ravel():                     # every entry once, whichever panel has it
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                seen.setdefault(lab, h)
+        fig.legend(list(seen.values()), list(seen), loc="upper center", ncol=len(seen),
+                   bbox_to_anchor=(0.5, 0.96), frameon=False)
         fig.suptitle(f"Monte Carlo consistency, {result['n_runs']} runs "
                      f"(noise: {result['measurement_noise']}, initial estimates: "
-                     f"{result.get('initial_estimate', 'paper')})")
+                     f"{result.get('initial_estimate', 'paper')})", y=0.995)
         with atomic_path(path) as tmp:
             fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
         plt.close(fig)

@@ -1,14 +1,17 @@
 """Figures equivalent to the paper's Figures 3-11, plus NEES and detections, as PNG.
 
 Every figure is drawn from :class:`pipeline.evaluate.Series` (errors against the truth in
-the filters' frames) with the filters' own ±3σ bounds.  Figures 5-9 show the whole run on
+the filters' frames) with the filters' own ±3σ bounds.  Figures 5-11 show the whole run on
 the left and the evaluation window on the right, so that both the initial transient and
-the steady-state accuracy the paper quotes can be read.  matplotlib's Agg backend, 150 dpi.
+the steady-state accuracy the paper quotes can be read.  A window is clipped to the run's
+samples (:func:`clip_window`); one the run holds no data in is drawn over the whole run and
+its title says so.  matplotlib's Agg backend, 150 dpi.
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -16,15 +19,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
-                               run_series)
+                               run_series, window_in_run)
 from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
 DPI = 150
 AXIS_COLORS = ("#1f77b4", "#d62728", "#2ca02c")
 FILTER_COLORS = {"ekf": "#ff7f0e", "ukf": "#1f77b4"}
+# ±3σ lines of the 1st, 2nd curve of a panel: (linestyle, linewidth, zorder). Where two
+# filters' bounds coincide the dotted one lies over the dashed one and both still show.
+BOUND_STYLES = (("--", 0.7, 2.0), (":", 1.2, 2.5))
+WINDOW_SHADE = dict(color="0.85", alpha=0.5, lw=0)
 STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10,
          "legend.fontsize": 8, "lines.linewidth": 1.0, "figure.dpi": DPI,
          "savefig.dpi": DPI, "savefig.bbox": "tight"}
@@ -48,19 +56,133 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _minus(text: str) -> str:
+    """``text`` with its hyphen-minus signs as the typographic minus the tick labels use."""
+    return text.replace("-", "−")
+
+
+NOTE_CORNERS = ((0.01, 0.03, "left", "bottom"), (0.99, 0.03, "right", "bottom"),
+                (0.01, 0.97, "left", "top"), (0.99, 0.97, "right", "top"))
+
+
+def _line_points(ax) -> np.ndarray:
+    """(M, 2) points along the lines of ``ax`` in axes coordinates (a line of few vertices,
+    such as an axhline, sampled along its length)."""
+    pts = []
+    for line in ax.get_lines():
+        xy = line.get_transform().transform(np.asarray(line.get_xydata(), float))
+        xy = ax.transAxes.inverted().transform(xy)
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if 1 < len(xy) < 50:
+            u = np.linspace(0.0, 1.0, 200) * (len(xy) - 1)
+            k = np.minimum(u.astype(int), len(xy) - 2)
+            xy = xy[k] + (u - k)[:, None] * (xy[k + 1] - xy[k])
+        pts.append(xy)
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
 def _note(ax, text: str) -> None:
-    """A small grey note in an axis's lower left (what runs off its scale)."""
-    ax.text(0.01, 0.03, text, transform=ax.transAxes, va="bottom", fontsize=7, color="0.3",
+    """A small grey note (what runs off an axis's scale) in the corner of ``ax`` its lines
+    cross least, the lower left where it is free; call it once the limits are set."""
+    ax.get_xlim(), ax.get_ylim()                     # the limits autoscaling settles on
+    fig = ax.figure
+    w_pt, h_pt = (ax.bbox.width * 72 / fig.dpi, ax.bbox.height * 72 / fig.dpi)
+    w, h = min(len(text) * 3.9 / max(w_pt, 1.0), 1.0), min(10.0 / max(h_pt, 1.0), 1.0)
+    pts = _line_points(ax)
+
+    def crossing(corner):
+        x, y, ha, va = corner
+        x0 = x if ha == "left" else x - w
+        y0 = y if va == "bottom" else y - h
+        return int(np.sum((pts[:, 0] >= x0) & (pts[:, 0] <= x0 + w)
+                          & (pts[:, 1] >= y0) & (pts[:, 1] <= y0 + h)))
+
+    x, y, ha, va = min(NOTE_CORNERS, key=crossing)   # ties: the first, the lower left
+    ax.text(x, y, text, transform=ax.transAxes, ha=ha, va=va, fontsize=7, color="0.3",
             bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
 
 
 def _off_scale(ax, peak: float, unit: str) -> None:
     amount = f"{peak:.0f}" if peak >= 100 else f"{peak:.3g}"
-    _note(ax, f"±3σ off-scale, up to {amount} {unit}")
+    _note(ax, f"±3σ off-scale, up to {amount} {unit}".rstrip())
+
+
+def plain_number(x: float) -> str:
+    """``x`` to 3 significant digits without an exponent where it is 0.001 … 10⁶:
+    40, 1234, 0.05 (not 4e+01, 1.23e+03)."""
+    if 1e-3 <= abs(x) < 1e6:
+        return f"{x:.0f}" if abs(x) >= 100 else f"{float(f'{x:.3g}'):g}"
+    return f"{x:.3g}"
+
+
+class PlainLogFormatter(LogFormatter):
+    """Log-axis tick labels as plain numbers (40, 0.1, 10000: :func:`plain_number`), never
+    4×10¹; the ticks labelled are those matplotlib's own log formatter labels."""
+
+    def __call__(self, x, pos=None):
+        return plain_number(x) if super().__call__(x, pos) else ""
+
+
+def plain_log_ticks(ax) -> None:
+    """Label the y axis of a log-scale ``ax`` in plain numbers (:class:`PlainLogFormatter`)."""
+    ax.yaxis.set_major_formatter(PlainLogFormatter(labelOnlyBase=False))
+    ax.yaxis.set_minor_formatter(PlainLogFormatter(labelOnlyBase=False))
+
+
+@dataclass(frozen=True)
+class Window:
+    """An evaluation window clipped to a run's samples.
+
+    nominal : (start, end) [s] — the scenario's window; end inf: to the run's end.
+    mask : (N,) bool — the samples inside it.
+    span : (first, last) time [s] of those samples, or None with fewer than two (a window
+    the run ends before, or one reversed): it is then no window to draw.
+    cut : the run ends (or starts) inside the nominal window, so ``span`` is shorter.
+    """
+
+    nominal: tuple[float, float]
+    mask: np.ndarray
+    span: tuple[float, float] | None
+    cut: bool
+
+    @property
+    def panel_mask(self) -> np.ndarray:
+        """The samples a window panel shows: the window's, or the whole run's without one."""
+        return self.mask if self.span is not None else np.ones(len(self.mask), bool)
+
+    def label(self, name: str = "window") -> str:
+        """A panel title: "window 50–300 s", "window 50–300 s, data 50–60 s", or
+        "whole run (no data in the 50–300 s window)"."""
+        a, b = self.nominal
+        if self.span is None:
+            if np.isinf(b):
+                return f"whole run (no data from {a:g} s on)"
+            return f"whole run (no data in the {a:g}–{b:g} s {name})"
+        s0, s1 = self.span
+        text = f"{name} {a:g}–{(s1 if np.isinf(b) else b):g} s"
+        if self.cut:
+            text += f", data {s0:g}–{s1:g} s"
+        return text
+
+
+def clip_window(t: np.ndarray, window: tuple[float, float]) -> Window:
+    """The samples of ``t`` (N,) [s] inside ``window`` (start, end) [s] (:class:`Window`;
+    the span is :func:`pipeline.evaluate.window_in_run`'s, the one metrics.json gives)."""
+    a, b = float(window[0]), float(window[1])
+    t = np.asarray(t, float)
+    mask = (t >= a) & (t <= b)
+    got = window_in_run(a, b, t)
+    if got is None or not got[1] > got[0]:           # one sample is no span to draw
+        return Window((a, b), mask, None, False)
+    tt = t[np.isfinite(t)]
+    step = float(np.median(np.diff(tt)))
+    cut = a < tt[0] - step or (np.isfinite(b) and b > tt[-1] + step)
+    return Window((a, b), mask, (got[0], got[1]), bool(cut))
 
 
 def _panels_legend_and_title(fig, axes, title: str) -> None:
-    """One legend (the first panel's entries) above a 3 × 2 grid, time on the bottom row."""
+    """One legend (the first panel's entries) above a grid of panels, time on the bottom
+    row."""
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=len(labels),
                bbox_to_anchor=(0.5, 0.955), frameon=False)
@@ -90,29 +212,59 @@ def _error_limits(errs: list[np.ndarray], sigs: list[np.ndarray], mask: np.ndarr
     return 1.15 * base, True
 
 
+def _estimate_limits(values: list[np.ndarray], lines: list[np.ndarray],
+                     spread: float = 3.0) -> tuple[float, float, bool]:
+    """(low, high, clipped) of an estimate axis: it holds ``values`` (the estimate, the
+    truth and a margin about it) and the ±3σ ``lines`` (estimate ∓ 3σ), unless those
+    reach more than ``spread`` times as far as the values and the lines' medians do (the
+    start's P0): the axis is then cut there, as :func:`_error_limits` cuts an error axis."""
+    def finite(parts):
+        v = np.concatenate([np.ravel(p) for p in parts]) if parts else np.zeros(0)
+        return v[np.isfinite(v)]
+    core = finite(values + [np.atleast_1d(np.nanmedian(ln)) for ln in lines
+                            if np.isfinite(ln).any()])
+    full = np.concatenate([core, finite(lines)])
+    if len(core) == 0:
+        return -1.0, 1.0, False
+    lo, hi = core.min(), core.max()
+    clipped = (full.max() - full.min()) > spread * (hi - lo)
+    if not clipped:
+        lo, hi = full.min(), full.max()
+    pad = 0.04 * (hi - lo) if hi > lo else 1.0
+    return lo - pad, hi + pad, bool(clipped)
+
+
+def _bounds(ax, t, centre, sig3, color, k: int = 0, label: str | None = None) -> None:
+    """``centre`` ± ``sig3`` in the style of a panel's ``k``-th curve (BOUND_STYLES)."""
+    ls, lw, z = BOUND_STYLES[min(k, len(BOUND_STYLES) - 1)]
+    ax.plot(t, centre + sig3, color=color, ls=ls, lw=lw, zorder=z, label=label)
+    ax.plot(t, centre - sig3, color=color, ls=ls, lw=lw, zorder=z)
+
+
 def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray | None, str]],
                   unit: str, quantity: str, title: str, window: tuple[float, float]) -> Path:
-    """3 rows (x, y, z) × 2 columns (whole run, window) of errors with dashed ±3σ bounds.
+    """3 rows (x, y, z) × 2 columns (whole run, window) of errors with their ±3σ bounds.
 
-    curves: (label, err (N, 3), sig (N, 3) or None, colour), already in display units.
-    An axis whose bound peaks far above its errors is cut (:func:`_error_limits`) and says
-    how far the bound goes.
+    curves: (label, err (N, 3), sig (N, 3) or None, colour), already in display units; a
+    second curve's bounds are dotted over the first's dashed ones (BOUND_STYLES).
+    window: (start, end) [s], end inf for the run's end; clipped to the run
+    (:func:`clip_window`).  An axis whose bound peaks far above its errors is cut
+    (:func:`_error_limits`) and says how far the bound goes.
     """
-    spans = (np.ones(len(t), bool), (t >= window[0]) & (t <= window[1]))
+    win = clip_window(t, window)
+    spans = (np.ones(len(t), bool), win.panel_mask)
     with _style():
         fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex="col")
         for i, a in enumerate("xyz"):
             for col, span in enumerate(spans):
                 ax = axes[i, col]
-                for label, err, sig, color in curves:
+                for k, (label, err, sig, color) in enumerate(curves):
                     ax.plot(t, err[:, i], color=color, label=f"{label} error")
                     if sig is not None:
-                        ax.plot(t, 3 * sig[:, i], color=color, ls="--", lw=0.7,
-                                label=f"{label} ±3σ")
-                        ax.plot(t, -3 * sig[:, i], color=color, ls="--", lw=0.7)
+                        _bounds(ax, t, 0.0, 3 * sig[:, i], color, k, f"{label} ±3σ")
                 ax.set_ylabel(f"{quantity} {a} [{unit}]")
-                if col == 1:
-                    ax.set_xlim(*window)
+                if col == 1 and win.span is not None:
+                    ax.set_xlim(*win.span)
                 sigs = [c[2][:, i] for c in curves if c[2] is not None]
                 top, clipped = _error_limits([c[1][:, i] for c in curves], sigs, span)
                 if col == 1 or clipped:       # the whole run otherwise scales itself
@@ -122,7 +274,8 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                                if np.isfinite(sg[span]).any())
                     _off_scale(ax, peak, unit)
         axes[0, 0].set_title("whole run")
-        axes[0, 1].set_title(f"window {window[0]:g}-{window[1]:g} s")
+        axes[0, 1].set_title(win.label())
+        fig.subplots_adjust(wspace=0.25)
         _panels_legend_and_title(fig, axes, title)
         return _save(fig, path)
 
@@ -146,9 +299,10 @@ def _determination_limits(e: np.ndarray) -> tuple[float, float, int] | None:
 
 
 def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None) -> Path:
-    """Single-frame attitude errors with ±3 sample σ; the robust σ (1.4826 × the median
-    absolute deviation) beside it, since a few frames with few points can set the sample σ.
-    Where such frames lie far out the axis is cut and says how many
+    """Single-frame attitude errors with the sample mean ± 3 sample σ (dotted, about the
+    mean: a biased error sits inside them); the mean, σ and the robust σ (1.4826 × the
+    median absolute deviation, since a few frames with few points can set the sample σ)
+    above each panel. Where such frames lie far out the axis is cut and says how many
     (:func:`_determination_limits`)."""
     err = np.rad2deg(getattr(s, f"{name}_err"))
     ok = np.all(np.isfinite(err), axis=1)
@@ -159,24 +313,67 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None
             ax.plot(s.t, err[:, i], color=AXIS_COLORS[i], lw=0.7)
             if ok.sum() > 1:
                 e = err[ok, i]
-                sd = e.std(ddof=1)
+                mean, sd = e.mean(), e.std(ddof=1)
                 robust = _robust_sigma(e)
-                ax.axhline(3 * sd, color="k", ls=":", lw=0.7)
-                ax.axhline(-3 * sd, color="k", ls=":", lw=0.7)
-                ax.text(0.01, 0.9, f"σ = {sd:.3f}°, robust σ = {robust:.3f}°",
-                        transform=ax.transAxes, va="top")
+                ax.axhline(mean, color="k", lw=0.6)
+                ax.axhline(mean + 3 * sd, color="k", ls=":", lw=0.7)
+                ax.axhline(mean - 3 * sd, color="k", ls=":", lw=0.7)
+                ax.set_title(_minus(f"mean {mean:.3f}°, σ {sd:.3f}°, robust σ {robust:.3f}°"),
+                             loc="right", fontsize=8, pad=3)
                 cut = _determination_limits(e)
                 if cut is not None and cut[2]:
-                    ax.set_ylim(cut[0], cut[1])
+                    lo, hi = min(cut[0], mean - 3.3 * sd), max(cut[1], mean + 3.3 * sd)
+                    ax.set_ylim(lo, hi)        # the dotted lines stay in view
+                    n_out = int(np.sum((e < lo) | (e > hi)))
                     worst = e[np.argmax(np.abs(e - np.median(e)))]
-                    _note(ax, f"{cut[2]} frame(s) off-scale, the farthest at {worst:.3g}°")
+                    _note(ax, _minus(f"{n_out} frame(s) off-scale, the farthest at {worst:.3g}°"))
             ax.set_ylabel(f"δθ {a} [deg]")
         axes[-1].set_xlabel("time [s]")
         label = "rigid fit of the mapped points" if name == "rigid" else name.upper()
         prefix = f"Fig. {fig_no}: " if fig_no is not None else ""
-        fig.suptitle(f"{prefix}attitude determination error, {label} "
-                     "(q_tgt_from_eci, tgt axes; dotted ±3 sample σ)")
+        fig.suptitle(f"{prefix}attitude determination error, {label}\n"
+                     "(q_tgt_from_eci, tgt axes; solid: sample mean, dotted: mean ± 3 sample σ)")
+        fig.tight_layout()
         return _save(fig, path)
+
+
+def _estimate_and_error(ax, ax_e, t, est, sig, true, win: Window, color, unit: str,
+                        margin: float) -> None:
+    """One row of Figs. 7, 10, 11: ``est`` ± 3 ``sig`` and ``true`` over the run on ``ax``
+    (holding the truth ± ``margin``, cut with a note where the bounds dwarf it:
+    :func:`_estimate_limits`), and est − true ± 3σ over ``win`` on ``ax_e`` (hidden where
+    the truth is unknown)."""
+    ax.plot(t, est, color=color, label="estimate")
+    _bounds(ax, t, est, 3 * sig, color, label="±3σ")
+    values = [est] + ([np.array([true - margin, true + margin])] if np.isfinite(true) else [])
+    lo, hi, clipped = _estimate_limits(values, [est - 3 * sig, est + 3 * sig])
+    ax.set_ylim(lo, hi)
+    if np.isfinite(true):
+        ax.axhline(true, color="k", lw=0.8, label="true")
+    off = (est - 3 * sig < lo) | (est + 3 * sig > hi)
+    if clipped and off.any():
+        _off_scale(ax, np.nanmax(3 * sig[off]), unit)
+    if not np.isfinite(true):
+        ax_e.set_visible(False)
+        return
+    err = est - true
+    span = win.panel_mask
+    ax_e.plot(t, err, color=color)
+    _bounds(ax_e, t, 0.0, 3 * sig, color)
+    ax_e.axhline(0.0, color="k", lw=0.6)
+    if win.span is not None:
+        ax_e.set_xlim(*win.span)
+    if span.any():
+        top, clipped = _error_limits([err], [sig], span)
+        ax_e.set_ylim(-top, top)
+        if clipped:
+            _off_scale(ax_e, np.nanmax(3 * sig[span]), unit)
+
+
+def _error_title(win: Window, name: str = "window") -> str:
+    """The title of an estimate − truth column over ``win`` (two lines where it has no
+    data, which takes longer to say)."""
+    return f"estimate − truth{chr(10) if win.span is None else ', '}{win.label(name)}"
 
 
 def _mass_centre(path: Path, s: Series, window: tuple[float, float]) -> Path:
@@ -184,84 +381,48 @@ def _mass_centre(path: Path, s: Series, window: tuple[float, float]) -> Path:
     steady state's window: millimetres are read there)."""
     b = 1e3 * s.b_est
     sig = 1e3 * s.b_sig
-    win = (s.t >= window[0]) & (s.t <= window[1])
+    win = clip_window(s.t, window)
     with _style():
         fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex="col")
         for i, a in enumerate("xyz"):
             ax, ax_e = axes[i]
-            c = AXIS_COLORS[i]
-            ax.plot(s.t, b[:, i], color=c, label="estimate")
-            ax.plot(s.t, b[:, i] + 3 * sig[:, i], color=c, ls="--", lw=0.7, label="±3σ")
-            ax.plot(s.t, b[:, i] - 3 * sig[:, i], color=c, ls="--", lw=0.7)
+            _estimate_and_error(ax, ax_e, s.t, b[:, i], sig[:, i], 1e3 * s.truth.b_tgt[i], win,
+                                AXIS_COLORS[i], "mm", margin=60.0)
             ax.set_ylabel(f"b {a} [mm]")
-            bt = 1e3 * s.truth.b_tgt[i]
-            if not np.isfinite(bt):
-                ax_e.set_visible(False)
-                continue
-            ax.axhline(bt, color="k", lw=0.8, label="true")
-            fin = b[np.isfinite(b[:, i]), i]
-            lo = min(bt - 60, fin.min() if len(fin) else bt) - 5
-            hi = max(bt + 60, fin.max() if len(fin) else bt) + 5
-            ax.set_ylim(lo, hi)
-            err = b[:, i] - bt
-            ax_e.plot(s.t, err, color=c)
-            ax_e.plot(s.t, 3 * sig[:, i], color=c, ls="--", lw=0.7)
-            ax_e.plot(s.t, -3 * sig[:, i], color=c, ls="--", lw=0.7)
-            ax_e.axhline(0.0, color="k", lw=0.6)
-            ax_e.set_xlim(*window)
-            if win.any():
-                top, clipped = _error_limits([err], [sig[:, i]], win)
-                ax_e.set_ylim(-top, top)
-                if clipped:
-                    _off_scale(ax_e, np.nanmax(3 * sig[win, i]), "mm")
             ax_e.set_ylabel(f"error {a} [mm]")
         axes[0, 0].set_title("estimate, whole run")
-        axes[0, 1].set_title(f"estimate − truth, {window[0]:g}-{window[1]:g} s")
+        axes[0, 1].set_title(_error_title(win))
+        fig.subplots_adjust(top=0.88 if win.span is not None else 0.85,   # a 2-line title
+                            wspace=0.25)
         _panels_legend_and_title(fig, axes, "Fig. 7: mass-centre offset b = o_t→o_r (tgt axes)")
         return _save(fig, path)
 
 
 def _inertia(path: Path, s: Series, f: str, fig_no: int, window: tuple[float, float]) -> Path:
-    """The ratios with their ±3σ bands over the run (top) and, where the truth is known,
-    their errors over the Table 3 window (bottom), where a few hundredths are what is read."""
+    """One row per ratio: the estimate with its ±3σ lines against the truth over the run
+    (left, the Table 3 window shaded) and, where the truth is known, its error with ±3σ
+    over that window (right), where a few hundredths are what is read."""
     r = s.rot[f]
     est, sig = r["ratios"], r["ratios_sig"]
     true = s.truth.ratios_tgt
-    known = bool(np.all(np.isfinite(true)))
-    win = (s.t >= window[0]) & (s.t <= window[1])
+    win = clip_window(s.t, window)
+    color = FILTER_COLORS[f]
+    n = len(RATIO_NAMES)
     with _style():
-        if known and win.any():
-            fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(8, 6.5), height_ratios=(2, 1))
-        else:
-            fig, ax = plt.subplots(figsize=(8, 4.5))
-        for i, n in enumerate(RATIO_NAMES):
-            c = f"C{i}"
-            ax.plot(s.t, est[:, i], color=c, label=f"{n}/Ixx")
-            ax.fill_between(s.t, est[:, i] - 3 * sig[:, i], est[:, i] + 3 * sig[:, i],
-                            color=c, alpha=0.12, lw=0)
-            if np.isfinite(true[i]):
-                ax.axhline(true[i], color=c, ls="--", lw=0.8)
-        ax.axvspan(*window, color="0.85", alpha=0.5, lw=0, label="Table 3 window")
-        if known:
-            ax.set_ylim(true.min() - 0.6, true.max() + 0.6)
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("inertia ratio [-]")
-        ax.legend(loc="upper right", ncol=3)
-        ax.set_title(f"Fig. {fig_no}: inertia ratios, {f.upper()} (Σf,0 axes; dashed: truth, "
-                     "band ±3σ)")
-        if known and win.any():
-            err = est - true
-            for i in range(len(RATIO_NAMES)):
-                ax_e.plot(s.t[win], err[win, i], color=f"C{i}")
-            ax_e.axhline(0.0, color="k", lw=0.6)
-            top, _ = _error_limits([err[:, i] for i in range(len(RATIO_NAMES))], [], win)
-            ax_e.set_ylim(-top, top)
-            ax_e.set_xlim(*window)
-            ax_e.set_xlabel("time [s]")
-            ax_e.set_ylabel("estimate − truth [-]")
-            ax_e.set_title(f"errors over the Table 3 window, {window[0]:g}-{window[1]:g} s "
-                           "(colours as above)")
-        fig.tight_layout()
+        fig, axes = plt.subplots(n, 2, figsize=(10, 1.7 * n + 1.2), sharex="col")
+        for i, name in enumerate(RATIO_NAMES):
+            ax, ax_e = axes[i]
+            _estimate_and_error(ax, ax_e, s.t, est[:, i], sig[:, i], true[i], win, color, "",
+                                margin=0.05)
+            if win.span is not None:
+                ax.axvspan(*win.span, **WINDOW_SHADE, label="Table 3 window")
+            ax.set_ylabel(f"{name}/Ixx [-]")
+            ax_e.set_ylabel("error [-]")
+        axes[0, 0].set_title("estimate, whole run")
+        axes[0, 1].set_title(_error_title(win, "Table 3 window"))
+        fig.subplots_adjust(top=0.895 if win.span is not None else 0.875, wspace=0.3)
+        _panels_legend_and_title(fig, axes, f"Fig. {fig_no}: inertia ratios, {f.upper()} "
+                                 "(Σf,0 axes)")
         return _save(fig, path)
 
 
@@ -270,19 +431,20 @@ def _nees(path: Path, s: Series) -> Path:
                                             for f in FILTERS]
     with _style():
         fig, axes = plt.subplots(len(series), 1, figsize=(8, 6.5), sharex=True)
+        handles = []
         for ax, (name, v, dof, c) in zip(axes, series):
             lo, hi = chi2_band(dof)
-            ax.semilogy(s.t, v, color=c, lw=0.7)
+            handles += ax.semilogy(s.t, v, color=c, lw=0.7, label=f"{name} NEES")
             ax.axhline(dof, color="k", ls="-", lw=0.6)
             ax.axhspan(lo, hi, color="g", alpha=0.12)
+            plain_log_ticks(ax)
             ax.set_ylabel(f"{name} NEES [-]")
             ax.set_title(f"{name}: {dof} states", loc="left", fontsize=8)
-        handles = [plt.Line2D([], [], color="0.4", lw=0.7, label="NEES"),
-                   plt.Line2D([], [], color="k", lw=0.6, label="its dof (the states)"),
-                   plt.Rectangle((0, 0), 1, 1, color="g", alpha=0.12,
-                                 label="95 % χ² band, 1 run")]
-        fig.legend(handles=handles, loc="upper center", ncol=3, bbox_to_anchor=(0.5, 0.955),
-                   frameon=False)
+        handles += [plt.Line2D([], [], color="k", lw=0.6, label="its dof (the states)"),
+                    plt.Rectangle((0, 0), 1, 1, color="g", alpha=0.12,
+                                  label="95 % χ² band, 1 run")]
+        fig.legend(handles=handles, loc="upper center", ncol=len(handles),
+                   bbox_to_anchor=(0.5, 0.955), frameon=False)
         axes[-1].set_xlabel("time [s]")
         fig.suptitle("Normalised estimation error squared (single run)", y=0.995)
         return _save(fig, path)
@@ -361,7 +523,7 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     out = run_dir / "figures"
     ev = run.scn.evaluation
     t = s.t
-    tr_win = (ev.convergence_s, float(t[-1]))
+    tr_win = (ev.convergence_s, np.inf)             # to the run's end (clip_window)
     rot_win = tuple(ev.rotation_window_s)
     paths = [_attitude_determination(out / FIGURES[0], s, "triad", 3),
              _attitude_determination(out / FIGURES[1], s, "quest", 4),

@@ -21,8 +21,10 @@ from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
 from scenes.config import Scenario, load_scenario
 
 CAPTIONS = {
-    FIGURES[0]: "Fig. 3 — TRIAD attitude-determination error (single frame, tgt axes)",
-    FIGURES[1]: "Fig. 4 — QUEST attitude-determination error (single frame, tgt axes)",
+    FIGURES[0]: "Fig. 3 — TRIAD attitude-determination error (single frame, tgt axes), "
+                "with its mean and mean ± 3 sample σ",
+    FIGURES[1]: "Fig. 4 — QUEST attitude-determination error (single frame, tgt axes), "
+                "with its mean and mean ± 3 sample σ",
     RIGID_FIGURE: "Rigid-fit attitude-determination error: the measurement the filters take "
                   "in this run (single frame, tgt axes)",
     FIGURES[2]: "Fig. 5 — KF relative-position error with ±3σ",
@@ -30,8 +32,10 @@ CAPTIONS = {
     FIGURES[4]: "Fig. 7 — mass-centre offset estimate with ±3σ and truth",
     FIGURES[5]: "Fig. 8 — EKF vs UKF attitude error with ±3σ",
     FIGURES[6]: "Fig. 9 — EKF vs UKF angular-velocity error with ±3σ",
-    FIGURES[7]: "Fig. 10 — EKF inertia-ratio estimates (Σf,0 axes) with ±3σ",
-    FIGURES[8]: "Fig. 11 — UKF inertia-ratio estimates (Σf,0 axes) with ±3σ",
+    FIGURES[7]: "Fig. 10 — EKF inertia-ratio estimates (Σf,0 axes) with ±3σ and truth; "
+                "their error over the Table 3 window",
+    FIGURES[8]: "Fig. 11 — UKF inertia-ratio estimates (Σf,0 axes) with ±3σ and truth; "
+                "their error over the Table 3 window",
     FIGURES[9]: "NEES of KF, EKF and UKF against the single-run 95 % χ² band",
     "detections.png": "Detections and labelled corners over one left image",
 }
