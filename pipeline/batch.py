@@ -323,6 +323,8 @@ def _markdown(sweep: Sweep, rows: list[dict]) -> str:
     def fmt(v):
         if v is None or v == "":
             return "—"
+        if isinstance(v, (list, tuple)):              # as the sweep file writes it
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
         return f"{v:.4g}" if isinstance(v, float) else str(v)
     lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "

@@ -207,6 +207,12 @@ def test_summary_says_what_each_case_is(tmp_path):
     assert [r["target.mean_anomaly_deg"] for r in _md_table(md)] == ["0", "1"]
     assert [r["chaser.mean_anomaly_deg"] for r in _md_table(md)] == ["-0.0001", "0.9999"]
     assert "All cases" not in md
+    # a list value as the sweep file writes it
+    res = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[grid]\n'
+                           f'"render.resolution_px" = [[64, 64], [96, 96]]\n', "res.toml")
+    batch.write_summary(load_sweep(res), tmp_path, {})
+    md = (tmp_path / "summary.md").read_text()
+    assert [r["resolution_px"] for r in _md_table(md)] == ["[64, 64]", "[96, 96]"]
 
 
 def test_summary_wall_s_is_the_runs_as_its_metrics_give_it(tmp_path):
