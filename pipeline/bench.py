@@ -212,16 +212,22 @@ def bench_refilter(n_records: int = 3000, per_record: int = 16, seed: int = 0) -
 
 
 def run_bench(scn: Scenario, resolution: int = 512, spp: int = 16, pairs: int = 3,
-              out: Path | None = None, echo=print) -> dict:
-    """Measure everything, print the table, optionally write JSON to ``out``."""
+              out: Path | None = None, echo=print, log=lambda msg: None) -> dict:
+    """Measure everything, print the table (``echo``), optionally write JSON to ``out``;
+    ``log`` gets a line as each stage starts (the CLI's stderr)."""
+    log(f"bench: synthetic run, {scn.run.duration_s:g} s")
     res = {"synthetic": bench_synthetic(scn)}
+    log(f"bench: render, {pairs} pairs at {resolution}² {spp} spp, and the front end")
     res["render"] = bench_render(scn, resolution, spp, pairs)
     other = "multijitter" if scn.render.sampler == "independent" else "independent"
+    log(f"bench: render with the {other} sampler")
     try:
         res["render_other_sampler"] = bench_render(scn, resolution, spp, pairs, sampler=other)
     except ScenarioError as exc:          # a count the other sampler's strata cannot hold
         res["render_other_sampler"] = {"sampler": other, "skipped": str(exc)}
+    log("bench: map adjustment, diagonal against partial pivoting")
     res["map_adjust"] = bench_map_adjust()
+    log("bench: KF re-filter, batched against one by one")
     res["refilter"] = bench_refilter()
     res["peak_rss_mb"] = _peak_rss_mb()
     s, r = res["synthetic"], res["render"]

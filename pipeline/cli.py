@@ -331,7 +331,8 @@ def bench(config, resolution, spp, out):
         raise InputError(f"--out {out}: {out.parent} is not a directory; create it or "
                          f"choose another FILE")
     require_llvm()
-    run_bench(load_scenario(config), resolution=resolution, spp=spp, out=out, echo=click.echo)
+    run_bench(load_scenario(config), resolution=resolution, spp=spp, out=out, echo=click.echo,
+              log=_log)
 
 
 @main.command()
@@ -344,7 +345,7 @@ def bench(config, resolution, spp, out):
               help="initial estimates: 'drawn' per seed from each filter's P0 around the truth "
                    "(the textbook NEES test), or the paper's fixed initial errors "
                    "(sets montecarlo.initial_estimate; default: 'drawn', or the value a "
-                   "--set of that key gives)")
+                   "--set of that key gives; the scenario file's value is not used)")
 @duration_opt
 @set_opt
 @click.option("--out", type=_Path(path_type=Path, file_okay=False), default=None,
