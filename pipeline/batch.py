@@ -35,6 +35,12 @@ error and the others go on.
 Workers: rendered cases render with Mitsuba's LLVM backend, which would use every core in
 every process, so each worker gets ``max(1, cores // workers)`` drjit threads
 (processes × threads ≤ cores).
+
+Several machines: with ``scheduler`` (a dask.distributed scheduler's address, the
+``dist`` extra) the cases go to that scheduler's workers instead.  Each case runs with
+its run directory's absolute path, so every worker must see ``OUT`` at that path (a
+shared disk); a rendered case on a worker gets ``max(1, cores // threads)`` drjit threads
+of that worker's machine and thread count.  The summary is written here, as cases finish.
 """
 
 from __future__ import annotations
@@ -347,13 +353,62 @@ def write_summary(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[
     return rows
 
 
+def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
+    """:func:`run_case` on a dask worker: drjit threads for a rendered case from the worker's
+    machine and its task threads (cores // threads, at least 1), set once per process."""
+    global _WORKER_THREADS_SET
+    if mode == "rendered" and not _WORKER_THREADS_SET:
+        from distributed import get_worker
+        _worker_init(max(1, (os.cpu_count() or 1) // max(1, get_worker().state.nthreads)),
+                     True)
+        _WORKER_THREADS_SET = True
+    return run_case(case, mode, outputs, run_dir)
+
+
+_WORKER_THREADS_SET = False
+SCHEDULER_TIMEOUT_S = 10.0         # to connect to a --scheduler before saying it cannot
+
+
+class SchedulerError(Exception):
+    """A --scheduler that cannot be used (no package, no answer), with the fix."""
+
+
+def _client(address: str):
+    """A dask.distributed Client on ``address``, or SchedulerError naming what is missing."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise SchedulerError(f"--scheduler {address}: needs dask's distributed package; "
+                            f"install it with pip install 'satpose[dist]'") from None
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise SchedulerError(f"--scheduler {address}: no dask scheduler answers there "
+                            f"({type(exc).__name__}: {exc}); start one with 'dask "
+                            f"scheduler' and workers with 'dask worker {address}' on "
+                            f"machines that see the batch directory") from None
+
+
 def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
-              on_case: Callable[[str, dict], None] = lambda name, st: None) -> list[dict]:
+              on_case: Callable[[str, dict], None] = lambda name, st: None,
+              scheduler: str | None = None) -> list[dict]:
     """Run every case of ``sweep`` not already done into ``out_dir``; returns the summary
     rows (also written to summary.csv / summary.md after every finished case).  ``out_dir``
     must be new, empty or an earlier batch's (:func:`pipeline.run.check_group_dir`: its
-    summary files, run directories of these or earlier cases, the sweep file itself)."""
+    summary files, run directories of these or earlier cases, the sweep file itself).
+    ``scheduler``: a dask.distributed scheduler's address; its workers run the cases
+    (``workers`` is then theirs to set), each into ``out_dir``'s absolute path."""
     out_dir = Path(out_dir)
+    if scheduler is not None:            # before anything is written: it may not answer
+        client = _client(scheduler)
+        try:
+            return _batch(sweep, out_dir, workers, on_case, client)
+        finally:
+            client.close()
+    return _batch(sweep, out_dir, workers, on_case, None)
+
+
+def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, client) -> list[dict]:
     names = {c.name for c in sweep.cases}
     own = Path(sweep.path).resolve()              # a sweep file kept beside its results
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
@@ -377,6 +432,8 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     rows = write_summary(sweep, out_dir, status)
     if not todo:
         return rows
+    if client is not None:
+        return _run_on_scheduler(sweep, out_dir, todo, status, on_case, client)
     workers = max(1, min(workers, len(todo)))
     threads = max(1, (os.cpu_count() or 1) // workers)
     rendered = sweep.mode == "rendered"
@@ -408,4 +465,32 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown()
+    return rows
+
+
+def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dict,
+                      on_case: Callable[[str, dict], None], client) -> list[dict]:
+    """:func:`run_batch`'s cases on a dask scheduler's workers (:func:`run_on_worker`)."""
+    from distributed import as_completed as finished
+    base = out_dir.resolve()
+    futures = {}
+    try:
+        for c in todo:                      # pure=False: a rerun is a new task, not a cache
+            fut = client.submit(run_on_worker, c, sweep.mode, sweep.outputs, base / c.name,
+                                pure=False, key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
+            futures[fut] = c
+        rows = write_summary(sweep, out_dir, status)
+        for fut in finished(list(futures)):
+            case = futures[fut]
+            try:
+                status[case.name] = fut.result()
+            except Exception as exc:         # the worker died or the task could not run
+                status[case.name] = {"status": "failed", "wall_s": None,
+                                     "error": f"{type(exc).__name__}: {exc}",
+                                     "wall_with_report_s": None}
+            rows = write_summary(sweep, out_dir, status)
+            on_case(case.name, status[case.name])
+    except BaseException:
+        client.cancel(list(futures))          # Ctrl-C or SIGTERM: the rerun resumes
+        raise
     return rows

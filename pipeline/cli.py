@@ -419,16 +419,20 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
                    "cores // workers drjit threads each")
 @click.option("--out", type=_Path(path_type=Path, file_okay=False), default=None,
               metavar="DIR", help="batch directory (default outputs/<sweep name>)")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="a dask.distributed scheduler (e.g. tcp://host:8786) whose workers run "
+                   "the cases instead of --workers; every worker must see --out at its "
+                   "absolute path (needs the 'dist' extra)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_user_errors
-def batch(sweep, workers, out, quiet):
+def batch(sweep, workers, out, scheduler, quiet):
     """Run every case of a SWEEP file (TOML: base scenario, [set], [grid], [[case]]).
 
     Each case writes a run directory under DIR; DIR/summary.csv and summary.md hold every
     case's status and headline metrics (updated as cases finish).  Resumable: finished
     cases are not run again.  Exit code 1 when a case failed (the others still run).
     See pipeline/batch.py for the file format."""
-    from pipeline.batch import load_sweep, run_batch
+    from pipeline.batch import SchedulerError, load_sweep, run_batch
     from tqdm import tqdm
     sw = load_sweep(sweep)
     if sw.mode == "rendered":
@@ -443,7 +447,9 @@ def batch(sweep, workers, out, quiet):
             bar.write(f"satpose: case {name} failed: {st['error']}", file=sys.stderr)
 
     try:
-        rows = run_batch(sw, out, workers=workers, on_case=on_case)
+        rows = run_batch(sw, out, workers=workers, on_case=on_case, scheduler=scheduler)
+    except SchedulerError as exc:
+        raise InputError(str(exc)) from None
     finally:
         bar.close()
     failed = [r["case"] for r in rows if r["status"] == "failed"]

@@ -234,3 +234,53 @@ def test_summary_wall_s_is_the_runs_as_its_metrics_give_it(tmp_path):
             timing["wall_s"] + timing["report_s"], rel=1e-12)
         (md,) = _md_table((out / "summary.md").read_text())
         assert md["wall_s"] == f"{timing['wall_s']:.4g}"
+
+
+def test_a_dask_scheduler_runs_the_cases_as_the_local_pool_does(tmp_path):
+    """--scheduler: the cases go to a dask scheduler's workers (here one in this process)
+    and give the same estimates as a local run; a rerun finds them done."""
+    distributed = pytest.importorskip("distributed")
+    p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[set]\n"run.duration_s" = 1.0\n'
+                         f'[grid]\n"run.seed" = [1, 2]\n')
+    run_batch(load_sweep(p), tmp_path / "local")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        res = CliRunner().invoke(main, ["batch", str(p), "--out", str(tmp_path / "dask"), "-q",
+                                        "--scheduler", cluster.scheduler_address])
+        assert res.exit_code == 0, res.output
+        for case in ("case-000", "case-001"):
+            a = (tmp_path / "local" / case / "estimates.csv").read_text()
+            assert (tmp_path / "dask" / case / "estimates.csv").read_text() == a
+        rows = list(csv.DictReader(open(tmp_path / "dask" / "summary.csv", newline="")))
+        assert [r["status"] for r in rows] == ["done", "done"]
+        again = run_batch(load_sweep(p), tmp_path / "dask", scheduler=cluster.scheduler_address)
+        assert [r["status"] for r in again] == ["done", "done"]
+
+
+def test_a_scheduler_that_does_not_answer_is_one_error_and_writes_nothing(tmp_path,
+                                                                          monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(batch, "SCHEDULER_TIMEOUT_S", 1.0)
+    p = _write(tmp_path)
+    res = CliRunner().invoke(main, ["batch", str(p), "--out", str(tmp_path / "b"),
+                                    "--scheduler", "tcp://127.0.0.1:9"])
+    assert res.exit_code == 2, res.output
+    assert "no dask scheduler answers there" in res.output and "dask worker" in res.output
+    assert "Traceback" not in res.output
+    assert not (tmp_path / "b").exists()
+
+
+def test_a_rendered_case_on_a_dask_worker_takes_its_share_of_the_cores(monkeypatch):
+    """drjit threads on a worker: its machine's cores over the worker's task threads."""
+    import os
+    distributed = pytest.importorskip("distributed")
+    got = []
+    monkeypatch.setattr(batch, "_worker_init", lambda threads, rendered: got.append(threads))
+    monkeypatch.setattr(batch, "run_case", lambda *a: {"status": "done"})
+    monkeypatch.setattr(batch, "_WORKER_THREADS_SET", False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        fut = client.submit(batch.run_on_worker, None, "rendered", "metrics", None)
+        assert fut.result() == {"status": "done"}
+    assert got == [max(1, (os.cpu_count() or 1) // 2)]
