@@ -433,6 +433,9 @@ def batch(sweep, workers, out, scheduler, quiet):
     cases are not run again.  Exit code 1 when a case failed (the others still run).
     See pipeline/batch.py for the file format."""
     from pipeline.batch import SchedulerError, load_sweep, run_batch
+    if scheduler is not None and workers > 1:
+        raise InputError(f"--workers {workers} and --scheduler {scheduler}: the scheduler's "
+                         f"workers run the cases; give one of them")
     from tqdm import tqdm
     sw = load_sweep(sweep)
     if sw.mode == "rendered":

@@ -268,6 +268,10 @@ def test_a_scheduler_that_does_not_answer_is_one_error_and_writes_nothing(tmp_pa
     assert "no dask scheduler answers there" in res.output and "dask worker" in res.output
     assert "Traceback" not in res.output
     assert not (tmp_path / "b").exists()
+    res = CliRunner().invoke(main, ["batch", str(p), "--out", str(tmp_path / "b"),
+                                    "--workers", "2", "--scheduler", "tcp://127.0.0.1:9"])
+    assert res.exit_code == 2 and "give one of them" in res.output
+    assert not (tmp_path / "b").exists()
 
 
 def test_a_rendered_case_on_a_dask_worker_takes_its_share_of_the_cores(monkeypatch):
