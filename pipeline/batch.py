@@ -241,7 +241,7 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
     """Run one case (in a worker process); returns its summary row's status fields: the
     run's wall_s (timing.json's, as metrics.json and the report give it) and
     wall_with_report_s, with the metrics/report step (recorded as timing.json's report_s,
-    as ``satpose run`` does; a failed case: the time until it failed)."""
+    as ``satpose run`` does); a failed case's wall_s is the time until it failed."""
     from pipeline.evaluate import compute_metrics, json_safe, run_series
     from pipeline.io import write_json
     from pipeline.report import build_report
@@ -269,8 +269,8 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
         # a user error is its message (it names the key or file); anything else its class
         last = (str(exc) if isinstance(exc, (ScenarioError, RunFileError))
                 else f"{type(exc).__name__}: {exc}")
-        return {"status": "failed", "wall_s": timing.get("wall_s"), "error": last,
-                "wall_with_report_s": time.perf_counter() - t0}
+        return {"status": "failed", "wall_s": time.perf_counter() - t0, "error": last,
+                "wall_with_report_s": None}
 
 
 def _metric(m: dict, path: str, index: int | None):
@@ -312,8 +312,19 @@ def _csv(rows: list[dict]) -> str:
     if rows:
         w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
         w.writeheader()
-        w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
+        w.writerows({k: _toml_value(v) for k, v in r.items()} for r in rows)
     return buf.getvalue()
+
+
+def _toml_value(v):
+    """A summary cell as the sweep file writes the value: [64, 64], true; "" for None."""
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(str(_toml_value(x)) for x in v) + "]"
+    return v
 
 
 def _markdown(sweep: Sweep, rows: list[dict]) -> str:
@@ -329,8 +340,8 @@ def _markdown(sweep: Sweep, rows: list[dict]) -> str:
     def fmt(v):
         if v is None or v == "":
             return "—"
-        if isinstance(v, (list, tuple)):              # as the sweep file writes it
-            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        if isinstance(v, (list, tuple, bool)):        # as the sweep file writes it
+            return str(_toml_value(v if isinstance(v, bool) else [fmt(x) for x in v]))
         return f"{v:.4g}" if isinstance(v, float) else str(v)
     lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "
@@ -353,16 +364,48 @@ def write_summary(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[
     return rows
 
 
-def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
-    """:func:`run_case` on a dask worker: drjit threads for a rendered case from the worker's
-    machine and its task threads (cores // threads, at least 1), set once per process."""
+def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
+                  per_host: dict[str, int] | None = None) -> dict:
+    """:func:`run_case` on a dask worker (of one task thread: :func:`_check_workers`);
+    a rendered case gets its machine's cores over the workers on that machine
+    (``per_host``: host -> workers, from the scheduler) as drjit threads, set once per
+    process."""
     global _WORKER_THREADS_SET
     if mode == "rendered" and not _WORKER_THREADS_SET:
         from distributed import get_worker
-        _worker_init(max(1, (os.cpu_count() or 1) // max(1, get_worker().state.nthreads)),
-                     True)
+        share = (per_host or {}).get(_host(get_worker().address), 1)
+        _worker_init(max(1, (os.cpu_count() or 1) // max(1, share)), True)
         _WORKER_THREADS_SET = True
     return run_case(case, mode, outputs, run_dir)
+
+
+def _host(address: str) -> str:
+    from urllib.parse import urlparse
+    return urlparse(address).hostname or address
+
+
+def _check_workers(client, address: str) -> dict[str, int]:
+    """host -> workers of the scheduler; SchedulerError when it has none within the
+    timeout, or one runs several tasks at once (a case draws figures with matplotlib and
+    selects Mitsuba's variant, process-wide state: one task per worker process)."""
+    try:
+        client.wait_for_workers(1, timeout=SCHEDULER_TIMEOUT_S)
+    except (TimeoutError, OSError) as exc:
+        raise SchedulerError(f"--scheduler {address}: no worker joined it within "
+                             f"{SCHEDULER_TIMEOUT_S:g} s ({type(exc).__name__}); start "
+                             f"'dask worker {address} --nthreads 1' on the machines") from None
+    threads = client.nthreads()
+    many = {w: n for w, n in threads.items() if n > 1}
+    if many:
+        w, n = next(iter(many.items()))
+        raise SchedulerError(f"--scheduler {address}: worker {w} runs {n} tasks at once; a "
+                             f"case uses the machine's cores itself and keeps process-wide "
+                             f"state, so start the workers with --nthreads 1 (and "
+                             f"--nworkers for several per machine)")
+    per_host: dict[str, int] = {}
+    for w in threads:
+        per_host[_host(w)] = per_host.get(_host(w), 0) + 1
+    return per_host
 
 
 _WORKER_THREADS_SET = False
@@ -402,13 +445,16 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     if scheduler is not None:            # before anything is written: it may not answer
         client = _client(scheduler)
         try:
-            return _batch(sweep, out_dir, workers, on_case, client)
+            return _batch(sweep, out_dir, workers, on_case,
+                          (client, _check_workers(client, scheduler)))
         finally:
             client.close()
     return _batch(sweep, out_dir, workers, on_case, None)
 
 
-def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, client) -> list[dict]:
+def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dict]:
+    """:func:`run_batch` once a scheduler, if any, answered: ``dask`` (client, host ->
+    workers) or None for the local pool."""
     names = {c.name for c in sweep.cases}
     own = Path(sweep.path).resolve()              # a sweep file kept beside its results
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
@@ -432,8 +478,8 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, client) -> list[d
     rows = write_summary(sweep, out_dir, status)
     if not todo:
         return rows
-    if client is not None:
-        return _run_on_scheduler(sweep, out_dir, todo, status, on_case, client)
+    if dask is not None:
+        return _run_on_scheduler(sweep, out_dir, todo, status, on_case, *dask)
     workers = max(1, min(workers, len(todo)))
     threads = max(1, (os.cpu_count() or 1) // workers)
     rendered = sweep.mode == "rendered"
@@ -469,7 +515,8 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, client) -> list[d
 
 
 def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dict,
-                      on_case: Callable[[str, dict], None], client) -> list[dict]:
+                      on_case: Callable[[str, dict], None], client,
+                      per_host: dict[str, int]) -> list[dict]:
     """:func:`run_batch`'s cases on a dask scheduler's workers (:func:`run_on_worker`)."""
     from distributed import as_completed as finished
     base = out_dir.resolve()
@@ -477,7 +524,8 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
     try:
         for c in todo:                      # pure=False: a rerun is a new task, not a cache
             fut = client.submit(run_on_worker, c, sweep.mode, sweep.outputs, base / c.name,
-                                pure=False, key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
+                                per_host, pure=False,
+                                key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
             futures[fut] = c
         rows = write_summary(sweep, out_dir, status)
         for fut in finished(list(futures)):
@@ -488,6 +536,13 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
                 status[case.name] = {"status": "failed", "wall_s": None,
                                      "error": f"{type(exc).__name__}: {exc}",
                                      "wall_with_report_s": None}
+            if status[case.name]["status"] == "done" and \
+                    not (base / case.name / "metrics.json").is_file():
+                status[case.name] = {**status[case.name], "status": "failed",
+                                     "error": f"the worker wrote {base / case.name} where "
+                                              f"this machine cannot see it: --out must be "
+                                              f"on a disk every worker shares, at the same "
+                                              f"path"}
             rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
     except BaseException:

@@ -186,9 +186,10 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
                           source=str(config), log=log)
     if not no_report:                 # what the report warns of (a window said so above)
+        from pipeline.evaluate import WINDOW_NOT_REACHED
         from pipeline.io import read_json
         for w in read_json(out / "metrics.json").get("warnings", []):
-            if " starts: its " not in w:
+            if WINDOW_NOT_REACHED not in w:
                 log(f"warning: {w}")
     log(f"done in {timing['wall_s'] + timing.get('report_s', 0.0):.1f} s")
     click.echo(str(out / "report.md") if not no_report else str(out))

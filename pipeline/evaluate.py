@@ -1144,11 +1144,22 @@ def converged_time(t: np.ndarray, err: list[np.ndarray], tol: list[float]) -> fl
 
 def window_in_run(lo: float, hi: float, t: np.ndarray) -> list[float] | None:
     """The part of the evaluation window [lo, hi] [s] the run's samples ``t`` cover:
-    [first sample ≥ lo, last sample ≤ hi], or None when no sample lies in it (a run that
-    ends before the window starts)."""
+    [first sample ≥ lo, last sample ≤ hi], or None when fewer than two lie in it (a run
+    that ends before the window starts, or at its first sample)."""
     t = np.asarray(t, float)
     inside = t[(t >= lo) & (t <= hi)]
-    return [float(inside[0]), float(inside[-1])] if len(inside) else None
+    return [float(inside[0]), float(inside[-1])] if len(inside) >= 2 else None
+
+
+def window_mask(lo: float, hi: float, t: np.ndarray) -> np.ndarray:
+    """(N,) bool: the samples of ``t`` in [lo, hi] [s], none when fewer than two are (a
+    window of one sample is no window: :func:`window_in_run`)."""
+    t = np.asarray(t, float)
+    mask = (t >= lo) & (t <= hi)
+    return mask if mask.sum() >= 2 else np.zeros(len(t), bool)
+
+
+WINDOW_NOT_REACHED = ", or at its first sample: its "   # marks that warning (cli.run)
 
 
 def _window_warnings(run: RunData, s: Series) -> list[str]:
@@ -1166,8 +1177,9 @@ def _window_warnings(run: RunData, s: Series) -> list[str]:
         got = window_in_run(lo, hi, t)
         span = f"{lo:g} s" if not np.isfinite(hi) else f"{lo:g}–{hi:g} s"
         if got is None:
-            out.append(f"the run ({t[0]:g}–{t[-1]:g} s) ends before {key} ({span}) starts: "
-                       f"its {what} metrics are empty (the figures show the whole run)")
+            out.append(f"the run ({t[0]:g}–{t[-1]:g} s) ends before {key} ({span}) starts"
+                       f"{WINDOW_NOT_REACHED}{what} metrics are empty (the figures show the "
+                       f"whole run)")
         elif np.isfinite(hi) and got[1] < hi - dt - 1e-9:
             out.append(f"{key} is {span} but the run ends at {t[-1]:g} s: its {what} "
                        f"metrics and figures are of {got[0]:g}–{got[1]:g} s only")
@@ -1178,11 +1190,15 @@ def _never_started(run: RunData, s: Series) -> list[str]:
     """A sentence when the rotational filters never produced an estimate (rendered: the
     start-up fit never had two attitudes to bridge, notes §33), naming what the front end
     and the rigid fit had."""
-    if all(np.isfinite(s.rot[f]["att_err"]).any() for f in FILTERS):
+    def ran(col):                        # the estimates, not their errors (the truth's
+        v = run.est.get(col)             # frame may be what is missing)
+        return v is not None and np.isfinite(np.asarray(v, float)).any()
+    none = [f.upper() for f in FILTERS if not ran(f"{f}_q_w")]
+    if not none:
         return []
-    none = [f.upper() for f in FILTERS if not np.isfinite(s.rot[f]["att_err"]).any()]
     n = len(s.t)
-    fit = int(np.all(np.isfinite(s.rigid_err), axis=1).sum())
+    fit = int(np.isfinite(np.asarray(run.est.get("rigid_q_w", np.full(n, np.nan)),
+                                     float)).sum())
     feats = np.asarray(s.n_features, float)
     return [f"the {' and the '.join(none)} never started: no attitude estimate in {n} "
             f"frames (the rigid-body attitude held in {fit} of them, ≥ 3 features in "
@@ -1192,7 +1208,7 @@ def _never_started(run: RunData, s: Series) -> list[str]:
 
 def _translation_metrics(s: Series, scn: Scenario) -> dict:
     conv_s = scn.evaluation.convergence_s
-    win = s.t >= conv_s
+    win = window_mask(conv_s, np.inf, s.t)
     conv = converged_time(s.t, [s.pos_err, s.vel_err, s.b_err],
                           [CONVERGED_POS_MM * 1e-3, CONVERGED_VEL_MM_S * 1e-3,
                            CONVERGED_COM_MM * 1e-3])
@@ -1236,9 +1252,9 @@ def _translation_metrics(s: Series, scn: Scenario) -> dict:
 def _rotation_metrics(s: Series, scn: Scenario, f: str) -> dict:
     r = s.rot[f]
     lo, hi = scn.evaluation.rotation_window_s
-    win = (s.t >= lo) & (s.t <= hi)
+    win = window_mask(lo, hi, s.t)
     ilo, ihi = scn.evaluation.inertia_window_s
-    iwin = (s.t >= ilo) & (s.t <= ihi)
+    iwin = window_mask(ilo, ihi, s.t)
     ratios = r["ratios"][iwin]
     ratios = ratios[np.all(np.isfinite(ratios), axis=1)]
     deg = lambda x: None if x is None else np.rad2deg(x).tolist()

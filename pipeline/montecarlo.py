@@ -36,7 +36,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline.evaluate import FILTERS, chi2_band, nees, run_series  # noqa: E402
+from pipeline.evaluate import FILTERS, chi2_band, nees, run_series, window_mask  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
 from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
@@ -174,8 +174,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     if not seeds:
         raise RuntimeError(f"monte_carlo: all {n_seeds} runs failed; first: {failed[0]['error']}")
     ev = scn.evaluation
-    kf_win = t >= ev.convergence_s
-    rot_win = (t >= ev.rotation_window_s[0]) & (t <= ev.rotation_window_s[1])
+    kf_win = window_mask(ev.convergence_s, np.inf, t)
+    rot_win = window_mask(*ev.rotation_window_s, t)
     result = {"n_runs": len(seeds), "n_requested": n_seeds, "seeds": seeds,
               "failed_runs": failed,
               "measurement_noise": scn.estimation.measurement_noise,

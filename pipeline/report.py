@@ -287,11 +287,13 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
     que = _get(m, "attitude_determination.quest.std_deg")
     rig = _get(m, "attitude_determination.rigid.std_deg")
     rendered = m.get("mode") == "rendered"
-    steps = [f"after {float(r['t']):g} s on the chained frame of points "
-             f"{', '.join(str(int(i)) for i in r['ids'])}" for r in reframes or [] if r.get("ids")]
-    chained = ("; ".join(steps) if len(steps) <= 3 else
-               f"on {len(steps)} chained frames in turn, {steps[0]} first and "
-               f"{steps[-1].replace('on the chained frame', 'on that')} last")
+    steps = [(f"{float(r['t']):g}", ", ".join(str(int(i)) for i in r["ids"]))
+             for r in reframes or [] if r.get("ids")]
+    chained = ("; ".join(f"after {t} s on the chained frame of points {ids}"
+                         for t, ids in steps) if len(steps) <= 3 else
+               f"on {len(steps)} chained frames in turn, the first after {steps[0][0]} s "
+               f"(points {steps[0][1]}), the last after {steps[-1][0]} s (points "
+               f"{steps[-1][1]})")
     res_px = scn.render.resolution_px or scn.camera.resolution_px
     measured = (f"The back end measures TRIAD σ {_fmt(tri)}° and QUEST σ {_fmt(que)}°"
                 + (f" (TRIAD {chained})" if chained else "") + "."
@@ -429,7 +431,8 @@ def _others_differ(compare_to, scn: Scenario) -> str:
     """One sentence per run set beside this one: the scenario keys in which it differs
     (its scenario.toml against this run's; the [meta] block aside), so that a column of
     another duration, noise or window is not read as like for like."""
-    from scenes.config import flatten_overrides
+    from pipeline.run import differing_keys
+    from scenes.config import ScenarioError, flatten_overrides
     if compare_to is None:
         return ""
     if isinstance(compare_to, (str, Path)):
@@ -441,9 +444,14 @@ def _others_differ(compare_to, scn: Scenario) -> str:
         path = (p if p.is_dir() else p.parent) / "scenario.toml"
         if not path.is_file():
             continue
-        there = flatten_overrides(load_scenario(path).model_dump())
-        diff = [k for k in sorted(set(here) | set(there))
-                if not k.startswith("meta.") and here.get(k) != there.get(k)]
+        try:
+            other = load_scenario(path)
+        except ScenarioError as exc:         # an older version's file: the figures still do
+            lines.append(f"`{label}`'s scenario.toml does not read here ({exc}), so how it "
+                         f"differs from this run is not said.")
+            continue
+        there = flatten_overrides(other.model_dump())
+        diff = differing_keys(other, scn)
         if not diff:
             lines.append(f"`{label}` is this run's scenario.")
             continue
@@ -585,7 +593,8 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             f"({fe.get('n_not_rigid', '—')} and {fe.get('n_off_surface', '—')} points of "
             f"{fe.get('n_points', '—')}).  That test trusts the stated covariance; the "
             f"points off their track's point are those more than "
-            f"{_fmt(fe.get('slide_tol_px'))} px across the view from the median body point "
+            f"{_fmt(fe.get('slide_tol_px'))} px (in this run's images) across the view "
+            f"from the median body point "
             f"of their track (true pose, no covariance), a check on it: a point off its "
             f"track that is not called false had a stated covariance too wide to tell.\n\n"
             + _table(["metric", "required", "this run"] + list(others), rows)

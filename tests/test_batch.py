@@ -213,6 +213,9 @@ def test_summary_says_what_each_case_is(tmp_path):
     batch.write_summary(load_sweep(res), tmp_path, {})
     md = (tmp_path / "summary.md").read_text()
     assert [r["resolution_px"] for r in _md_table(md)] == ["[64, 64]", "[96, 96]"]
+    with open(tmp_path / "summary.csv", newline="") as f:
+        assert [r["render.resolution_px"] for r in csv.DictReader(f)] == ["[64, 64]",
+                                                                          "[96, 96]"]
 
 
 def test_summary_wall_s_is_the_runs_as_its_metrics_give_it(tmp_path):
@@ -274,17 +277,26 @@ def test_a_scheduler_that_does_not_answer_is_one_error_and_writes_nothing(tmp_pa
     assert not (tmp_path / "b").exists()
 
 
-def test_a_rendered_case_on_a_dask_worker_takes_its_share_of_the_cores(monkeypatch):
-    """drjit threads on a worker: its machine's cores over the worker's task threads."""
+def test_a_rendered_case_on_a_dask_worker_takes_its_share_of_the_cores(monkeypatch, tmp_path):
+    """drjit threads on a worker: its machine's cores over the workers the scheduler has on
+    that machine; workers of several task threads are refused, and a case whose files the
+    worker wrote where this machine cannot see them is failed, not done."""
     import os
     distributed = pytest.importorskip("distributed")
     got = []
     monkeypatch.setattr(batch, "_worker_init", lambda threads, rendered: got.append(threads))
-    monkeypatch.setattr(batch, "run_case", lambda *a: {"status": "done"})
+    monkeypatch.setattr(batch, "run_case", lambda *a: {"status": "done", "wall_s": 1.0,
+                                                       "error": "", "wall_with_report_s": 1.0})
     monkeypatch.setattr(batch, "_WORKER_THREADS_SET", False)
+    p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\n[set]\n'
+                         f'"run.duration_s" = 0.2\n"render.resolution_px" = [64, 64]\n')
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        rows = run_batch(load_sweep(p), tmp_path / "b", scheduler=cluster.scheduler_address)
+    assert got == [max(1, (os.cpu_count() or 1) // 2)]           # two workers on this host
+    assert rows[0]["status"] == "failed" and "cannot see it" in rows[0]["error"]
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
-                                  dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
-        fut = client.submit(batch.run_on_worker, None, "rendered", "metrics", None)
-        assert fut.result() == {"status": "done"}
-    assert got == [max(1, (os.cpu_count() or 1) // 2)]
+                                  dashboard_address=None) as cluster:
+        with pytest.raises(batch.SchedulerError, match="--nthreads 1"):
+            run_batch(load_sweep(p), tmp_path / "c", scheduler=cluster.scheduler_address)
+    assert not (tmp_path / "c").exists()

@@ -309,3 +309,36 @@ def test_consistency_section_states_each_window_and_the_empty_filters():
     assert "| KF | NEES | 9 | 20–30 | 9.5 | 4.86 – 14.40 | 0.8 | consistent |" in text
     assert "| UKF | NEES | 11 | — | — |" in text
     assert "UKF: no estimate inside its window" in text
+
+
+def test_a_window_of_one_sample_is_no_window_and_filters_without_truth_ran(tmp_path, small):
+    """Convergence at the run's last sample: no translation window (not a maximum over one
+    sample), said as a window the run does not reach.  A run whose truth frame cannot be
+    rebuilt has no attitude errors, but its filters ran: no "never started"."""
+    scn, truth = small
+    t_end = float(truth.t[-1])
+    make_fake_run(tmp_path / "a", scn.with_overrides(**{"evaluation.convergence_s": t_end}),
+                  truth)
+    build_report(tmp_path / "a")
+    m = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert m["translation"]["window_s"] is None and m["translation"]["com_err_mm"] is None
+    assert any("evaluation.convergence_s" in w and "or at its first sample" in w
+               for w in m["warnings"])
+    make_fake_run(tmp_path / "b", scn, truth)
+    fm = json.loads((tmp_path / "b" / "feature_map.json").read_text())
+    (tmp_path / "b" / "feature_map.json").write_text(json.dumps({**fm, "frame_ids": [1, 2]}))
+    build_report(tmp_path / "b")
+    w = json.loads((tmp_path / "b" / "metrics.json").read_text())["warnings"]
+    assert any("no feature frame" in x for x in w) and not any("never started" in x for x in w)
+
+
+def test_compare_to_a_run_whose_scenario_does_not_read_still_reports(tmp_path, small):
+    scn, truth = small
+    make_fake_run(tmp_path / "a", scn, truth)
+    make_fake_run(tmp_path / "old", scn, truth)
+    build_report(tmp_path / "old")
+    with open(tmp_path / "old" / "scenario.toml", "a") as f:
+        f.write("\n[legacy]\nfoo = 1\n")
+    text = build_report(tmp_path / "a", compare_to=tmp_path / "old").read_text()
+    assert "`old`'s scenario.toml does not read here" in text
+    assert "old (synthetic)" in text
