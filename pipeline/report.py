@@ -453,7 +453,7 @@ def _others_differ(compare_to, scn: Scenario) -> str:
         there = flatten_overrides(other.model_dump())
         diff = differing_keys(other, scn)
         if not diff:
-            lines.append(f"`{label}` is this run's scenario.")
+            lines.append(f"`{label}` has the same scenario as this run (its [meta] block aside).")
             continue
         shown = "; ".join(f"{k} = {_fmt_value(there.get(k))} there, "
                           f"{_fmt_value(here.get(k))} here" for k in diff[:6])
