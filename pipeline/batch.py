@@ -39,8 +39,9 @@ every process, so each worker gets ``max(1, cores // workers)`` drjit threads
 Several machines: with ``scheduler`` (a dask.distributed scheduler's address, the
 ``dist`` extra) the cases go to that scheduler's workers instead.  Each case runs with
 its run directory's absolute path, so every worker must see ``OUT`` at that path (a
-shared disk); a rendered case on a worker gets ``max(1, cores // threads)`` drjit threads
-of that worker's machine and thread count.  The summary is written here, as cases finish.
+shared disk).  Each worker runs one case at a time (one task thread, checked); a rendered
+case gets ``max(1, cores // workers)`` drjit threads of its machine and the scheduler's
+workers there.  The summary is written here, as cases finish.
 """
 
 from __future__ import annotations
@@ -284,11 +285,11 @@ def _metric(m: dict, path: str, index: int | None):
     return node
 
 
-def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[dict]:
+def summary_rows(sweep: Sweep, out_dir: Path, status: dict[str, dict],
+                 varying: list[str]) -> list[dict]:
     """One row per case: name, status, wall time, error, :data:`SUMMARY_METRICS`, then
-    wall_with_report_s and the case's value of each key of :func:`sweep_keys` that differs
-    between cases (column: the dotted key)."""
-    varying, _ = sweep_keys(sweep)
+    wall_with_report_s and the case's value of each key of ``varying`` (:func:`sweep_keys`'
+    keys that differ between cases; column: the dotted key)."""
     rows = []
     for case in sweep.cases:
         st = status.get(case.name, {"status": "pending", "wall_s": None, "error": ""})
@@ -327,13 +328,12 @@ def _toml_value(v):
     return v
 
 
-def _markdown(sweep: Sweep, rows: list[dict]) -> str:
+def _markdown(sweep: Sweep, rows: list[dict], varying: list[str], common: dict) -> str:
     cols = ["status", "wall_s", "wall_with_report_s", "com_err_final_x_mm",
             "com_err_final_y_mm", "com_err_final_z_mm", "ukf_att_err_max_x_deg",
             "ukf_att_err_max_y_deg", "ukf_att_err_max_z_deg", "ukf_nees_mean", "kf_nees_mean"]
     if sweep.mode == "rendered":
         cols += ["pixel_err_rms_px", "false_match_rate"]
-    varying, common = sweep_keys(sweep)
     short = _short_names(varying, {"case", *cols})
     cols = ["case", *varying, *cols]
 
@@ -341,7 +341,7 @@ def _markdown(sweep: Sweep, rows: list[dict]) -> str:
         if v is None or v == "":
             return "—"
         if isinstance(v, (list, tuple, bool)):        # as the sweep file writes it
-            return str(_toml_value(v if isinstance(v, bool) else [fmt(x) for x in v]))
+            return str(_toml_value(v))
         return f"{v:.4g}" if isinstance(v, float) else str(v)
     lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "
@@ -358,10 +358,19 @@ def _markdown(sweep: Sweep, rows: list[dict]) -> str:
 
 
 def write_summary(sweep: Sweep, out_dir: Path, status: dict[str, dict]) -> list[dict]:
-    rows = summary_rows(sweep, out_dir, status)
+    varying, common = sweep_keys(sweep)
+    rows = summary_rows(sweep, out_dir, status, varying)
     write_text(out_dir / "summary.csv", _csv(rows))
-    write_text(out_dir / "summary.md", _markdown(sweep, rows))
+    write_text(out_dir / "summary.md", _markdown(sweep, rows, varying, common))
     return rows
+
+
+_WORKER_THREADS_SET = False
+SCHEDULER_TIMEOUT_S = 10.0         # to connect to a --scheduler before saying it cannot
+
+
+class SchedulerError(Exception):
+    """A --scheduler that cannot be used (no package, no answer), with the fix."""
 
 
 def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
@@ -406,14 +415,6 @@ def _check_workers(client, address: str) -> dict[str, int]:
     for w in threads:
         per_host[_host(w)] = per_host.get(_host(w), 0) + 1
     return per_host
-
-
-_WORKER_THREADS_SET = False
-SCHEDULER_TIMEOUT_S = 10.0         # to connect to a --scheduler before saying it cannot
-
-
-class SchedulerError(Exception):
-    """A --scheduler that cannot be used (no package, no answer), with the fix."""
 
 
 def _client(address: str):

@@ -1159,6 +1159,17 @@ def window_mask(lo: float, hi: float, t: np.ndarray) -> np.ndarray:
     return mask if mask.sum() >= 2 else np.zeros(len(t), bool)
 
 
+def window_cut_short(lo: float, hi: float, t: np.ndarray) -> bool:
+    """Whether the run's samples ``t`` start after [lo, hi] begins or end before it ends, by
+    more than a step: its window figures are then of part of the window."""
+    t = np.asarray(t, float)
+    t = t[np.isfinite(t)]
+    if len(t) < 2:
+        return False
+    step = float(np.median(np.diff(t)))
+    return bool(lo < t[0] - step or (np.isfinite(hi) and hi > t[-1] + step))
+
+
 WINDOW_NOT_REACHED = ", or at its first sample: its "   # marks that warning (cli.run)
 
 
@@ -1168,7 +1179,6 @@ def _window_warnings(run: RunData, s: Series) -> list[str]:
     ev, t = run.scn.evaluation, np.asarray(s.t, float)
     if not len(t):
         return []
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     out = []
     for key, (lo, hi), what in (
             ("evaluation.convergence_s", (ev.convergence_s, np.inf), "translation"),
@@ -1180,7 +1190,7 @@ def _window_warnings(run: RunData, s: Series) -> list[str]:
             out.append(f"the run ({t[0]:g}–{t[-1]:g} s) ends before {key} ({span}) starts"
                        f"{WINDOW_NOT_REACHED}{what} metrics are empty (the figures show the "
                        f"whole run)")
-        elif np.isfinite(hi) and got[1] < hi - dt - 1e-9:
+        elif window_cut_short(lo, hi, t):
             out.append(f"{key} is {span} but the run ends at {t[-1]:g} s: its {what} "
                        f"metrics and figures are of {got[0]:g}–{got[1]:g} s only")
     return out

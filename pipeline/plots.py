@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
-                               run_series, window_in_run)
+                               run_series, window_cut_short, window_in_run)
 from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
@@ -174,10 +174,7 @@ def clip_window(t: np.ndarray, window: tuple[float, float]) -> Window:
     got = window_in_run(a, b, t)
     if got is None or not got[1] > got[0]:           # one sample is no span to draw
         return Window((a, b), mask, None, False)
-    tt = t[np.isfinite(t)]
-    step = float(np.median(np.diff(tt)))
-    cut = a < tt[0] - step or (np.isfinite(b) and b > tt[-1] + step)
-    return Window((a, b), mask, (got[0], got[1]), bool(cut))
+    return Window((a, b), mask, (got[0], got[1]), window_cut_short(a, b, t))
 
 
 def _panels_legend_and_title(fig, axes, title: str) -> None:

@@ -14,7 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
-                               json_safe, run_series)
+                               json_safe, run_series, window_cut_short, window_mask)
 from pipeline.estimation import attitude_and_noise
 from pipeline.io import RunFileError, read_csv, read_json, write_json, write_text
 from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
@@ -406,13 +406,18 @@ def _reframes(run_dir: Path) -> list:
     return list((read_json(path).get("reframes") or [])) if path.exists() else []
 
 
-def _load_others(compare_to) -> dict[str, dict]:
+def _labelled(compare_to) -> dict:
+    """``compare_to`` as {label: path}: None -> {}, one path -> {its name: it}."""
     if compare_to is None:
         return {}
     if isinstance(compare_to, (str, Path)):
-        compare_to = {Path(compare_to).name: compare_to}
+        return {Path(compare_to).name: compare_to}
+    return dict(compare_to)
+
+
+def _load_others(compare_to) -> dict[str, dict]:
     out = {}
-    for label, p in compare_to.items():
+    for label, p in _labelled(compare_to).items():
         p = Path(p)
         mp = p / "metrics.json" if p.is_dir() else p
         if mp.exists():
@@ -432,14 +437,9 @@ def _others_differ(compare_to, scn: Scenario) -> str:
     (its scenario.toml against this run's; the [meta] block aside), so that a column of
     another duration, noise or window is not read as like for like."""
     from pipeline.run import differing_keys
-    from scenes.config import ScenarioError, flatten_overrides
-    if compare_to is None:
-        return ""
-    if isinstance(compare_to, (str, Path)):
-        compare_to = {Path(compare_to).name: compare_to}
-    here = flatten_overrides(scn.model_dump())
+    from scenes.config import ScenarioError
     lines = []
-    for label, p in compare_to.items():
+    for label, p in _labelled(compare_to).items():
         p = Path(p)
         path = (p if p.is_dir() else p.parent) / "scenario.toml"
         if not path.is_file():
@@ -450,13 +450,12 @@ def _others_differ(compare_to, scn: Scenario) -> str:
             lines.append(f"`{label}`'s scenario.toml does not read here ({exc}), so how it "
                          f"differs from this run is not said.")
             continue
-        there = flatten_overrides(other.model_dump())
         diff = differing_keys(other, scn)
         if not diff:
             lines.append(f"`{label}` has the same scenario as this run (its [meta] block aside).")
             continue
-        shown = "; ".join(f"{k} = {_fmt_value(there.get(k))} there, "
-                          f"{_fmt_value(here.get(k))} here" for k in diff[:6])
+        shown = "; ".join(f"{k} = {_fmt_value(there)} there, {_fmt_value(here)} here"
+                          for k, there, here in diff[:6])
         more = f"; and {len(diff) - 6} more keys" if len(diff) > 6 else ""
         lines.append(f"`{label}` differs from this run's scenario in {shown}{more}.")
     return "\n".join(lines) + "\n" if lines else ""
@@ -649,14 +648,14 @@ TIMING_LABELS = {
 }
 
 
-def _covered(m: Mapping, path: str, window, dt: float) -> str:
-    """" (no sample in it)" / " (here 50–60 s)" when the run covers an evaluation window
-    (metrics ``window_s``, clipped to the run's samples, ``dt`` apart) not at all or only in
-    part; "" when whole (``window`` None: open-ended, only the empty case is said)."""
+def _covered(m: Mapping, path: str, window, t: np.ndarray) -> str:
+    """" (no sample in it)" / " (here 50–60 s)" when the run (its samples ``t``) covers an
+    evaluation window (metrics ``window_s``) not at all or only in part
+    (:func:`~pipeline.evaluate.window_cut_short`); "" when whole."""
     got = _get(m, path)
     if got is None:
         return " (no sample in it)"
-    if window is not None and got[1] < window[1] - dt - 1e-9:
+    if window_cut_short(*window, t):
         return f" (here {got[0]:g}–{got[1]:g} s)"
     return ""
 
@@ -677,21 +676,19 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
                                                              np.random.default_rng(scn.run.seed))
     est_t = read_csv(run_dir / "estimates.csv")["t"]
     ev = scn.evaluation
-    n_frames = {"kf": int(np.sum(est_t >= ev.convergence_s)),
-                "rot": int(np.sum((est_t >= ev.rotation_window_s[0])
-                                  & (est_t <= ev.rotation_window_s[1])))}
+    n_frames = {"kf": int(window_mask(ev.convergence_s, np.inf, est_t).sum()),
+                "rot": int(window_mask(*ev.rotation_window_s, est_t).sum())}
     method, noise_mode = attitude_and_noise(scn, m.get("mode", "synthetic"))
-    dt = 1.0 / scn.run.camera_rate_hz
     parts = [f"# satpose report — `{run_dir.name}`\n",
              f"Mode **{m.get('mode')}**, seed {scn.run.seed}, {scn.run.duration_s:g} s at "
              f"{scn.run.camera_rate_hz:g} Hz; attitude measurement "
              f"{method.upper()}, measurement noise "
              f"'{noise_mode}'. Windows: translation from "
-             f"{ev.convergence_s:g} s{_covered(m, 'translation.window_s', None, dt)}, rotation "
+             f"{ev.convergence_s:g} s{_covered(m, 'translation.window_s', (ev.convergence_s, np.inf), est_t)}, rotation "
              f"{ev.rotation_window_s[0]:g}–{ev.rotation_window_s[1]:g} s"
-             f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, dt)}, inertia "
+             f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, est_t)}, inertia "
              f"{ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s"
-             f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, dt)}. "
+             f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, est_t)}. "
              f"Paper: Yu et al. 2014, section 6.\n",
              *[f"**The {name.upper()} stopped at t = {f['t']:g} s** ({f['error']}); its "
                f"rows after that are empty and its figures cover the time before.\n"

@@ -54,22 +54,25 @@ def scenario_difference(run_dir: Path, scn: Scenario,
         old = load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
         return UNREADABLE
-    a, b = flatten_overrides(old.model_dump()), flatten_overrides(scn.model_dump())
     diff = differing_keys(old, scn, ignore)
     if not diff:
         return None
+    key, there, here = diff[0]
     more = f", and {len(diff) - 1} more key{'s' * (len(diff) > 2)}" if len(diff) > 1 else ""
-    return f"{diff[0]} = {a.get(diff[0])!r} there, {b.get(diff[0])!r} here{more}"
+    return f"{key} = {there!r} there, {here!r} here{more}"
 
 
-def differing_keys(a: Scenario, b: Scenario, ignore: tuple[str, ...] = ("meta",)) -> list[str]:
-    """The dotted keys whose values differ between two scenarios, sorted; the sections or
-    "section.key" keys ``ignore`` (default: the [meta] block) aside."""
+def differing_keys(a: Scenario, b: Scenario, ignore: tuple[str, ...] = ("meta",)
+                   ) -> list[tuple[str, object, object]]:
+    """(dotted key, value in a, value in b) of every key whose value differs between two
+    scenarios, sorted by key; the sections or "section.key" keys ``ignore`` (default: the
+    [meta] block) aside."""
     fa, fb = flatten_overrides(a.model_dump()), flatten_overrides(b.model_dump())
 
     def kept(key: str) -> bool:
         return not any(key == n or key.startswith(n + ".") for n in ignore)
-    return [k for k in sorted(set(fa) | set(fb)) if kept(k) and fa.get(k) != fb.get(k)]
+    return [(k, fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb))
+            if kept(k) and fa.get(k) != fb.get(k)]
 
 
 def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta",)) -> bool:
