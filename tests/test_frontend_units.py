@@ -487,3 +487,46 @@ def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detectio
     assert [tr.id for tr in fe.tracks] == [1]
     np.testing.assert_allclose(fe.tracks[0].uv_l, uvl[0])
     assert claimed_l.tolist() == [True, False, False, False]
+
+
+def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residual(rig):
+    """FrontEnd._fit_map over 30 frames: eight body-fixed points and one that slides across
+    the view at 0.3 px a frame, every row fused into its map point, all under a stated σ of
+    15 mm (wide, as at 2048²: notes §34).  The map point follows the slide, so its χ² stays
+    under drift_gate (the run-ahead is ~4.5 px = 24 mm at 30 frames) and, with drift_gate_px
+    off (the default), the point is kept to the end.  Its pixel residual, averaged over
+    drift_window frames, passes drift_gate_px = 1.5 px once the run-ahead has grown to it
+    (frame ~12); the fixed points, with 0.3 px of corner noise, are never dropped."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    rng = np.random.default_rng(11)
+    P = np.column_stack([rng.uniform(-0.6, 0.6, (9, 2)), 10.0 + rng.uniform(-0.4, 0.4, 9)])
+    slide = np.array([0.3 * P[8, 2] / rig.focal_px, 0.0, 0.0])    # 0.3 px a frame [m]
+    C = np.tile(np.eye(3) * 0.015**2, (9, 1, 1))
+
+    def run(cfg):
+        fe = FrontEnd(rig.to_json(), cfg, rng=np.random.default_rng(0))
+        fe.tracks = [_Track(id=i, uv_l=np.zeros(2), uv_r=np.zeros(2)) for i in range(9)]
+        for i in range(9):
+            fe.map.add_or_update(i, P[i], C[i], np.eye(3), np.zeros(3))
+        fe._poses, fe._n_fits = [(0, np.eye(3), np.zeros(3))], 10
+        dropped_at = {}
+        for k in range(1, 31):
+            Pk = P.copy()
+            Pk[8] += k * slide
+            seen = [tr for tr in fe.tracks]
+            idx = [tr.id for tr in seen]
+            for tr in seen:
+                tr.uv_l = rig.project(Pk[[tr.id]], "left")[0][0] + rng.normal(0, 0.3, 2)
+                tr.uv_r = rig.project(Pk[[tr.id]], "right")[0][0] + rng.normal(0, 0.3, 2)
+            fe._frame = k
+            fe._fit_map(seen, Pk[idx] + rng.normal(0, 1e-3, (len(idx), 3)), C[idx])
+            for i in set(idx) - {tr.id for tr in fe.tracks}:
+                dropped_at[i] = k
+        return dropped_at, fe.timing.counters
+
+    dropped, counters = run(replace(FrontEndConfig(), drift_gate_px=1.5))
+    assert list(dropped) == [8] and 8 <= dropped[8] <= 16
+    assert counters["dropped_sliding_px"] == 1 and counters["dropped_drifting"] == 0
+    dropped, counters = run(FrontEndConfig())
+    assert dropped == {} and counters["dropped_drifting"] == 0

@@ -224,6 +224,17 @@ class FrontEndConfig:
                                          # window above which it is not body-fixed (a shadow
                                          # corner slides as the target turns to the sun):
                                          # dropped and removed from the map
+    drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
+                                         # of the run's images] (FrontEnd._pixel_residual)
+                                         # above which it is not body-fixed either; 0: off.
+                                         # At 2048² the χ² above passes points that slide
+                                         # ~0.1 px a frame (rows fused as they go, stated σ
+                                         # 2.5× wide). At 1.5, 2048² 0-10 s: rows > 2 px off
+                                         # their track 12.9 -> 1.6 %, false 1.31 -> 0.06 %,
+                                         # 21.2 -> 17.9 pts/frame; but 512² 40 s, seeds 7 /
+                                         # 23: 2.6 / 6.2 % fewer points and the UKF worse
+                                         # (notes §39): off until a 2048² back end through
+                                         # the sparse phases decides it
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed

@@ -9,8 +9,11 @@ Per stereo pair (``FrontEnd.process``):
    loses (render speckle differs every frame) is re-centred from its predicted pixels;
 3. fit the pose of the target-fixed rigid map with RANSAC; tracks that fail the χ² gate
    repeatedly are dropped (and their point leaves the map when it was never confirmed),
-   and so are points whose map residual's mean χ² over the last ``drift_window`` frames
-   exceeds ``drift_gate`` (they slide on the target: shadow corners);
+   and so are points that slide on the target (shadow corners, apparent junctions of
+   edges at different depths): whose map residual's mean χ² over the last
+   ``drift_window`` frames exceeds ``drift_gate``, or whose pixel residual (the corners
+   against the map point's projection, the mean of the two images), averaged as a vector
+   over those frames, is longer than ``drift_gate_px``;
    without a fit the pose is predicted (constant rotation rate and centroid velocity) for
    up to ``max_coast_frames`` frames, and only then is a new map anchored;
 4. re-identify mapped points that are not tracked from their predicted pixels, with their
@@ -77,6 +80,7 @@ class _Track:
     outlier_streak: int = 0
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
+    px_hist: list = field(default_factory=list)   # pixel residual (2,) [px], last drift_window
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
     m2_stated: float = np.inf  # ... with the stated covariances only (no map floor)
     ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
@@ -97,7 +101,8 @@ class Timing:
     total_s: float = 0.0
     counters: dict = field(default_factory=lambda: {"reidentified": 0, "new_tracks": 0,
                                                     "dropped_outliers": 0, "map_resets": 0,
-                                                    "dropped_drifting": 0, "lost_klt": 0,
+                                                    "dropped_drifting": 0,
+                                                    "dropped_sliding_px": 0, "lost_klt": 0,
                                                     "lost_refine": 0, "klt_fallback": 0,
                                                     "emit_fallback": 0, "emit_young": 0})
 
@@ -337,11 +342,14 @@ class FrontEnd:
         drop = set()
         m2 = np.full(len(seen), np.inf)
         m2_stated = np.full(len(seen), np.inf)
+        e_px = np.full((len(seen), 2), np.nan)
         if fit is not None:
             r, S = self.map.residual(ids, p[in_map], C[in_map], *pose)
             m2_stated[in_map] = mahalanobis2(r, S)
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
+            if cfg.drift_gate_px > 0:
+                e_px[in_map] = self._pixel_residual([seen[k] for k in in_map], ids, pose)
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             tr.m2_stated = float(m2_stated[k])
@@ -354,12 +362,17 @@ class FrontEnd:
                 continue                                     # no fit: no verdict this frame
             if inlier[k]:
                 tr.m2_hist = (tr.m2_hist + [float(m2[k])])[-cfg.drift_window:]
-                if (len(tr.m2_hist) == cfg.drift_window
-                        and np.mean(tr.m2_hist) > cfg.drift_gate):
-                    drop.add(id(tr))                # not body-fixed (step 2 of the doc)
+                tr.px_hist = (tr.px_hist + [e_px[k]])[-cfg.drift_window:]
+                full = len(tr.m2_hist) == cfg.drift_window
+                drifts = full and np.mean(tr.m2_hist) > cfg.drift_gate
+                slides = (full and cfg.drift_gate_px > 0
+                          and np.linalg.norm(np.mean(tr.px_hist, axis=0)) > cfg.drift_gate_px)
+                if drifts or slides:
+                    drop.add(id(tr))                # not body-fixed (step 3 of the doc)
                     self.map.remove(tr.id)
                     inlier[k] = False
-                    self.timing.counters["dropped_drifting"] += 1
+                    self.timing.counters["dropped_drifting" if drifts
+                                         else "dropped_sliding_px"] += 1
                     continue
                 tr.outlier_streak = 0
                 tr.inlier_frames += 1
@@ -373,6 +386,25 @@ class FrontEnd:
                     self.timing.counters["dropped_outliers"] += 1
         self._inlier_now = {tr.id for k, tr in enumerate(seen) if inlier[k]} if fit else set()
         self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
+
+    def _pixel_residual(self, tracks: list[_Track], ids: np.ndarray,
+                        pose: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """(N, 2) [px] each track's corners minus its map point projected under ``pose``
+        (before this frame's row is fused into it), the mean of the left and right images.
+
+        A point that slides over the target as it turns (an apparent junction of edges at
+        different depths drifts ~0.1 px a frame at 2048²) is fused into its map point as
+        it goes, so its χ² stays small under the stated covariance (2.5× wide in σ at
+        2048², notes §34) while its corners run ahead of the map point in one direction;
+        averaged as a vector over ``drift_window`` frames the corner noise (0.3–0.8 px)
+        cancels and the run-ahead does not.  In the image the triangulation's depth error
+        has no part.
+        """
+        P = self.map.points(ids) @ pose[0].T + pose[1]
+        uv_l = np.array([tr.uv_l for tr in tracks])
+        uv_r = np.array([tr.uv_r for tr in tracks])
+        return ((uv_l - self.rig.project(P, "left")[0])
+                + (uv_r - self.rig.project(P, "right")[0])) / 2
 
     def _reidentify(self, gl, gr, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:
         cfg, W = self.cfg, self.rig.width
