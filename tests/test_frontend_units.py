@@ -490,43 +490,63 @@ def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detectio
 
 
 def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residual(rig):
-    """FrontEnd._fit_map over 30 frames: eight body-fixed points and one that slides across
-    the view at 0.3 px a frame, every row fused into its map point, all under a stated σ of
-    15 mm (wide, as at 2048²: notes §34).  The map point follows the slide, so its χ² stays
-    under drift_gate (the run-ahead is ~4.5 px = 24 mm at 30 frames) and, with drift_gate_px
-    off (the default), the point is kept to the end.  Its pixel residual, averaged over
-    drift_window frames, passes drift_gate_px = 1.5 px once the run-ahead has grown to it
-    (frame ~12); the fixed points, with 0.3 px of corner noise, are never dropped."""
+    """FrontEnd._fit_map over 30 frames of a target that turns and moves: eight body-fixed
+    points and one that slides across the view at 0.3 px a frame, every row fused into its
+    map point, all under a stated σ of 15 mm (wide, as the σ stated at 2048² is: notes
+    §34), and each frame a new track not in the map ahead of them.  The map point follows
+    the slide, so its χ² stays under drift_gate (the run-ahead is ~4.5 px = 24 mm at 30
+    frames) and, with drift_gate_px off (the default), the point is kept to the end.  Its
+    pixel residual, taken before the frame's row is fused, averaged over drift_window
+    frames, passes drift_gate_px = 1.5 px once the run-ahead has grown to it (frame ~12);
+    the fixed points, with 0.3 px of corner noise, are never dropped."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
-    rng = np.random.default_rng(11)
-    P = np.column_stack([rng.uniform(-0.6, 0.6, (9, 2)), 10.0 + rng.uniform(-0.4, 0.4, 9)])
-    slide = np.array([0.3 * P[8, 2] / rig.focal_px, 0.0, 0.0])    # 0.3 px a frame [m]
-    C = np.tile(np.eye(3) * 0.015**2, (9, 1, 1))
+    P = np.column_stack([np.random.default_rng(11).uniform(-0.6, 0.6, (9, 2)),
+                         np.random.default_rng(12).uniform(-0.4, 0.4, 9)])
+    slide = np.array([0.3 * 10.0 / rig.focal_px, 0.0, 0.0])       # 0.3 px a frame [m]
+    C = np.eye(3) * 0.015**2
+
+    def pose(k):                                  # body -> camera at frame k
+        return (Rotation.from_rotvec([0.002 * k, 0.008 * k, -0.004 * k]).as_matrix(),
+                np.array([0.01 * k, -0.005 * k, 10.0 + 0.002 * k]))
 
     def run(cfg):
+        rng = np.random.default_rng(13)
         fe = FrontEnd(rig.to_json(), cfg, rng=np.random.default_rng(0))
         fe.tracks = [_Track(id=i, uv_l=np.zeros(2), uv_r=np.zeros(2)) for i in range(9)]
+        R0, t0 = pose(0)
         for i in range(9):
-            fe.map.add_or_update(i, P[i], C[i], np.eye(3), np.zeros(3))
-        fe._poses, fe._n_fits = [(0, np.eye(3), np.zeros(3))], 10
-        dropped_at = {}
+            fe.map.add_or_update(i, R0 @ P[i] + t0, C, R0, t0)
+        fe._poses, fe._n_fits = [(0, R0, t0)], 10
+        dropped_at, first = {}, None
         for k in range(1, 31):
-            Pk = P.copy()
-            Pk[8] += k * slide
-            seen = [tr for tr in fe.tracks]
-            idx = [tr.id for tr in seen]
+            Rk, tk = pose(k)
+            body = P.copy()
+            body[8] += k * slide
+            new = _Track(id=100 + k, uv_l=np.zeros(2), uv_r=np.zeros(2))
+            seen = [new] + list(fe.tracks)
+            pts = {tr.id: Rk @ body[tr.id] + tk for tr in seen if tr.id < 100}
+            pts[new.id] = Rk @ np.array([0.7, 0.7, 0.0]) + tk
             for tr in seen:
-                tr.uv_l = rig.project(Pk[[tr.id]], "left")[0][0] + rng.normal(0, 0.3, 2)
-                tr.uv_r = rig.project(Pk[[tr.id]], "right")[0][0] + rng.normal(0, 0.3, 2)
+                tr.uv_l = rig.project(pts[tr.id][None], "left")[0][0] + rng.normal(0, 0.3, 2)
+                tr.uv_r = rig.project(pts[tr.id][None], "right")[0][0] + rng.normal(0, 0.3, 2)
+            before = fe.map.points(np.array([0]))[0]
             fe._frame = k
-            fe._fit_map(seen, Pk[idx] + rng.normal(0, 1e-3, (len(idx), 3)), C[idx])
-            for i in set(idx) - {tr.id for tr in fe.tracks}:
+            p = np.array([pts[tr.id] for tr in seen]) + rng.normal(0, 1e-3, (len(seen), 3))
+            fe._fit_map(seen, p, np.tile(C, (len(seen), 1, 1)))
+            if k == 1 and cfg.drift_gate_px > 0:   # residual of point 0 before its fusion
+                R, t = fe._pose
+                q = (R @ before + t)[None]
+                tr0 = seen[1]
+                first = (tr0.px_hist[-1], ((tr0.uv_l - rig.project(q, "left")[0][0])
+                                           + (tr0.uv_r - rig.project(q, "right")[0][0])) / 2)
+            for i in {tr.id for tr in seen if tr.id < 100} - {tr.id for tr in fe.tracks}:
                 dropped_at[i] = k
-        return dropped_at, fe.timing.counters
+        return dropped_at, fe.timing.counters, first
 
-    dropped, counters = run(replace(FrontEndConfig(), drift_gate_px=1.5))
+    dropped, counters, first = run(replace(FrontEndConfig(), drift_gate_px=1.5))
     assert list(dropped) == [8] and 8 <= dropped[8] <= 16
     assert counters["dropped_sliding_px"] == 1 and counters["dropped_drifting"] == 0
-    dropped, counters = run(FrontEndConfig())
+    np.testing.assert_allclose(first[0], first[1], atol=1e-9)
+    dropped, counters, _ = run(FrontEndConfig())
     assert dropped == {} and counters["dropped_drifting"] == 0

@@ -225,8 +225,10 @@ class FrontEndConfig:
                                          # corner slides as the target turns to the sun):
                                          # dropped and removed from the map
     drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
-                                         # of the run's images] (FrontEnd._pixel_residual)
-                                         # above which it is not body-fixed either; 0: off.
+                                         # of the run's images, not scaled with the width]
+                                         # (FrontEnd._pixel_residual) above which it is not
+                                         # body-fixed either; 0: off (counted as
+                                         # dropped_sliding_px unless the χ² test fires too).
                                          # At 2048² the χ² above passes points that slide
                                          # ~0.1 px a frame (rows fused as they go, stated σ
                                          # 2.5× wide). At 1.5, 2048² 0-10 s: rows > 2 px off

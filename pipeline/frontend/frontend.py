@@ -13,7 +13,8 @@ Per stereo pair (``FrontEnd.process``):
    edges at different depths): whose map residual's mean χ² over the last
    ``drift_window`` frames exceeds ``drift_gate``, or whose pixel residual (the corners
    against the map point's projection, the mean of the two images), averaged as a vector
-   over those frames, is longer than ``drift_gate_px``;
+   over those frames, is longer than ``drift_gate_px`` (when it is above 0; off by
+   default);
    without a fit the pose is predicted (constant rotation rate and centroid velocity) for
    up to ``max_coast_frames`` frames, and only then is a new map anchored;
 4. re-identify mapped points that are not tracked from their predicted pixels, with their
@@ -397,8 +398,8 @@ class FrontEnd:
         it goes, so its χ² stays small under the stated covariance (2.5× wide in σ at
         2048², notes §34) while its corners run ahead of the map point in one direction;
         averaged as a vector over ``drift_window`` frames the corner noise (0.3–0.8 px)
-        cancels and the run-ahead does not.  In the image the triangulation's depth error
-        has no part.
+        cancels and the run-ahead does not.  The corners carry no depth error; the
+        triangulation's enters only through the map point, averaged over its rows.
         """
         P = self.map.points(ids) @ pose[0].T + pose[1]
         uv_l = np.array([tr.uv_l for tr in tracks])
