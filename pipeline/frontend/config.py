@@ -233,10 +233,10 @@ class FrontEndConfig:
                                          # ~0.1 px a frame (rows fused as they go, stated σ
                                          # 2.5× wide). At 1.5, 2048² 0-10 s: rows > 2 px off
                                          # their track 12.9 -> 1.6 %, false 1.31 -> 0.06 %,
-                                         # 21.2 -> 17.9 pts/frame; but 512² 40 s, seeds 7 /
-                                         # 23: 2.6 / 6.2 % fewer points and the UKF worse
-                                         # (notes §39): off until a 2048² back end through
-                                         # the sparse phases decides it
+                                         # 21.2 -> 17.9 pts/frame; but seed 7's sparse
+                                         # phase at 2048²: 10.7 -> 7.7 % at 25 % fewer
+                                         # points; 512² 40 s, seeds 7 / 23: 2.6 / 6.2 %
+                                         # fewer points and the UKF worse (notes §39)
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed
