@@ -350,7 +350,7 @@ class FrontEnd:
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
             if cfg.drift_gate_px > 0:
-                e_px[in_map] = self._pixel_residual([seen[k] for k in in_map], ids, pose)
+                e_px[in_map] = self._pixel_residual([seen[k] for k in in_map], pose)
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             tr.m2_stated = float(m2_stated[k])
@@ -363,10 +363,11 @@ class FrontEnd:
                 continue                                     # no fit: no verdict this frame
             if inlier[k]:
                 tr.m2_hist = (tr.m2_hist + [float(m2[k])])[-cfg.drift_window:]
-                tr.px_hist = (tr.px_hist + [e_px[k]])[-cfg.drift_window:]
-                full = len(tr.m2_hist) == cfg.drift_window
-                drifts = full and np.mean(tr.m2_hist) > cfg.drift_gate
-                slides = (full and cfg.drift_gate_px > 0
+                if cfg.drift_gate_px > 0:
+                    tr.px_hist = (tr.px_hist + [e_px[k]])[-cfg.drift_window:]
+                drifts = (len(tr.m2_hist) == cfg.drift_window
+                          and np.mean(tr.m2_hist) > cfg.drift_gate)
+                slides = (cfg.drift_gate_px > 0 and len(tr.px_hist) == cfg.drift_window
                           and np.linalg.norm(np.mean(tr.px_hist, axis=0)) > cfg.drift_gate_px)
                 if drifts or slides:
                     drop.add(id(tr))                # not body-fixed (step 3 of the doc)
@@ -388,7 +389,7 @@ class FrontEnd:
         self._inlier_now = {tr.id for k, tr in enumerate(seen) if inlier[k]} if fit else set()
         self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
 
-    def _pixel_residual(self, tracks: list[_Track], ids: np.ndarray,
+    def _pixel_residual(self, tracks: list[_Track],
                         pose: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """(N, 2) [px] each track's corners minus its map point projected under ``pose``
         (before this frame's row is fused into it), the mean of the left and right images.
@@ -401,7 +402,7 @@ class FrontEnd:
         cancels and the run-ahead does not.  The corners carry no depth error; the
         triangulation's enters only through the map point, averaged over its rows.
         """
-        P = self.map.points(ids) @ pose[0].T + pose[1]
+        P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
         uv_l = np.array([tr.uv_l for tr in tracks])
         uv_r = np.array([tr.uv_r for tr in tracks])
         return ((uv_l - self.rig.project(P, "left")[0])
