@@ -41,7 +41,11 @@ Several machines: with ``scheduler`` (a dask.distributed scheduler's address, th
 its run directory's absolute path, so every worker must see ``OUT`` at that path (a
 shared disk).  Each worker runs one case at a time (one task thread, checked); a rendered
 case gets ``max(1, cores // workers)`` drjit threads of its machine and the scheduler's
-workers there.  The summary is written here, as cases finish.
+workers there.  The summary is written here, as cases finish.  Interrupted (Ctrl-C,
+SIGTERM), the batch cancels its queued cases and restarts the workers still running one
+(dask cannot stop a running task; a worker under a nanny, ``dask worker``'s default, comes
+back at once, one started with ``--no-nanny`` is shut down), so no case goes on writing
+into ``OUT`` behind a rerun.
 """
 
 from __future__ import annotations
@@ -417,6 +421,46 @@ def _check_workers(client, address: str) -> dict[str, int]:
     return per_host
 
 
+def _executing(keys: set[str], dask_worker=None) -> bool:
+    """On a worker (``Client.run``): whether its task thread runs one of ``keys``, a
+    cancelled one included."""
+    return any(ts.key in keys for ts in dask_worker.state.executing)
+
+
+def _kill_worker(dask_worker=None) -> int:
+    """On a nanny (``Client.run(..., nanny=True)``): kill its worker process at once (a
+    graceful close would wait for the running case), which the nanny then starts again.
+    Returns the killed process's pid."""
+    import signal
+    pid = dask_worker.process.process.pid
+    os.kill(pid, signal.SIGKILL)
+    return pid
+
+
+def _stop_running(client, keys: set[str],
+                  log: Callable[[str], None] = lambda msg: None) -> list[str]:
+    """Cancel ``keys`` and stop the workers still running one of them: a cancelled task
+    runs on to its end in the worker's thread, and a case of a batch that has been
+    stopped must not go on writing into its directory behind the rerun (files are written
+    whole and renamed, so a killed case leaves nothing half-written).  A worker under a
+    nanny is killed and started again by it; one without cannot be stopped from here,
+    and ``log`` names it.  Returns the stopped workers."""
+    client.cancel(list(keys))
+    busy = [w for w, running in client.run(_executing, keys, on_error="return").items()
+            if running is True]
+    info = client.scheduler_info().get("workers", {})
+    nanny = [w for w in busy if info.get(w, {}).get("nanny")]
+    alone = [w for w in busy if w not in nanny]
+    if nanny:
+        log(f"stopping {len(nanny)} running case(s): restarting worker(s) "
+            f"{', '.join(nanny)}")
+        client.run(_kill_worker, workers=nanny, nanny=True, on_error="return")
+    if alone:
+        log(f"worker(s) {', '.join(alone)} run without a nanny, so their case runs on to "
+            f"its end: stop them, or wait for it, before rerunning the batch")
+    return nanny
+
+
 def _client(address: str):
     """A dask.distributed Client on ``address``, or SchedulerError naming what is missing."""
     try:
@@ -435,19 +479,21 @@ def _client(address: str):
 
 def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
               on_case: Callable[[str, dict], None] = lambda name, st: None,
-              scheduler: str | None = None) -> list[dict]:
+              scheduler: str | None = None,
+              log: Callable[[str], None] = lambda msg: None) -> list[dict]:
     """Run every case of ``sweep`` not already done into ``out_dir``; returns the summary
     rows (also written to summary.csv / summary.md after every finished case).  ``out_dir``
     must be new, empty or an earlier batch's (:func:`pipeline.run.check_group_dir`: its
     summary files, run directories of these or earlier cases, the sweep file itself).
     ``scheduler``: a dask.distributed scheduler's address; its workers run the cases
-    (``workers`` is then theirs to set), each into ``out_dir``'s absolute path."""
+    (``workers`` is then theirs to set), each into ``out_dir``'s absolute path; ``log``
+    says what an interrupted batch does about the cases still running there."""
     out_dir = Path(out_dir)
     if scheduler is not None:            # before anything is written: it may not answer
         client = _client(scheduler)
         try:
             return _batch(sweep, out_dir, workers, on_case,
-                          (client, _check_workers(client, scheduler)))
+                          (client, _check_workers(client, scheduler), log))
         finally:
             client.close()
     return _batch(sweep, out_dir, workers, on_case, None)
@@ -455,7 +501,7 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
 
 def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dict]:
     """:func:`run_batch` once a scheduler, if any, answered: ``dask`` (client, host ->
-    workers) or None for the local pool."""
+    workers, log) or None for the local pool."""
     names = {c.name for c in sweep.cases}
     own = Path(sweep.path).resolve()              # a sweep file kept beside its results
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
@@ -517,7 +563,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
 
 def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dict,
                       on_case: Callable[[str, dict], None], client,
-                      per_host: dict[str, int]) -> list[dict]:
+                      per_host: dict[str, int], log: Callable[[str], None]) -> list[dict]:
     """:func:`run_batch`'s cases on a dask scheduler's workers (:func:`run_on_worker`)."""
     from distributed import as_completed as finished
     base = out_dir.resolve()
@@ -546,7 +592,7 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
                                               f"path"}
             rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
-    except BaseException:
-        client.cancel(list(futures))          # Ctrl-C or SIGTERM: the rerun resumes
+    except BaseException:                     # Ctrl-C or SIGTERM: the rerun resumes
+        _stop_running(client, {f.key for f in futures}, log)
         raise
     return rows

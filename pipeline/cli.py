@@ -451,7 +451,8 @@ def batch(sweep, workers, out, scheduler, quiet):
             bar.write(f"satpose: case {name} failed: {st['error']}", file=sys.stderr)
 
     try:
-        rows = run_batch(sw, out, workers=workers, on_case=on_case, scheduler=scheduler)
+        rows = run_batch(sw, out, workers=workers, on_case=on_case, scheduler=scheduler,
+                         log=_log)
     except SchedulerError as exc:
         raise InputError(str(exc)) from None
     finally:

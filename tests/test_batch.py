@@ -300,3 +300,72 @@ def test_a_rendered_case_on_a_dask_worker_takes_its_share_of_the_cores(monkeypat
         with pytest.raises(batch.SchedulerError, match="--nthreads 1"):
             run_batch(load_sweep(p), tmp_path / "c", scheduler=cluster.scheduler_address)
     assert not (tmp_path / "c").exists()
+
+
+def test_a_stopped_batch_restarts_the_workers_still_running_its_cases(tmp_path):
+    """dask cannot stop a running task: cancelled, it runs on in the worker's thread (and
+    a batch case would go on writing behind the rerun).  _stop_running restarts the worker
+    that runs one of the keys and leaves the idle one alone."""
+    import os
+    import time
+    distributed = pytest.importorskip("distributed")
+    beat = tmp_path / "beat"
+
+    def heartbeat(path):                     # pickled by value: a worker needs no import
+        import time
+        for _ in range(1200):
+            with open(path, "a") as f:
+                f.write(".")
+            time.sleep(0.05)
+
+    def growth(wait_s=1.0):
+        before = os.path.getsize(beat)
+        time.sleep(wait_s)
+        return os.path.getsize(beat) - before
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster.scheduler_address) as client:
+        fut = client.submit(heartbeat, str(beat), key="satpose-beat-1", pure=False)
+        deadline = time.time() + 60
+        while not beat.exists() and time.time() < deadline:
+            time.sleep(0.1)
+        (runner,) = [w for w, keys in client.processing().items() if keys]
+        idle = set(client.nthreads()) - {runner}
+        client.cancel([fut])
+        assert growth() > 0                  # the bug: a cancelled task runs on
+        restarted = batch._stop_running(client, {"satpose-beat-1"})
+        assert restarted == [runner]
+        assert growth() == 0
+        client.wait_for_workers(2, timeout=30)
+        assert runner not in client.nthreads() and idle <= set(client.nthreads())
+
+
+def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
+    """Ctrl-C while a case runs on a scheduler's worker: the interrupt goes on to the
+    command, the worker is restarted and the case never writes its metrics (a rerun runs
+    it).  Under a worker without a nanny the batch says the case runs on."""
+    import time
+    distributed = pytest.importorskip("distributed")
+    p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[set]\n"run.duration_s" = 1.0\n'
+                         f'[grid]\n"run.seed" = [1, 2, 3]\n')
+    cases = ("case-000", "case-001", "case-002")
+
+    def ctrl_c(name, st):
+        raise KeyboardInterrupt
+
+    for processes in (True, False):
+        out, said = tmp_path / f"b{processes}", []
+        with distributed.LocalCluster(n_workers=1, threads_per_worker=1,
+                                      processes=processes, dashboard_address=None) as cluster:
+            with pytest.raises(KeyboardInterrupt):
+                run_batch(load_sweep(p), out, on_case=ctrl_c, log=said.append,
+                          scheduler=cluster.scheduler_address)
+            time.sleep(8.0)                  # a 1 s case ends well within this, left running
+        done = [c for c in cases if (out / c / "metrics.json").is_file()]
+        if processes:
+            assert len(done) == 1, done      # only the one that ended before the Ctrl-C
+            assert len(said) == 1 and "restarting worker" in said[0]
+        else:
+            assert len(done) == 2, done      # the running one ran on, as said
+            assert len(said) == 1 and "without a nanny" in said[0]
