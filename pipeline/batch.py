@@ -421,10 +421,11 @@ def _check_workers(client, address: str) -> dict[str, int]:
     return per_host
 
 
-def _executing(keys: set[str], dask_worker=None) -> bool:
+def _executing(keys: set[str], dask_worker=None) -> tuple[bool, bool]:
     """On a worker (``Client.run``): whether its task thread runs one of ``keys``, a
-    cancelled one included."""
-    return any(ts.key in keys for ts in dask_worker.state.executing)
+    cancelled one included, and whether a nanny watches it."""
+    return (any(ts.key in keys for ts in dask_worker.state.executing),
+            bool(dask_worker.nanny))
 
 
 def _kill_worker(dask_worker=None) -> int:
@@ -446,11 +447,10 @@ def _stop_running(client, keys: set[str],
     nanny is killed and started again by it; one without cannot be stopped from here,
     and ``log`` names it.  Returns the stopped workers."""
     client.cancel(list(keys))
-    busy = [w for w, running in client.run(_executing, keys, on_error="return").items()
-            if running is True]
-    info = client.scheduler_info().get("workers", {})
-    nanny = [w for w in busy if info.get(w, {}).get("nanny")]
-    alone = [w for w in busy if w not in nanny]
+    state = {w: s for w, s in client.run(_executing, keys, on_error="return").items()
+             if isinstance(s, (tuple, list)) and s[0]}    # an exception: the worker is gone
+    nanny = [w for w, (_, watched) in state.items() if watched]
+    alone = [w for w, (_, watched) in state.items() if not watched]
     if nanny:
         log(f"stopping {len(nanny)} running case(s): restarting worker(s) "
             f"{', '.join(nanny)}")
