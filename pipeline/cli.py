@@ -34,8 +34,37 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised where the program is, as Ctrl-C is (files are written atomically)."""
 
 
+# The signal this command got, if any: the exception its handler raises can be swallowed
+# (raised inside a finaliser, printed as "Exception ignored") or wrapped (drjit turns one
+# raised inside mi.render into a RuntimeError), so the command also goes by the record.
+_SIGNALLED: list[int] = []
+
+
 def _on_sigterm(signum, frame):
+    _SIGNALLED.append(signum)
     raise _Terminated()
+
+
+def _on_sigint(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt()
+
+
+def _interrupt_in(exc: BaseException | None) -> BaseException | None:
+    """The KeyboardInterrupt (or _Terminated) in ``exc``'s chain of causes, if any."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _stop_on_signal(term: bool) -> None:
+    click.echo(f"\nsatpose: {'terminated' if term else 'interrupted'}; the same "
+               f"command resumes", err=True)
+    sys.exit(128 + signal.SIGTERM if term else 130)
 
 
 # an OSError with one of these is a path the user named that cannot be used (exit 2);
@@ -44,34 +73,42 @@ _PATH_ERRNOS = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.E
                 errno.EPERM, errno.EROFS, errno.ENAMETOOLONG}
 
 
+def _exit_on_user_error(exc: BaseException) -> None:
+    """Exit with one message for a user error (:func:`_user_errors`); return otherwise."""
+    if isinstance(exc, (ScenarioError, InputError, RunFileError)):
+        click.echo(f"satpose: {exc}", err=True)
+        sys.exit(EXIT_BAD_INPUT)
+    if isinstance(exc, OSError) and not os.environ.get("SATPOSE_DEBUG"):
+        where = exc.filename if exc.filename is not None else ""
+        what = exc.strerror or str(exc)
+        click.echo(f"satpose: {where}: {what}" if where else f"satpose: {what}", err=True)
+        sys.exit(EXIT_BAD_INPUT if exc.errno in _PATH_ERRNOS else 1)
+    if isinstance(exc, RuntimeError) and "LLVM" in str(exc):
+        click.echo(f"satpose: {exc}", err=True)
+        sys.exit(1)
+
+
 def _user_errors(fn):
     """Turn ScenarioError / InputError into one message and exit code 2, and an OSError
     (a path that cannot be read or written) into one message naming the path, exit 2 for
-    the user's path and 1 for the machine (SATPOSE_DEBUG=1 shows the traceback)."""
+    the user's path and 1 for the machine (SATPOSE_DEBUG=1 shows the traceback).  After
+    a SIGINT or SIGTERM, whatever the command then raised or returned, it exits 130 or
+    143 (:data:`_SIGNALLED`)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        _SIGNALLED.clear()
         try:
-            return fn(*args, **kwargs)
-        except (ScenarioError, InputError, RunFileError) as exc:
-            click.echo(f"satpose: {exc}", err=True)
-            sys.exit(EXIT_BAD_INPUT)
-        except OSError as exc:
-            if os.environ.get("SATPOSE_DEBUG"):
-                raise
-            where = exc.filename if exc.filename is not None else ""
-            what = exc.strerror or str(exc)
-            click.echo(f"satpose: {where}: {what}" if where else f"satpose: {what}", err=True)
-            sys.exit(EXIT_BAD_INPUT if exc.errno in _PATH_ERRNOS else 1)
-        except KeyboardInterrupt as exc:         # files are written atomically: resumable
-            term = isinstance(exc, _Terminated)
-            click.echo(f"\nsatpose: {'terminated' if term else 'interrupted'}; the same "
-                       f"command resumes", err=True)
-            sys.exit(128 + signal.SIGTERM if term else 130)
-        except RuntimeError as exc:
-            if "LLVM" in str(exc):
-                click.echo(f"satpose: {exc}", err=True)
-                sys.exit(1)
+            out = fn(*args, **kwargs)
+        except BaseException as exc:
+            stop = _interrupt_in(exc)
+            if stop is not None or _SIGNALLED:   # files are written atomically: resumable
+                _stop_on_signal(isinstance(stop, _Terminated) if stop is not None
+                                else _SIGNALLED[-1] == signal.SIGTERM)
+            _exit_on_user_error(exc)
             raise
+        if _SIGNALLED:                           # its exception was swallowed on the way
+            _stop_on_signal(_SIGNALLED[-1] == signal.SIGTERM)
+        return out
     return wrapper
 
 
@@ -160,6 +197,7 @@ def main():
     non-cooperative satellite (Yu et al. 2014), with rendered images in the loop."""
     if threading.current_thread() is threading.main_thread():   # (not when embedded)
         signal.signal(signal.SIGTERM, _on_sigterm)
+        signal.signal(signal.SIGINT, _on_sigint)
 
 
 @main.command()

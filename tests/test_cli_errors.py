@@ -473,3 +473,52 @@ def test_report_compare_to_reads_the_other_run_and_says_how_it_differs(synthetic
     assert "other (synthetic)" in text
     assert "`other` differs from this run's scenario in run.duration_s = 0.5 there, 0.3 here" \
         in text
+
+
+@pytest.mark.parametrize("how", ["chained", "unchained", "swallowed"])
+def test_a_signal_whose_exception_is_wrapped_or_swallowed_still_stops_the_command(
+        tmp_path, monkeypatch, how):
+    """drjit turns a KeyboardInterrupt raised inside mi.render into a RuntimeError (with or
+    without the cause); a finaliser prints and drops one.  The command goes by the signal
+    it got: 130 for SIGINT, 143 for SIGTERM, one message, no traceback."""
+    import os
+    import signal
+
+    import pipeline.run as run_mod
+    sig = signal.SIGTERM if how == "swallowed" else signal.SIGINT
+
+    def hit(*a, **k):
+        try:
+            os.kill(os.getpid(), sig)
+            for _ in range(1000):                 # the handler runs between bytecodes
+                pass
+        except KeyboardInterrupt as exc:
+            if how == "chained":
+                raise RuntimeError("drjit.custom(<mitsuba.python.util._RenderOp>): error "
+                                   "while performing a custom differentiable operation") from exc
+            if how == "unchained":
+                raise RuntimeError("drjit.custom: error") from None
+        raise ValueError("the run went on after its signal")
+
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    monkeypatch.setattr(run_mod, "run_scenario",
+                        hit if how != "swallowed" else lambda *a, **k: _swallow(sig))
+    try:
+        res = invoke("run", *SHORT, "--out", tmp_path / "o")
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    want = 143 if sig == signal.SIGTERM else 130
+    assert res.exit_code == want, res.output
+    assert "the same command resumes" in res.output and "Traceback" not in res.output
+
+
+def _swallow(sig):
+    import os
+    try:
+        os.kill(os.getpid(), sig)
+        for _ in range(1000):
+            pass
+    except KeyboardInterrupt:
+        pass                                      # as a finaliser's "Exception ignored"
+    return {"wall_s": 0.0}
