@@ -61,7 +61,8 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import RunFileError, read_json, write_text
-from pipeline.run import check_group_dir, check_resumable, resolve, same_scenario
+from pipeline.run import (UNREADABLE, check_group_dir, check_resumable, resolve,
+                          same_scenario, scenario_difference)
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
 SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
@@ -220,8 +221,10 @@ BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 
 def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
     """This case's finished run in run_dir as a done status (with the times of the run that
-    did it), or None: no metrics.json, another scenario, or a metrics.json or timing.json
-    that does not read (cut short or edited: the case runs again)."""
+    did it), or None: no metrics.json, another scenario, or a run file that does not read
+    (metrics.json, timing.json, or one the evaluation reads: :func:`load_run`; cut short or
+    edited: the case runs again)."""
+    from pipeline.evaluate import load_run
     if not ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode))):
         return None
@@ -229,6 +232,7 @@ def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
     try:
         read_json(run_dir / "metrics.json")
         timing = read_json(tpath) if tpath.is_file() else {}
+        load_run(run_dir)
     except RunFileError:
         return None
     wall, report = timing.get("wall_s"), timing.get("report_s")
@@ -519,8 +523,14 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
             status[case.name] = done
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:
+            scn = resolve(case.scenario, sweep.mode)
+            if (run_dir / "scenario.toml").is_file() and \
+                    scenario_difference(run_dir, scn) == UNREADABLE:
+                raise ScenarioError(f"{run_dir}: holds a run, but {UNREADABLE}; remove that "
+                                    f"directory and the same command runs case {case.name} "
+                                    f"again")
             if (run_dir / "images").is_dir():
-                check_resumable(resolve(case.scenario, sweep.mode), run_dir)
+                check_resumable(scn, run_dir)
             todo.append(case)
     rows = write_summary(sweep, out_dir, status)
     if not todo:

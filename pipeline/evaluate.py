@@ -227,6 +227,16 @@ def load_labels(path: str | Path) -> Labels:
     "p_body_m", "uv_left", "uv_right", "visible_left", "visible_right"}]}]``) is also read.
     """
     data = read_json(path)
+    try:
+        return _labels_from(data)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        raise RunFileError(f"{path}: not labels as satpose writes them ({type(exc).__name__}: "
+                           f"{exc}); was it edited? `satpose run --mode rendered --out "
+                           f"{Path(path).parent}` writes it again") from None
+
+
+def _labels_from(data) -> Labels:
+    """:func:`load_labels` of the file's JSON value."""
     frames = data["frames"] if isinstance(data, dict) else data
     header = data.get("model", {}).get("corners", []) if isinstance(data, dict) else []
     model = {int(c["id"]): c["position_body_m"] for c in header}
@@ -306,10 +316,29 @@ def load_run(run_dir: str | Path) -> RunData:
         raise RunFileError(f"{run_dir / 'estimates.csv'}: ends at {est['t'][-1]:g} s, "
                            f"truth.csv at {truth['t'][-1]:g} s; was it cut short? Re-run "
                            f"the run that wrote it")
+    n = scn.run.n_steps
+    for name, table in (("truth.csv", truth), ("estimates.csv", est)):
+        if len(table["t"]) < n:
+            raise RunFileError(f"{run_dir / name}: {len(table['t'])} rows, ending at "
+                               f"{table['t'][-1]:g} s, for the scenario's {n} frames; was it "
+                               f"cut short? Re-run the run that wrote it")
+    if labels is not None and not set(range(n)) <= set(np.unique(labels.frame).tolist()):
+        missing = sorted(set(range(n)) - set(np.unique(labels.frame).tolist()))
+        raise RunFileError(f"{labels_path}: no labels for {len(missing)} of the run's {n} "
+                           f"frames (the first: frame {missing[0]}); was it cut short or "
+                           f"edited? `satpose run --mode rendered --out {run_dir}` writes "
+                           f"it again")
+    fmap = read_json(run_dir / "feature_map.json")
+    lacks = [k for k in FEATURE_MAP_KEYS if not isinstance(fmap, dict) or k not in fmap]
+    if lacks:
+        raise RunFileError(f"{run_dir / 'feature_map.json'}: no {lacks[0]!r}, which every "
+                           f"run writes; was it edited? Re-run the run that wrote it")
     warn = [f"{name} missing: {what} left out" for name, what in RENDERED_FILES
             if mode == "rendered" and not (run_dir / name).exists()]
-    return RunData(run_dir, scn, mode, truth, est, cov,
-                   read_json(run_dir / "feature_map.json"), meas, labels, timing, warn)
+    return RunData(run_dir, scn, mode, truth, est, cov, fmap, meas, labels, timing, warn)
+
+
+FEATURE_MAP_KEYS = ("frame_ids", "assumed_com_feat0_m")   # what the evaluation reads always
 
 
 def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:

@@ -121,6 +121,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     out_dir = Path(out_dir)
     check_group_dir(out_dir, "Monte Carlo",
                     lambda p: p.name in OUTPUTS or (p.is_dir() and SEED_DIR.fullmatch(p.name)))
+    out_dir.mkdir(parents=True, exist_ok=True)     # a path that cannot be one: said now
     seed0 = scn.run.seed if first_seed is None else first_seed
     names = ["kf", *FILTERS]
     nees_all = {f: [] for f in names}
@@ -144,6 +145,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         if loaded is None:
             try:
                 run_fn(seed_scn, run_dir)
+            except OSError:                # the disk's or the path's, not the seed's
+                raise
             except Exception as exc:       # a diverged filter is a result, not a crash
                 failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
                 if on_seed is not None:

@@ -128,6 +128,16 @@ def _written_scenario(run_dir: Path) -> Scenario | None:
     return scn if scn.meta.satpose_version else None
 
 
+def _written_scenario_unreadable(path: Path) -> bool:
+    """Whether ``path`` is a scenario.toml that does not load (a cut-short or edited one,
+    satpose's or not: the directory is then named with that, not as someone else's)."""
+    try:
+        load_scenario(path)
+    except ScenarioError:
+        return True
+    return False
+
+
 def _holds_files(run_dir: Path) -> bool:
     """Whether run_dir holds anything but the temporaries of atomic writes in flight (a
     shard that started a moment earlier, or one killed while writing)."""
@@ -144,6 +154,10 @@ def _usable_dir(run_dir: Path) -> Scenario | None:
         return None
     scn = _written_scenario(run_dir)
     if scn is None and _holds_files(run_dir):
+        if (run_dir / "scenario.toml").is_file() and \
+                _written_scenario_unreadable(run_dir / "scenario.toml"):
+            raise ScenarioError(f"{run_dir}: {UNREADABLE}; if satpose wrote it, remove "
+                                f"that directory and run again, else choose another --out")
         raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
                             f"scenario.toml written by satpose); choose a new or empty --out")
     return scn

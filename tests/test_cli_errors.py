@@ -264,6 +264,35 @@ def test_estimates_cut_at_a_line_boundary_are_named(synthetic_run, tmp_path):
     bad(invoke("report", d), "estimates.csv", "ends at 0.2 s", "truth.csv at 0.3 s")
 
 
+def test_truth_cut_at_a_line_boundary_is_named(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "short")
+    for name in ("truth.csv", "estimates.csv"):
+        lines = (d / name).read_text().splitlines(keepends=True)
+        (d / name).write_text("".join(lines[:-1]))              # the last frame lost in both
+    bad(invoke("report", d), "truth.csv", "3 rows", "the scenario's 4 frames", "cut short")
+
+
+def test_an_edited_feature_map_is_named(synthetic_run, tmp_path):
+    d = copy_run(synthetic_run, tmp_path / "fmap")
+    (d / "feature_map.json").write_text("{}")
+    bad(invoke("report", d), "feature_map.json", "'frame_ids'", "Re-run")
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("text, words", [
+    ('{"frames": 5}', ["not labels as satpose writes them", "writes it again"]),
+    ("[]", ["no labels for 3 of the run's 3 frames", "writes it again"]),
+    (None, ["no labels for 1 of the run's 3 frames (the first: frame 2)"])])
+def test_edited_labels_are_named_with_the_fix(rendered_run, tmp_path, text, words):
+    d = copy_run(rendered_run, tmp_path / "lab")
+    if text is None:                                 # the last frame's labels dropped
+        data = json.loads((d / "labels.json").read_text())
+        data["frames"] = data["frames"][:-1]
+        text = json.dumps(data)
+    (d / "labels.json").write_text(text)
+    bad(invoke("report", d), "labels.json", *words)
+
+
 def test_a_header_only_estimates_file_is_named(synthetic_run, tmp_path):
     d = copy_run(synthetic_run, tmp_path / "hdr")
     head = (d / "estimates.csv").read_text().splitlines()[0]
@@ -522,3 +551,44 @@ def _swallow(sig):
     except KeyboardInterrupt:
         pass                                      # as a finaliser's "Exception ignored"
     return {"wall_s": 0.0}
+
+
+def test_montecarlo_names_an_out_path_it_cannot_make_before_running(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    res = invoke("montecarlo", "--seeds", "2", *SHORT, "-q", "--out", tmp_path / "afile" / "m")
+    bad(res, "afile", "Not a directory")
+    assert "runs failed" not in res.output
+
+
+def test_a_cut_short_scenario_file_is_named_as_such(synthetic_run, tmp_path):
+    """run: the directory is named with its cut-short scenario.toml, not as another's;
+    batch: such a case is named for removal before anything runs, not failed forever."""
+    from scenes.config import PAPER_SCENARIO
+    d = copy_run(synthetic_run, tmp_path / "run")
+    _cut(d / "scenario.toml", 300)
+    bad(invoke("run", *SHORT, "-q", "--out", d), str(d), "scenario.toml does not read",
+        "remove that directory")
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\n[set]\n'
+                     f'"run.duration_s" = 0.3\n[grid]\n"run.seed" = [1, 2]\n')
+    res = invoke("batch", sweep, "-q", "--out", tmp_path / "b")
+    assert res.exit_code == 0, res.output
+    _cut(tmp_path / "b" / "case-001" / "scenario.toml", 300)
+    res = invoke("batch", sweep, "-q", "--out", tmp_path / "b")
+    bad(res, "case-001", "scenario.toml does not read", "remove that directory",
+        "runs case case-001 again")
+
+
+@pytest.mark.parametrize("name", ["estimates.csv", "truth.csv"])
+def test_batch_runs_again_a_case_whose_run_file_was_cut_short(tmp_path, name):
+    from scenes.config import PAPER_SCENARIO
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\n[set]\n'
+                     f'"run.duration_s" = 0.3\n[grid]\n"run.seed" = [1, 2]\n')
+    out = tmp_path / "b"
+    assert invoke("batch", sweep, "-q", "--out", out).exit_code == 0
+    whole = (out / "case-001" / name).read_bytes()
+    (out / "case-001" / name).write_bytes(whole[:100])
+    res = invoke("batch", sweep, "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert (out / "case-001" / name).read_bytes() == whole          # run again, as it was
