@@ -151,6 +151,16 @@ def load_sweep(path: str | Path) -> Sweep:
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
             raise _err(path, f"[grid] key '{key}'", "must be a non-empty list of values")
+    for where, table in [("[set]", common), ("[grid]", grid)] + [
+            (f"[[case]] #{j + 1}", c) for j, c in enumerate(explicit)]:
+        meta = sorted(k for k in flatten_overrides(table) if k.split(".")[0] == "meta")
+        if meta:
+            raise _err(path, f"{where} key '{meta[0]}'", "the [meta] block is what satpose "
+                       "records about a run, not a setting; the mode is the sweep's 'mode'")
+    both = sorted(set(flatten_overrides(common)) & set(flatten_overrides(grid)))
+    if both:
+        raise _err(path, f"key '{both[0]}'", "in [set] and in [grid]; the grid's values "
+                   "would replace the [set] one: keep it in one of them")
     raw: list[tuple[str | None, str, dict]] = []
     keys = list(grid)
     if keys:

@@ -134,6 +134,10 @@ def _load(config: Path, duration: float | None, seed: int | None,
           sets: tuple[str, ...] = ()) -> Scenario:
     scn = load_scenario(config)
     over = flatten_overrides(_parse_sets(sets))
+    meta = sorted(k for k in over if k == "meta" or k.startswith("meta."))
+    if meta:
+        raise InputError(f"--set {meta[0]}: the [meta] block is what satpose records about a "
+                         f"run (version, mode, source), not a setting; the mode is --mode")
     for option, key, value in (("--duration", "run.duration_s", duration),
                                ("--seed", "run.seed", seed)):
         if value is None:

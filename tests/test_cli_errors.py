@@ -592,3 +592,19 @@ def test_batch_runs_again_a_case_whose_run_file_was_cut_short(tmp_path, name):
     res = invoke("batch", sweep, "-q", "--out", out)
     assert res.exit_code == 0, res.output
     assert (out / "case-001" / name).read_bytes() == whole          # run again, as it was
+
+
+def test_meta_keys_and_a_key_in_both_set_and_grid_are_refused(tmp_path):
+    from scenes.config import PAPER_SCENARIO
+    bad(invoke("run", *SHORT, "--set", "meta.mode=rendered", "--out", tmp_path / "r"),
+        "--set meta.mode", "--mode")
+    assert not (tmp_path / "r").exists()
+    for body, words in [('[set]\n"meta.mode" = "rendered"\n', ["[set] key 'meta.mode'"]),
+                        ('[[case]]\nname = "a"\n"meta.source" = "x"\n',
+                         ["[[case]] #1 key 'meta.source'"]),
+                        ('[set]\n"run.seed" = 3\n[grid]\n"run.seed" = [1, 2]\n',
+                         ["key 'run.seed'", "in [set] and in [grid]"])]:
+        sweep = tmp_path / "sw.toml"
+        sweep.write_text(f'config = "{PAPER_SCENARIO}"\n' + body)
+        bad(invoke("batch", sweep, "--out", tmp_path / "b"), "sw.toml", *words)
+        assert not (tmp_path / "b").exists()
