@@ -42,10 +42,10 @@ its run directory's absolute path, so every worker must see ``OUT`` at that path
 shared disk).  Each worker runs one case at a time (one task thread, checked); a rendered
 case gets ``max(1, cores // workers)`` drjit threads of its machine and the scheduler's
 workers there.  The summary is written here, as cases finish.  Interrupted (Ctrl-C,
-SIGTERM), the batch cancels its queued cases and restarts the workers still running one
-(dask cannot stop a running task; a worker under a nanny, ``dask worker``'s default, comes
-back at once, one started with ``--no-nanny`` is shut down), so no case goes on writing
-into ``OUT`` behind a rerun.
+SIGTERM), the batch cancels its queued cases and kills the workers still running one
+(dask cannot stop a running task); a worker under a nanny, ``dask worker``'s default, comes
+back at once, so no case goes on writing into ``OUT`` behind a rerun.  One started with
+``--no-nanny`` cannot be stopped from here: the batch names it.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import RunFileError, read_json, write_text
+from pipeline.signals import stopped_by_signal
 from pipeline.run import (UNREADABLE, check_group_dir, check_resumable, resolve,
                           same_scenario, scenario_difference)
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
@@ -232,8 +233,8 @@ BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
     """This case's finished run in run_dir as a done status (with the times of the run that
     did it), or None: no metrics.json, another scenario, or a run file that does not read
-    (metrics.json, timing.json, or one the evaluation reads: :func:`load_run`; cut short or
-    edited: the case runs again)."""
+    (metrics.json, timing.json, or one the evaluation reads, labels.json aside:
+    :func:`load_run`; cut short or edited: the case runs again)."""
     from pipeline.evaluate import load_run
     if not ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode))):
@@ -242,7 +243,7 @@ def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
     try:
         read_json(run_dir / "metrics.json")
         timing = read_json(tpath) if tpath.is_file() else {}
-        load_run(run_dir)
+        load_run(run_dir, with_labels=False)    # labels.json: ~80 MB at 3001 frames
     except RunFileError:
         return None
     wall, report = timing.get("wall_s"), timing.get("report_s")
@@ -285,6 +286,8 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
                 "wall_with_report_s": timing["wall_s"] + timing["report_s"]}
     except Exception as exc:                       # recorded; the batch goes on
         (run_dir / "metrics.json").unlink(missing_ok=True)
+        if stopped_by_signal(exc):                 # Ctrl-C inside mi.render: drjit's error
+            raise
         # a user error is its message (it names the key or file); anything else its class
         last = (str(exc) if isinstance(exc, (ScenarioError, RunFileError))
                 else f"{type(exc).__name__}: {exc}")
@@ -392,12 +395,19 @@ class SchedulerError(Exception):
 
 
 def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
-                  per_host: dict[str, int] | None = None) -> dict:
+                  per_host: dict[str, int] | None = None, stop: str | None = None) -> dict:
     """:func:`run_case` on a dask worker (of one task thread: :func:`_check_workers`);
     a rendered case gets its machine's cores over the workers on that machine
     (``per_host``: host -> workers, from the scheduler) as drjit threads, set once per
-    process."""
+    process.  ``stop``: the name of the batch's dask Event; once it is set (the batch was
+    interrupted) a case that has not started does not start, even if its task's cancel
+    has not reached this worker yet."""
     global _WORKER_THREADS_SET
+    if stop is not None:
+        from distributed import Event
+        if Event(stop).is_set():
+            return {"status": "stopped", "wall_s": None, "error": "the batch was stopped",
+                    "wall_with_report_s": None}
     if mode == "rendered" and not _WORKER_THREADS_SET:
         from distributed import get_worker
         share = (per_host or {}).get(_host(get_worker().address), 1)
@@ -442,6 +452,9 @@ def _executing(keys: set[str], dask_worker=None) -> tuple[bool, bool]:
             bool(dask_worker.nanny))
 
 
+STOP_PROBE_DELAY_S = 1.0          # before asking the workers a second time what they run
+
+
 def _kill_worker(dask_worker=None) -> int:
     """On a nanny (``Client.run(..., nanny=True)``): kill its worker process at once (a
     graceful close would wait for the running case), which the nanny then starts again.
@@ -461,18 +474,34 @@ def _stop_running(client, keys: set[str],
     nanny is killed and started again by it; one without cannot be stopped from here,
     and ``log`` names it.  Returns the stopped workers."""
     client.cancel(list(keys))
-    state = {w: s for w, s in client.run(_executing, keys, on_error="return").items()
-             if isinstance(s, (tuple, list)) and s[0]}    # an exception: the worker is gone
-    nanny = [w for w, (_, watched) in state.items() if watched]
-    alone = [w for w, (_, watched) in state.items() if not watched]
-    if nanny:
-        log(f"stopping {len(nanny)} running case(s): restarting worker(s) "
-            f"{', '.join(nanny)}")
-        client.run(_kill_worker, workers=nanny, nanny=True, on_error="return")
+    stopped, alone = [], set()
+    for probe in range(2):         # again after a moment: a task sent just before the cancel
+        if probe:
+            time.sleep(STOP_PROBE_DELAY_S)
+        try:
+            state = {w: s for w, s in client.run(_executing, keys, on_error="return").items()
+                     if isinstance(s, (tuple, list)) and s[0]}    # an exception: gone
+        except Exception as exc:                # the scheduler itself is gone
+            log(f"could not ask the workers what they run ({type(exc).__name__}: {exc})")
+            break
+        nanny = [w for w, (_, watched) in state.items() if watched and w not in stopped]
+        alone |= {w for w, (_, watched) in state.items() if not watched}
+        if nanny:
+            log(f"stopping {len(nanny)} running case(s): restarting worker(s) "
+                f"{', '.join(nanny)}")
+            try:
+                done = client.run(_kill_worker, workers=nanny, nanny=True, on_error="return")
+            except Exception as exc:            # a worker left between the two calls
+                done = {w: exc for w in nanny}
+            failed = [w for w in nanny if not isinstance(done.get(w), int)]
+            if failed:
+                log(f"could not kill worker(s) {', '.join(failed)}: stop them before "
+                    f"rerunning the batch")
+            stopped += [w for w in nanny if w not in failed]
     if alone:
-        log(f"worker(s) {', '.join(alone)} run without a nanny, so their case runs on to "
-            f"its end: stop them, or wait for it, before rerunning the batch")
-    return nanny
+        log(f"worker(s) {', '.join(sorted(alone))} run without a nanny, so their case runs "
+            f"on to its end: stop them, or wait for it, before rerunning the batch")
+    return stopped
 
 
 def _client(address: str):
@@ -525,7 +554,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
                                              "overrides": json.dumps(c.overrides, sort_keys=True)}
                                             for c in sweep.cases]))
     status: dict[str, dict] = {}
-    todo = []
+    todo, unreadable = [], []
     for case in sweep.cases:
         run_dir = out_dir / case.name
         done = _finished(case, sweep.mode, run_dir)
@@ -536,12 +565,19 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
             scn = resolve(case.scenario, sweep.mode)
             if (run_dir / "scenario.toml").is_file() and \
                     scenario_difference(run_dir, scn) == UNREADABLE:
-                raise ScenarioError(f"{run_dir}: holds a run, but {UNREADABLE}; remove that "
-                                    f"directory and the same command runs case {case.name} "
-                                    f"again")
+                unreadable.append(case)
+                continue
             if (run_dir / "images").is_dir():
                 check_resumable(scn, run_dir)
             todo.append(case)
+    if unreadable:
+        one = len(unreadable) == 1
+        raise ScenarioError(
+            f"{', '.join(str(out_dir / c.name) for c in unreadable)}: "
+            f"{'its' if one else 'their'} scenario.toml does not read (cut short or edited?); "
+            f"remove {'that directory' if one else 'those directories'} (a rendered case's "
+            f"images go with it) and the same command runs case{'' if one else 's'} "
+            f"{', '.join(c.name for c in unreadable)} again")
     rows = write_summary(sweep, out_dir, status)
     if not todo:
         return rows
@@ -587,11 +623,13 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
     """:func:`run_batch`'s cases on a dask scheduler's workers (:func:`run_on_worker`)."""
     from distributed import as_completed as finished
     base = out_dir.resolve()
+    from distributed import Event
     futures = {}
+    stop = Event(f"satpose-stop-{os.getpid()}-{time.time_ns()}", client=client)
     try:
         for c in todo:                      # pure=False: a rerun is a new task, not a cache
             fut = client.submit(run_on_worker, c, sweep.mode, sweep.outputs, base / c.name,
-                                per_host, pure=False,
+                                per_host, stop.name, pure=False,
                                 key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
             futures[fut] = c
         rows = write_summary(sweep, out_dir, status)
@@ -613,6 +651,10 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
             rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
     except BaseException:                     # Ctrl-C or SIGTERM: the rerun resumes
+        try:
+            stop.set()                      # no case starts from now on
+        except Exception:                   # the scheduler is gone: nothing runs there
+            pass
         _stop_running(client, {f.key for f in futures}, log)
         raise
     return rows

@@ -20,6 +20,7 @@ import click
 
 from pipeline import __version__
 from pipeline.io import RunFileError
+from pipeline.signals import SIGNALLED, interrupt_in
 from scenes.config import (PAPER_SCENARIO, Scenario, ScenarioError, flatten_overrides,
                            load_scenario)
 
@@ -34,31 +35,14 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised where the program is, as Ctrl-C is (files are written atomically)."""
 
 
-# The signal this command got, if any: the exception its handler raises can be swallowed
-# (raised inside a finaliser, printed as "Exception ignored") or wrapped (drjit turns one
-# raised inside mi.render into a RuntimeError), so the command also goes by the record.
-_SIGNALLED: list[int] = []
-
-
 def _on_sigterm(signum, frame):
-    _SIGNALLED.append(signum)
+    SIGNALLED.append(signum)
     raise _Terminated()
 
 
 def _on_sigint(signum, frame):
-    _SIGNALLED.append(signum)
+    SIGNALLED.append(signum)
     raise KeyboardInterrupt()
-
-
-def _interrupt_in(exc: BaseException | None) -> BaseException | None:
-    """The KeyboardInterrupt (or _Terminated) in ``exc``'s chain of causes, if any."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return exc
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return None
 
 
 def _stop_on_signal(term: bool) -> None:
@@ -93,21 +77,21 @@ def _user_errors(fn):
     (a path that cannot be read or written) into one message naming the path, exit 2 for
     the user's path and 1 for the machine (SATPOSE_DEBUG=1 shows the traceback).  After
     a SIGINT or SIGTERM, whatever the command then raised or returned, it exits 130 or
-    143 (:data:`_SIGNALLED`)."""
+    143 (:data:`pipeline.signals.SIGNALLED`)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        _SIGNALLED.clear()
+        SIGNALLED.clear()
         try:
             out = fn(*args, **kwargs)
         except BaseException as exc:
-            stop = _interrupt_in(exc)
-            if stop is not None or _SIGNALLED:   # files are written atomically: resumable
+            stop = interrupt_in(exc)
+            if stop is not None or SIGNALLED:   # files are written atomically: resumable
                 _stop_on_signal(isinstance(stop, _Terminated) if stop is not None
-                                else _SIGNALLED[-1] == signal.SIGTERM)
+                                else SIGNALLED[-1] == signal.SIGTERM)
             _exit_on_user_error(exc)
             raise
-        if _SIGNALLED:                           # its exception was swallowed on the way
-            _stop_on_signal(_SIGNALLED[-1] == signal.SIGTERM)
+        if SIGNALLED:                           # its exception was swallowed on the way
+            _stop_on_signal(SIGNALLED[-1] == signal.SIGTERM)
         return out
     return wrapper
 
@@ -201,7 +185,8 @@ def main():
     non-cooperative satellite (Yu et al. 2014), with rendered images in the loop."""
     if threading.current_thread() is threading.main_thread():   # (not when embedded)
         signal.signal(signal.SIGTERM, _on_sigterm)
-        signal.signal(signal.SIGINT, _on_sigint)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, _on_sigint)     # (not when started ignoring it)
 
 
 @main.command()

@@ -284,8 +284,9 @@ RENDERED_FILES = (
     ("front_end.json", "the front end's bookkeeping is"))
 
 
-def load_run(run_dir: str | Path) -> RunData:
-    """Read every file of a run directory that the evaluation uses."""
+def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
+    """Read every file of a run directory that the evaluation uses (``with_labels=False``:
+    all but labels.json, the largest, e.g. to check that a finished run reads)."""
     run_dir = Path(run_dir)
     for name in ("scenario.toml", "truth.csv", "estimates.csv", "feature_map.json"):
         if not (run_dir / name).exists():
@@ -306,7 +307,8 @@ def load_run(run_dir: str | Path) -> RunData:
     cov = read_npz(run_dir / "covariances.npz") if (run_dir / "covariances.npz").exists() else None
     meas = read_csv(run_dir / "measurements.csv") if (run_dir / "measurements.csv").exists() else None
     timing = read_json(run_dir / "timing.json") if (run_dir / "timing.json").exists() else None
-    labels = load_labels(labels_path) if mode == "rendered" and labels_path.exists() else None
+    labels = (load_labels(labels_path) if with_labels and mode == "rendered"
+              and labels_path.exists() else None)
     est, truth = (read_csv(run_dir / n) for n in ("estimates.csv", "truth.csv"))
     for name, table in (("estimates.csv", est), ("truth.csv", truth)):
         if "t" not in table or len(table["t"]) == 0:

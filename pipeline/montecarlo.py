@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series, window_mask  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
+from pipeline.signals import stopped_by_signal  # noqa: E402
 from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
@@ -148,6 +149,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
             except OSError:                # the disk's or the path's, not the seed's
                 raise
             except Exception as exc:       # a diverged filter is a result, not a crash
+                if stopped_by_signal(exc):     # Ctrl-C inside mi.render: drjit's error
+                    raise
                 failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
                 if on_seed is not None:
                     on_seed(seed)

@@ -337,8 +337,12 @@ def test_a_stopped_batch_restarts_the_workers_still_running_its_cases(tmp_path):
         restarted = batch._stop_running(client, {"satpose-beat-1"})
         assert restarted == [runner]
         assert growth() == 0
-        client.wait_for_workers(2, timeout=30)
+        deadline = time.time() + 30
+        while (runner in client.nthreads() or len(client.nthreads()) < 2) and \
+                time.time() < deadline:
+            time.sleep(0.1)
         assert runner not in client.nthreads() and idle <= set(client.nthreads())
+        assert len(client.nthreads()) == 2            # the nanny started it again
 
 
 def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
@@ -361,11 +365,36 @@ def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
             with pytest.raises(KeyboardInterrupt):
                 run_batch(load_sweep(p), out, on_case=ctrl_c, log=said.append,
                           scheduler=cluster.scheduler_address)
-            time.sleep(8.0)                  # a 1 s case ends well within this, left running
-        done = [c for c in cases if (out / c / "metrics.json").is_file()]
+            deadline = time.time() + (8.0 if processes else 60.0)
+            while time.time() < deadline:    # a 1 s case ends well within 8 s, left running
+                done = [c for c in cases if (out / c / "metrics.json").is_file()]
+                if len(done) == 2:
+                    break
+                time.sleep(0.2)
         if processes:
             assert len(done) == 1, done      # only the one that ended before the Ctrl-C
-            assert len(said) == 1 and "restarting worker" in said[0]
+            assert said and all("restarting worker" in m for m in said), said
         else:
             assert len(done) == 2, done      # the running one ran on, as said
             assert len(said) == 1 and "without a nanny" in said[0]
+
+
+def test_a_case_stopped_by_a_signal_stops_the_batch_not_only_the_case(tmp_path, monkeypatch):
+    """A Ctrl-C inside mi.render comes back as drjit's RuntimeError: run_case passes it on
+    (the batch stops, to be resumed) instead of recording the case as failed."""
+    import pipeline.run as run_mod
+
+    def ctrl_c_in_render(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise RuntimeError("drjit.custom(<mitsuba.python.util._RenderOp>): error") from exc
+
+    monkeypatch.setattr(run_mod, "run_scenario", ctrl_c_in_render)
+    sw = load_sweep(_write(tmp_path))
+    with pytest.raises(RuntimeError, match="drjit"):
+        batch.run_case(sw.cases[0], "synthetic", "metrics", tmp_path / "c")
+    monkeypatch.setattr(run_mod, "run_scenario",
+                        lambda *a, **k: (_ for _ in ()).throw(ValueError("a filter stopped")))
+    st = batch.run_case(sw.cases[0], "synthetic", "metrics", tmp_path / "c")
+    assert st["status"] == "failed" and "a filter stopped" in st["error"]
