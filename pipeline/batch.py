@@ -61,9 +61,9 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import RunFileError, read_json, write_text
-from pipeline.signals import stopped_by_signal
 from pipeline.run import (UNREADABLE, check_group_dir, check_resumable, resolve,
                           same_scenario, scenario_difference)
+from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
 SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
@@ -621,9 +621,9 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
                       on_case: Callable[[str, dict], None], client,
                       per_host: dict[str, int], log: Callable[[str], None]) -> list[dict]:
     """:func:`run_batch`'s cases on a dask scheduler's workers (:func:`run_on_worker`)."""
+    from distributed import Event
     from distributed import as_completed as finished
     base = out_dir.resolve()
-    from distributed import Event
     futures = {}
     stop = Event(f"satpose-stop-{os.getpid()}-{time.time_ns()}", client=client)
     try:
