@@ -38,8 +38,8 @@ import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series, window_mask  # noqa: E402
 from pipeline.io import RunFileError, atomic_path, write_json, write_text  # noqa: E402
-from pipeline.signals import stopped_by_signal  # noqa: E402
 from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
+from pipeline.signals import stopped_by_signal  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
 RunFn = Callable[[Scenario, Path], object]
