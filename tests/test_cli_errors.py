@@ -529,6 +529,7 @@ def test_a_signal_whose_exception_is_wrapped_or_swallowed_still_stops_the_comman
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     monkeypatch.setattr(run_mod, "run_scenario",
                         hit if how != "swallowed" else lambda *a, **k: _swallow(sig))
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # as a shell starts it
     try:
         res = invoke("run", *SHORT, "--out", tmp_path / "o")
     finally:
