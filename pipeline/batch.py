@@ -61,8 +61,8 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import RunFileError, read_json, write_text
-from pipeline.run import (UNREADABLE, check_group_dir, check_resumable, resolve,
-                          same_scenario, scenario_difference)
+from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario,
+                          scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
@@ -562,13 +562,11 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
             status[case.name] = done
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
         else:
-            scn = resolve(case.scenario, sweep.mode)
-            if (run_dir / "scenario.toml").is_file() and \
-                    scenario_difference(run_dir, scn) == UNREADABLE:
+            if scenario_unreadable(run_dir):
                 unreadable.append(case)
                 continue
             if (run_dir / "images").is_dir():
-                check_resumable(scn, run_dir)
+                check_resumable(resolve(case.scenario, sweep.mode), run_dir)
             todo.append(case)
     if unreadable:
         one = len(unreadable) == 1

@@ -324,8 +324,9 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
             raise RunFileError(f"{run_dir / name}: {len(table['t'])} rows, ending at "
                                f"{table['t'][-1]:g} s, for the scenario's {n} frames; was it "
                                f"cut short? Re-run the run that wrote it")
-    if labels is not None and not set(range(n)) <= set(np.unique(labels.frame).tolist()):
-        missing = sorted(set(range(n)) - set(np.unique(labels.frame).tolist()))
+    missing = (sorted(set(range(n)) - set(labels.frame.tolist())) if labels is not None
+               else [])
+    if missing:
         raise RunFileError(f"{labels_path}: no labels for {len(missing)} of the run's {n} "
                            f"frames (the first: frame {missing[0]}); was it cut short or "
                            f"edited? `satpose run --mode rendered --out {run_dir}` writes "

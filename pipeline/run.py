@@ -128,11 +128,13 @@ def _written_scenario(run_dir: Path) -> Scenario | None:
     return scn if scn.meta.satpose_version else None
 
 
-def _written_scenario_unreadable(path: Path) -> bool:
-    """Whether ``path`` is a scenario.toml that does not load (a cut-short or edited one,
+def scenario_unreadable(run_dir: Path) -> bool:
+    """Whether run_dir holds a scenario.toml that does not load (cut short or edited,
     satpose's or not: the directory is then named with that, not as someone else's)."""
+    if not (run_dir / "scenario.toml").is_file():
+        return False
     try:
-        load_scenario(path)
+        load_scenario(run_dir / "scenario.toml")
     except ScenarioError:
         return True
     return False
@@ -154,8 +156,7 @@ def _usable_dir(run_dir: Path) -> Scenario | None:
         return None
     scn = _written_scenario(run_dir)
     if scn is None and _holds_files(run_dir):
-        if (run_dir / "scenario.toml").is_file() and \
-                _written_scenario_unreadable(run_dir / "scenario.toml"):
+        if scenario_unreadable(run_dir):
             raise ScenarioError(f"{run_dir}: {UNREADABLE}; if satpose wrote it, remove "
                                 f"that directory and run again, else choose another --out")
         raise ScenarioError(f"{run_dir}: not empty and not a satpose run directory (no "
