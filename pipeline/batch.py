@@ -257,6 +257,19 @@ def _worker_init(threads: int, rendered: bool) -> None:
         dr.set_thread_count(threads)
 
 
+def _pool_worker_init(threads: int, rendered: bool) -> None:
+    """A local ``--workers`` process: :func:`_worker_init`, and tqdm's lock a thread lock.
+
+    tqdm otherwise makes a multiprocessing lock in each worker, which the shared resource
+    tracker reports as a leaked semaphore when an interrupted batch terminates the worker.
+    """
+    import threading
+
+    from tqdm import tqdm
+    tqdm.set_lock(threading.RLock())
+    _worker_init(threads, rendered)
+
+
 def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
     """Run one case (in a worker process); returns its summary row's status fields: the
     run's wall_s (timing.json's, as metrics.json and the report give it) and
@@ -594,7 +607,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
     else:
         import multiprocessing as mp
         ctx = mp.get_context("spawn")            # no forked drjit / OpenCV thread pools
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_worker_init,
                                    initargs=(threads, rendered))
         try:
             futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name): c

@@ -398,3 +398,73 @@ def test_a_case_stopped_by_a_signal_stops_the_batch_not_only_the_case(tmp_path, 
                         lambda *a, **k: (_ for _ in ()).throw(ValueError("a filter stopped")))
     st = batch.run_case(sw.cases[0], "synthetic", "metrics", tmp_path / "c")
     assert st["status"] == "failed" and "a filter stopped" in st["error"]
+
+
+def test_a_terminated_local_batch_stops_its_workers_and_leaks_no_semaphore(tmp_path):
+    """SIGTERM to `batch --workers 2` while both cases run: exit 143 at once, the workers
+    gone, and no multiprocessing warning on stderr (tqdm's per-worker multiprocessing lock
+    was reported as a leaked semaphore once the workers were terminated)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sweep = _write(tmp_path, f"""
+config = "{PAPER_SCENARIO}"
+mode = "synthetic"
+[set]
+"run.duration_s" = 300.0
+[grid]
+"run.seed" = [1, 2]
+""")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONWARNINGS": "default"}
+    p = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "batch", str(sweep), "--out",
+                          str(out), "--workers", "2", "-q"], stderr=subprocess.PIPE, text=True,
+                         env=env)
+    try:
+        deadline = time.monotonic() + 120.0
+        # both workers are inside their case's measurement loop (its tqdm made)
+        while not all((out / c / "measurements.csv").is_file()
+                      for c in ("case-000", "case-001")):
+            assert p.poll() is None and time.monotonic() < deadline, p.stderr.read()
+            time.sleep(0.2)
+        workers = _children(p.pid)
+        p.send_signal(signal.SIGTERM)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        p.kill()
+    assert p.returncode == 143, err
+    assert len(workers) >= 3, workers              # two workers and the resource tracker
+    deadline = time.monotonic() + 10.0
+    while any(_running(w) for w in workers):
+        assert time.monotonic() < deadline, [w for w in workers if _running(w)]
+        time.sleep(0.1)
+    assert "terminated; the same command resumes" in err
+    assert "leaked" not in err and "Traceback" not in err, err
+    assert not (out / "case-000" / "metrics.json").exists()
+
+
+def _children(pid: int) -> list[int]:
+    """The live processes whose parent is ``pid`` (Linux /proc)."""
+    import pathlib
+    out = []
+    for st in pathlib.Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in st.read_text().splitlines()
+                          if ":\t" in line)
+        except OSError:                     # gone meanwhile
+            continue
+        if int(fields.get("PPid", "0").strip()) == pid:
+            out.append(int(st.parent.name))
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (Linux /proc)."""
+    try:
+        status = open(f"/proc/{pid}/status").read()
+    except OSError:
+        return False
+    return "\nState:\tZ" not in status
