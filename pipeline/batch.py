@@ -60,8 +60,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
-from pipeline.io import RunFileError, read_json, write_text
-from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario,
+from pipeline.io import RunFileError, read_json, remove_stale_temporaries, write_text
+from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario, say_removed,
                           scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
@@ -549,13 +549,14 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
         client = _client(scheduler)
         try:
             return _batch(sweep, out_dir, workers, on_case,
-                          (client, _check_workers(client, scheduler), log))
+                          (client, _check_workers(client, scheduler), log), log)
         finally:
             client.close()
-    return _batch(sweep, out_dir, workers, on_case, None)
+    return _batch(sweep, out_dir, workers, on_case, None, log)
 
 
-def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dict]:
+def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
+           log: Callable[[str], None]) -> list[dict]:
     """:func:`run_batch` once a scheduler, if any, answered: ``dask`` (client, host ->
     workers, log) or None for the local pool."""
     names = {c.name for c in sweep.cases}
@@ -563,6 +564,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask) -> list[dic
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
         p.is_dir() and (p.name in names or (p / "scenario.toml").is_file())))
     out_dir.mkdir(parents=True, exist_ok=True)
+    say_removed(remove_stale_temporaries(out_dir), out_dir, log)   # this host's, all cases
     write_text(out_dir / "cases.csv", _csv([{"case": c.name,
                                              "overrides": json.dumps(c.overrides, sort_keys=True)}
                                             for c in sweep.cases]))

@@ -263,12 +263,15 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
             _log(f"--threads {threads} is more than this machine's {cores} cores: the "
                  f"threads contend and the render slows (keep shards x threads <= cores)")
     from pipeline.render_run import render_sequence
-    from pipeline.run import (check_render_dir, check_resumable, resolve, write_scenario,
-                              write_truth)
+    from pipeline.io import remove_stale_temporaries
+    from pipeline.run import (check_render_dir, check_resumable, resolve, say_removed,
+                              write_scenario, write_truth)
     from pipeline.truth import simulate_truth
     scn = resolve(scn, "render", str(config))
     check_render_dir(out)
     check_resumable(scn, out)
+    if out.is_dir():
+        say_removed(remove_stale_temporaries(out), out, (lambda s: None) if quiet else _log)
     out.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, out)
     truth = simulate_truth(scn)
@@ -416,7 +419,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
         bar.update(1)
 
     try:
-        res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed, on_seed=done)
+        res = monte_carlo(scn, n_seeds, out, run_fn, first_seed=first_seed, on_seed=done,
+                          log=log)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     except RuntimeError as exc:                     # every seed failed: nothing to average

@@ -1,12 +1,19 @@
 """Atomic file output: everything is written to a temporary name and renamed.
 
-An interrupted run therefore never leaves a half-written file under its final name.
+An interrupted run therefore never leaves a half-written file under its final name.  A
+process killed outright (SIGKILL, a machine's crash) leaves its temporary behind: the name
+says which process on which host wrote it (``.NAME.<host>p<pid>.<random>.tmp<suffix>``),
+so that the next run into the directory removes the ones no live process owns
+(:func:`remove_stale_temporaries`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
+import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,14 +22,56 @@ from typing import Iterator, Sequence
 import numpy as np
 
 
+# this host in a temporary's name: 8 hex digits (a host name may hold dots and dashes)
+_HOST = hashlib.blake2s(socket.gethostname().encode(), digest_size=4).hexdigest()
+_TEMPORARY = re.compile(r"^\..+\.(?P<host>[0-9a-f]{8})p(?P<pid>[0-9]+)\.[^.]+\.tmp")
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine (ours or another user's)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def stale_temporaries(directory: str | Path) -> list[Path]:
+    """The temporaries of :func:`atomic_path` under ``directory`` (all levels) that a
+    process of this host wrote and that no longer runs: what a killed run left.  Those of
+    other hosts (a directory shared by several machines) and of live processes (another
+    shard writing there now) are not stale."""
+    out = []
+    for root, _, files in os.walk(directory):
+        for name in files:
+            m = _TEMPORARY.match(name)
+            if m and m["host"] == _HOST and not _alive(int(m["pid"])):
+                out.append(Path(root) / name)
+    return sorted(out)
+
+
+def remove_stale_temporaries(directory: str | Path) -> list[Path]:
+    """Remove :func:`stale_temporaries` of ``directory``; returns what was removed."""
+    gone = []
+    for path in stale_temporaries(directory):
+        try:
+            path.unlink()
+        except FileNotFoundError:          # another run into the directory took it first
+            continue
+        gone.append(path)
+    return gone
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
-                                   dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_HOST}p{os.getpid()}.",
+                                   suffix=".tmp" + path.suffix, dir=path.parent)
     except OSError as exc:                 # e.g. a read-only directory: name the file meant
         exc.filename, exc.filename2 = str(path), None
         raise

@@ -123,6 +123,79 @@ def test_another_writers_temporary_does_not_make_a_directory_foreign(tmp_path):
         prepare_run_dir(d)
 
 
+def _killed_writers_temporary(directory, name):
+    """The temporary that a process killed inside ``atomic_path`` leaves (it ends with
+    os._exit, as under SIGKILL: no cleanup runs)."""
+    import subprocess
+    import sys
+    code = ("import os, sys; from pipeline.io import atomic_path\n"
+            "with atomic_path(sys.argv[1]) as tmp:\n"
+            "    tmp.write_text('half')\n"
+            "    os._exit(9)\n")
+    subprocess.run([sys.executable, "-c", code, str(directory / name)], check=False)
+    left = list(directory.glob(f".{name}.*"))
+    assert len(left) == 1 and left[0].read_text() == "half", left
+    assert not (directory / name).is_file() or (directory / name).read_text() != "half"
+    return left[0]
+
+
+def test_a_rerun_removes_what_a_killed_run_left_and_keeps_live_writers_temporaries(tmp_path):
+    """A run killed while writing leaves its temporary; the next run into the directory
+    removes it and says so.  A live process's temporary (another shard writing now) and
+    another host's (a shared disk) stay."""
+    from pipeline.io import atomic_path, stale_temporaries
+    out = tmp_path / "o"
+    assert invoke("run", *SHORT, "-q", "--no-report", "--out", out).exit_code == 0
+    dead = _killed_writers_temporary(out, "estimates.csv")
+    (out / "figures").mkdir(exist_ok=True)
+    dead_fig = _killed_writers_temporary(out / "figures", "a.png")
+    other_host = out / ".truth.csv.00000000p1.abcdefgh.tmp.csv"
+    other_host.write_text("")
+    with atomic_path(out / "b.txt") as live:           # this process: alive
+        assert stale_temporaries(out) == sorted([dead, dead_fig])
+        res = invoke("run", *SHORT, "--no-report", "--out", out)
+        assert res.exit_code == 0, res.output
+        assert "removed 2 temporaries that a killed run left" in res.output
+        assert not dead.exists() and not dead_fig.exists()
+        assert live.exists() and other_host.exists()
+        live.write_text("x")
+    assert (out / "b.txt").read_text() == "x"
+    res = invoke("run", *SHORT, "--no-report", "--out", out)
+    assert res.exit_code == 0 and "removed" not in res.output, res.output
+
+
+def test_render_batch_and_monte_carlo_remove_what_a_killed_run_left(tmp_path, monkeypatch):
+    import pipeline.render_run as render_run
+    from scenes.config import PAPER_SCENARIO
+    d = tmp_path / "r"
+    d.mkdir()
+    t = _killed_writers_temporary(d, "camera.json")
+
+    def stop(*a, **k):                     # the sweep is done before the first render
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(render_run, "render_sequence", stop)
+    res = invoke("render", *SHORT, "--out", d)
+    assert res.exit_code == 130, res.output
+    assert f"{d}: removed 1 temporary that a killed run left (e.g. {t.name})" in res.output
+    assert not t.exists()
+    b = tmp_path / "b"
+    b.mkdir()
+    t = _killed_writers_temporary(b, "summary.csv")
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\n'
+                     f'[set]\n"run.duration_s" = 0.3\n[[case]]\nname = "one"\n')
+    res = invoke("batch", sweep, "-q", "--out", b)
+    assert res.exit_code == 0 and "removed 1 temporary" in res.output, res.output
+    assert not t.exists() and (b / "summary.csv").is_file()
+    mc = tmp_path / "mc"
+    mc.mkdir()
+    t = _killed_writers_temporary(mc, "consistency.json")
+    res = invoke("montecarlo", "--seeds", "1", "--duration", "0.3", "--out", mc)
+    assert res.exit_code == 0, res.output
+    assert "removed 1 temporary" in res.output and not t.exists()
+
+
 def test_rendering_into_a_finished_rendered_run_is_refused(tmp_path):
     from pipeline.run import check_render_dir, resolve, write_scenario
     from scenes.config import PAPER_SCENARIO, ScenarioError, load_scenario
