@@ -267,6 +267,45 @@ def test_edge_junction_removes_the_l_corner_bias_of_cornersubpix():
     assert not ok
 
 
+def _cut_wedge(c: np.ndarray, a1: float, opening: float, cut_px: float, size: int = 64,
+               ss: int = 8, blur_px: float = 1.0) -> np.ndarray:
+    """(size, size) float32 image of a bright wedge from vertex ``c`` [px] between the
+    directions a1 .. a1 + opening [rad] on a dark ground, its tip cut off ``cut_px`` [px]
+    back along both edges (a short third edge), anti-aliased and blurred as :func:`_wedge`."""
+    ys, xs = np.mgrid[0:size * ss, 0:size * ss]
+    x, y = (xs + 0.5) / ss - 0.5 - c[0], (ys + 0.5) / ss - 0.5 - c[1]
+    img = (np.mod(np.arctan2(y, x) - a1, 2 * np.pi) < opening).astype(np.float32)
+    bisector = a1 + opening / 2
+    img[x * np.cos(bisector) + y * np.sin(bisector) < cut_px * np.cos(opening / 2)] = 0.0
+    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) * 0.8 + 0.01
+    return cv2.GaussianBlur(img, (0, 0), blur_px)
+
+
+def test_the_edge_agreement_check_drops_corners_that_are_no_clean_two_edge_junction():
+    """edge_agree_px (opt-in, notes §41): a corner whose junction moves by more than it
+    when fitted again in the smaller window is not used.  Sharp corners pass; a tip cut
+    5 px back, whose large-window fit sees only the two long edges, mostly does not.  Off
+    (the default), both pass.  In a 2048 px wide image, where the check's windows differ
+    most."""
+    rng = np.random.default_rng(5)
+    on, off = FrontEndConfig(edge_agree_px=0.125), FrontEndConfig()
+    assert off.edge_agree_px is None and on.edge_agree(2048) == pytest.approx(1.0)
+    kept = {(cut, name): [] for cut in (0.0, 5.0) for name in ("on", "off")}
+    for cut in (0.0, 5.0):
+        for _ in range(20):
+            c = 32.0 + rng.uniform(-0.5, 0.5, 2)
+            wedge = _cut_wedge(c, rng.uniform(0.0, 2 * np.pi),
+                               rng.uniform(np.radians(70), np.radians(110)), cut)
+            img = np.full((64, 2048), 0.01, np.float32)
+            img[:, 1000:1064] = wedge + rng.normal(0.0, 0.005, wedge.shape).astype(np.float32)
+            start = (c + [1000.0, 0.0] + rng.uniform(-1.0, 1.0, 2))[None]
+            for name, cfg in (("on", on), ("off", off)):
+                kept[cut, name].append(bool(refine_corners(img, start, cfg, (1e-6, 0.0))[1][0]))
+    rate = {k: np.mean(v) for k, v in kept.items()}
+    assert rate[0.0, "on"] >= 0.9 and rate[0.0, "off"] >= 0.9 and rate[5.0, "off"] >= 0.9
+    assert rate[5.0, "on"] <= 0.5, rate
+
+
 def test_corners_of_a_saturated_face_are_kept_and_glint_corners_dropped():
     """A face driven into saturation is no glint (60 s 512² run, frames 190-210 and
     370-410: the lit panel saturates 18-48 % of the image); a small saturated blob is."""

@@ -51,6 +51,21 @@ class FrontEndConfig:
                                          # corner RMS 0.548 -> 0.472 / 0.488 px, false rows
                                          # 1.27 -> 0.91 / 0.35 %, 14.3 -> 14.8 / 16.1
                                          # pts/frame; 1 px: 0.810 px; no edge fit: 1.023 px
+    edge_agree_px: float | None = None   # opt-in, off: a corner whose junction moves more
+                                         # than this (scaled as edge_max_shift: 1 px at
+                                         # 2048² for 0.125) when fitted again in the
+                                         # edge_check_* window (half the size, a smaller
+                                         # hole) is no clean two-edge junction: not used.
+                                         # 2048², 0-10 s seed 2014 / 0-5 s seed 0, 0.125:
+                                         # corner RMS 0.385 / 0.424 -> 0.319 / 0.348 px,
+                                         # 21.2 / 26.5 -> 21.0 / 25.3 pts/frame, false rows
+                                         # 1.31 / 0.07 -> 1.27 / 0.00 %, but UKF attitude
+                                         # max 0.17 / 0.17 -> 0.16 / 0.24° (x), 0.10 / 0.11
+                                         # -> 0.16 / 0.20° (y); 512², 10 s: points halved
+                                         # at 0.25, UKF worse at 1.0 (notes §41)
+    edge_check_half_window_px: float = 3.0   # the check's window (scaled as the edge_*
+    edge_check_band_px: float = 1.0          # ones: at 2048² half 6, band 3, hole 1 px)
+    edge_check_hole_px: float = 0.25
     detect_width_px: float = 512.0       # Shi-Tomasi runs on the image downscaled to ~this width
     detect_blur_px: float = 1.0          # Gaussian smoothing for Shi-Tomasi
     refine_blur_px: float = 0.5          # Gaussian smoothing for cornerSubPix (full resolution)
@@ -256,6 +271,18 @@ class FrontEndConfig:
         w = min(width_px, 2 * REFERENCE_WIDTH_PX)
         return (self.win(self.edge_half_window_px, w), self.px(self.edge_band_px, w) + 1.0,
                 self.px(self.edge_hole_px, w) + 0.5)
+
+    def edge_check_windows(self, width_px: int) -> tuple[int, float, float]:
+        """(half window, band, hole) [px] of the agreement check (``edge_agree_px``),
+        scaled as :meth:`edge_windows`."""
+        w = min(width_px, 2 * REFERENCE_WIDTH_PX)
+        return (self.win(self.edge_check_half_window_px, w),
+                self.px(self.edge_check_band_px, w) + 1.0,
+                self.px(self.edge_check_hole_px, w) + 0.5)
+
+    def edge_agree(self, width_px: int) -> float:
+        """``edge_agree_px`` [full-resolution px] at this width (as :meth:`edge_max_shift`)."""
+        return self.px(self.edge_agree_px, width_px) * _above_1024(width_px)
 
     def appearance_bound_px(self, value_px: float, width_px: int) -> float:
         """An emission appearance bound (emit_dv_max_px, emit_offset_max_px) [px] at this

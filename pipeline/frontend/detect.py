@@ -246,17 +246,23 @@ def edge_junction(gray: np.ndarray, c: np.ndarray, half: int, band: float, hole:
     return uv[0], bool(ok[0])
 
 
-def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) corners [px] moved to their edge junction (:func:`edge_junctions`) where one
     is found within ``cfg.edge_max_shift(W)`` of the cornerSubPix result; the others are
-    kept."""
+    kept.  Also (N,) bool: the junction disagrees with its refit in the smaller window
+    (``cfg.edge_agree_px``; all False when that is None)."""
     W = gray.shape[1]
     half, band, hole = cfg.edge_windows(W)
     e, found = edge_junctions(gray, uv, half, band, hole)
     use = found & (np.hypot(*(e - uv).T) <= cfg.edge_max_shift(W))
     out = uv.copy()
     out[use] = e[use]
-    return out
+    bad = np.zeros(len(uv), bool)
+    if cfg.edge_agree_px is not None and use.any():
+        e2, found2 = edge_junctions(gray, uv[use], *cfg.edge_check_windows(W))
+        bad[np.flatnonzero(use)] = found2 & (np.hypot(*(e2 - e[use]).T) > cfg.edge_agree(W))
+    return out, bad
 
 
 def _glint_pixels(sat: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
@@ -334,7 +340,9 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
         shift = cfg.subpix_max_shift_px if max_shift_px is None else max_shift_px
         ok[inside] = moved <= cfg.px(shift, W)
         if cfg.edge_refine:
-            uv[ok] = _refine_edges(gray if edge_gray is None else edge_gray, uv[ok], cfg)
+            idx = np.flatnonzero(ok)
+            uv[idx], bad = _refine_edges(gray if edge_gray is None else edge_gray, uv[idx], cfg)
+            ok[idx[bad]] = False
     # Glints: corners of small saturated blobs are not model corners (a saturated face is
     # no glint: its corners are kept, see glint_mask)
     if ok.any():
