@@ -65,6 +65,8 @@ SURFACE_TOL_M = 0.03         # a track's mean body point this far off the mesh �
 SURFACE_TOL_SIGMA = 3.0      # … and this many σ of that mean: no point of the target
 SLIDE_TOL_PX = 2.0           # a row this far across the view from its track's median body
                              # point (left image px) is not that point, whatever its σ says
+SPLIT_MIN_ROWS = 5           # labelled rows a track needs for the corner error's split into
+                             # its constant and its varying part (_pixel_err_split)
 FE_WINDOWS_S = (5.0, 10.0, 25.0, 50.0)  # front-end phase windows [s]: the shortest that gives
 FE_MAX_WINDOWS = 12                     # at most this many over the run
 
@@ -490,7 +492,9 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     a labelled model corner, its right pixel on the same corner, and that corner is its
     track's majority corner):
     pixel_err_rms_px: RMS of |uv_detected − uv_label| over the labelled rows, left and
-      right images together;
+      right images together; split (:func:`_pixel_err_split`) into the part constant along
+      each track (``pixel_err_track_offset_rms_px``) and the part that varies from frame to
+      frame (``pixel_err_about_track_rms_px``);
     match_rate: labelled stereo matches / corners visible in both images, over all frames;
     unlabelled_point_rate: rows that are not labelled / all rows — information only: the
       front end legitimately tracks body-fixed points that are no labelled corner;
@@ -591,6 +595,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     return {
         "lighting": lighting,
         "pixel_err_rms_px": _pixel_err_rms(assoc, good),
+        **_pixel_err_split(meas, labels, assoc, good),
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
         "false_match_rate": float(false.mean()) if len(false) else None,
         "n_false_matches": int(false.sum()),
@@ -631,6 +636,36 @@ def _pixel_err_rms(assoc: dict, rows: np.ndarray) -> float | None:
     images together; None without rows."""
     d2 = np.concatenate([assoc["dist_left"][rows] ** 2, assoc["dist_right"][rows] ** 2])
     return float(np.sqrt(d2.mean())) if len(d2) else None
+
+
+def _pixel_err_split(meas: dict, labels: Labels, assoc: dict, rows: np.ndarray) -> dict:
+    """The corner error of the labelled ``rows`` (mask) of tracks with at least
+    SPLIT_MIN_ROWS of them, split per track and image into the mean error vector (constant
+    along the track: a body point off its labelled vertex, which the map takes in as it is)
+    and the rest (noise and slide from frame to frame, which the filters see):
+    ``pixel_err_track_offset_rms_px`` and ``pixel_err_about_track_rms_px`` [px], left and
+    right together, whose squares add up to the mean square over those rows, and
+    ``pixel_err_split_row_share``, their share of the labelled rows (None without any)."""
+    ids = meas["id"].astype(int)
+    tracks, n = np.unique(ids[rows], return_counts=True)
+    sel = rows & np.isin(ids, tracks[n >= SPLIT_MIN_ROWS])
+    none = {"pixel_err_track_offset_rms_px": None, "pixel_err_about_track_rms_px": None,
+            "pixel_err_split_row_share": 0.0 if rows.any() else None}
+    if not sel.any():
+        return none
+    lr = assoc["label_row"][sel]
+    _, track = np.unique(ids[sel], return_inverse=True)
+    offset2, about2 = [], []
+    for side in ("left", "right"):
+        e = (np.column_stack([meas[f"u_{side}"][sel], meas[f"v_{side}"][sel]])
+             - getattr(labels, f"uv_{side}")[lr])
+        count = np.bincount(track)
+        mean = np.column_stack([np.bincount(track, e[:, i]) for i in range(2)]) / count[:, None]
+        offset2.append((mean[track] ** 2).sum(1))
+        about2.append(((e - mean[track]) ** 2).sum(1))
+    return {"pixel_err_track_offset_rms_px": float(np.sqrt(np.concatenate(offset2).mean())),
+            "pixel_err_about_track_rms_px": float(np.sqrt(np.concatenate(about2).mean())),
+            "pixel_err_split_row_share": float(sel.sum() / rows.sum())}
 
 
 def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:

@@ -360,6 +360,10 @@ def test_front_end_metrics_and_association(tmp_path, small):
     fe = m["front_end"]
     # label-based figures: the 6 corner tracks less the wrong-depth row
     assert fe["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    # the offset is the same in every frame: all of it constant along the tracks
+    assert fe["pixel_err_track_offset_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    assert fe["pixel_err_about_track_rms_px"] == pytest.approx(0.0, abs=1e-6)
+    assert fe["pixel_err_split_row_share"] == pytest.approx(1.0)
     assert fe["match_rate"] == pytest.approx(1.0 - 1.0 / (6 * n), abs=1e-12)
     assert fe["unlabelled_point_rate"] == pytest.approx((2 * n + 1) / n_rows, abs=1e-12)
     assert fe["triangulation_err_rms_mm"] == pytest.approx(np.sqrt(14.0), abs=1e-6)
@@ -414,6 +418,39 @@ def test_front_end_metrics_and_association(tmp_path, small):
     res = m["translation"]["eq17_residual_at_truth_rms_mm"]
     assert res[0] == pytest.approx(2.0, abs=0.05) and res[2] == pytest.approx(1.0, abs=0.05)
     assert m["feature_map"]["point_err_max_mm"] == pytest.approx(0.0, abs=0.5)
+
+
+def test_corner_error_splits_into_a_track_offset_and_the_frame_to_frame_rest():
+    """Track 1: a constant (0.3, 0.4) px offset; track 2: ±0.1 px about its vertex, frame by
+    frame; track 3 has too few rows to split.  The squares add up to the mean square."""
+    from pipeline.evaluate import Labels, _pixel_err_rms, _pixel_err_split
+    frames = np.repeat(np.arange(10), 2)
+    ids = np.tile([1, 2], 10)
+    frames, ids = np.concatenate([frames, [0, 1, 2]]), np.concatenate([ids, [3, 3, 3]])
+    R = len(ids)
+    uv_true = np.column_stack([100.0 + ids, 50.0 + frames])
+    err = np.zeros((R, 2))
+    err[ids == 1] = [0.3, 0.4]
+    err[ids == 2, 0] = np.where(frames[ids == 2] % 2 == 0, 0.1, -0.1)
+    err[ids == 3] = [2.0, 0.0]
+    meas = {"id": ids.astype(float), "frame": frames.astype(float),
+            "u_left": uv_true[:, 0] + err[:, 0], "v_left": uv_true[:, 1] + err[:, 1],
+            "u_right": uv_true[:, 0] - 20.0 + err[:, 0], "v_right": uv_true[:, 1] + err[:, 1]}
+    labels = Labels(frame=frames, corner=ids, p_body=np.zeros((R, 3)), uv_left=uv_true,
+                    uv_right=uv_true - [20.0, 0.0], vis_left=np.ones(R, bool),
+                    vis_right=np.ones(R, bool), lit=np.ones(R, bool))
+    assoc = {"label_row": np.arange(R), "dist_left": np.linalg.norm(err, axis=1),
+             "dist_right": np.linalg.norm(err, axis=1)}
+    rows = np.ones(R, bool)
+    s = _pixel_err_split(meas, labels, assoc, rows)
+    assert s["pixel_err_track_offset_rms_px"] == pytest.approx(np.sqrt(0.25 / 2), rel=1e-9)
+    assert s["pixel_err_about_track_rms_px"] == pytest.approx(np.sqrt(0.01 / 2), rel=1e-9)
+    assert s["pixel_err_split_row_share"] == pytest.approx(20 / 23)
+    split = rows & (ids != 3)
+    assert np.hypot(s["pixel_err_track_offset_rms_px"], s["pixel_err_about_track_rms_px"]) \
+        == pytest.approx(_pixel_err_rms(assoc, split), rel=1e-9)
+    none = _pixel_err_split(meas, labels, assoc, ids == 3)
+    assert none["pixel_err_track_offset_rms_px"] is None and none["pixel_err_split_row_share"] == 0.0
 
 
 def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
