@@ -515,10 +515,10 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
     if not fe:
         return ""
     keys = [("corner pixel error RMS [px]", "pixel_err_rms_px", "≤ 0.3"),
-            ("… of it constant along each track: a point off its vertex, as the map takes "
-             "it [px]", "pixel_err_track_offset_rms_px", "—"),
-            ("… of it varying from frame to frame: noise and slide [px]",
-             "pixel_err_about_track_rms_px", "—"),
+            ("… its part constant along each track: a point off its vertex, as the map "
+             "takes it [px]", "pixel_err_track_offset_rms_px", "—"),
+            ("… its part varying from frame to frame: noise and slide (the two add in "
+             "squares) [px]", "pixel_err_about_track_rms_px", "—"),
             ("stereo match rate", "match_rate", "—"),
             ("false-match rate (of points to estimators; not its track's body point, "
              "or track off the surface)", "false_match_rate", "≤ 0.01"),
