@@ -2,9 +2,9 @@
 
 An interrupted run therefore never leaves a half-written file under its final name.  A
 process killed outright (SIGKILL, a machine's crash) leaves its temporary behind: the name
-says which process on which host wrote it (``.NAME.<host>p<pid>.<random>.tmp<suffix>``),
-so that the next run into the directory removes the ones no live process owns
-(:func:`remove_stale_temporaries`).
+says which process of which host wrote it (``.NAME.<host>p<pid>.<random>.tmp<suffix>``,
+<host> naming the host, its boot and pid namespace), so that the next run into the
+directory removes the ones no live process owns (:func:`remove_stale_temporaries`).
 """
 
 from __future__ import annotations
@@ -22,13 +22,26 @@ from typing import Iterator, Sequence
 import numpy as np
 
 
-# this host in a temporary's name: 8 hex digits (a host name may hold dots and dashes)
-_HOST = hashlib.blake2s(socket.gethostname().encode(), digest_size=4).hexdigest()
-_TEMPORARY = re.compile(r"^\..+\.(?P<host>[0-9a-f]{8})p(?P<pid>[0-9]+)\.[^.]+\.tmp")
+def _pid_space() -> str:
+    """8 hex digits naming the space this process's pid is unique in: the host name, the
+    kernel's boot and (Linux) the pid namespace, so that two containers of one host name
+    (host networking, a shared disk) or a reboot do not take each other's pids for theirs."""
+    parts = [socket.gethostname()]
+    for probe in (lambda: Path("/proc/sys/kernel/random/boot_id").read_text().strip(),
+                  lambda: str(os.stat("/proc/self/ns/pid").st_ino)):
+        try:
+            parts.append(probe())
+        except OSError:                    # no /proc (not Linux): the host name alone
+            parts.append("")
+    return hashlib.blake2s("\0".join(parts).encode(), digest_size=4).hexdigest()
+
+
+_HOST = _pid_space()
+_TEMPORARY = re.compile(r"^\..+\.(?P<host>[0-9a-f]{8})p(?P<pid>[0-9]{1,9})\.[^.]+\.tmp")
 
 
 def _alive(pid: int) -> bool:
-    """Whether a process ``pid`` runs on this machine (ours or another user's)."""
+    """Whether a process ``pid`` of this pid space runs (ours or another user's)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -39,10 +52,11 @@ def _alive(pid: int) -> bool:
 
 
 def stale_temporaries(directory: str | Path) -> list[Path]:
-    """The temporaries of :func:`atomic_path` under ``directory`` (all levels) that a
-    process of this host wrote and that no longer runs: what a killed run left.  Those of
-    other hosts (a directory shared by several machines) and of live processes (another
-    shard writing there now) are not stale."""
+    """The temporaries of :func:`atomic_path` under ``directory`` (all levels, symbolic
+    links to directories not followed) that a process of this pid space (:func:`_pid_space`:
+    this host, boot and pid namespace) wrote and that no longer runs: what a killed run
+    left.  Those of other hosts or containers (a directory shared by several) and of live
+    processes (another shard writing there now) are not stale."""
     out = []
     for root, _, files in os.walk(directory):
         for name in files:
@@ -53,12 +67,14 @@ def stale_temporaries(directory: str | Path) -> list[Path]:
 
 
 def remove_stale_temporaries(directory: str | Path) -> list[Path]:
-    """Remove :func:`stale_temporaries` of ``directory``; returns what was removed."""
+    """Remove :func:`stale_temporaries` of ``directory``; returns what was removed.  One
+    that cannot be removed (another run took it first, a read-only or write-protected
+    directory, another user's file) is left: it is hidden and harms no run."""
     gone = []
     for path in stale_temporaries(directory):
         try:
             path.unlink()
-        except FileNotFoundError:          # another run into the directory took it first
+        except OSError:
             continue
         gone.append(path)
     return gone

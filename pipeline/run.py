@@ -191,9 +191,9 @@ def prepare_run_dir(run_dir: Path) -> list[Path]:
     write (:func:`_usable_dir`), remove the temporaries a killed run left there
     (:func:`pipeline.io.remove_stale_temporaries`, returned) and an earlier run's DERIVED
     files.  Raises ScenarioError naming the directory."""
+    earlier = _usable_dir(run_dir)               # None: new or empty (temporaries aside)
     if not run_dir.is_dir():
         return []
-    earlier = _usable_dir(run_dir)               # None: empty, but for temporaries maybe
     gone = remove_stale_temporaries(run_dir)
     if earlier is None:
         return gone

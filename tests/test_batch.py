@@ -400,10 +400,12 @@ def test_a_case_stopped_by_a_signal_stops_the_batch_not_only_the_case(tmp_path, 
     assert st["status"] == "failed" and "a filter stopped" in st["error"]
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux /proc")
 def test_a_terminated_local_batch_stops_its_workers_and_leaks_no_semaphore(tmp_path):
     """SIGTERM to `batch --workers 2` while both cases run: exit 143 at once, the workers
     gone, and no multiprocessing warning on stderr (tqdm's per-worker multiprocessing lock
-    was reported as a leaked semaphore once the workers were terminated)."""
+    was reported as a leaked semaphore once the workers were terminated).  Linux (/proc)."""
     import os
     import signal
     import subprocess
@@ -414,7 +416,7 @@ def test_a_terminated_local_batch_stops_its_workers_and_leaks_no_semaphore(tmp_p
 config = "{PAPER_SCENARIO}"
 mode = "synthetic"
 [set]
-"run.duration_s" = 300.0
+"run.duration_s" = 600.0
 [grid]
 "run.seed" = [1, 2]
 """)
@@ -425,10 +427,12 @@ mode = "synthetic"
                          env=env)
     try:
         deadline = time.monotonic() + 120.0
-        # both workers are inside their case's measurement loop (its tqdm made)
+        # both workers are past their case's measurement loop (its tqdm made) and estimate,
+        # ~30 s for 600 s on this machine
         while not all((out / c / "measurements.csv").is_file()
                       for c in ("case-000", "case-001")):
-            assert p.poll() is None and time.monotonic() < deadline, p.stderr.read()
+            assert p.poll() is None, f"the batch ended early: exit {p.returncode}"
+            assert time.monotonic() < deadline, "the cases did not reach their estimation"
             time.sleep(0.2)
         workers = _children(p.pid)
         p.send_signal(signal.SIGTERM)

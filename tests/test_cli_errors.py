@@ -121,6 +121,8 @@ def test_another_writers_temporary_does_not_make_a_directory_foreign(tmp_path):
     (d / "stray.txt").write_text("x")
     with pytest.raises(Exception, match="not a satpose run directory"):
         prepare_run_dir(d)
+    with pytest.raises(Exception, match="exists and is not a directory"):
+        prepare_run_dir(d / "stray.txt")
 
 
 def _killed_writers_temporary(directory, name):
@@ -162,6 +164,30 @@ def test_a_rerun_removes_what_a_killed_run_left_and_keeps_live_writers_temporari
     assert (out / "b.txt").read_text() == "x"
     res = invoke("run", *SHORT, "--no-report", "--out", out)
     assert res.exit_code == 0 and "removed" not in res.output, res.output
+
+
+def test_a_temporary_that_cannot_be_removed_is_left_and_the_run_goes_on(tmp_path, monkeypatch):
+    """A write-protected directory or another user's file: the rerun leaves that temporary
+    (it is hidden and harms no run) rather than stop on it; so does a file gone meanwhile."""
+    import pathlib
+    out = tmp_path / "o"
+    assert invoke("run", *SHORT, "-q", "--no-report", "--out", out).exit_code == 0
+    kept = _killed_writers_temporary(out, "truth.csv")
+    gone = _killed_writers_temporary(out, "estimates.csv")
+    unlink = pathlib.Path.unlink
+
+    def refuse(self, missing_ok=False):
+        if self.name == kept.name:
+            raise PermissionError(1, "Operation not permitted", str(self))
+        if self.name == gone.name:                 # another rerun took it first
+            unlink(self)
+            raise FileNotFoundError(2, "No such file or directory", str(self))
+        return unlink(self, missing_ok=missing_ok)
+
+    monkeypatch.setattr(pathlib.Path, "unlink", refuse)
+    res = invoke("run", *SHORT, "--no-report", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert kept.exists() and not gone.exists() and "removed" not in res.output
 
 
 def test_render_batch_and_monte_carlo_remove_what_a_killed_run_left(tmp_path, monkeypatch):

@@ -310,7 +310,8 @@ def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
     ``cv2.cornerSubPix`` on ``gray`` (H, W) float32 [0, 1], then (``cfg.edge_refine``) the
     intersection of the edges that meet there (:func:`edge_junction`); returns uv (N, 2) [px], ok (N,)
     bool (stayed inside the image, moved at most ``max_shift_px`` at 512 px width, default
-    ``subpix_max_shift_px``, not a glint) and
+    ``subpix_max_shift_px``, not a glint, and with ``cfg.edge_agree_px`` set a junction
+    that its refit in the smaller window confirms: :func:`_refine_edges`) and
     sigma (N,) [px] (:func:`corner_sigma_px`).  Used for fresh detections and to re-centre
     tracked points (KLT predictions) on their corner each frame.  ``glint``: the image's
     :func:`glint_mask` if already computed (``Corners.glint``), else computed here.
