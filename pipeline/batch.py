@@ -543,7 +543,8 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     summary files, run directories of these or earlier cases, the sweep file itself).
     ``scheduler``: a dask.distributed scheduler's address; its workers run the cases
     (``workers`` is then theirs to set), each into ``out_dir``'s absolute path; ``log``
-    says what an interrupted batch does about the cases still running there."""
+    says what an interrupted batch does about the cases still running there, and which
+    temporaries of a killed run it removed (:func:`pipeline.io.remove_stale_temporaries`)."""
     out_dir = Path(out_dir)
     if scheduler is not None:            # before anything is written: it may not answer
         client = _client(scheduler)

@@ -118,6 +118,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     with a value there: a filter that stopped leaves NaN, :func:`_stats`).
     Writes ``out_dir/consistency.json``, ``consistency.png`` and ``consistency.md``; returns
     the dict.  Example run_fn: ``lambda s, d: run_scenario(s, "synthetic", d, report=False)``.
+    ``log`` gets one line when temporaries of a killed run are removed from ``out_dir``.
     """
     if n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
