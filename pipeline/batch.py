@@ -61,7 +61,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from pipeline.io import RunFileError, read_json, remove_stale_temporaries, write_text
-from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario, say_removed,
+from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario,
                           scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
@@ -565,7 +565,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
         p.is_dir() and (p.name in names or (p / "scenario.toml").is_file())))
     out_dir.mkdir(parents=True, exist_ok=True)
-    say_removed(remove_stale_temporaries(out_dir), out_dir, log)   # this host's, all cases
+    remove_stale_temporaries(out_dir, log)   # all cases': a done one is not run again
     write_text(out_dir / "cases.csv", _csv([{"case": c.name,
                                              "overrides": json.dumps(c.overrides, sort_keys=True)}
                                             for c in sweep.cases]))

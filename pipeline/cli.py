@@ -264,14 +264,14 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
                  f"threads contend and the render slows (keep shards x threads <= cores)")
     from pipeline.render_run import render_sequence
     from pipeline.io import remove_stale_temporaries
-    from pipeline.run import (check_render_dir, check_resumable, resolve, say_removed,
-                              write_scenario, write_truth)
+    from pipeline.run import (check_render_dir, check_resumable, resolve, write_scenario,
+                              write_truth)
     from pipeline.truth import simulate_truth
     scn = resolve(scn, "render", str(config))
     check_render_dir(out)
     check_resumable(scn, out)
     if out.is_dir():
-        say_removed(remove_stale_temporaries(out), out, (lambda s: None) if quiet else _log)
+        remove_stale_temporaries(out, (lambda s: None) if quiet else _log)
     out.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, out)
     truth = simulate_truth(scn)

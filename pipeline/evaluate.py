@@ -655,11 +655,11 @@ def _pixel_err_split(meas: dict, labels: Labels, assoc: dict, rows: np.ndarray) 
         return none
     lr = assoc["label_row"][sel]
     _, track = np.unique(ids[sel], return_inverse=True)
+    count = np.bincount(track)
     offset2, about2 = [], []
     for side in ("left", "right"):
         e = (np.column_stack([meas[f"u_{side}"][sel], meas[f"v_{side}"][sel]])
              - getattr(labels, f"uv_{side}")[lr])
-        count = np.bincount(track)
         mean = np.column_stack([np.bincount(track, e[:, i]) for i in range(2)]) / count[:, None]
         offset2.append((mean[track] ** 2).sum(1))
         about2.append(((e - mean[track]) ** 2).sum(1))

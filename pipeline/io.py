@@ -17,7 +17,7 @@ import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -36,7 +36,7 @@ def _pid_space() -> str:
     return hashlib.blake2s("\0".join(parts).encode(), digest_size=4).hexdigest()
 
 
-_HOST = _pid_space()
+_PID_SPACE = _pid_space()
 _TEMPORARY = re.compile(r"^\..+\.(?P<host>[0-9a-f]{8})p(?P<pid>[0-9]{1,9})\.[^.]+\.tmp")
 
 
@@ -61,15 +61,17 @@ def stale_temporaries(directory: str | Path) -> list[Path]:
     for root, _, files in os.walk(directory):
         for name in files:
             m = _TEMPORARY.match(name)
-            if m and m["host"] == _HOST and not _alive(int(m["pid"])):
+            if m and m["host"] == _PID_SPACE and not _alive(int(m["pid"])):
                 out.append(Path(root) / name)
     return sorted(out)
 
 
-def remove_stale_temporaries(directory: str | Path) -> list[Path]:
-    """Remove :func:`stale_temporaries` of ``directory``; returns what was removed.  One
-    that cannot be removed (another run took it first, a read-only or write-protected
-    directory, another user's file) is left: it is hidden and harms no run."""
+def remove_stale_temporaries(directory: str | Path,
+                             log: Callable[[str], None] = lambda s: None) -> list[Path]:
+    """Remove :func:`stale_temporaries` of ``directory``, say so in one ``log`` line (none
+    when there were none) and return them.  One that cannot be removed (another run took
+    it first, a read-only or write-protected directory, another user's file) is left: it
+    is hidden and harms no run."""
     gone = []
     for path in stale_temporaries(directory):
         try:
@@ -77,6 +79,9 @@ def remove_stale_temporaries(directory: str | Path) -> list[Path]:
         except OSError:
             continue
         gone.append(path)
+    if gone:
+        log(f"{directory}: removed {len(gone)} temporar{'y' if len(gone) == 1 else 'ies'} "
+            f"that a killed run left (e.g. {gone[0].relative_to(directory)})")
     return gone
 
 
@@ -86,7 +91,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_HOST}p{os.getpid()}.",
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_PID_SPACE}p{os.getpid()}.",
                                    suffix=".tmp" + path.suffix, dir=path.parent)
     except OSError as exc:                 # e.g. a read-only directory: name the file meant
         exc.filename, exc.filename2 = str(path), None

@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series, window_mask  # noqa: E402
 from pipeline.io import (RunFileError, atomic_path, remove_stale_temporaries,  # noqa: E402
                          write_json, write_text)
-from pipeline.run import check_group_dir, check_same_scenario, say_removed  # noqa: E402
+from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
 from pipeline.signals import stopped_by_signal  # noqa: E402
 from scenes.config import Scenario  # noqa: E402
 
@@ -126,7 +126,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     check_group_dir(out_dir, "Monte Carlo",
                     lambda p: p.name in OUTPUTS or (p.is_dir() and SEED_DIR.fullmatch(p.name)))
     out_dir.mkdir(parents=True, exist_ok=True)     # a path that cannot be one: said now
-    say_removed(remove_stale_temporaries(out_dir), out_dir, log)
+    remove_stale_temporaries(out_dir, log)      # all seeds': a done one is not run again
     seed0 = scn.run.seed if first_seed is None else first_seed
     names = ["kf", *FILTERS]
     nees_all = {f: [] for f in names}

@@ -186,31 +186,23 @@ def check_group_dir(out_dir: Path, what: str, ours: Callable[[Path], bool]) -> N
                             f"write; choose a new or empty --out")
 
 
-def prepare_run_dir(run_dir: Path) -> list[Path]:
+def prepare_run_dir(run_dir: Path, log: Callable[[str], None] = lambda s: None) -> None:
     """Make ``run_dir`` ready for a run: refuse a directory that holds files satpose did not
     write (:func:`_usable_dir`), remove the temporaries a killed run left there
-    (:func:`pipeline.io.remove_stale_temporaries`, returned) and an earlier run's DERIVED
-    files.  Raises ScenarioError naming the directory."""
+    (:func:`pipeline.io.remove_stale_temporaries`, said in ``log``) and an earlier run's
+    DERIVED files.  Raises ScenarioError naming the directory."""
     earlier = _usable_dir(run_dir)               # None: new or empty (temporaries aside)
     if not run_dir.is_dir():
-        return []
-    gone = remove_stale_temporaries(run_dir)
+        return
+    remove_stale_temporaries(run_dir, log)
     if earlier is None:
-        return gone
+        return
     for name in DERIVED:
         path = run_dir / name
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path)
         elif path.exists() or path.is_symlink():
             path.unlink()
-    return gone
-
-
-def say_removed(gone: list[Path], where: Path, log: Callable[[str], None]) -> None:
-    """One log line for the temporaries :func:`prepare_run_dir` removed (none: silence)."""
-    if gone:
-        log(f"{where}: removed {len(gone)} temporar{'y' if len(gone) == 1 else 'ies'} that a "
-            f"killed run left (e.g. {gone[0].relative_to(where)})")
 
 
 def check_render_dir(run_dir: Path) -> None:
@@ -255,7 +247,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     check_resumable(scn, run_dir)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
             else None)
-    say_removed(prepare_run_dir(run_dir), run_dir, log)
+    prepare_run_dir(run_dir, log)
     if diff is not None:                 # a finished run is replaced: say what differs
         log(f"{run_dir}: replacing the run there, of another scenario ({diff})")
     run_dir.mkdir(parents=True, exist_ok=True)
