@@ -500,6 +500,35 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
     assert emitted(replace(FrontEndConfig(), emit_gate_stated=np.inf)) == ([0, 1, 2, 3], 0)
 
 
+def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_count(rig):
+    """emit_residual_max_px = 1 px: of twelve rows that pass every other gate, the four
+    whose corners lie 1.2-3 px from their map point's projection (px_now) are held back;
+    of ten, only the two worst, so that emit_residual_keep = 8 are handed over; with the
+    gate off (the default) all are."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
+    far = {3: 3.0, 5: 1.2, 7: 2.0, 9: 1.5}
+
+    def emitted(cfg, n):
+        fe = FrontEnd(rig.to_json(), cfg)
+        for i in range(n):
+            fe.map.add_or_update(i, np.array([0.05 * i, 0.03 * i, 10.0]), np.eye(3) * 1e-6,
+                                 np.eye(3), np.zeros(3))
+        fe.tracks = [_Track(id=i, uv_l=np.array([100.0 + 25 * i, 250.0]),
+                            uv_r=np.array([80.0 + 25 * i, 250.0]), inlier_frames=9,
+                            m2_now=1.0, m2_stated=1.0, px_now=far.get(i, 0.99),
+                            ncc_sum=0.99 * 10_000, ncc_n=10_000) for i in range(n)]
+        fe._inlier_now, fe._n_fits = set(range(n)), 10
+        frame, _ = fe._emit(0.0, g, g)
+        return list(frame.ids), fe.timing.counters["held_back_residual"]
+
+    gate = replace(FrontEndConfig(), emit_residual_max_px=1.0, emit_residual_keep=8)
+    assert emitted(gate, 12) == ([0, 1, 2, 4, 6, 8, 10, 11], 4)
+    assert emitted(gate, 10) == ([0, 1, 2, 4, 5, 6, 8, 9], 2)
+    assert emitted(FrontEndConfig(), 12) == (list(range(12)), 0)
+
+
 def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detections(rig):
     """FrontEnd._reidentify with 2000 lost mapped points out of the image and three in it:
     the detection pair at a lost point's predicted pixels gets its id back; a point with two
@@ -577,15 +606,22 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
                 R, t = fe._pose
                 q = (R @ before + t)[None]
                 tr0 = seen[1]
-                first = (tr0.px_hist[-1], ((tr0.uv_l - rig.project(q, "left")[0][0])
-                                           + (tr0.uv_r - rig.project(q, "right")[0][0])) / 2)
+                e_l = tr0.uv_l - rig.project(q, "left")[0][0]
+                e_r = tr0.uv_r - rig.project(q, "right")[0][0]
+                first = (tr0.px_hist[-1], (e_l + e_r) / 2, tr0.px_now,
+                         max(np.linalg.norm(e_l), np.linalg.norm(e_r)))
             for i in {tr.id for tr in seen if tr.id < 100} - {tr.id for tr in fe.tracks}:
                 dropped_at[i] = k
         return dropped_at, fe.timing.counters, first
 
-    dropped, counters, first = run(replace(FrontEndConfig(), drift_gate_px=1.5))
+    # emit_residual_max_px (an emission gate, set far off here) keeps each image's
+    # residual too: px_now, the larger of the two
+    dropped, counters, first = run(replace(FrontEndConfig(), drift_gate_px=1.5,
+                                           emit_residual_max_px=1e9))
     assert list(dropped) == [8] and 8 <= dropped[8] <= 16
     assert counters["dropped_sliding_px"] == 1 and counters["dropped_drifting"] == 0
     np.testing.assert_allclose(first[0], first[1], atol=1e-9)
+    np.testing.assert_allclose(first[2], first[3], atol=1e-9)
+    assert first[3] > 0.05                    # 0.3 px corner noise: not a zero by accident
     dropped, counters, _ = run(FrontEndConfig())
     assert dropped == {} and counters["dropped_drifting"] == 0

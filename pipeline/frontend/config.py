@@ -239,6 +239,17 @@ class FrontEndConfig:
                                          # window above which it is not body-fixed (a shadow
                                          # corner slides as the target turns to the sun):
                                          # dropped and removed from the map
+    emit_residual_max_px: float | None = None  # opt-in, off: a row whose corner lies
+                                         # further than this [px of the run's images, not
+                                         # scaled with the width] from its map point
+                                         # projected under this frame's fitted pose, in
+                                         # either image, is not handed over this frame (the
+                                         # track is kept): a corner that hops for a frame
+                                         # or two to a neighbour (a cast shadow's corner, a
+                                         # short third edge), which the χ² gates pass under
+                                         # the wide stated σ at 2048² (notes §42) ...
+    emit_residual_keep: int = 8          # ... worst first, while more than this many rows
+                                         # are left to hand over
     drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
                                          # of the run's images, not scaled with the width]
                                          # (FrontEnd._pixel_residual) above which it is not

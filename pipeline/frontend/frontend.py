@@ -84,6 +84,7 @@ class _Track:
     px_hist: list = field(default_factory=list)   # pixel residual (2,) [px], last drift_window
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
     m2_stated: float = np.inf  # ... with the stated covariances only (no map floor)
+    px_now: float = np.inf     # the larger of the two images' pixel residuals this frame [px]
     ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
     ncc_n: int = 0             # ... and those frames
     offset_sum: float = 0.0    # epipolar patch offset [rectified px] summed over those frames
@@ -105,7 +106,8 @@ class Timing:
                                                     "dropped_drifting": 0,
                                                     "dropped_sliding_px": 0, "lost_klt": 0,
                                                     "lost_refine": 0, "klt_fallback": 0,
-                                                    "emit_fallback": 0, "emit_young": 0})
+                                                    "emit_fallback": 0, "emit_young": 0,
+                                                    "held_back_residual": 0})
 
     def per_frame(self) -> dict[str, float]:
         n = max(self.frames, 1)
@@ -344,16 +346,21 @@ class FrontEnd:
         m2 = np.full(len(seen), np.inf)
         m2_stated = np.full(len(seen), np.inf)
         e_px = np.full((len(seen), 2), np.nan)
+        px_now = np.full(len(seen), np.inf)
         if fit is not None:
             r, S = self.map.residual(ids, p[in_map], C[in_map], *pose)
             m2_stated[in_map] = mahalanobis2(r, S)
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
-            if cfg.drift_gate_px > 0:
-                e_px[in_map] = self._pixel_residual([seen[k] for k in in_map], pose)
+            if cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None:
+                e_l, e_r = self._pixel_residual([seen[k] for k in in_map], pose)
+                e_px[in_map] = (e_l + e_r) / 2
+                px_now[in_map] = np.maximum(np.linalg.norm(e_l, axis=1),
+                                            np.linalg.norm(e_r, axis=1))
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             tr.m2_stated = float(m2_stated[k])
+            tr.px_now = float(px_now[k])
             if tr.id not in self.map:
                 if new_ok and pose is not None:             # learn new points only under a fitted pose
                     self.map.add_or_update(tr.id, p[k], C[k], *pose)
@@ -389,10 +396,11 @@ class FrontEnd:
         self._inlier_now = {tr.id for k, tr in enumerate(seen) if inlier[k]} if fit else set()
         self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
 
-    def _pixel_residual(self, tracks: list[_Track],
-                        pose: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-        """(N, 2) [px] each track's corners minus its map point projected under ``pose``
-        (before this frame's row is fused into it), the mean of the left and right images.
+    def _pixel_residual(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray]
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2), (N, 2) [px]: each track's left and right corners minus its map point
+        projected under ``pose`` (before this frame's row is fused into it).  Their mean is
+        what the drift test (``drift_gate_px``) averages:
 
         A point that slides over the target as it turns (an apparent junction of edges at
         different depths drifts ~0.1 px a frame at 2048²) is fused into its map point as
@@ -405,8 +413,7 @@ class FrontEnd:
         P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
         uv_l = np.array([tr.uv_l for tr in tracks])
         uv_r = np.array([tr.uv_r for tr in tracks])
-        return ((uv_l - self.rig.project(P, "left")[0])
-                + (uv_r - self.rig.project(P, "right")[0])) / 2
+        return uv_l - self.rig.project(P, "left")[0], uv_r - self.rig.project(P, "right")[0]
 
     def _reidentify(self, gl, gr, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:
         cfg, W = self.cfg, self.rig.width
@@ -550,6 +557,14 @@ class FrontEnd:
             if len(out) + len(young) >= cfg.emit_min_points:
                 out += young[:cfg.emit_min_points - len(out)]
                 self.timing.counters["emit_young"] += 1
+        if cfg.emit_residual_max_px is not None:
+            # rows off their map point's projection, worst first, while more than
+            # emit_residual_keep are left (a sparse view keeps its points)
+            far = sorted((tr for tr in out if tr.px_now > cfg.emit_residual_max_px),
+                         key=lambda tr: -tr.px_now)
+            held = {id(tr) for tr in far[:max(len(out) - cfg.emit_residual_keep, 0)]}
+            out = [tr for tr in out if id(tr) not in held]
+            self.timing.counters["held_back_residual"] += len(held)
         out.sort(key=lambda tr: tr.id)
         p, C = self._triangulate(out)
         ids = np.array([tr.id for tr in out], dtype=int)
