@@ -247,7 +247,13 @@ class FrontEndConfig:
                                          # track is kept): a corner that hops for a frame
                                          # or two to a neighbour (a cast shadow's corner, a
                                          # short third edge), which the χ² gates pass under
-                                         # the wide stated σ at 2048² (notes §42) ...
+                                         # the wide stated σ at 2048² (notes §42).  At
+                                         # 1.5 with the keep count, 2048² 0-10 s seed 2014 /
+                                         # 0-5 s seed 0: rows off their track 12.9 -> 1.1 /
+                                         # 10.1 -> 0.4 %, points -25 / -18 %, UKF within the
+                                         # run-to-run spread; 512² seed 7 0-200 s: false rows
+                                         # 1.24 -> 0.80 %, UKF max 190-200 s 1.20 -> 0.64°,
+                                         # but 50-100 s 0.70 -> 1.74° and points -11 % ...
     emit_residual_keep: int = 8          # ... worst first, while more than this many rows
                                          # are left to hand over
     drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
