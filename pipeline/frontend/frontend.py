@@ -32,6 +32,9 @@ Per stereo pair (``FrontEnd.process``):
    occlusion T-junction the two views see different points of edges at different
    depths, the vertex pair is off the epipolar line (Δv = −slope·Δd) and its disparity is
    not that of the patch around it.
+   Opt-in (``emit_residual_max_px``, off by default): of those, the rows whose corners lie
+   further than that from their map point's projection under the frame's pose, in either
+   image, are held back, worst first, while more than ``emit_residual_keep`` are left.
 
 Nothing here reads truth: the inputs are the images and camera.json only.
 """
