@@ -356,6 +356,13 @@ def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
     cases = ("case-000", "case-001", "case-002")
 
     def ctrl_c(name, st):
+        # once the next case has begun (its directory exists; it passed the batch's stop
+        # event): on a loaded machine the worker may not have taken it up yet, and then
+        # nothing runs on
+        deadline = time.time() + 60.0
+        while not any((out / c).exists() for c in cases if c != name):
+            assert time.time() < deadline, "the next case never started"
+            time.sleep(0.05)
         raise KeyboardInterrupt
 
     for processes in (True, False):
