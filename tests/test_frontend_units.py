@@ -504,7 +504,8 @@ def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_cou
     """emit_residual_max_px = 1 px: of twelve rows that pass every other gate, the four
     whose corners lie 1.2-3 px from their map point's projection (px_now) are held back;
     of ten, only the two worst, so that emit_residual_keep = 8 are handed over; with the
-    gate off (the default) all are."""
+    gate off (the default) all are.  With emit_residual_scale = 2 the gate is twice the
+    rows' median residual (0.99 px) where that is wider: only the rows at 2 and 3 px go."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
@@ -527,6 +528,9 @@ def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_cou
     assert emitted(gate, 12) == ([0, 1, 2, 4, 6, 8, 10, 11], 4)
     assert emitted(gate, 10) == ([0, 1, 2, 4, 5, 6, 8, 9], 2)
     assert emitted(FrontEndConfig(), 12) == (list(range(12)), 0)
+    assert emitted(replace(gate, emit_residual_scale=2.0), 12) == (
+        [0, 1, 2, 4, 5, 6, 8, 9, 10, 11], 2)
+    assert emitted(replace(gate, emit_residual_scale=0.5), 12) == emitted(gate, 12)
 
 
 def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detections(rig):

@@ -256,6 +256,9 @@ class FrontEndConfig:
                                          # but 50-100 s 0.70 -> 1.74° and points -11 % ...
     emit_residual_keep: int = 8          # ... worst first, while more than this many rows
                                          # are left to hand over
+    emit_residual_scale: float = 0.0     # with the gate on: the gate is at least this many
+                                         # times the median of the frame's rows' residuals
+                                         # (a loosely fitted pose widens them all); 0: off
     drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
                                          # of the run's images, not scaled with the width]
                                          # (FrontEnd._pixel_residual) above which it is not

@@ -563,8 +563,13 @@ class FrontEnd:
         if cfg.emit_residual_max_px is not None:
             # rows off their map point's projection, worst first, while more than
             # emit_residual_keep are left (a sparse view keeps its points)
-            far = sorted((tr for tr in out if tr.px_now > cfg.emit_residual_max_px),
-                         key=lambda tr: -tr.px_now)
+            gate = cfg.emit_residual_max_px
+            px = np.array([tr.px_now for tr in out])
+            if cfg.emit_residual_scale > 0 and np.isfinite(px).any():
+                # a frame whose pose is fitted loosely (a sparse or ill-spread view) has
+                # every residual wide: the gate is then that many times the frame's median
+                gate = max(gate, cfg.emit_residual_scale * float(np.median(px[np.isfinite(px)])))
+            far = sorted((tr for tr in out if tr.px_now > gate), key=lambda tr: -tr.px_now)
             held = {id(tr) for tr in far[:max(len(out) - cfg.emit_residual_keep, 0)]}
             out = [tr for tr in out if id(tr) not in held]
             self.timing.counters["held_back_residual"] += len(held)
