@@ -629,3 +629,43 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
     assert first[3] > 0.05                    # 0.3 px corner noise: not a zero by accident
     dropped, counters, _ = run(FrontEndConfig())
     assert dropped == {} and counters["dropped_drifting"] == 0
+
+
+def test_the_pixel_space_pose_correction_leaves_the_corner_noise_and_the_hop(rig):
+    """FrontEnd._refit_residual: twelve map points at ~10 m seen under a pose that is off
+    the fitted one by 0.2° and (4, −3, 8) mm (residuals of several px, as the 3-D fit
+    leaves at 2048²), corners with 0.05 px noise and one that hops 2 px: after the
+    correction the other rows' residuals are what the true pose gives them (the noise,
+    less what the fit absorbs), the hop keeps its 2 px, and with fewer than four rows to fit nothing is
+    changed."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    rng = np.random.default_rng(21)
+    body = np.column_stack([rng.uniform(-0.8, 0.8, (12, 2)), rng.uniform(-0.5, 0.5, 12)])
+    R_fit, t_fit = Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix(), np.array([0.1, 0, 10])
+    dR = Rotation.from_rotvec(np.radians(0.2) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    R_true, t_true = dR @ R_fit, t_fit + [0.004, -0.003, 0.008]
+    fe = FrontEnd(rig.to_json(), FrontEndConfig())
+    for i, b in enumerate(body):
+        fe.map.add_or_update(i, R_fit @ b + t_fit, np.eye(3) * 1e-6, R_fit, t_fit)
+    noise = rng.normal(0, 0.05, (12, 2, 2))
+    hop = np.zeros((12, 2, 2))
+    hop[5, 0] = [2.0, 0.0]
+    tracks = []
+    for i, b in enumerate(body):
+        q = (R_true @ b + t_true)[None]
+        tracks.append(_Track(id=i, uv_l=rig.project(q, "left")[0][0] + noise[i, 0] + hop[i, 0],
+                             uv_r=rig.project(q, "right")[0][0] + noise[i, 1]))
+    e_l, e_r = fe._pixel_residual(tracks, (R_fit, t_fit))
+    assert np.median(np.linalg.norm(e_l, axis=1)) > 0.5          # the pose error, in px
+    r_l, r_r = fe._refit_residual(tracks, (R_fit, t_fit), e_l, e_r, np.ones(12, bool))
+    ok = np.arange(12) != 5
+    # what is left is the noise less the part the 6 unknowns absorb (~0.02 px RMS here)
+    np.testing.assert_allclose(r_l[ok], noise[ok, 0], atol=0.1)
+    np.testing.assert_allclose(r_r, noise[:, 1], atol=0.1)
+    assert np.sqrt(np.mean((r_l[ok] - noise[ok, 0]) ** 2)) < 0.03
+    np.testing.assert_allclose(r_l[5], hop[5, 0] + noise[5, 0], atol=0.1)
+    use = np.zeros(12, bool)
+    use[:3] = True
+    same = fe._refit_residual(tracks, (R_fit, t_fit), e_l, e_r, use)
+    assert same[0] is e_l and same[1] is e_r

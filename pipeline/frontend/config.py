@@ -256,6 +256,10 @@ class FrontEndConfig:
                                          # but 50-100 s 0.70 -> 1.74° and points -11 % ...
     emit_residual_keep: int = 8          # ... worst first, while more than this many rows
                                          # are left to hand over
+    emit_residual_refit: bool = False    # with the gate on: the residual after a small pose
+                                         # correction fitted to the rows in pixel space
+                                         # (FrontEnd._refit_residual), which removes most of
+                                         # what the 3-D fit's pose puts in every row
     emit_residual_scale: float = 0.0     # with the gate on: the gate is at least this many
                                          # times the median of the frame's rows' residuals
                                          # (a loosely fitted pose widens them all); 0: off

@@ -358,6 +358,9 @@ class FrontEnd:
             if cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None:
                 e_l, e_r = self._pixel_residual([seen[k] for k in in_map], pose)
                 e_px[in_map] = (e_l + e_r) / 2
+                if cfg.emit_residual_refit:
+                    e_l, e_r = self._refit_residual([seen[k] for k in in_map], pose, e_l, e_r,
+                                                    inlier[in_map])
                 px_now[in_map] = np.maximum(np.linalg.norm(e_l, axis=1),
                                             np.linalg.norm(e_r, axis=1))
         for k, tr in enumerate(seen):
@@ -417,6 +420,43 @@ class FrontEnd:
         uv_l = np.array([tr.uv_l for tr in tracks])
         uv_r = np.array([tr.uv_r for tr in tracks])
         return uv_l - self.rig.project(P, "left")[0], uv_r - self.rig.project(P, "right")[0]
+
+    def _refit_residual(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray],
+                        e_l: np.ndarray, e_r: np.ndarray, use: np.ndarray,
+                        n_trim: int = 3, trim: float = 2.5) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_pixel_residual`'s (N, 2), (N, 2) [px] after a small pose correction
+        fitted to them in pixel space, both images, over the rows ``use`` (rigid-fit
+        inliers), trimmed ``n_trim`` times to the rows within ``trim`` × the median.
+
+        The 3-D fit weighs each point by its triangulation covariance, whose depth is
+        poorly known at ~10 m; the pose it leaves moves every projection by ~1 px at 2048²
+        (median residual 1.0 px, of which 0.65 px is left after this correction; notes
+        §43), far above the corners' own 0.1 px core.  Linearised: a rotation ω and a shift
+        τ of the camera-frame point P move its pixel by J(P) (ω × P + τ), J the
+        projection's Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than
+        4 rows to fit: the residuals as they were."""
+        use = np.asarray(use, bool).copy()
+        if use.sum() < 4:
+            return e_l, e_r
+        P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
+        G = np.zeros((len(P), 3, 6))                  # d(P)/d(ω, τ): −[P]× ω + τ
+        G[:, 0, 1], G[:, 0, 2] = P[:, 2], -P[:, 1]
+        G[:, 1, 0], G[:, 1, 2] = -P[:, 2], P[:, 0]
+        G[:, 2, 0], G[:, 2, 1] = P[:, 1], -P[:, 0]
+        G[:, :, 3:] = np.eye(3)
+        A = np.concatenate([self.rig.projection_jacobian(P, "left") @ G,
+                            self.rig.projection_jacobian(P, "right") @ G], axis=1)  # (N,4,6)
+        b = np.concatenate([e_l, e_r], axis=1)                                        # (N, 4)
+        r = b
+        for _ in range(n_trim):
+            x = np.linalg.lstsq(A[use].reshape(-1, 6), b[use].reshape(-1), rcond=None)[0]
+            r = b - A @ x
+            n = np.maximum(np.linalg.norm(r[:, :2], axis=1), np.linalg.norm(r[:, 2:], axis=1))
+            keep = use & (n <= trim * np.median(n[use]))
+            if keep.sum() < 4:
+                break
+            use = keep
+        return r[:, :2], r[:, 2:]
 
     def _reidentify(self, gl, gr, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:
         cfg, W = self.cfg, self.rig.width
