@@ -504,7 +504,7 @@ def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_cou
     """emit_residual_max_px = 1 px: of twelve rows that pass every other gate, the four
     whose corners lie 1.2-3 px from their map point's projection (px_now) are held back;
     of ten, only the two worst, so that emit_residual_keep = 8 are handed over; with the
-    gate off (the default) all are.  With emit_residual_scale = 2 the gate is twice the
+    gate off all are; at the default 1.5 px the two over it go.  With emit_residual_scale = 2 the gate is twice the
     rows' median residual (0.99 px) where that is wider: only the rows at 2 and 3 px go."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
@@ -527,7 +527,8 @@ def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_cou
     gate = replace(FrontEndConfig(), emit_residual_max_px=1.0, emit_residual_keep=8)
     assert emitted(gate, 12) == ([0, 1, 2, 4, 6, 8, 10, 11], 4)
     assert emitted(gate, 10) == ([0, 1, 2, 4, 5, 6, 8, 9], 2)
-    assert emitted(FrontEndConfig(), 12) == (list(range(12)), 0)
+    assert emitted(replace(gate, emit_residual_max_px=None), 12) == (list(range(12)), 0)
+    assert emitted(FrontEndConfig(), 12) == ([0, 1, 2, 4, 5, 6, 8, 9, 10, 11], 2)  # 1.5 px
     assert emitted(replace(gate, emit_residual_scale=2.0), 12) == (
         [0, 1, 2, 4, 5, 6, 8, 9, 10, 11], 2)
     assert emitted(replace(gate, emit_residual_scale=0.5), 12) == emitted(gate, 12)
@@ -619,9 +620,10 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
         return dropped_at, fe.timing.counters, first
 
     # emit_residual_max_px (an emission gate, set far off here) keeps each image's
-    # residual too: px_now, the larger of the two
+    # residual too: px_now, the larger of the two (without the refit, the raw one)
     dropped, counters, first = run(replace(FrontEndConfig(), drift_gate_px=1.5,
-                                           emit_residual_max_px=1e9))
+                                           emit_residual_max_px=1e9,
+                                           emit_residual_refit=False))
     assert list(dropped) == [8] and 8 <= dropped[8] <= 16
     assert counters["dropped_sliding_px"] == 1 and counters["dropped_drifting"] == 0
     np.testing.assert_allclose(first[0], first[1], atol=1e-9)

@@ -239,30 +239,33 @@ class FrontEndConfig:
                                          # window above which it is not body-fixed (a shadow
                                          # corner slides as the target turns to the sun):
                                          # dropped and removed from the map
-    emit_residual_max_px: float | None = None  # opt-in, off: a row whose corner lies
-                                         # further than this [px of the run's images, not
-                                         # scaled with the width] from its map point
-                                         # projected under this frame's fitted pose, in
-                                         # either image, is not handed over this frame (the
-                                         # track is kept): a corner that hops for a frame
-                                         # or two to a neighbour (a cast shadow's corner, a
-                                         # short third edge), which the χ² gates pass under
-                                         # the wide stated σ at 2048² (notes §42).  At
-                                         # 1.5 with the keep count, 2048² 0-10 s seed 2014 /
-                                         # 0-5 s seed 0: rows off their track 12.9 -> 1.1 /
-                                         # 10.1 -> 0.4 %, points -25 / -18 %, UKF within the
-                                         # run-to-run spread; 512² seed 7 0-200 s: false rows
-                                         # 1.24 -> 0.80 %, UKF max 190-200 s 1.20 -> 0.64°,
-                                         # but 50-100 s 0.70 -> 1.74° and points -11 % ...
+    emit_residual_max_px: float | None = 1.5  # a row whose corner lies further than this
+                                         # [px of the run's images, not scaled with the
+                                         # width] from its map point projected under this
+                                         # frame's pose, in either image, is not handed
+                                         # over this frame (the track is kept): a corner
+                                         # that hops for a frame or two to a neighbour (a
+                                         # cast shadow's corner, a short third edge), which
+                                         # the χ² gates pass under the wide stated σ at
+                                         # 2048² (notes §42, §43); None: off.  With the
+                                         # refit and the keep count, against off: 2048²
+                                         # 0-10 s seed 2014 rows off their track 12.9 ->
+                                         # 1.1 %, points -18 %; 512² seed 7 0-200 s false
+                                         # rows 1.24 -> 0.74 %, UKF max 50-200 s 1.20 ->
+                                         # 1.00°, points -4.7 %
     emit_residual_keep: int = 8          # ... worst first, while more than this many rows
                                          # are left to hand over
-    emit_residual_refit: bool = False    # with the gate on: the residual after a small pose
-                                         # correction fitted to the rows in pixel space
-                                         # (FrontEnd._refit_residual), which removes most of
-                                         # what the 3-D fit's pose puts in every row
+    emit_residual_refit: bool = True     # the residual after a small pose correction fitted
+                                         # to the frame's rows in pixel space
+                                         # (FrontEnd._refit_residual): the 3-D fit's pose
+                                         # moves the rows by ~0.8 px at 2048², which a raw
+                                         # gate took for hops (as much cleaned at 1.5 px
+                                         # with 8 % more points kept; notes §43)
     emit_residual_scale: float = 0.0     # with the gate on: the gate is at least this many
                                          # times the median of the frame's rows' residuals
                                          # (a loosely fitted pose widens them all); 0: off
+                                         # (2.6 on the raw residual: 2048² rows off their
+                                         # track 3.6 %, notes §43)
     drift_gate_px: float = 0.0           # |mean over the window of the pixel residual| [px
                                          # of the run's images, not scaled with the width]
                                          # (FrontEnd._pixel_residual) above which it is not

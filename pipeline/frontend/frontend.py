@@ -32,9 +32,10 @@ Per stereo pair (``FrontEnd.process``):
    occlusion T-junction the two views see different points of edges at different
    depths, the vertex pair is off the epipolar line (Δv = −slope·Δd) and its disparity is
    not that of the patch around it.
-   Opt-in (``emit_residual_max_px``, off by default): of those, the rows whose corners lie
-   further than that from their map point's projection under the frame's pose, in either
-   image, are held back, worst first, while more than ``emit_residual_keep`` are left.
+   Of those, the rows whose corners lie further than ``emit_residual_max_px`` from their
+   map point's projection under the frame's pose, in either image, after a small pose
+   correction fitted in pixel space (``emit_residual_refit``), are held back, worst first,
+   while more than ``emit_residual_keep`` are left.
 
 Nothing here reads truth: the inputs are the images and camera.json only.
 """
@@ -429,9 +430,10 @@ class FrontEnd:
         inliers), trimmed ``n_trim`` times to the rows within ``trim`` × the median.
 
         The 3-D fit weighs each point by its triangulation covariance, whose depth is
-        poorly known at ~10 m; the pose it leaves moves every projection by ~1 px at 2048²
-        (median residual 1.0 px, of which 0.65 px is left after this correction; notes
-        §43), far above the corners' own 0.1 px core.  Linearised: a rotation ω and a shift
+        poorly known at ~10 m, and the pose it leaves moves the projections at 2048² by
+        ~0.8 px (the rows' median residual falls 1.02 → 0.65 px with this correction, the
+        rest mostly the map points' own error; notes §43), far above the corners' own
+        0.1 px core.  Linearised: a rotation ω and a shift
         τ of the camera-frame point P move its pixel by J(P) (ω × P + τ), J the
         projection's Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than
         4 rows to fit: the residuals as they were."""
