@@ -504,8 +504,9 @@ def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_cou
     """emit_residual_max_px = 1 px: of twelve rows that pass every other gate, the four
     whose corners lie 1.2-3 px from their map point's projection (px_now) are held back;
     of ten, only the two worst, so that emit_residual_keep = 8 are handed over; with the
-    gate off all are; at the default 1.5 px the two over it go.  With emit_residual_scale = 2 the gate is twice the
-    rows' median residual (0.99 px) where that is wider: only the rows at 2 and 3 px go."""
+    gate off all are; at the default 1.5 px the two over it go.  With
+    emit_residual_scale = 2 the gate is twice the rows' median residual (0.99 px) where
+    that is wider: only the rows at 2 and 3 px go."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
@@ -635,11 +636,11 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
 
 def test_the_pixel_space_pose_correction_leaves_the_corner_noise_and_the_hop(rig):
     """FrontEnd._refit_residual: twelve map points at ~10 m seen under a pose that is off
-    the fitted one by 0.2° and (4, −3, 8) mm (residuals of several px, as the 3-D fit
+    the fitted one by 0.2° and (4, −3, 8) mm (residuals of ~1 px at 512², as the 3-D fit
     leaves at 2048²), corners with 0.05 px noise and one that hops 2 px: after the
     correction the other rows' residuals are what the true pose gives them (the noise,
-    less what the fit absorbs), the hop keeps its 2 px, and with fewer than four rows to fit nothing is
-    changed."""
+    less what the fit absorbs), the hop keeps its 2 px, and with fewer than four rows to
+    fit nothing is changed."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     rng = np.random.default_rng(21)
