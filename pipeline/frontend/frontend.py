@@ -49,6 +49,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from estimators.rotations import skew
 from estimators.stereo_frame import StereoFrame
 from pipeline.frontend.config import FrontEndConfig
 from pipeline.frontend.detect import Corners, detect_corners, refine_corners, to_gray
@@ -357,11 +358,11 @@ class FrontEnd:
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
             if cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None:
-                e_l, e_r = self._pixel_residual([seen[k] for k in in_map], pose)
+                mapped = [seen[k] for k in in_map]
+                e_l, e_r = self._pixel_residual(mapped, pose)
                 e_px[in_map] = (e_l + e_r) / 2
                 if cfg.emit_residual_refit:
-                    e_l, e_r = self._refit_residual([seen[k] for k in in_map], pose, e_l, e_r,
-                                                    inlier[in_map])
+                    e_l, e_r = self._refit_residual(mapped, pose, e_l, e_r, inlier[in_map])
                 px_now[in_map] = np.maximum(np.linalg.norm(e_l, axis=1),
                                             np.linalg.norm(e_r, axis=1))
         for k, tr in enumerate(seen):
@@ -433,19 +434,16 @@ class FrontEnd:
         poorly known at ~10 m, and the pose it leaves moves the projections at 2048² by
         ~0.8 px (the rows' median residual falls 1.02 → 0.65 px with this correction, the
         rest mostly the map points' own error; notes §43), far above the corners' own
-        0.1 px core.  Linearised: a rotation ω and a shift
-        τ of the camera-frame point P move its pixel by J(P) (ω × P + τ), J the
-        projection's Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than
-        4 rows to fit: the residuals as they were."""
+        0.1 px core.  Linearised: a rotation ω and a shift τ of the camera-frame point P
+        move its pixel by J(P) (ω × P + τ) = J(P) (−[P×] ω + τ), J the projection's
+        Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than 4 rows to
+        fit: the residuals as they were."""
         use = np.asarray(use, bool).copy()
         if use.sum() < 4:
             return e_l, e_r
         P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
-        G = np.zeros((len(P), 3, 6))                  # d(P)/d(ω, τ): −[P]× ω + τ
-        G[:, 0, 1], G[:, 0, 2] = P[:, 2], -P[:, 1]
-        G[:, 1, 0], G[:, 1, 2] = -P[:, 2], P[:, 0]
-        G[:, 2, 0], G[:, 2, 1] = P[:, 1], -P[:, 0]
-        G[:, :, 3:] = np.eye(3)
+        G = np.concatenate([-skew(P), np.broadcast_to(np.eye(3), (len(P), 3, 3))],
+                           axis=2)                               # d(P)/d(ω, τ): (N, 3, 6)
         A = np.concatenate([self.rig.projection_jacobian(P, "left") @ G,
                             self.rig.projection_jacobian(P, "right") @ G], axis=1)  # (N,4,6)
         b = np.concatenate([e_l, e_r], axis=1)                                        # (N, 4)
@@ -606,11 +604,13 @@ class FrontEnd:
             # rows off their map point's projection, worst first, while more than
             # emit_residual_keep are left (a sparse view keeps its points)
             gate = cfg.emit_residual_max_px
-            px = np.array([tr.px_now for tr in out])
-            if cfg.emit_residual_scale > 0 and np.isfinite(px).any():
+            if cfg.emit_residual_scale > 0:
                 # a frame whose pose is fitted loosely (a sparse or ill-spread view) has
                 # every residual wide: the gate is then that many times the frame's median
-                gate = max(gate, cfg.emit_residual_scale * float(np.median(px[np.isfinite(px)])))
+                px = np.array([tr.px_now for tr in out])
+                if np.isfinite(px).any():
+                    gate = max(gate, cfg.emit_residual_scale
+                               * float(np.median(px[np.isfinite(px)])))
             far = sorted((tr for tr in out if tr.px_now > gate), key=lambda tr: -tr.px_now)
             held = {id(tr) for tr in far[:max(len(out) - cfg.emit_residual_keep, 0)]}
             out = [tr for tr in out if id(tr) not in held]
