@@ -221,6 +221,7 @@ class BackEndConfig:
         (``FeatureFrameTracker.map_drift_cov``, :func:`chain_consider_covariance`), and the
         KF's b block with what that drift does to the mass centre's map coordinates
         (:func:`kf_map_drift_consider_covariance`)
+    closure_seed : seed of the loop closure's RANSAC draws (``FeatureFrameTracker``)
     """
 
     n_rad_s: float
@@ -247,6 +248,7 @@ class BackEndConfig:
     rot_refilter_growth: float = 0.25
     rot_refilter_min_move_deg: float = np.inf
     map_drift_consider: bool = False
+    closure_seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -400,7 +402,8 @@ class BackEnd:
                                            method=cfg.attitude_method,
                                            reidentify=cfg.reidentify,
                                            remap_after_reframe=cfg.remap_after_reframe,
-                                           map_adjust=cfg.loop_closure and cfg.map_adjust)
+                                           map_adjust=cfg.loop_closure and cfg.map_adjust,
+                                           closure_seed=cfg.closure_seed)
         k = cfg.kf
         self.kf_filter = TranslationalKF(cfg.n_rad_s, k.Q1(), k.R_diag_m2 * np.eye(3),
                                          bias_sigma_m=k.z_bias_sigma_m,

@@ -401,7 +401,8 @@ class FeatureFrameTracker:
     def __init__(self, initial_ids: tuple[int, int, int] | None = None,
                  reframe_ids: tuple[int, int, int] | None = None, min_samples: int = 3,
                  method: str = "triad", reidentify: bool = False,
-                 remap_after_reframe: bool = True, map_adjust: bool = False):
+                 remap_after_reframe: bool = True, map_adjust: bool = False,
+                 closure_seed: int = 0):
         if method not in ("triad", "quest", "rigid"):
             raise ValueError(f"method must be 'triad', 'quest' or 'rigid', got {method!r}")
         if reidentify and method != "rigid":
@@ -427,7 +428,9 @@ class FeatureFrameTracker:
         self._restarted_now = False         # _restart_map ran on the frame being processed
         self.closures: list[LoopClosure] = []   # close_loop's accepted closures
         self._frames_since_closure_try = 0
-        self._rng = np.random.default_rng(0)    # RANSAC draws: a run is reproducible
+        # the loop closure's RANSAC draws: a run is reproducible, and another seed on the
+        # same measurements shows how far the registrations' chance alone moves its figures
+        self._rng = np.random.default_rng(closure_seed)
         self._last_mapped: tuple[set[int], float] | None = None   # map_pending's inliers, t
         # the weights of the last gated rigid fit (_rigid_gated), read by _rigid for the same
         # frame (the fit's refits and ``sensitivity``)

@@ -413,6 +413,25 @@ def test_loop_closure_key_reaches_the_back_end_in_rendered_rigid_mode_only(paper
     assert not build_back_end(quest, None, [], "rendered").cfg.loop_closure
 
 
+def test_loop_closure_seed_key_seeds_the_registrations_draws(paper):
+    """estimation.loop_closure_seed: the tracker's RANSAC draws come from that seed (0 by
+    default), so one set of measurements can be estimated again under another draw; a
+    negative seed is refused, naming the key."""
+    from pipeline.estimation import build_back_end
+    from scenes.config import ScenarioError
+
+    def draws(scn):
+        return build_back_end(scn, None, [], "rendered").tracker._rng.integers(1 << 30, size=4)
+
+    assert paper.estimation.loop_closure_seed == 0
+    assert np.array_equal(draws(paper), np.random.default_rng(0).integers(1 << 30, size=4))
+    five = paper.with_overrides(**{"estimation.loop_closure_seed": 5})
+    assert np.array_equal(draws(five), np.random.default_rng(5).integers(1 << 30, size=4))
+    assert not np.array_equal(draws(five), draws(paper))
+    with pytest.raises(ScenarioError, match="estimation.loop_closure_seed"):
+        paper.with_overrides(**{"estimation.loop_closure_seed": -1})
+
+
 def test_map_adjust_key_reaches_the_tracker_in_rendered_rigid_mode_with_loop_closure(paper):
     """estimation.map_adjust: the tracker adjusts the map at loop closures only in rendered
     mode with the rigid fit and the loop closure on; a TRIAD/QUEST tracker refuses it."""

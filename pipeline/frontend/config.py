@@ -252,9 +252,11 @@ class FrontEndConfig:
                                          # 0-10 s seed 2014 rows off their track 12.9 ->
                                          # 1.1 %, points -18 %; 512² seed 7 0-200 s false
                                          # rows 1.24 -> 0.74 %, UKF max 50-200 s 1.20 ->
-                                         # 1.00°, points -4.7 %; over whole runs (512²,
-                                         # notes §44) worse over seed 2014's 200-300 s
-                                         # (UKF max 0.74 -> 1.72°)
+                                         # 1.00°, points -4.7 %; over seed 2014's whole
+                                         # 300 s at 512² under four loop-closure seeds,
+                                         # UKF max 1.13-2.00 -> 0.85-1.72° (its 200-300 s,
+                                         # once worse, within the seeds' spread: notes
+                                         # §44-§45)
     emit_residual_keep: int = 8          # ... worst first, while more than this many rows
                                          # are left to hand over
     emit_residual_refit: bool = True     # the residual after a small pose correction fitted
