@@ -296,9 +296,9 @@ class EstimationConfig(_Model):
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
     # map_drift_cov; estimators/back_end.py)
     map_drift_consider: bool = True
-    # "rigid" with loop_closure: the seed of the registration's RANSAC draws.  A 512² run's
-    # attitude maximum moves by up to ~2x between seeds on the same measurements (notes
-    # §45), so compare variants over several seeds, not on one run
+    # "rigid" with loop_closure: the seed of the registration's RANSAC draws.  On seed
+    # 2014's 512² measurements the UKF attitude maximum moves by up to 2x between seeds
+    # (seed 7: 10 %; notes §45), so compare variants over several seeds, not on one run
     loop_closure_seed: Annotated[int, Field(ge=0)] = 0
     initial_frame_ids: tuple[int, int, int] | None = None
     reframe_ids: tuple[int, int, int] | None = None
