@@ -744,13 +744,18 @@ class BackEnd:
             return None
 
     def _guarded(self, name: str, t: float, update):
-        """update() -> the filter's new state; on CovarianceError the filter stops (None)
-        and the failure is recorded in ``self.failed`` — the other filters go on."""
+        """update() -> the filter's new state; on CovarianceError, or a floating-point
+        overflow (a diverged filter: its state or covariance past 1e308), the filter stops
+        (None) and the failure is recorded in ``self.failed`` — the other filters go on."""
         try:
-            return update()
+            with np.errstate(over="raise"):
+                return update()
         except CovarianceError as exc:
             self.failed[name] = {"t": float(t), "error": str(exc)}
-            return None
+        except FloatingPointError as exc:
+            self.failed[name] = {"t": float(t), "error": f"{name} t={t:.3f}s: numerical "
+                                                        f"overflow ({exc}): it diverged"}
+        return None
 
     def _rot_reference(self) -> RotState | None:
         """The rotational estimate that maps and bridges: the UKF, or the EKF if it failed."""

@@ -60,7 +60,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
-from pipeline.io import RunFileError, read_json, remove_stale_temporaries, write_text
+from pipeline.io import (RunFileError, error_text, read_json, remove_stale_temporaries,
+                         write_text)
 from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario,
                           scenario_unreadable)
 from pipeline.signals import stopped_by_signal
@@ -183,7 +184,7 @@ def load_sweep(path: str | Path) -> Sweep:
         # dotted first: a case's run.seed must not drop a [set] run.duration_s
         overrides = {**flatten_overrides(common), **flatten_overrides(over)}
         try:
-            scn = base.with_overrides(**overrides) if overrides else base
+            scn = base.with_overrides("the case's keys", **overrides) if overrides else base
         except ScenarioError as exc:
             raise _err(path, where, str(exc)) from None
         cases.append(Case(name, overrides, scn))
@@ -301,10 +302,8 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
         (run_dir / "metrics.json").unlink(missing_ok=True)
         if stopped_by_signal(exc):                 # Ctrl-C inside mi.render: drjit's error
             raise
-        # a user error is its message (it names the key or file); anything else its class
-        last = (str(exc) if isinstance(exc, (ScenarioError, RunFileError))
-                else f"{type(exc).__name__}: {exc}")
-        return {"status": "failed", "wall_s": time.perf_counter() - t0, "error": last,
+        return {"status": "failed", "wall_s": time.perf_counter() - t0,
+                "error": error_text(exc),
                 "wall_with_report_s": None}
 
 
@@ -556,14 +555,21 @@ def run_batch(sweep: Sweep, out_dir: str | Path, workers: int = 1,
     return _batch(sweep, out_dir, workers, on_case, None, log)
 
 
-def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
-           log: Callable[[str], None]) -> list[dict]:
-    """:func:`run_batch` once a scheduler, if any, answered: ``dask`` (client, host ->
-    workers, log) or None for the local pool."""
+def check_batch_dir(sweep: Sweep, out_dir: Path) -> None:
+    """ScenarioError unless ``out_dir`` is new, empty or an earlier batch's
+    (:func:`pipeline.run.check_group_dir`): its summary files, run directories of these or
+    earlier cases, the sweep file itself."""
     names = {c.name for c in sweep.cases}
     own = Path(sweep.path).resolve()              # a sweep file kept beside its results
     check_group_dir(out_dir, "batch", lambda p: p.name in BATCH_FILES or p.resolve() == own or (
         p.is_dir() and (p.name in names or (p / "scenario.toml").is_file())))
+
+
+def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
+           log: Callable[[str], None]) -> list[dict]:
+    """:func:`run_batch` once a scheduler, if any, answered: ``dask`` (client, host ->
+    workers, log) or None for the local pool."""
+    check_batch_dir(sweep, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out_dir, log)   # all cases': a done one is not run again
     write_text(out_dir / "cases.csv", _csv([{"case": c.name,
@@ -653,7 +659,7 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
                 status[case.name] = fut.result()
             except Exception as exc:         # the worker died or the task could not run
                 status[case.name] = {"status": "failed", "wall_s": None,
-                                     "error": f"{type(exc).__name__}: {exc}",
+                                     "error": error_text(exc),
                                      "wall_with_report_s": None}
             if status[case.name]["status"] == "done" and \
                     not (base / case.name / "metrics.json").is_file():

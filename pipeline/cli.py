@@ -130,7 +130,9 @@ def _load(config: Path, duration: float | None, seed: int | None,
             raise InputError(f"{option} {value} and --set {key}={over[key]!r} disagree: "
                              f"give one of them")
         over[key] = value
-    return scn.with_overrides(**over) if over else scn
+    given = [o for o, v in (("--duration", duration), ("--seed", seed)) if v is not None]
+    given += ["--set"] if sets else []
+    return scn.with_overrides(f"{config} with {' / '.join(given)}", **over) if over else scn
 
 
 def _log(msg: str) -> None:
@@ -198,26 +200,23 @@ def main():
 @set_opt
 @out_opt
 @click.option("--no-report", is_flag=True, help="skip metrics, figures and report.md")
-@click.option("--quiet", "-q", is_flag=True, help="no progress bars or log lines")
+@click.option("--quiet", "-q", is_flag=True,
+              help="no progress bars or log lines (warnings still go to stderr)")
 @_user_errors
 def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
-    _check_windows(scn, (lambda s: None) if quiet else _log)
+    _check_windows(scn, _log)
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
     from pipeline.run import run_scenario
     log = (lambda s: None) if quiet else _log
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
-                          source=str(config), log=log)
+                          source=str(config), log=log, warn=_log)
     if not no_report:                 # what the report warns of (a window said so above)
-        from pipeline.evaluate import WINDOW_NOT_REACHED
-        from pipeline.io import read_json
-        for w in read_json(out / "metrics.json").get("warnings", []):
-            if WINDOW_NOT_REACHED not in w:
-                log(f"warning: {w}")
+        _report_warnings(out, windows=False)
     log(f"done in {timing['wall_s'] + timing.get('report_s', 0.0):.1f} s")
     click.echo(str(out / "report.md") if not no_report else str(out))
 
@@ -264,17 +263,18 @@ def render(config, duration, seed, sets, out, shard, start_s, threads, quiet):
                  f"threads contend and the render slows (keep shards x threads <= cores)")
     from pipeline.render_run import render_sequence
     from pipeline.io import remove_stale_temporaries
-    from pipeline.run import (check_render_dir, check_resumable, resolve, write_scenario,
-                              write_truth)
+    from pipeline.run import (check_render_dir, check_resumable, check_target_in_front,
+                              resolve, write_scenario, write_truth)
     from pipeline.truth import simulate_truth
     scn = resolve(scn, "render", str(config))
     check_render_dir(out)
     check_resumable(scn, out)
+    truth = simulate_truth(scn)
+    check_target_in_front(truth)
     if out.is_dir():
         remove_stale_temporaries(out, (lambda s: None) if quiet else _log)
     out.mkdir(parents=True, exist_ok=True)
     write_scenario(scn, out)
-    truth = simulate_truth(scn)
     write_truth(truth, out)
     timing = render_sequence(scn, truth, out, seed=scn.run.seed, progress=not quiet,
                              shard=shard_kn, start_s=start_s)
@@ -323,7 +323,13 @@ def _check_start(start_s: float, scn: Scenario) -> None:
 @_user_errors
 def report(run_dir, compare_to):
     """(Re)build metrics.json, figures and report.md from a run's files."""
+    if compare_to is not None and compare_to.resolve() == run_dir.resolve():
+        raise InputError(f"--compare-to {compare_to}: that is the run itself; give a sibling "
+                         f"run of the same scenario (e.g. its synthetic twin)")
     for d in [run_dir] + ([compare_to] if compare_to else []):
+        if not d.is_dir():
+            raise InputError(f"{d}: no such directory; give a run directory (what "
+                             f"'satpose run' printed)")
         for name in ("scenario.toml", "truth.csv", "estimates.csv"):
             if not (d / name).is_file():
                 fix = (f"it holds a render: 'satpose run --mode rendered --config "
@@ -333,12 +339,25 @@ def report(run_dir, compare_to):
                 raise InputError(f"{d}: missing {name} — is this a satpose run directory? "
                                  f"({fix})")
     load_scenario(run_dir / "scenario.toml")
-    from pipeline.io import read_json
     from pipeline.report import build_report
     path = build_report(run_dir, compare_to=compare_to)  # (the sibling is only read)
-    for w in read_json(run_dir / "metrics.json").get("warnings", []):
-        _log(f"warning: {w}")
+    _report_warnings(run_dir)
     click.echo(str(path))
+
+
+def _report_warnings(run_dir: Path, windows: bool = True) -> None:
+    """Say on stderr what the report of run_dir warns of (metrics.json's warnings, and a
+    filter that stopped: report.md says so at its top), with or without ``windows``, the
+    warnings of evaluation windows the run did not reach (``run`` said those before)."""
+    from pipeline.evaluate import WINDOW_NOT_REACHED
+    from pipeline.io import read_json
+    m = read_json(run_dir / "metrics.json")
+    for name, f in sorted((m.get("filter_failures") or {}).items()):
+        _log(f"warning: the {name.upper()} stopped at t = {f['t']:g} s ({f['error']}); its "
+             f"estimates end there")
+    for w in m.get("warnings", []):
+        if windows or WINDOW_NOT_REACHED not in w:
+            _log(f"warning: {w}")
 
 
 @main.command()
@@ -382,7 +401,8 @@ def bench(config, resolution, spp, out):
 @click.option("--out", type=_Path(path_type=Path, file_okay=False), default=None,
               metavar="DIR", help="Monte Carlo directory: a run directory per seed under it "
                                   "(default outputs/<config name>_montecarlo)")
-@click.option("--quiet", "-q", is_flag=True, help="no progress bar or NEES lines")
+@click.option("--quiet", "-q", is_flag=True,
+              help="no progress bar or NEES lines (warnings still go to stderr)")
 @_user_errors
 def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet):
     """Synthetic Monte Carlo: average NEES/NIS of KF, EKF, UKF against 95 % χ² bands.
@@ -391,7 +411,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     initial estimation error e ~ N(0, P0) of every filter (the inertia ratios conditioned
     on a rigid body).  Resumable: seeds whose run directory is complete are not run again.
     Exit code 1 when a seed failed (the others are still averaged)."""
-    from pipeline.montecarlo import monte_carlo
+    from pipeline.montecarlo import check_montecarlo_dir, monte_carlo
     from pipeline.run import run_scenario
     from tqdm import tqdm
     # the option, else a --set of the key, else the textbook test ("drawn")
@@ -408,7 +428,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     initial_set = () if initial is None else (f"montecarlo.initial_estimate={initial}",)
     scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
-    _check_windows(scn, (lambda s: None) if quiet else _log, inertia=False)
+    check_montecarlo_dir(out)             # (again in monte_carlo): before the progress bar
+    _check_windows(scn, _log, inertia=False)
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
     log = (lambda s: None) if quiet else _log
 
@@ -464,16 +485,25 @@ def batch(sweep, workers, out, scheduler, quiet):
     case's status and headline metrics (updated as cases finish).  Resumable: finished
     cases are not run again.  Exit code 1 when a case failed (the others still run).
     See pipeline/batch.py for the file format."""
-    from pipeline.batch import SchedulerError, load_sweep, run_batch
+    from pipeline.batch import SchedulerError, check_batch_dir, load_sweep, run_batch
     if scheduler is not None and workers > 1:
         raise InputError(f"--workers {workers} and --scheduler {scheduler}: the scheduler's "
                          f"workers run the cases; give one of them")
     from tqdm import tqdm
     sw = load_sweep(sweep)
+    out = out or Path("outputs") / sweep.stem
+    check_batch_dir(sw, out)              # (again in run_batch): before the progress bar
+    late: dict[str, list[str]] = {}        # what _check_windows says -> the cases it concerns
+    for c in sw.cases:
+        _check_windows(c.scenario, lambda m, n=c.name: late.setdefault(m, []).append(n))
+    for msg, names in late.items():
+        who = ("every case" if len(names) == len(sw.cases) else
+               "case" + "s" * (len(names) > 1) + " " + ", ".join(names[:5])
+               + (f" and {len(names) - 5} more" if len(names) > 5 else ""))
+        _log(f"{who}: {msg}")
     if sw.mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
-    out = out or Path("outputs") / sweep.stem
     bar = tqdm(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
 
     def on_case(name, st):

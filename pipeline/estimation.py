@@ -195,12 +195,9 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
         if truth is None:
             raise ValueError("synthetic mode needs the truth for its initial state")
         init_ids = est.initial_frame_ids
-        k0 = 0
+        k0 = first_defining_frame(scn, frames, truth)
         if init_ids is None:          # same choice the tracker would make on the first frame
-            k0 = next(k for k, f in enumerate(frames) if len(f.ids) >= 3)
             init_ids = largest_triangle(frames[k0].ids, frames[k0].p_cam)
-        else:
-            k0 = next(k for k, f in enumerate(frames) if all(i in f.ids for i in init_ids))
         reframe_ids = est.reframe_ids
         R_f0_b, com_feat0 = true_feature_frame(scn, tuple(init_ids))
         assumed = com_feat0 + np.asarray(scn.target.com_offset_b_mm) * 1e-3   # o_r = o_t + b
@@ -271,6 +268,28 @@ def estimate_row(e: StepEstimate) -> list[float]:
         else:
             row += _nan(4 + 3 + 5 + 11 + 1)
     return row
+
+
+def first_defining_frame(scn: Scenario, frames: list[StereoFrame], truth: Truth) -> int:
+    """Synthetic mode: the first frame that can define Σf,0 (paper 3.1) — one that sees
+    ``estimation.initial_frame_ids``, or any three features when the key is unset.
+    ScenarioError when none does (the cameras never see the target: a chaser ahead of the
+    target or on it, a camera turned away), naming the geometry at t = 0 and the keys."""
+    ids = scn.estimation.initial_frame_ids
+    for k, f in enumerate(frames):
+        if (len(f.ids) >= 3 if ids is None else all(i in f.ids for i in ids)):
+            return k
+    p = np.asarray(truth.p_com_cam[0], float)
+    r = float(np.linalg.norm(p))
+    off = float(np.degrees(np.arccos(np.clip(p[2] / r, -1.0, 1.0)))) if r > 0 else 0.0
+    what = ("features " + ", ".join(map(str, ids)) + " (estimation.initial_frame_ids)"
+            if ids is not None else "three of target.features")
+    raise ScenarioError(
+        f"no frame of the run sees {what} at once: at t = 0 the target's centre is "
+        f"{r:.3g} m from the left camera, {off:.0f}° off its optical axis (the paper "
+        f"scenario's: 9.4 m, 2°); check orbit.chaser against orbit.target (mean_anomaly_deg < 0 "
+        f"puts the chaser behind the target), camera.R_cam_from_chs and the camera's field "
+        f"of view")
 
 
 def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],

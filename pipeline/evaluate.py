@@ -53,6 +53,7 @@ from scipy.stats import chi2
 
 from estimators.attitude import triad
 from pipeline.io import RunFileError, read_csv, read_json, read_npz, write_json
+from pipeline.truth import Truth
 from scenes.config import Scenario, load_scenario
 
 CONVERGED_POS_MM = 10.0      # |position error| per axis after convergence [mm]
@@ -316,6 +317,14 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
         if "t" not in table or len(table["t"]) == 0:
             raise RunFileError(f"{run_dir / name}: no rows (or no 't' column); re-run the "
                                f"run that wrote it")
+    for name, table, need in (("estimates.csv", est, ESTIMATE_VALUE_COLUMNS),
+                              ("truth.csv", truth, Truth.COLUMNS)):
+        lacks = [c for c in need if c not in table]
+        if lacks:
+            raise RunFileError(f"{run_dir / name}: no column {lacks[0]!r}"
+                               + (f" (nor {len(lacks) - 1} more)" if len(lacks) > 1 else "")
+                               + ", which every run writes; was it edited? Re-run the run "
+                               "that wrote it")
     if est["t"][-1] < truth["t"][-1] - 1e-6:        # a run writes both over its frames
         raise RunFileError(f"{run_dir / 'estimates.csv'}: ends at {est['t'][-1]:g} s, "
                            f"truth.csv at {truth['t'][-1]:g} s; was it cut short? Re-run "
@@ -344,6 +353,13 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
 
 
 FEATURE_MAP_KEYS = ("frame_ids", "assumed_com_feat0_m")   # what the evaluation reads always
+# the estimates every run has written (their σ, the NIS and the rigid fit's attitude came
+# later: a run without them still reads, with a warning, and those figures left out)
+ESTIMATE_VALUE_COLUMNS = (
+    ["t"] + [f"{p}_q_{a}" for p in ("triad", "quest") for a in "wxyz"]
+    + [f"kf_{v}_{a}" for v in ("rho", "rhodot", "b") for a in AXES]
+    + [c for f in FILTERS for c in [f"{f}_q_{a}" for a in "wxyz"]
+       + [f"{f}_omega_{a}" for a in AXES] + [f"{f}_{r}" for r in RATIO_NAMES]])
 
 
 def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:
@@ -1277,10 +1293,13 @@ def _never_started(run: RunData, s: Series) -> list[str]:
     fit = int(np.isfinite(np.asarray(run.est.get("rigid_q_w", np.full(n, np.nan)),
                                      float)).sum())
     feats = np.asarray(s.n_features, float)
+    n3 = int(np.sum(feats >= 3))
+    fix = ("no frame held 3 features: is the target in the images? (orbit.chaser against "
+           "orbit.target, camera.R_cam_from_chs, render.resolution_px)" if n3 == 0 else
+           "a longer run, or another seed, lets the start-up fit see the target turn")
     return [f"the {' and the '.join(none)} never started: no attitude estimate in {n} "
             f"frames (the rigid-body attitude held in {fit} of them, ≥ 3 features in "
-            f"{int(np.sum(feats >= 3))}); their figures are empty — a longer run, or "
-            f"another seed, lets the start-up fit see the target turn"]
+            f"{n3}); their figures are empty — {fix}"]
 
 
 def _translation_metrics(s: Series, scn: Scenario) -> dict:

@@ -15,6 +15,7 @@ import os
 import re
 import socket
 import tempfile
+import traceback
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -149,6 +150,21 @@ class RunFileError(ValueError):
     edited, or another program's); the message names the file and the fix."""
 
 
+def error_text(exc: BaseException) -> str:
+    """One line for a failed case or seed: a user error's message (it names the key or
+    file), else "Class: message"; an exception without a message (StopIteration, a bare
+    assert) also names the file and line that raised it, so the line says something."""
+    from scenes.config import ScenarioError
+    if isinstance(exc, (ScenarioError, RunFileError)):
+        return str(exc)
+    msg = str(exc).strip()
+    if msg:
+        return f"{type(exc).__name__}: {msg}"
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (no message; raised at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}{where}"
+
+
 def _unreadable(path: Path, why: str) -> RunFileError:
     return RunFileError(f"{path}: unreadable ({why}); was it cut short or edited? Re-run "
                         f"the command that wrote it")
@@ -216,4 +232,8 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, ValueError, EOFError) as exc:
-        raise _unreadable(path, f"not an .npz archive: {exc}") from None
+        # numpy's own text for a non-archive suggests loading it with allow_pickle, which
+        # would run whatever the file holds: not a fix to offer
+        why = (str(exc) if isinstance(exc, zipfile.BadZipFile) else
+               "it ends early" if isinstance(exc, EOFError) else "no zip header")
+        raise _unreadable(path, f"not an .npz archive: {why}") from None

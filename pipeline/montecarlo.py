@@ -14,7 +14,8 @@ the first step; "paper" keeps the paper's fixed initial errors in every seed, so
 measurement noise varies and the band is a test of the steady state only.
 
 Windows are the scenario's: the KF from ``evaluation.convergence_s``, the EKF/UKF over
-``evaluation.rotation_window_s``.
+``evaluation.rotation_window_s``.  They do not enter the runs, so a Monte Carlo resumed
+with other windows scores the finished seeds again instead of refusing them.
 
 Where an excess sits: the same test on each block of the state (``BLOCKS``: the block's
 error against its own diagonal block of P) and every run's window-mean NEES (``per_run``) —
@@ -37,7 +38,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.evaluate import FILTERS, chi2_band, nees, run_series, window_mask  # noqa: E402
-from pipeline.io import (RunFileError, atomic_path, remove_stale_temporaries,  # noqa: E402
+from pipeline.io import (RunFileError, atomic_path, error_text,  # noqa: E402
+                         remove_stale_temporaries,
                          write_json, write_text)
 from pipeline.run import check_group_dir, check_same_scenario  # noqa: E402
 from pipeline.signals import stopped_by_signal  # noqa: E402
@@ -101,6 +103,13 @@ def _stats(values: np.ndarray, window: np.ndarray, dof: int) -> dict:
             "n_steps": int(w.sum()), "per_step": avg.tolist()}
 
 
+def check_montecarlo_dir(out_dir: Path) -> None:
+    """ScenarioError unless ``out_dir`` is new, empty or an earlier Monte Carlo's
+    (:func:`pipeline.run.check_group_dir`: its outputs and seed directories)."""
+    check_group_dir(out_dir, "Monte Carlo",
+                    lambda p: p.name in OUTPUTS or (p.is_dir() and SEED_DIR.fullmatch(p.name)))
+
+
 def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
                 first_seed: int | None = None, resume: bool = True,
                 on_seed: Callable[[int], None] | None = None,
@@ -123,8 +132,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     if n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
     out_dir = Path(out_dir)
-    check_group_dir(out_dir, "Monte Carlo",
-                    lambda p: p.name in OUTPUTS or (p.is_dir() and SEED_DIR.fullmatch(p.name)))
+    check_montecarlo_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)     # a path that cannot be one: said now
     remove_stale_temporaries(out_dir, log)      # all seeds': a done one is not run again
     seed0 = scn.run.seed if first_seed is None else first_seed
@@ -141,8 +149,11 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         seed_scn = scn.with_overrides(**{"run.seed": seed})
         loaded = None
         if resume and done:
+            # the windows (evaluation.*) are this call's, not the run's: a seed whose run
+            # differs only there is scored again, not refused
             check_same_scenario(run_dir, seed_scn, "a run",
-                                f"the same command runs seed {seed} again", error=ValueError)
+                                f"the same command runs seed {seed} again",
+                                ignore=("meta", "evaluation"), error=ValueError)
             try:
                 loaded = run_series(run_dir)
             except RunFileError:           # a file cut short or edited: run the seed again
@@ -155,7 +166,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
             except Exception as exc:       # a diverged filter is a result, not a crash
                 if stopped_by_signal(exc):     # Ctrl-C inside mi.render: drjit's error
                     raise
-                failed.append({"seed": seed, "error": f"{type(exc).__name__}: {exc}"})
+                failed.append({"seed": seed, "error": error_text(exc)})
                 if on_seed is not None:
                     on_seed(seed)
                 continue

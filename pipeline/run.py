@@ -221,6 +221,21 @@ def check_render_dir(run_dir: Path) -> None:
                         f"again, or choose another --out")
 
 
+def check_target_in_front(truth: Truth) -> None:
+    """ScenarioError when the target's centre is behind the cameras (or in their plane)
+    at every frame: a sign slip in the chaser's orbit (ahead of the target instead of
+    behind) or a camera turned away would render a whole sequence of empty images.  A
+    check of the scenario's geometry before anything is rendered, not a measurement."""
+    p = np.asarray(truth.p_com_cam, float)
+    if len(p) and np.all(p[:, 2] <= 0.0):
+        r = float(np.linalg.norm(p[0]))
+        raise ScenarioError(
+            f"the target is behind the cameras at every frame (at t = 0 its centre is "
+            f"{r:.3g} m away, {p[0, 2]:+.3g} m along the optical axis); check orbit.chaser "
+            f"against orbit.target (mean_anomaly_deg < 0 puts the chaser behind the target, "
+            f"looking at it) and camera.R_cam_from_chs")
+
+
 def write_scenario(scn: Scenario, run_dir: Path) -> None:
     write_text(run_dir / "scenario.toml", tomli_w.dumps(scenario_to_dict(scn)))
 
@@ -237,41 +252,51 @@ def write_measurements(records: list[FrameRecord], run_dir: Path) -> None:
 
 def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bool = True,
                  report: bool = True, source: str = "",
-                 log: Callable[[str], None] = lambda s: None) -> dict:
-    """Run one scenario end to end; returns the timing block written to timing.json."""
+                 log: Callable[[str], None] = lambda s: None,
+                 warn: Callable[[str], None] | None = None) -> dict:
+    """Run one scenario end to end; returns the timing block written to timing.json.
+    ``log``: progress lines; ``warn``: what the user must hear even when ``log`` is quiet
+    (a finished run replaced; default ``log``)."""
+    warn = warn or log
     run_dir = Path(run_dir)
     t_start = time.perf_counter()
+    if mode not in ("synthetic", "rendered"):
+        raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     scn = resolve(scn, mode, source)
-    from pipeline.estimation import refuse_drawn_outside_synthetic
+    from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     check_resumable(scn, run_dir)
+    _usable_dir(run_dir)                           # a foreign --out: refused before the work
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
             else None)
-    prepare_run_dir(run_dir, log)
-    if diff is not None:                 # a finished run is replaced: say what differs
-        log(f"{run_dir}: replacing the run there, of another scenario ({diff})")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_scenario(scn, run_dir)
     rng = np.random.default_rng(scn.run.seed)
-
     log(f"truth: {scn.run.n_steps} frames over {scn.run.duration_s:g} s")
     truth = simulate_truth(scn)
-    write_truth(truth, run_dir)
     poses = chaser_poses(truth)
     timing = {"render_s": 0.0, "front_end_s": 0.0}
-
+    if mode == "rendered":
+        check_target_in_front(truth)
     if mode == "synthetic":
+        # measured before anything is written: a geometry whose cameras never see the
+        # target is refused with nothing half-written
         rig = StereoRig.from_config(scn.camera)
         t0 = time.perf_counter()
         records = measure_sequence(scn, truth, rig, rng, progress=progress)
         timing["measure_s"] = time.perf_counter() - t0
-    elif mode == "rendered":
+        first_defining_frame(scn, [r.frame for r in records], truth)
+
+    prepare_run_dir(run_dir, log)
+    if diff is not None:                 # a finished run is replaced: say what differs
+        warn(f"{run_dir}: replacing the run there, of another scenario ({diff})")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_scenario(scn, run_dir)
+    write_truth(truth, run_dir)
+
+    if mode == "rendered":
         from pipeline.rendered import rendered_measurements
         records, render_timing = rendered_measurements(scn, truth, run_dir, rng,
                                                        progress=progress, log=log)
         timing.update(render_timing)
-    else:
-        raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     write_measurements(records, run_dir)
 
     from pipeline.estimation import run_estimation

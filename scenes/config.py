@@ -441,6 +441,16 @@ class Scenario(_Model):
 
     @model_validator(mode="after")
     def _cross(self):
+        R_e = self.environment.earth_radius_m
+        for name in ("target", "chaser"):
+            el = getattr(self.orbit, name)
+            perigee_m = el.a_km * 1e3 * (1.0 - el.e)
+            if perigee_m <= R_e:
+                raise ValueError(f"orbit.{name}: the perigee a_km × (1 − e) = "
+                                 f"{perigee_m / 1e3:.6g} km is inside the Earth "
+                                 f"(environment.earth_radius_m = {R_e / 1e3:.6g} km); a_km is "
+                                 f"the semi-major axis from the Earth's centre, not the "
+                                 f"altitude (the paper's is 6700 km)")
         ids = {f.id for f in self.target.features}
         for name in ("initial_frame_ids", "reframe_ids"):
             sel = getattr(self.estimation, name)
@@ -459,8 +469,9 @@ class Scenario(_Model):
                 raise ValueError(f"synthetic.feature_loss: id {loss.id} is not in target.features")
         return self
 
-    def with_overrides(self, **dotted) -> "Scenario":
-        """Return a copy with dotted keys replaced, e.g. ``{"run.seed": 3}``; re-validated.
+    def with_overrides(self, source: str = "<overrides>", **dotted) -> "Scenario":
+        """Return a copy with dotted keys replaced, e.g. ``{"run.seed": 3}``; re-validated,
+        a problem named as in ``source`` (where the overrides came from).
 
         A table value sets the keys it holds (``{"run": {"seed": 3}}`` is ``run.seed``),
         not the whole table; a plain value for a table is refused naming its keys."""
@@ -479,7 +490,7 @@ class Scenario(_Model):
                 raise ScenarioError(f"override {key!r}: a table of keys ({keys}, ...), not "
                                     f"one value; set one of its keys")
             node[last] = value
-        return scenario_from_dict(data, source="<overrides>")
+        return scenario_from_dict(data, source=source)
 
 
 def flatten_overrides(over: dict) -> dict:
@@ -501,12 +512,14 @@ def flatten_overrides(over: dict) -> dict:
 
 
 def _format_errors(err: ValidationError, source: str) -> str:
+    """One line per problem, "source: key 'a.b': why"; a check across sections (no key)
+    reads "source: why" and names its keys itself.  Unknown keys come first: a misspelt
+    section name also makes the real one "missing", and the typo is the one to fix."""
     lines = []
-    for e in err.errors():
+    for e in sorted(err.errors(), key=lambda e: e["type"] != "extra_forbidden"):
         loc = ""
         for part in e["loc"]:
             loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
-        loc = loc or "<top level>"
         kind = e["type"]
         if kind == "extra_forbidden":
             msg = "unknown key (check the spelling against scenes/paper2014.toml)"
@@ -514,7 +527,7 @@ def _format_errors(err: ValidationError, source: str) -> str:
             msg = "missing value (required)"
         else:
             msg = e["msg"].removeprefix("Value error, ")
-        lines.append(f"{source}: key '{loc}': {msg}")
+        lines.append(f"{source}: key '{loc}': {msg}" if loc else f"{source}: {msg}")
     return "\n".join(lines)
 
 

@@ -12,6 +12,10 @@ from click.testing import CliRunner
 from pipeline.cli import main
 
 SHORT = ["--duration", "0.3"]
+# evaluation windows inside SHORT's 0.3 s (no warning that the run ends before them)
+FITTING_WINDOWS = ["--set", "evaluation.convergence_s=0.1",
+                   "--set", "evaluation.rotation_window_s=[0.1,0.3]",
+                   "--set", "evaluation.inertia_window_s=[0.1,0.3]"]
 
 
 def invoke(*args):
@@ -450,7 +454,8 @@ def test_montecarlo_reports_a_failed_seed_with_exit_code_1(tmp_path, monkeypatch
 
 def test_montecarlo_keeps_the_initial_estimate_a_set_gives(tmp_path):
     res = invoke("montecarlo", "--seeds", "1", *SHORT, "--set",
-                 "montecarlo.initial_estimate=paper", "-q", "--out", tmp_path / "mc")
+                 "montecarlo.initial_estimate=paper", *FITTING_WINDOWS, "-q",
+                 "--out", tmp_path / "mc")
     assert res.exit_code == 0, res.output
     assert res.output.strip() == str(tmp_path / "mc" / "consistency.md")   # -q: the path
     got = json.loads((tmp_path / "mc" / "consistency.json").read_text())
@@ -707,3 +712,120 @@ def test_meta_keys_and_a_key_in_both_set_and_grid_are_refused(tmp_path):
         sweep.write_text(f'config = "{PAPER_SCENARIO}"\n' + body)
         bad(invoke("batch", sweep, "--out", tmp_path / "b"), "sw.toml", *words)
         assert not (tmp_path / "b").exists()
+
+
+def test_an_orbit_inside_the_earth_is_refused_naming_the_key_and_the_overrides(tmp_path):
+    """a_km is the semi-major axis, not the altitude: 600 km is a slip, not an orbit."""
+    for key in ("orbit.target.a_km", "orbit.chaser.a_km"):
+        res = invoke("run", *SHORT, "--set", f"{key}=600", "--out", tmp_path / "o")
+        bad(res, key.rsplit(".", 1)[0], "inside the Earth", "semi-major axis",
+            "with --duration / --set")
+        assert "top level" not in res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_chaser_that_never_sees_the_target_is_refused_with_nothing_written(tmp_path):
+    """The chaser ahead of the target (the sign of mean_anomaly_deg slipped) looks away from
+    it: synthetic mode finds no frame to define Σf,0, and says so before writing."""
+    res = invoke("run", *SHORT, "--set", "orbit.chaser.mean_anomaly_deg=8.5e-5",
+                 "--out", tmp_path / "syn")
+    bad(res, "no frame of the run sees", "off its optical axis", "orbit.chaser")
+    assert not (tmp_path / "syn").exists()
+
+
+@pytest.mark.render
+def test_a_render_of_a_target_behind_the_cameras_is_refused_before_rendering(tmp_path):
+    for args in (("run", "--mode", "rendered"), ("render",)):
+        res = invoke(*args, *SHORT, "--set", "orbit.chaser.mean_anomaly_deg=8.5e-5",
+                     "--out", tmp_path / "r")
+        bad(res, "behind the cameras at every frame", "mean_anomaly_deg")
+        assert not (tmp_path / "r").exists()
+
+
+def test_an_estimates_column_renamed_is_one_error_and_the_old_outputs_stay(synthetic_run,
+                                                                         tmp_path):
+    """A column the evaluation reads is not silently NaN (with a wrong diagnosis after it)."""
+    for name, col in (("estimates.csv", "ukf_q_w"), ("truth.csv", "rho_x_m")):
+        d = copy_run(synthetic_run, tmp_path / name)
+        before = (d / "metrics.json").read_bytes()
+        path = d / name
+        head, rest = path.read_text().split("\n", 1)
+        path.write_text(head.replace(col, col + "_old") + "\n" + rest)
+        bad(invoke("report", d), str(path), f"no column {col!r}", "edited")
+        assert (d / "metrics.json").read_bytes() == before
+
+
+def test_quiet_keeps_the_warnings(synthetic_run, tmp_path):
+    """-q drops progress and log lines, not what the user must hear: a finished run of
+    another scenario replaced, windows the run ends before."""
+    d = copy_run(synthetic_run, tmp_path / "again")
+    res = invoke("run", *SHORT, "--seed", "9", "-q", "--no-report", "--out", d)
+    assert res.exit_code == 0, res.output
+    assert "replacing the run there, of another scenario (run.seed = 2014 there, 9 here)" \
+        in res.output
+    assert "ends before evaluation.convergence_s" in res.output
+    new = tmp_path / "new"
+    res = invoke("run", *SHORT, "-q", *FITTING_WINDOWS, "--out", new)
+    assert res.exit_code == 0 and res.output.strip() == str(new / "report.md"), res.output
+
+
+def test_a_diverged_filter_is_said_on_stderr_without_numpys_warnings(tmp_path):
+    """A pixel noise of 10⁶ px makes the rotational filters blow up: each stops (an
+    overflow is a stop, as a covariance that is no longer positive definite is), the run
+    still writes its report, and the command says which stopped and when."""
+    res = invoke("run", "--duration", "2", "--set", "camera.pixel_noise_px=1e6", "-q",
+                 "--out", tmp_path / "d")
+    assert res.exit_code == 0, res.output
+    said = [x for x in res.output.splitlines() if "stopped at t =" in x]
+    assert any("the UKF stopped" in x for x in said), res.output
+    assert all(x.startswith("satpose: warning:") for x in said)
+    assert "RuntimeWarning" not in res.output
+    m = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    assert "ukf" in m["filter_failures"]
+
+
+def test_report_of_no_directory_or_of_a_run_against_itself_is_named(synthetic_run, tmp_path):
+    bad(invoke("report", tmp_path / "nope"), str(tmp_path / "nope"), "no such directory")
+    bad(invoke("report", synthetic_run, "--compare-to", synthetic_run), "--compare-to",
+        "the run itself")
+
+
+def test_montecarlo_scores_finished_seeds_again_under_other_windows(tmp_path):
+    """The windows do not enter the runs: resumed with other ones, the seeds are scored
+    again (not run, not refused)."""
+    out = tmp_path / "mc"
+    assert invoke("montecarlo", "--seeds", "1", *SHORT, "-q", "--out", out).exit_code == 0
+    est = out / "seed_002014" / "estimates.csv"
+    before = est.stat().st_mtime_ns
+    n0 = json.loads((out / "consistency.json").read_text())["filters"]["kf"]["nees"]["n_steps"]
+    res = invoke("montecarlo", "--seeds", "1", *SHORT, *FITTING_WINDOWS, "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    n1 = json.loads((out / "consistency.json").read_text())["filters"]["kf"]["nees"]["n_steps"]
+    assert est.stat().st_mtime_ns == before and n0 == 0 and n1 > 0
+
+
+def test_batch_says_when_its_cases_end_before_the_windows(tmp_path):
+    from scenes.config import PAPER_SCENARIO
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text(f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\n[set]\n'
+                     f'"run.duration_s" = 0.3\n[grid]\n"run.seed" = [1, 2]\n')
+    res = invoke("batch", sweep, "-q", "--out", tmp_path / "b")
+    assert res.exit_code == 0, res.output
+    assert "every case: run.duration_s = 0.3 s ends before evaluation.convergence_s" \
+        in res.output
+
+
+def test_a_failure_without_a_message_still_says_where():
+    from pipeline.io import RunFileError, error_text
+    from scenes.config import ScenarioError
+
+    def empty():
+        return next(iter(()))
+    try:
+        empty()
+    except StopIteration as exc:
+        text = error_text(exc)
+    assert text.startswith("StopIteration (no message; raised at test_cli_errors.py:"), text
+    assert error_text(RuntimeError("disk full")) == "RuntimeError: disk full"
+    assert error_text(ScenarioError("f.toml: key 'x': bad")) == "f.toml: key 'x': bad"
+    assert error_text(RunFileError("a.csv: cut short")) == "a.csv: cut short"

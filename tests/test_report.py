@@ -277,6 +277,13 @@ def test_filters_that_never_started_are_said(tmp_path, small):
     said = [x for x in w if "the EKF and the UKF never started" in x]
     assert len(said) == 1 and f"no attitude estimate in {len(truth)} frames" in said[0]
     assert said[0] in text
+    assert "a longer run" in said[0] and "is the target in the images" not in said[0]
+    est["n_features"] = np.zeros_like(est["n_features"])      # the cameras saw nothing
+    write_csv(tmp_path / "estimates.csv", list(est), np.column_stack(list(est.values())))
+    build_report(tmp_path)
+    w = json.loads((tmp_path / "metrics.json").read_text())["warnings"]
+    said = [x for x in w if "never started" in x]
+    assert len(said) == 1 and "no frame held 3 features: is the target in the images?" in said[0]
 
 
 def test_the_explanations_follow_the_run(tmp_path, small):
