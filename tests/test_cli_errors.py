@@ -829,3 +829,14 @@ def test_a_failure_without_a_message_still_says_where():
     assert error_text(RuntimeError("disk full")) == "RuntimeError: disk full"
     assert error_text(ScenarioError("f.toml: key 'x': bad")) == "f.toml: key 'x': bad"
     assert error_text(RunFileError("a.csv: cut short")) == "a.csv: cut short"
+
+
+def test_a_target_too_far_to_resolve_is_warned_of_even_under_quiet(tmp_path):
+    """A mean anomaly of a degree puts the chaser ~117 km behind: the run goes on (it is a
+    geometry, not an error) but says the target spans a fraction of a pixel."""
+    res = invoke("run", *SHORT, "--set", "orbit.chaser.mean_anomaly_deg=-1.0", "-q",
+                 "--no-report", "--out", tmp_path / "far")
+    assert res.exit_code == 0, res.output
+    assert "the target's features span 0.16 px at t = 0" in res.output
+    res = invoke("run", *SHORT, "-q", "--no-report", "--out", tmp_path / "near")
+    assert res.exit_code == 0 and "span" not in res.output, res.output
