@@ -287,9 +287,9 @@ def first_defining_frame(scn: Scenario, frames: list[StereoFrame], truth: Truth)
     raise ScenarioError(
         f"no frame of the run sees {what} at once: at t = 0 the target's centre is "
         f"{r:.3g} m from the left camera, {off:.0f}° off its optical axis (the paper "
-        f"scenario's: 9.4 m, 2°); check orbit.chaser against orbit.target (mean_anomaly_deg < 0 "
-        f"puts the chaser behind the target), camera.R_cam_from_chs and the camera's field "
-        f"of view")
+        f"scenario's: 9.4 m, 2°); check orbit.chaser against orbit.target "
+        f"(mean_anomaly_deg < 0 puts the chaser behind the target), camera.R_cam_from_chs "
+        f"and the camera's field of view")
 
 
 def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],
