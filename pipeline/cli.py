@@ -207,11 +207,12 @@ def run(config, mode, duration, seed, sets, out, no_report, quiet):
     """Run a scenario end to end and write a run directory."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
+    from pipeline.run import check_run_out, run_scenario
+    check_run_out(scn, mode, out)         # (again in run_scenario): one error, no warning first
     _check_windows(scn, _log)
     if mode == "rendered":
         from pipeline.llvm_check import require_llvm
         require_llvm()
-    from pipeline.run import run_scenario
     log = (lambda s: None) if quiet else _log
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
                           source=str(config), log=log, warn=_log)

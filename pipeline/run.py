@@ -221,6 +221,14 @@ def check_render_dir(run_dir: Path) -> None:
                         f"again, or choose another --out")
 
 
+def check_run_out(scn: Scenario, mode: Mode, run_dir: Path) -> None:
+    """The checks of ``run_dir`` that :func:`run_scenario` makes first (a foreign directory,
+    images of another scenario), for a caller that has something to say before the run:
+    one error, not a warning and then the error.  Raises ScenarioError."""
+    check_resumable(resolve(scn, mode), run_dir)
+    _usable_dir(run_dir)
+
+
 def check_target_in_front(truth: Truth) -> None:
     """ScenarioError when the target's centre is behind the cameras (or in their plane)
     at every frame: a sign slip in the chaser's orbit (ahead of the target instead of
@@ -277,8 +285,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     scn = resolve(scn, mode, source)
     from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
-    check_resumable(scn, run_dir)
-    _usable_dir(run_dir)                           # a foreign --out: refused before the work
+    check_run_out(scn, mode, run_dir)              # a foreign --out: refused before the work
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
             else None)
     rng = np.random.default_rng(scn.run.seed)

@@ -94,7 +94,9 @@ def test_a_non_run_directory_is_refused_untouched(tmp_path):
     d.mkdir()
     (d / "notes.txt").write_text("keep")
     for cmd in ("run", "render"):
-        bad(invoke(cmd, *SHORT, "--out", d), str(d), "not a satpose run directory")
+        res = invoke(cmd, *SHORT, "--out", d)
+        bad(res, str(d), "not a satpose run directory")
+        assert "ends before" not in res.output           # one error, no warning before it
     assert sorted(p.name for p in d.iterdir()) == ["notes.txt"]
 
 
