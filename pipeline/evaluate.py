@@ -52,6 +52,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from estimators.attitude import triad
+from pipeline.estimation import ESTIMATE_COLUMNS
 from pipeline.io import RunFileError, read_csv, read_json, read_npz, write_json
 from pipeline.truth import Truth
 from scenes.config import Scenario, load_scenario
@@ -353,13 +354,13 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
 
 
 FEATURE_MAP_KEYS = ("frame_ids", "assumed_com_feat0_m")   # what the evaluation reads always
-# the estimates every run has written (their σ, the NIS and the rigid fit's attitude came
-# later: a run without them still reads, with a warning, and those figures left out)
-ESTIMATE_VALUE_COLUMNS = (
-    ["t"] + [f"{p}_q_{a}" for p in ("triad", "quest") for a in "wxyz"]
-    + [f"kf_{v}_{a}" for v in ("rho", "rhodot", "b") for a in AXES]
-    + [c for f in FILTERS for c in [f"{f}_q_{a}" for a in "wxyz"]
-       + [f"{f}_omega_{a}" for a in AXES] + [f"{f}_{r}" for r in RATIO_NAMES]])
+# the estimates every run has written: estimates.csv's columns but their σ, the NIS, the
+# rigid fit's attitude and the bookkeeping, which came later (a run without them still
+# reads, with a warning, and those figures left out)
+ESTIMATE_VALUE_COLUMNS = tuple(
+    c for c in ESTIMATE_COLUMNS
+    if not ("_sig_" in c or c.endswith("_nis") or c.startswith("rigid_")
+            or c in ("n_features", "frame_k")))
 
 
 def _cols(d: dict, names: list[str], warn: list[str], src: str) -> np.ndarray:

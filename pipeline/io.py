@@ -161,8 +161,10 @@ def error_text(exc: BaseException) -> str:
     if msg:
         return f"{type(exc).__name__}: {msg}"
     tb = traceback.extract_tb(exc.__traceback__)
-    where = f" (no message; raised at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
-    return f"{type(exc).__name__}{where}"
+    if not tb:
+        return type(exc).__name__
+    return f"{type(exc).__name__} (no message; raised at {Path(tb[-1].filename).name}:" \
+           f"{tb[-1].lineno})"
 
 
 def _unreadable(path: Path, why: str) -> RunFileError:
