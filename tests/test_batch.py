@@ -345,15 +345,32 @@ def test_a_stopped_batch_restarts_the_workers_still_running_its_cases(tmp_path):
         assert len(client.nthreads()) == 2            # the nanny started it again
 
 
-def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
+def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path, monkeypatch):
     """Ctrl-C while a case runs on a scheduler's worker: the interrupt goes on to the
     command, the worker is restarted and the case never writes its metrics (a rerun runs
     it).  Under a worker without a nanny the batch says the case runs on."""
     import time
+    import pipeline.run as run_mod
     distributed = pytest.importorskip("distributed")
     p = _write(tmp_path, f'config = "{PAPER_SCENARIO}"\n[set]\n"run.duration_s" = 1.0\n'
                          f'[grid]\n"run.seed" = [1, 2, 3]\n')
     cases = ("case-000", "case-001", "case-002")
+    # a 1 s case writes its directory 0.05 s before its end (the truth and measurements
+    # come first): each case sleeps after run_scenario, in its worker, so that it is
+    # still running when the Ctrl-C comes (a real case runs for minutes)
+    hold_s = 3.0
+    slow = tmp_path / "slow_cases.py"
+    slow.write_text(f"import time\nimport pipeline.run as run_mod\n"    # once a process
+                    f"_real = getattr(run_mod, '_unheld', run_mod.run_scenario)\n\n\n"
+                    f"def _held(*a, **k):\n    out = _real(*a, **k)\n"
+                    f"    time.sleep({hold_s})\n    return out\n\n\n"
+                    f"run_mod._unheld, run_mod.run_scenario = _real, _held\n")
+    real = run_mod.run_scenario
+
+    def held(*a, **k):                       # the same, for the in-process worker
+        out = real(*a, **k)
+        time.sleep(hold_s)
+        return out
 
     def ctrl_c(name, st):
         # once the next case has begun (its directory exists; it passed the batch's stop
@@ -367,13 +384,20 @@ def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
 
     for processes in (True, False):
         out, said = tmp_path / f"b{processes}", []
+        if processes:                        # a worker process imports the file at start
+            extra = {"preload": [str(slow)]}
+        else:
+            extra = {}
+            monkeypatch.setattr(run_mod, "run_scenario", held)
         with distributed.LocalCluster(n_workers=1, threads_per_worker=1,
-                                      processes=processes, dashboard_address=None) as cluster:
+                                      processes=processes, dashboard_address=None,
+                                      **extra) as cluster:
             with pytest.raises(KeyboardInterrupt):
                 run_batch(load_sweep(p), out, on_case=ctrl_c, log=said.append,
                           scheduler=cluster.scheduler_address)
-            deadline = time.time() + (8.0 if processes else 60.0)
-            while time.time() < deadline:    # a 1 s case ends well within 8 s, left running
+            # the case left running ends within hold_s (+ 0.05 s); killed, it never does
+            deadline = time.time() + (hold_s + 5.0 if processes else 60.0)
+            while time.time() < deadline:
                 done = [c for c in cases if (out / c / "metrics.json").is_file()]
                 if len(done) == 2:
                     break
@@ -383,7 +407,7 @@ def test_an_interrupted_batch_on_a_scheduler_stops_its_own_cases(tmp_path):
             assert said and all("restarting worker" in m for m in said), said
         else:
             assert len(done) == 2, done      # the running one ran on, as said
-            assert len(said) == 1 and "without a nanny" in said[0]
+            assert len(said) == 1 and "without a nanny" in said[0], said
 
 
 def test_a_case_stopped_by_a_signal_stops_the_batch_not_only_the_case(tmp_path, monkeypatch):
