@@ -247,13 +247,14 @@ def check_target_in_front(truth: Truth) -> None:
 SMALL_TARGET_PX = 20.0     # a target spanning fewer pixels than this at t = 0 is warned of
 
 
-def target_span_px(scn: Scenario, truth: Truth) -> float:
-    """How many of the camera's pixels the target's features span at t = 0: twice their
-    largest distance from the centre of mass over the range, times the focal length (the
-    paper's: ~2000 px).  For a warning of a geometry that cannot resolve the target."""
+def target_span_px(scn: Scenario, range_m: float) -> float:
+    """How many of the camera's pixels the target's features span at ``range_m`` from the
+    camera: twice their largest distance from the centre of mass over the range, times the
+    focal length (the paper's, at t = 0: ~2000 px).  For a warning of a geometry that
+    cannot resolve the target."""
     pos = np.array(list(scn.target.feature_positions().values()), float)
-    r = float(np.linalg.norm(truth.p_com_cam[0]))
-    return 2.0 * float(np.linalg.norm(pos, axis=1).max()) / max(r, 1e-9) * scn.camera.focal_px
+    return (2.0 * float(np.linalg.norm(pos, axis=1).max()) / max(range_m, 1e-9)
+            * scn.camera.focal_px)
 
 
 def write_scenario(scn: Scenario, run_dir: Path) -> None:
@@ -295,9 +296,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     timing = {"render_s": 0.0, "front_end_s": 0.0}
     if mode == "rendered":
         check_target_in_front(truth)
-    span = target_span_px(scn, truth)
+    rng_m = float(np.linalg.norm(truth.p_com_cam[0]))
+    span = target_span_px(scn, rng_m)
     if span < SMALL_TARGET_PX:
-        rng_m = float(np.linalg.norm(truth.p_com_cam[0]))
         warn(f"the target's features span {span:.2g} px at t = 0 ({rng_m:.3g} m away; the "
              f"paper's: ~2000 px at 9.4 m): its attitude cannot be resolved; check "
              f"orbit.chaser against orbit.target")
