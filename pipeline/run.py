@@ -211,6 +211,11 @@ def check_render_dir(run_dir: Path) -> None:
     scenario.toml and truth.csv, which would then not be those of its estimates.  Raises
     ScenarioError."""
     scn = _usable_dir(run_dir)
+    src = linked_images(run_dir)
+    if src is not None:
+        raise ScenarioError(f"{run_dir}: its images are those of {src} (a run made with "
+                            f"--images); render there (`satpose render --out {src}`), or "
+                            f"choose another --out")
     if scn is None or not (run_dir / "estimates.csv").exists():
         return
     if scn.meta.mode == "synthetic":
@@ -221,12 +226,92 @@ def check_render_dir(run_dir: Path) -> None:
                         f"again, or choose another --out")
 
 
-def check_run_out(scn: Scenario, mode: Mode, run_dir: Path) -> None:
+def check_run_out(scn: Scenario, mode: Mode, run_dir: Path,
+                  images_from: Path | None = None) -> Path | None:
     """The checks of ``run_dir`` that :func:`run_scenario` makes first (a foreign directory,
-    images of another scenario), for a caller that has something to say before the run:
-    one error, not a warning and then the error.  Raises ScenarioError."""
-    check_resumable(resolve(scn, mode), run_dir)
+    images of another scenario, another directory's images: :func:`check_images_from`), for
+    a caller that has something to say before the run: one error, not a warning and then
+    the error.  Returns the directory the run's images come from when they are another's
+    (``images_from``, else the one run_dir/images links to), else None.  Raises
+    ScenarioError."""
+    scn = resolve(scn, mode)
+    check_resumable(scn, run_dir)
     _usable_dir(run_dir)
+    if images_from is not None and mode != "rendered":
+        raise ScenarioError(f"--images {images_from}: only with --mode rendered (a synthetic "
+                            f"run measures without images)")
+    src = images_from if images_from is not None else linked_images(run_dir)
+    if src is not None and mode == "rendered":
+        check_images_from(scn, Path(src), run_dir,
+                          None if images_from is not None
+                          else f"{run_dir}/images links to {src}")
+        return Path(src)
+    return None
+
+
+def linked_images(run_dir: Path) -> Path | None:
+    """The directory whose images/ run_dir/images links to (a run made with --images), or
+    None when run_dir has no such link."""
+    link = Path(run_dir) / "images"
+    return link.resolve().parent if link.is_symlink() else None
+
+
+def first_missing_frame(src: Path, n_frames: int) -> int | None:
+    """The first of frames 0 … n_frames − 1 whose images or metadata src does not hold
+    (None: it holds every one)."""
+    from pipeline.render_run import frame_name, image_paths
+    for k in range(n_frames):
+        done = all(p.is_file() for p in image_paths(src, k).values())
+        if not (done and (src / "images" / "meta" / f"{frame_name(k)}.json").is_file()):
+            return k
+    return None
+
+
+def check_images_from(scn: Scenario, src: Path, run_dir: Path, via: str | None = None
+                      ) -> None:
+    """Refuse to estimate in ``run_dir`` from the images of ``src`` (``satpose run --images``)
+    unless src is another directory that satpose rendered into, of the same scenario's
+    image part (``NOT_IN_IMAGES`` aside), holding every frame of this run, and run_dir
+    holds no images of its own.  Such a run never renders: nothing is written into src.
+    Raises ScenarioError naming src (``via``: how the run came to it, for the message;
+    default the option) and the fix."""
+    src, run_dir = Path(src), Path(run_dir)
+    name = f"--images {src}" if via is None else via
+    if src.resolve() == run_dir.resolve():
+        raise ScenarioError(f"{name}: is the run's --out itself; leave --images out "
+                            f"to estimate in that directory")
+    if (_written_scenario(src) is None or not (src / "images").is_dir()
+            or (src / "images").is_symlink()):
+        raise ScenarioError(f"{name}: not a directory satpose rendered into (no "
+                            f"scenario.toml of satpose's beside images/); give a `satpose "
+                            f"render` directory or a rendered run's")
+    diff = scenario_difference(src, scn, ignore=NOT_IN_IMAGES)
+    if diff is not None:
+        raise ScenarioError(f"{name}: holds images of another scenario ({diff}); "
+                            f"run with the scenario they were rendered with (--config "
+                            f"{src / 'scenario.toml'}, then --duration / --set for the rest)")
+    k = first_missing_frame(src, scn.run.n_steps)
+    if k is not None:
+        fix = (f"or estimate the frames it holds with --duration {(k - 1) * scn.run.dt_s:g}"
+               if k >= 2 else "then run again")
+        raise ScenarioError(f"{name}: frame {k} (t = {k * scn.run.dt_s:g} s) is not "
+                            f"rendered there, and this run needs frames 0–{scn.run.n_steps - 1}; "
+                            f"render it with `satpose render --out {src}` (the same --config "
+                            f"and --set), {fix}")
+    images = run_dir / "images"
+    if images.exists() and not images.is_symlink():
+        raise ScenarioError(f"{run_dir}: holds images of its own; choose another --out for a "
+                            f"run on the images of {src}, or leave --images out")
+
+
+def link_images(src: Path, run_dir: Path) -> None:
+    """Make run_dir/images a link to src/images (absolute), replacing an earlier link."""
+    link = run_dir / "images"
+    tmp = run_dir / ".images.link.tmp"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to((Path(src) / "images").resolve(), target_is_directory=True)
+    tmp.replace(link)
 
 
 def check_target_in_front(truth: Truth) -> None:
@@ -274,10 +359,13 @@ def write_measurements(records: list[FrameRecord], run_dir: Path) -> None:
 def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bool = True,
                  report: bool = True, source: str = "",
                  log: Callable[[str], None] = lambda s: None,
-                 warn: Callable[[str], None] | None = None) -> dict:
+                 warn: Callable[[str], None] | None = None,
+                 images_from: str | Path | None = None) -> dict:
     """Run one scenario end to end; returns the timing block written to timing.json.
     ``log``: progress lines; ``warn``: what the user must hear even when ``log`` is quiet
-    (a finished run replaced; default ``log``)."""
+    (a finished run replaced; default ``log``).  ``images_from`` (rendered mode): estimate
+    from the images of that directory (:func:`check_images_from`), which run_dir/images
+    then links to; a run directory with such a link keeps taking its images from there."""
     warn = warn or log
     run_dir = Path(run_dir)
     t_start = time.perf_counter()
@@ -286,7 +374,8 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     scn = resolve(scn, mode, source)
     from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
-    check_run_out(scn, mode, run_dir)              # a foreign --out: refused before the work
+    src = check_run_out(scn, mode, run_dir,        # a foreign --out: refused before the work
+                        Path(images_from) if images_from is not None else None)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
             else None)
     rng = np.random.default_rng(scn.run.seed)
@@ -318,6 +407,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     write_scenario(scn, run_dir)
     write_truth(truth, run_dir)
 
+    if src is not None:                  # every frame is there (checked): nothing renders
+        link_images(src, run_dir)
+        log(f"images: those of {src}")
     if mode == "rendered":
         from pipeline.rendered import rendered_measurements
         records, render_timing = rendered_measurements(scn, truth, run_dir, rng,

@@ -326,6 +326,76 @@ def test_report_on_a_render_alone_says_how_to_estimate_from_it(rendered_run, tmp
         f"--config {d / 'scenario.toml'} --out {d}")
 
 
+REN = ["--mode", "rendered", "--set", "render.resolution_px=[96,96]"]
+
+
+def _files(d):
+    """Every file under d (links followed) -> its bytes."""
+    return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.render
+def test_a_run_on_another_directorys_images_leaves_them_untouched_and_estimates_the_same(
+        rendered_run, tmp_path):
+    """--images: the front end and the estimators run on the images of a rendered
+    directory, nothing is written there, the run directory links to them, and the
+    measurements and estimates are those of the run made in that directory; a shorter
+    --duration takes the first frames, and a rerun in the run directory keeps the link."""
+    src = copy_run(rendered_run, tmp_path / "src")
+    before = _files(src)
+    out = tmp_path / "out"
+    res = invoke("run", *REN, "--duration", "0.2", "--images", src, "--no-report", "-q",
+                 "--out", out)
+    assert res.exit_code == 0, res.output
+    assert _files(src) == before
+    assert (out / "images").is_symlink()
+    assert (out / "images").resolve() == (src / "images").resolve()
+    for name in ("measurements.csv", "estimates.csv", "labels.json", "camera.json"):
+        assert (out / name).read_bytes() == (src / name).read_bytes(), name
+    again = invoke("run", *REN, "--duration", "0.1", "--no-report", "-q", "--out", out)
+    assert again.exit_code == 0, again.output
+    assert (out / "images").is_symlink() and _files(src) == before
+    rows = (src / "measurements.csv").read_text().splitlines()
+    frame = rows[0].split(",").index("frame")
+    first = [r for r in rows[1:] if float(r.split(",")[frame]) <= 1]
+    assert (out / "measurements.csv").read_text().splitlines()[1:] == first
+
+
+@pytest.mark.render
+def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
+        rendered_run, tmp_path):
+    """--images is refused, with nothing written, for a synthetic run, frames the
+    directory does not hold (naming the first and the --duration it covers), another
+    scenario's images (naming the key), the run's own --out, a directory satpose did not
+    render into, and an --out with images of its own; and a render into a run directory
+    whose images are another's is refused."""
+    src = rendered_run
+    out = tmp_path / "out"
+    bad(invoke("run", "--duration", "0.2", "--images", src, "--out", out),
+        "--images", "only with --mode rendered")
+    bad(invoke("run", *REN, "--duration", "0.5", "--images", src, "--out", out),
+        "frame 3 (t = 0.3 s) is not rendered there", "--duration 0.2",
+        f"satpose render --out {src}")
+    bad(invoke("run", *REN, "--duration", "0.2", "--set", "render.spp=4", "--images", src,
+               "--out", out), "holds images of another scenario", "render.spp")
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--out", src),
+        "is the run's --out itself")
+    (tmp_path / "plain").mkdir()
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", tmp_path / "plain", "--out", out),
+        "not a directory satpose rendered into")
+    assert not out.exists()
+    own = copy_run(rendered_run, tmp_path / "own")
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--out", own),
+        f"{own}: holds images of its own")
+    res = invoke("run", *REN, "--duration", "0.2", "--images", src, "--no-report", "-q",
+                 "--out", out)
+    assert res.exit_code == 0, res.output
+    bad(invoke("render", "--duration", "0.2", "--set", "render.resolution_px=[96,96]",
+               "--out", out), "its images are those of", f"satpose render --out {src}")
+    bad(invoke("run", *REN, "--duration", "0.5", "--out", out),
+        f"{out}/images links to", "frame 3 (t = 0.3 s)")
+
+
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
     other = copy_run(synthetic_run, tmp_path / "other")
     assert invoke("report", other).exit_code == 0
