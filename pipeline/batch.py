@@ -18,6 +18,12 @@ A sweep file (TOML) names a base scenario and the cases to run::
     name = "dim-sensor"
     "render.sensor.read_noise_e" = 20.0
 
+A rendered sweep may add ``images = "DIR"`` (relative to the sweep file): every case then
+estimates from the images of that render (``satpose run --images``), which must hold every
+frame of every case and be of the cases' image part (a case that renders other images is
+refused before anything runs): a study of the front end or the estimators on one
+rendered sequence, which renders nothing.
+
 Cases are the grid's combinations (the first key varies slowest) followed by the explicit
 cases; each runs into ``OUT/<name>/`` (default name ``case-NNN``) with
 :func:`pipeline.run.run_scenario`.  ``OUT/cases.csv`` lists every case's overrides,
@@ -62,12 +68,12 @@ from typing import Callable, Literal
 
 from pipeline.io import (RunFileError, error_text, read_json, remove_stale_temporaries,
                          write_text)
-from pipeline.run import (check_group_dir, check_resumable, resolve, same_scenario,
-                          scenario_unreadable)
+from pipeline.run import (check_group_dir, check_images_from, check_resumable, resolve,
+                          same_scenario, scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
-SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case"}
+SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case", "images"}
 
 # (column, dotted path in metrics.json, index into a list value or None)
 SUMMARY_METRICS: list[tuple[str, str, int | None]] = [
@@ -100,6 +106,7 @@ class Sweep:
     mode: Literal["synthetic", "rendered"]
     outputs: Literal["metrics", "report"]
     cases: list[Case]
+    images: Path | None = None     # the render every case estimates from ("images")
 
 
 def _err(path: Path, where: str, msg: str) -> ScenarioError:
@@ -188,7 +195,19 @@ def load_sweep(path: str | Path) -> Sweep:
         except ScenarioError as exc:
             raise _err(path, where, str(exc)) from None
         cases.append(Case(name, overrides, scn))
-    return Sweep(path, mode, outputs, cases)
+    images = data.get("images")
+    if images is not None:
+        if not isinstance(images, str) or not images.strip():
+            raise _err(path, "key 'images'", "must be a directory's path (a render's, "
+                       "relative to the sweep file)")
+        if mode != "rendered":
+            raise _err(path, "key 'images'", "only with mode = \"rendered\" (a synthetic "
+                       "case measures without images)")
+        images = Path(images) if Path(images).is_absolute() else path.parent / images
+        for case, (_, where, _) in zip(cases, raw):
+            check_images_from(resolve(case.scenario, mode), images, None,
+                              f"{path}: {where}: key 'images' ({images})")
+    return Sweep(path, mode, outputs, cases, images)
 
 
 def _scenario_value(scn: Scenario, key: str):
@@ -271,8 +290,10 @@ def _pool_worker_init(threads: int, rendered: bool) -> None:
     _worker_init(threads, rendered)
 
 
-def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
-    """Run one case (in a worker process); returns its summary row's status fields: the
+def run_case(case: Case, mode: str, outputs: str, run_dir: Path,
+             images: Path | None = None) -> dict:
+    """Run one case (in a worker process; ``images``: the sweep's, the render it estimates
+    from); returns its summary row's status fields: the
     run's wall_s (timing.json's, as metrics.json and the report give it) and
     wall_with_report_s, with the metrics/report step (recorded as timing.json's report_s,
     as ``satpose run`` does); a failed case's wall_s is the time until it failed."""
@@ -287,7 +308,7 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path) -> dict:
     (run_dir / "metrics.json").unlink(missing_ok=True)
     try:
         timing = run_scenario(case.scenario, mode, run_dir, progress=False, report=False,
-                              source=f"batch case {case.name}")
+                              source=f"batch case {case.name}", images_from=images)
         t1 = time.perf_counter()
         if outputs == "report":
             build_report(run_dir)
@@ -380,6 +401,8 @@ def _markdown(sweep: Sweep, rows: list[dict], varying: list[str], common: dict) 
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "
              "case holds every figure.  wall_s: the run, as its metrics.json and report give "
              "it; wall_with_report_s: the run and its metrics/report.", ""]
+    if sweep.images is not None:
+        lines += [f"Images: every case's are those of {sweep.images} (nothing rendered).", ""]
     if common:
         lines += ["All cases: " + ", ".join(f"{k} = {fmt(v)}" for k, v in common.items()), ""]
     lines += ["| " + " | ".join(short.get(c, c) for c in cols) + " |", "|" + "---|" * len(cols)]
@@ -407,7 +430,8 @@ class SchedulerError(Exception):
 
 
 def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
-                  per_host: dict[str, int] | None = None, stop: str | None = None) -> dict:
+                  per_host: dict[str, int] | None = None, stop: str | None = None,
+                  images: Path | None = None) -> dict:
     """:func:`run_case` on a dask worker (of one task thread: :func:`_check_workers`);
     a rendered case gets its machine's cores over the workers on that machine
     (``per_host``: host -> workers, from the scheduler) as drjit threads, set once per
@@ -425,7 +449,7 @@ def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
         share = (per_host or {}).get(_host(get_worker().address), 1)
         _worker_init(max(1, (os.cpu_count() or 1) // max(1, share)), True)
         _WORKER_THREADS_SET = True
-    return run_case(case, mode, outputs, run_dir)
+    return run_case(case, mode, outputs, run_dir, images)
 
 
 def _host(address: str) -> str:
@@ -589,6 +613,10 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
                 continue
             if (run_dir / "images").is_dir():
                 check_resumable(resolve(case.scenario, sweep.mode), run_dir)
+            if sweep.images is not None:       # (its frames were checked with the sweep)
+                check_images_from(resolve(case.scenario, sweep.mode), sweep.images, run_dir,
+                                  f"{sweep.path}: case {case.name}: key 'images' "
+                                  f"({sweep.images})")
             todo.append(case)
     if unreadable:
         one = len(unreadable) == 1
@@ -610,7 +638,8 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
         if rendered:
             _worker_init(threads, rendered)
         for case in todo:
-            status[case.name] = run_case(case, sweep.mode, sweep.outputs, out_dir / case.name)
+            status[case.name] = run_case(case, sweep.mode, sweep.outputs, out_dir / case.name,
+                                         sweep.images)
             rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
     else:
@@ -619,8 +648,8 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_worker_init,
                                    initargs=(threads, rendered))
         try:
-            futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name): c
-                       for c in todo}
+            futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name,
+                                   sweep.images): c for c in todo}
             for fut in as_completed(futures):
                 case = futures[fut]
                 status[case.name] = fut.result()
@@ -649,7 +678,9 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
     try:
         for c in todo:                      # pure=False: a rerun is a new task, not a cache
             fut = client.submit(run_on_worker, c, sweep.mode, sweep.outputs, base / c.name,
-                                per_host, stop.name, pure=False,
+                                per_host, stop.name,
+                                sweep.images.resolve() if sweep.images is not None else None,
+                                pure=False,
                                 key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
             futures[fut] = c
         rows = write_summary(sweep, out_dir, status)

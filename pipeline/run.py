@@ -267,17 +267,18 @@ def first_missing_frame(src: Path, n_frames: int) -> int | None:
     return None
 
 
-def check_images_from(scn: Scenario, src: Path, run_dir: Path, via: str | None = None
-                      ) -> None:
-    """Refuse to estimate in ``run_dir`` from the images of ``src`` (``satpose run --images``)
-    unless src is another directory that satpose rendered into, of the same scenario's
-    image part (``NOT_IN_IMAGES`` aside), holding every frame of this run, and run_dir
-    holds no images of its own.  Such a run never renders: nothing is written into src.
-    Raises ScenarioError naming src (``via``: how the run came to it, for the message;
-    default the option) and the fix."""
-    src, run_dir = Path(src), Path(run_dir)
+def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
+                      via: str | None = None) -> None:
+    """Refuse to estimate in ``run_dir`` from the images of ``src`` (``satpose run --images``,
+    a sweep's ``images``) unless src is another directory that satpose rendered into, of
+    the same scenario's image part (``NOT_IN_IMAGES`` aside), holding every frame of this
+    run, and run_dir holds no images of its own (run_dir None: src alone is checked).
+    Such a run never renders: nothing is written into src.  Raises ScenarioError naming
+    src (``via``: how the run came to it, for the message; default the option) and the
+    fix."""
+    src = Path(src)
     name = f"--images {src}" if via is None else via
-    if src.resolve() == run_dir.resolve():
+    if run_dir is not None and src.resolve() == Path(run_dir).resolve():
         raise ScenarioError(f"{name}: is the run's --out itself; leave --images out "
                             f"to estimate in that directory")
     if (_written_scenario(src) is None or not (src / "images").is_dir()
@@ -298,7 +299,9 @@ def check_images_from(scn: Scenario, src: Path, run_dir: Path, via: str | None =
                             f"rendered there, and this run needs frames 0–{scn.run.n_steps - 1}; "
                             f"render it with `satpose render --out {src}` (the same --config "
                             f"and --set), {fix}")
-    images = run_dir / "images"
+    if run_dir is None:
+        return
+    images = Path(run_dir) / "images"
     if images.exists() and not images.is_symlink():
         raise ScenarioError(f"{run_dir}: holds images of its own; choose another --out for a "
                             f"run on the images of {src}, or leave --images out")

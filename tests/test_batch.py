@@ -503,3 +503,36 @@ def _running(pid: int) -> bool:
     except OSError:
         return False
     return "\nState:\tZ" not in status
+
+
+@pytest.mark.render
+def test_a_sweep_on_one_renders_images_renders_nothing_and_refuses_other_images(tmp_path):
+    """``images``: every case of a rendered sweep estimates from one render's images (its
+    run directory links to them, the render is left as it was, summary.md says so); a
+    sweep whose cases need frames or images the render does not hold, or a synthetic one,
+    is refused before anything runs, naming the sweep file, the case and the key."""
+    base = ["--duration", "0.2", "--set", "render.resolution_px=[96,96]"]
+    res = CliRunner().invoke(main, ["render", *base, "-q", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    before = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
+    head = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\nimages = "r"\n[set]\n'
+            f'"run.duration_s" = 0.2\n"render.resolution_px" = [96, 96]\n')
+    p = _write(tmp_path, head + '[grid]\n"estimation.attitude_method" = ["rigid", "quest"]\n')
+    rows = run_batch(load_sweep(p), tmp_path / "b")
+    assert [r["status"] for r in rows] == ["done", "done"], rows
+    for case in ("case-000", "case-001"):
+        link = tmp_path / "b" / case / "images"
+        assert link.is_symlink() and link.resolve() == (tmp_path / "r/images").resolve()
+    after = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
+    assert after == before
+    assert f"those of {tmp_path / 'r'}" in (tmp_path / "b/summary.md").read_text()
+    for text, words in (
+            (head + '[[case]]\n"run.duration_s" = 0.5\n',
+             ["[[case]] #1: key 'images'", "frame 3 (t = 0.3 s) is not rendered there"]),
+            (head + '[grid]\n"render.spp" = [16, 4]\n',
+             ["grid render.spp=4: key 'images'", "render.spp = 16 there, 4 here"]),
+            (head.replace('"rendered"', '"synthetic"'), ["key 'images'", "only with mode"])):
+        with pytest.raises(ScenarioError) as err:
+            load_sweep(_write(tmp_path, text, "bad.toml"))
+        for w in ("bad.toml", *words):
+            assert w in str(err.value), (w, str(err.value))
