@@ -281,6 +281,9 @@ def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
     if run_dir is not None and src.resolve() == Path(run_dir).resolve():
         raise ScenarioError(f"{name}: is the run's --out itself; leave --images out "
                             f"to estimate in that directory")
+    if not src.is_dir():
+        raise ScenarioError(f"{name}: no such directory; give the render's directory"
+                            + (" (--images DIR: where it is now)" if via is not None else ""))
     if (_written_scenario(src) is None or not (src / "images").is_dir()
             or (src / "images").is_symlink()):
         raise ScenarioError(f"{name}: not a directory satpose rendered into (no "

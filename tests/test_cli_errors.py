@@ -394,6 +394,15 @@ def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
                "--out", out), "its images are those of", f"satpose render --out {src}")
     bad(invoke("run", *REN, "--duration", "0.5", "--out", out),
         f"{out}/images links to", "frame 3 (t = 0.3 s)")
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", tmp_path / "gone", "--out", out),
+        "no such directory")
+    moved = copy_run(rendered_run, tmp_path / "moved")
+    link = tmp_path / "linked"
+    assert invoke("run", *REN, "--duration", "0.2", "--images", moved, "--no-report", "-q",
+                  "--out", link).exit_code == 0
+    moved.rename(tmp_path / "elsewhere")
+    bad(invoke("run", *REN, "--duration", "0.2", "--out", link), "no such directory",
+        "--images DIR: where it is now")
 
 
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
