@@ -206,7 +206,7 @@ def load_sweep(path: str | Path) -> Sweep:
         images = Path(images) if Path(images).is_absolute() else path.parent / images
         for case, (_, where, _) in zip(cases, raw):
             check_images_from(resolve(case.scenario, mode), images, None,
-                              f"{path}: {where}: key 'images' ({images})")
+                              f"{path}: {where}: key 'images' ({images})", in_sweep=True)
     return Sweep(path, mode, outputs, cases, images)
 
 
@@ -402,7 +402,8 @@ def _markdown(sweep: Sweep, rows: list[dict], varying: list[str], common: dict) 
              "case holds every figure.  wall_s: the run, as its metrics.json and report give "
              "it; wall_with_report_s: the run and its metrics/report.", ""]
     if sweep.images is not None:
-        lines += [f"Images: every case's are those of {sweep.images} (nothing rendered).", ""]
+        lines += [f"Images: those of {sweep.images} (the sweep's images: its cases render "
+                  f"nothing).", ""]
     if common:
         lines += ["All cases: " + ", ".join(f"{k} = {fmt(v)}" for k, v in common.items()), ""]
     lines += ["| " + " | ".join(short.get(c, c) for c in cols) + " |", "|" + "---|" * len(cols)]
@@ -611,12 +612,12 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
             if scenario_unreadable(run_dir):
                 unreadable.append(case)
                 continue
-            if (run_dir / "images").is_dir():
-                check_resumable(resolve(case.scenario, sweep.mode), run_dir)
             if sweep.images is not None:       # (its frames were checked with the sweep)
                 check_images_from(resolve(case.scenario, sweep.mode), sweep.images, run_dir,
                                   f"{sweep.path}: case {case.name}: key 'images' "
-                                  f"({sweep.images})")
+                                  f"({sweep.images})", in_sweep=True)
+            elif (run_dir / "images").is_dir() and not (run_dir / "images").is_symlink():
+                check_resumable(resolve(case.scenario, sweep.mode), run_dir)
             todo.append(case)
     if unreadable:
         one = len(unreadable) == 1

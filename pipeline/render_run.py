@@ -32,7 +32,7 @@ from pipeline.io import atomic_path, read_json, write_json, write_text
 from pipeline.labels import CornerLabeller, frame_to_json, model_json
 from pipeline.render import TargetRenderer, jit_misses
 from pipeline.truth import Truth
-from scenes.config import Scenario
+from scenes.config import Scenario, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -110,10 +110,13 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                 renderer: TargetRenderer | None = None,
                 keep_radiance: bool = False,
                 shard: tuple[int, int] = (1, 1),
-                start_s: float = 0.0) -> Iterator[RenderedFrame]:
+                start_s: float = 0.0,
+                render: bool = True) -> Iterator[RenderedFrame]:
     """Render (or skip, if done) every truth frame of ``shard`` (:func:`in_shard`) at
     t ≥ ``start_s`` [s]; yields each frame once it is on disk (with its radiance images if
     ``keep_radiance``), and the other frames that are already on disk as skipped ones.
+    ``render`` False: the images are another directory's (``satpose run --images``), and a
+    frame that is not on disk is a ScenarioError, not drawn into it.
 
     labels.json is (re)written when the generator finishes or is closed, for the frames
     reached so far that are on disk (with several shards, the last one to finish writes
@@ -140,6 +143,11 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             done = all(p.exists() for p in paths.values()) and meta_path.exists()
             if not done and not wanted(k, truth.t[k], shard, start_s):
                 continue                        # another shard's frame, or before the start
+            if not done and not render:
+                raise ScenarioError(f"{out_dir / 'images'}: frame {k} (t = {truth.t[k]:g} s) "
+                                    f"is gone since the run began (it holds another "
+                                    f"directory's images, which this run does not render "
+                                    f"into); render it there and run again")
             lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                  truth.sun_cam[k], bool(truth.eclipse[k]))
             if done:

@@ -25,9 +25,11 @@ from scenes.config import Scenario
 
 
 def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,
-                          progress: bool = True, log: Callable[[str], None] = lambda s: None
-                          ) -> tuple[list[FrameRecord], dict]:
-    """Render (resuming what is on disk) and run the front end frame by frame; writes
+                          progress: bool = True, log: Callable[[str], None] = lambda s: None,
+                          render: bool = True) -> tuple[list[FrameRecord], dict]:
+    """Render (resuming what is on disk; ``render`` False: the images are another
+    directory's, :func:`~pipeline.render_run.iter_render`) and run the front end frame by
+    frame; writes
     front_end.json (its bookkeeping) and glints.npz (where every image has glints,
     :func:`write_glints`).
 
@@ -43,7 +45,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     bit_depth = scn.render.sensor.bit_depth
     glints: list[tuple[int, list[np.ndarray]]] = []   # (frame, [left, right] packed cells)
     bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
-    frames = iter_render(scn, truth, run_dir, seed=scn.run.seed)
+    frames = iter_render(scn, truth, run_dir, seed=scn.run.seed, render=render)
     try:
         for f in frames:
             if not f.skipped:

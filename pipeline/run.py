@@ -7,6 +7,7 @@ report.md; rendered mode adds images/, camera.json and labels.json.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from pathlib import Path
@@ -235,12 +236,13 @@ def check_run_out(scn: Scenario, mode: Mode, run_dir: Path,
     (``images_from``, else the one run_dir/images links to), else None.  Raises
     ScenarioError."""
     scn = resolve(scn, mode)
-    check_resumable(scn, run_dir)
-    _usable_dir(run_dir)
     if images_from is not None and mode != "rendered":
         raise ScenarioError(f"--images {images_from}: only with --mode rendered (a synthetic "
                             f"run measures without images)")
     src = images_from if images_from is not None else linked_images(run_dir)
+    if src is None or mode != "rendered" or not (run_dir / "images").is_symlink():
+        check_resumable(scn, run_dir)       # (a link's images: check_images_from's source)
+    _usable_dir(run_dir)
     if src is not None and mode == "rendered":
         check_images_from(scn, Path(src), run_dir,
                           None if images_from is not None
@@ -250,10 +252,18 @@ def check_run_out(scn: Scenario, mode: Mode, run_dir: Path,
 
 
 def linked_images(run_dir: Path) -> Path | None:
-    """The directory whose images/ run_dir/images links to (a run made with --images), or
-    None when run_dir has no such link."""
+    """The directory whose images/ run_dir/images links to, when that is the link a run
+    with --images made (to the images/ of a directory satpose wrote, or of one no longer
+    there), else None: no link, or one made by hand to keep the images elsewhere, which
+    the run renders into as into its own."""
     link = Path(run_dir) / "images"
-    return link.resolve().parent if link.is_symlink() else None
+    if not link.is_symlink():
+        return None
+    target = link.resolve()
+    src = target.parent
+    if target.name != "images" or src == Path(run_dir).resolve():
+        return None
+    return src if not src.exists() or _written_scenario(src) is not None else None
 
 
 def first_missing_frame(src: Path, n_frames: int) -> int | None:
@@ -268,24 +278,32 @@ def first_missing_frame(src: Path, n_frames: int) -> int | None:
 
 
 def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
-                      via: str | None = None) -> None:
+                      via: str | None = None, in_sweep: bool = False) -> None:
     """Refuse to estimate in ``run_dir`` from the images of ``src`` (``satpose run --images``,
-    a sweep's ``images``) unless src is another directory that satpose rendered into, of
-    the same scenario's image part (``NOT_IN_IMAGES`` aside), holding every frame of this
-    run, and run_dir holds no images of its own (run_dir None: src alone is checked).
-    Such a run never renders: nothing is written into src.  Raises ScenarioError naming
-    src (``via``: how the run came to it, for the message; default the option) and the
-    fix."""
+    a sweep's ``images``: ``in_sweep``) unless src is another directory that satpose
+    rendered into, of the same scenario's image part (``NOT_IN_IMAGES`` aside), holding
+    every frame of this run, and run_dir lies outside it and holds no images of its own
+    (run_dir None: src alone is checked).  Such a run never renders: nothing is written
+    into src.  Raises ScenarioError naming src (``via``: how the run came to it, for the
+    message; default the option) and the fix."""
     src = Path(src)
     name = f"--images {src}" if via is None else via
-    if run_dir is not None and src.resolve() == Path(run_dir).resolve():
-        raise ScenarioError(f"{name}: is the run's --out itself; leave --images out "
-                            f"to estimate in that directory")
     if not src.is_dir():
         raise ScenarioError(f"{name}: no such directory; give the render's directory"
-                            + (" (--images DIR: where it is now)" if via is not None else ""))
-    if (_written_scenario(src) is None or not (src / "images").is_dir()
-            or (src / "images").is_symlink()):
+                            + (" (--images DIR: where it is now)"
+                               if via is not None and not in_sweep else ""))
+    if run_dir is not None and Path(run_dir).resolve().is_relative_to(src.resolve()):
+        out = "the case's directory" if in_sweep else "the run's --out"
+        where = "that directory" if Path(run_dir).resolve() == src.resolve() else "inside it"
+        fix = ("choose the batch's --out outside it" if in_sweep else
+               "choose an --out outside it, or leave --images out to estimate in that "
+               "directory")
+        raise ScenarioError(f"{name}: {out} {run_dir} is {where}, and a run on its images "
+                            f"writes nothing there; {fix}")
+    if (src / "images").is_symlink() and linked_images(src) is not None:
+        raise ScenarioError(f"{name}: its images are those of {linked_images(src)}; give "
+                            f"that directory instead")
+    if _written_scenario(src) is None or not (src / "images").is_dir():
         raise ScenarioError(f"{name}: not a directory satpose rendered into (no "
                             f"scenario.toml of satpose's beside images/); give a `satpose "
                             f"render` directory or a rendered run's")
@@ -296,24 +314,31 @@ def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
                             f"{src / 'scenario.toml'}, then --duration / --set for the rest)")
     k = first_missing_frame(src, scn.run.n_steps)
     if k is not None:
-        fix = (f"or estimate the frames it holds with --duration {(k - 1) * scn.run.dt_s:g}"
-               if k >= 2 else "then run again")
-        raise ScenarioError(f"{name}: frame {k} (t = {k * scn.run.dt_s:g} s) is not "
-                            f"rendered there, and this run needs frames 0–{scn.run.n_steps - 1}; "
-                            f"render it with `satpose render --out {src}` (the same --config "
-                            f"and --set), {fix}")
+        T, dt = scn.run.duration_s, scn.run.dt_s
+        there = (f"satpose run --mode rendered --config {src / 'scenario.toml'} --duration "
+                 f"{T:g} --out {src}" if (src / "estimates.csv").is_file() else
+                 f"satpose render --config {src / 'scenario.toml'} --duration {T:g} "
+                 f"--out {src}")
+        shorter = ("run.duration_s = " if in_sweep else "--duration ") + f"{(k - 1) * dt:g}"
+        fix = (f"or estimate the frames it holds with {shorter}" if k >= 2
+               else "then run again")
+        raise ScenarioError(f"{name}: frame {k} (t = {k * dt:g} s) is not rendered there, "
+                            f"and this run needs frames 0–{scn.run.n_steps - 1}; render "
+                            f"them with `{there}`, {fix}")
     if run_dir is None:
         return
     images = Path(run_dir) / "images"
     if images.exists() and not images.is_symlink():
-        raise ScenarioError(f"{run_dir}: holds images of its own; choose another --out for a "
-                            f"run on the images of {src}, or leave --images out")
+        fix = ("remove that case's directory (its images go with it), or drop the sweep's "
+               "images" if in_sweep else
+               f"choose another --out for a run on the images of {src}, or leave --images out")
+        raise ScenarioError(f"{name}: {run_dir} holds images of its own; {fix}")
 
 
 def link_images(src: Path, run_dir: Path) -> None:
     """Make run_dir/images a link to src/images (absolute), replacing an earlier link."""
     link = run_dir / "images"
-    tmp = run_dir / ".images.link.tmp"
+    tmp = run_dir / f".images.{os.getpid()}.link.tmp"
     if tmp.is_symlink() or tmp.exists():
         tmp.unlink()
     tmp.symlink_to((Path(src) / "images").resolve(), target_is_directory=True)
@@ -419,7 +444,8 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     if mode == "rendered":
         from pipeline.rendered import rendered_measurements
         records, render_timing = rendered_measurements(scn, truth, run_dir, rng,
-                                                       progress=progress, log=log)
+                                                       progress=progress, log=log,
+                                                       render=src is None)
         timing.update(render_timing)
     write_measurements(records, run_dir)
 

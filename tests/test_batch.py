@@ -526,6 +526,13 @@ def test_a_sweep_on_one_renders_images_renders_nothing_and_refuses_other_images(
     after = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
     assert after == before
     assert f"those of {tmp_path / 'r'}" in (tmp_path / "b/summary.md").read_text()
+    import shutil
+    shutil.copytree(tmp_path / "r", tmp_path / "b2/case-000")   # a case with its own images
+    with pytest.raises(ScenarioError) as err:
+        run_batch(load_sweep(p), tmp_path / "b2")
+    for w in ("case case-000: key 'images'", "holds images of its own", "drop the sweep's"):
+        assert w in str(err.value), (w, str(err.value))
+    assert not (tmp_path / "b2/case-001").exists()
     for text, words in (
             (head + '[[case]]\n"run.duration_s" = 0.5\n',
              ["[[case]] #1: key 'images'", "frame 3 (t = 0.3 s) is not rendered there"]),

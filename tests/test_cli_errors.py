@@ -330,7 +330,7 @@ REN = ["--mode", "rendered", "--set", "render.resolution_px=[96,96]"]
 
 
 def _files(d):
-    """Every file under d (links followed) -> its bytes."""
+    """Every file under d -> its bytes."""
     return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
@@ -375,18 +375,21 @@ def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
         "--images", "only with --mode rendered")
     bad(invoke("run", *REN, "--duration", "0.5", "--images", src, "--out", out),
         "frame 3 (t = 0.3 s) is not rendered there", "--duration 0.2",
-        f"satpose render --out {src}")
+        f"satpose run --mode rendered --config {src / 'scenario.toml'} --duration 0.5 "
+        f"--out {src}")                         # (src holds a finished run: not `render`)
     bad(invoke("run", *REN, "--duration", "0.2", "--set", "render.spp=4", "--images", src,
                "--out", out), "holds images of another scenario", "render.spp")
     bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--out", src),
-        "is the run's --out itself")
+        f"the run's --out {src} is that directory")
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--out", src / "sub"),
+        "is inside it, and a run on its images writes nothing there")
     (tmp_path / "plain").mkdir()
     bad(invoke("run", *REN, "--duration", "0.2", "--images", tmp_path / "plain", "--out", out),
         "not a directory satpose rendered into")
     assert not out.exists()
     own = copy_run(rendered_run, tmp_path / "own")
     bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--out", own),
-        f"{own}: holds images of its own")
+        f"{own} holds images of its own")
     res = invoke("run", *REN, "--duration", "0.2", "--images", src, "--no-report", "-q",
                  "--out", out)
     assert res.exit_code == 0, res.output
@@ -396,6 +399,8 @@ def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
         f"{out}/images links to", "frame 3 (t = 0.3 s)")
     bad(invoke("run", *REN, "--duration", "0.2", "--images", tmp_path / "gone", "--out", out),
         "no such directory")
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", out, "--out", tmp_path / "o2"),
+        f"its images are those of {src.resolve()}; give that directory instead")
     moved = copy_run(rendered_run, tmp_path / "moved")
     link = tmp_path / "linked"
     assert invoke("run", *REN, "--duration", "0.2", "--images", moved, "--no-report", "-q",
@@ -403,6 +408,51 @@ def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
     moved.rename(tmp_path / "elsewhere")
     bad(invoke("run", *REN, "--duration", "0.2", "--out", link), "no such directory",
         "--images DIR: where it is now")
+
+
+@pytest.mark.render
+def test_images_kept_elsewhere_by_hand_still_render_there_and_a_link_can_be_repointed(
+        rendered_run, tmp_path):
+    """A run directory whose images/ is a link made by hand (the images kept on another
+    disk) is not taken for an --images run: it resumes and renders into the link as
+    before.  A run made with --images can be pointed at another render of the same
+    scenario."""
+    hand = copy_run(rendered_run, tmp_path / "hand")
+    store = tmp_path / "store"
+    store.mkdir()
+    (hand / "images").rename(store / "hand_images")
+    (hand / "images").symlink_to(store / "hand_images", target_is_directory=True)
+    res = invoke("run", *REN, "--duration", "0.3", "--no-report", "-q", "--out", hand)
+    assert res.exit_code == 0, res.output
+    assert (store / "hand_images/left/000003.png").is_file()
+    spp4 = tmp_path / "spp4"
+    assert invoke("render", "--duration", "0.2", "--set", "render.resolution_px=[96,96]",
+                  "--set", "render.spp=4", "-q", "--out", spp4).exit_code == 0
+    out = tmp_path / "out"
+    assert invoke("run", *REN, "--duration", "0.2", "--images", rendered_run, "--no-report",
+                  "-q", "--out", out).exit_code == 0
+    res = invoke("run", *REN, "--duration", "0.2", "--set", "render.spp=4", "--images", spp4,
+                 "--no-report", "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert (out / "images").resolve() == (spp4 / "images").resolve()
+
+
+@pytest.mark.render
+def test_a_frame_gone_from_the_linked_images_mid_run_is_an_error_not_a_render(
+        rendered_run, tmp_path, monkeypatch):
+    """The run on another directory's images never renders: a frame removed there after
+    the checks is one error, and nothing is drawn into that directory."""
+    import pipeline.run as run_mod
+    src = copy_run(rendered_run, tmp_path / "src")
+    link = run_mod.link_images
+
+    def link_then_lose_a_frame(s, run_dir):
+        link(s, run_dir)
+        (src / "images/left/000002.png").unlink()
+    monkeypatch.setattr(run_mod, "link_images", link_then_lose_a_frame)
+    bad(invoke("run", *REN, "--duration", "0.2", "--images", src, "--no-report", "-q",
+               "--out", tmp_path / "out"), "frame 2", "is gone since the run began")
+    assert not (src / "images/left/000002.png").exists()
 
 
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
