@@ -292,9 +292,9 @@ def _pool_worker_init(threads: int, rendered: bool) -> None:
 
 def run_case(case: Case, mode: str, outputs: str, run_dir: Path,
              images: Path | None = None) -> dict:
-    """Run one case (in a worker process; ``images``: the sweep's, the render it estimates
-    from); returns its summary row's status fields: the
-    run's wall_s (timing.json's, as metrics.json and the report give it) and
+    """Run one case (in a worker process; ``images``: the sweep's render, whose images it
+    estimates from); returns its summary row's status fields: the run's wall_s
+    (timing.json's, as metrics.json and the report give it) and
     wall_with_report_s, with the metrics/report step (recorded as timing.json's report_s,
     as ``satpose run`` does); a failed case's wall_s is the time until it failed."""
     from pipeline.evaluate import compute_metrics, json_safe, run_series
