@@ -350,6 +350,11 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
                            f"run writes; was it edited? Re-run the run that wrote it")
     warn = [f"{name} missing: {what} left out" for name, what in RENDERED_FILES
             if mode == "rendered" and not (run_dir / name).exists()]
+    images = run_dir / "images"
+    if mode == "rendered" and not (images / "left").is_dir():
+        warn.append(f"images/ links to {images.resolve()}, which is not there (moved or "
+                    f"removed): the detections figure is left out" if images.is_symlink()
+                    else "images/ missing: the detections figure is left out")
     return RunData(run_dir, scn, mode, truth, est, cov, fmap, meas, labels, timing, warn)
 
 

@@ -408,6 +408,9 @@ def test_a_run_on_another_directorys_images_is_refused_where_it_cannot_be_right(
     moved.rename(tmp_path / "elsewhere")
     bad(invoke("run", *REN, "--duration", "0.2", "--out", link), "no such directory",
         "--images DIR: where it is now")
+    res = invoke("report", link)             # the run's own files still make its report
+    assert res.exit_code == 0, res.output
+    assert f"images/ links to {moved.resolve() / 'images'}, which is not there" in res.output
 
 
 @pytest.mark.render
