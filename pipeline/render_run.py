@@ -58,6 +58,17 @@ def image_paths(out_dir: Path, index: int) -> dict[str, Path]:
     return {cam: out_dir / "images" / cam / f"{n}.png" for cam in ("left", "right")}
 
 
+def meta_path(out_dir: Path, index: int) -> Path:
+    """The frame's images/meta JSON (exposure, render time), written after its PNGs."""
+    return out_dir / "images" / "meta" / f"{frame_name(index)}.json"
+
+
+def frame_on_disk(out_dir: Path, index: int) -> bool:
+    """Whether frame ``index`` is rendered in out_dir: both PNGs and its metadata."""
+    return (all(p.exists() for p in image_paths(out_dir, index).values())
+            and meta_path(out_dir, index).exists())
+
+
 def camera_json(renderer: TargetRenderer, scn: Scenario) -> dict:
     """camera.json: ``StereoRig.to_json()`` plus how to read the PNGs (sensor block)."""
     data = renderer.rig.to_json()
@@ -138,9 +149,8 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
     frames = []
     try:
         for k in range(len(truth)):
-            paths = image_paths(out_dir, k)
-            meta_path = out_dir / "images" / "meta" / f"{frame_name(k)}.json"
-            done = all(p.exists() for p in paths.values()) and meta_path.exists()
+            paths, meta = image_paths(out_dir, k), meta_path(out_dir, k)
+            done = frame_on_disk(out_dir, k)
             if not done and not wanted(k, truth.t[k], shard, start_s):
                 continue                        # another shard's frame, or before the start
             if not done and not render:
@@ -151,8 +161,7 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
             lab = labeller.frame(truth.R_cam_from_body[k], truth.p_com_cam[k],
                                  truth.sun_cam[k], bool(truth.eclipse[k]))
             if done:
-                meta = read_json(meta_path)
-                exposure = meta["exposure_s"]
+                exposure = read_json(meta)["exposure_s"]
                 frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids,
                                             exposure_s=exposure))
                 yield RenderedFrame(k, float(truth.t[k]), paths, exposure, 0.0, True, 0)
@@ -175,8 +184,8 @@ def iter_render(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
                 if scn.render.write_exr:
                     snr.write_exr(paths[cam].with_suffix(".exr"), rad)
                 snr.write_png(paths[cam], dn[cam], s_cfg.bit_depth)
-            write_json(meta_path, {"frame": k, "t_s": float(truth.t[k]), "exposure_s": exposure,
-                                   "render_s": render_s, "jit_misses": misses})
+            write_json(meta, {"frame": k, "t_s": float(truth.t[k]), "exposure_s": exposure,
+                              "render_s": render_s, "jit_misses": misses})
             frames.append(frame_to_json(k, truth.t[k], lab, labeller.ids, exposure_s=exposure))
             yield RenderedFrame(k, float(truth.t[k]), paths, exposure, render_s, False, misses,
                                 radiance if keep_radiance else None)

@@ -269,12 +269,8 @@ def linked_images(run_dir: Path) -> Path | None:
 def first_missing_frame(src: Path, n_frames: int) -> int | None:
     """The first of frames 0 … n_frames − 1 whose images or metadata src does not hold
     (None: it holds every one)."""
-    from pipeline.render_run import frame_name, image_paths
-    for k in range(n_frames):
-        done = all(p.is_file() for p in image_paths(src, k).values())
-        if not (done and (src / "images" / "meta" / f"{frame_name(k)}.json").is_file()):
-            return k
-    return None
+    from pipeline.render_run import frame_on_disk
+    return next((k for k in range(n_frames) if not frame_on_disk(src, k)), None)
 
 
 def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
@@ -300,9 +296,10 @@ def check_images_from(scn: Scenario, src: Path, run_dir: Path | None,
                "directory")
         raise ScenarioError(f"{name}: {out} {run_dir} is {where}, and a run on its images "
                             f"writes nothing there; {fix}")
-    if (src / "images").is_symlink() and linked_images(src) is not None:
-        raise ScenarioError(f"{name}: its images are those of {linked_images(src)}; give "
-                            f"that directory instead")
+    other = linked_images(src)
+    if other is not None:
+        raise ScenarioError(f"{name}: its images are those of {other}; give that directory "
+                            f"instead")
     if _written_scenario(src) is None or not (src / "images").is_dir():
         raise ScenarioError(f"{name}: not a directory satpose rendered into (no "
                             f"scenario.toml of satpose's beside images/); give a `satpose "
