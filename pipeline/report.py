@@ -269,7 +269,10 @@ def _nees_table(m: Mapping, n_frames: dict[str, int]) -> str:
             if dof is None:
                 continue
             n = n_frames[key]
-            lo, hi = chi2_band(dof, n) if n else (np.nan, np.nan)
+            if not n:                       # no sample in the filter's window: no band
+                rows.append([name, q.upper(), str(dof), _fmt(mean), "—", "—"])
+                continue
+            lo, hi = chi2_band(dof, n)
             verdict = "—" if mean is None else ("inside" if lo <= mean <= hi else
                                                 ("below (conservative)" if mean < lo
                                                  else "above (overconfident)"))

@@ -260,6 +260,21 @@ def test_windows_the_run_does_not_cover_are_said_and_clipped(tmp_path, small):
     assert "## Warnings" in text
 
 
+def test_a_window_with_no_sample_has_no_consistency_band(tmp_path, small):
+    """A run that ends before the rotation window: the EKF's and UKF's NEES/NIS rows say
+    "—" for the band and the verdict, not a band of NaNs."""
+    scn, truth = small
+    scn = scn.with_overrides(**{"evaluation.rotation_window_s": [200.0, 300.0]})
+    make_fake_run(tmp_path, scn, truth)
+    text = build_report(tmp_path).read_text()
+    assert "nan" not in text.split("## Consistency")[1].split("\n## ")[0]
+    for f in ("EKF", "UKF"):
+        for q, dof in (("NEES", 11), ("NIS", 3)):
+            assert f"| {f} (δθ, δω, δI) | {q} | {dof} | — | — | — |" in text, (f, q)
+    assert "| KF (ρ, ρ̇, b) | NEES | 9 |" in text
+    assert "| KF (ρ, ρ̇, b) | NEES | 9 | — |" not in text
+
+
 def test_filters_that_never_started_are_said(tmp_path, small):
     from pipeline.io import read_csv, write_csv
     scn, truth = small
