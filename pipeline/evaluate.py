@@ -1207,12 +1207,23 @@ def _nanmean(x: np.ndarray) -> float | None:
     return float(x.mean()) if len(x) else None
 
 
+def robust_std(e: np.ndarray, axis: int | None = None) -> np.ndarray | float:
+    """1 / Φ⁻¹(3/4) ≈ 1.4826 × the median absolute deviation of ``e``: the σ of a Gaussian,
+    untouched by a few outliers (single frames with few points can set the sample σ)."""
+    med = np.median(e, axis=axis, keepdims=True)
+    r = 1.482602218505602 * np.median(np.abs(e - med), axis=axis)
+    return float(r) if axis is None else r
+
+
 def _std_deg(err: np.ndarray) -> dict:
     ok = np.all(np.isfinite(err), axis=1)
     d = np.rad2deg(err[ok])
     if len(d) < 2:
-        return {"std_deg": None, "mean_deg": None, "n_frames": int(len(d))}
-    return {"std_deg": d.std(axis=0, ddof=1).tolist(), "mean_deg": d.mean(axis=0).tolist(),
+        return {"std_deg": None, "robust_std_deg": None, "mean_deg": None,
+                "n_frames": int(len(d))}
+    return {"std_deg": d.std(axis=0, ddof=1).tolist(),
+            "robust_std_deg": robust_std(d, axis=0).tolist(),
+            "mean_deg": d.mean(axis=0).tolist(),
             "max_abs_deg": np.abs(d).max(axis=0).tolist(), "n_frames": int(len(d))}
 
 

@@ -4,8 +4,10 @@ Every figure is drawn from :class:`pipeline.evaluate.Series` (errors against the
 the filters' frames) with the filters' own ±3σ bounds.  Figures 5-11 show the whole run on
 the left and the evaluation window on the right, so that both the initial transient and
 the steady-state accuracy the paper quotes can be read.  A window is clipped to the run's
-samples (:func:`clip_window`); one the run holds no data in is drawn over the whole run and
-its title says so.  matplotlib's Agg backend, 150 dpi.
+samples (:func:`clip_window`).  One the run holds no data in is left empty where the left
+column is the whole run's error already (Figures 5, 6, 8, 9), and drawn over the whole run
+where the left column is the estimate (7, 10, 11); its title says so either way.
+matplotlib's Agg backend, 150 dpi.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
-                               run_series, window_cut_short, window_in_run)
+                               robust_std, run_series, window_cut_short, window_in_run)
 from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
@@ -150,6 +152,12 @@ class Window:
         """The samples a window panel shows: the window's, or the whole run's without one."""
         return self.mask if self.span is not None else np.ones(len(self.mask), bool)
 
+    def empty_label(self, name: str = "window") -> str:
+        """The title of a window panel left empty: "no data in the 200–250 s window"."""
+        a, b = self.nominal
+        return (f"no data from {a:g} s on" if np.isinf(b)
+                else f"no data in the {a:g}–{b:g} s {name}")
+
     def label(self, name: str = "window") -> str:
         """A panel title: "window 50–300 s", "window 50–300 s, data 50–60 s", or
         "whole run (no data in the 50–300 s window)"."""
@@ -255,6 +263,16 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
         for i, a in enumerate("xyz"):
             for col, span in enumerate(spans):
                 ax = axes[i, col]
+                if col == 1 and win.span is None:
+                    # the left column is the whole run already: say the window is empty
+                    # rather than draw it twice
+                    if len(t) > 1:
+                        ax.set_xlim(t[0], t[-1])
+                    ax.set_yticks([])
+                    ax.text(0.5, 0.5, f"no sample in the window\n(the run ends at {t[-1]:g} s)"
+                            if len(t) else "no sample", transform=ax.transAxes,
+                            ha="center", va="center", color="0.4")
+                    continue
                 for k, (label, err, sig, color) in enumerate(curves):
                     ax.plot(t, err[:, i], color=color, label=f"{label} error")
                     if sig is not None:
@@ -271,15 +289,10 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                                if np.isfinite(sg[span]).any())
                     _off_scale(ax, peak, unit)
         axes[0, 0].set_title("whole run")
-        axes[0, 1].set_title(win.label())
+        axes[0, 1].set_title(win.label() if win.span is not None else win.empty_label())
         fig.subplots_adjust(wspace=0.25)
         _panels_legend_and_title(fig, axes, title)
         return _save(fig, path)
-
-
-def _robust_sigma(e: np.ndarray) -> float:
-    """1.4826 × the median absolute deviation: σ of a Gaussian, untouched by a few outliers."""
-    return float(1.4826 * np.median(np.abs(e - np.median(e))))
 
 
 def _determination_limits(e: np.ndarray) -> tuple[float, float, int] | None:
@@ -288,7 +301,7 @@ def _determination_limits(e: np.ndarray) -> tuple[float, float, int] | None:
     axis is then the median ± 1.15 × max(3 sample σ, 6 robust σ)."""
     sd = e.std(ddof=1)
     mid = np.median(e)
-    robust = _robust_sigma(e)
+    robust = robust_std(e)
     if sd == 0.0 or np.abs(e - mid).max() <= 9 * sd:
         return None
     half = 1.15 * max(3 * sd, 6 * robust)
@@ -311,7 +324,7 @@ def _attitude_determination(path: Path, s: Series, name: str, fig_no: int | None
             if ok.sum() > 1:
                 e = err[ok, i]
                 mean, sd = e.mean(), e.std(ddof=1)
-                robust = _robust_sigma(e)
+                robust = robust_std(e)
                 ax.axhline(mean, color="k", lw=0.6)
                 ax.axhline(mean + 3 * sd, color="k", ls=":", lw=0.7)
                 ax.axhline(mean - 3 * sd, color="k", ls=":", lw=0.7)

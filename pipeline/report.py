@@ -150,8 +150,9 @@ def mean_feature_depth(run_dir: Path, scn: Scenario) -> float:
     return float(np.mean(z))
 
 
-def _acceptance(m: Mapping) -> str:
-    """The issues' must-show thresholds with this run's figures (pass/fail)."""
+def _acceptance(m: Mapping, t_end: float | None = None) -> str:
+    """The issues' must-show thresholds with this run's figures (pass/fail); t_end [s]: the
+    run's last sample (a convergence that did not come by then)."""
     def worst(path):
         v = _get(m, path)
         if v is None:
@@ -184,12 +185,17 @@ def _acceptance(m: Mapping) -> str:
     rows = []
     for name, v, lim in checks:
         if v is None and name.startswith("translation converged") and conv_missing:
-            rows.append([name, f"≤ {_fmt(lim)}", "never", "FAIL"])
+            rows.append([name, f"≤ {_fmt(lim)}", _not_converged(t_end), "FAIL"])
             continue
         rows.append([name, f"≤ {_fmt(lim)}", _fmt(v),
                      "—" if v is None else ("pass" if v <= lim else "FAIL")])
     return _table(["requirement", "limit",
                    "this run", "result"], rows)
+
+
+def _not_converged(t_end: float | None) -> str:
+    """The convergence cell of a run whose errors are not within the limits at its end."""
+    return "never" if t_end is None else f"not by {t_end:g} s"
 
 
 def _ratio(ours, paper) -> str:
@@ -200,12 +206,19 @@ def _ratio(ours, paper) -> str:
         return "—"
 
 
-def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
-    """Every figure the paper reports, ours beside it (and other runs')."""
+def _paper_table(m: Mapping, others: Mapping[str, Mapping], rot_part: str = "",
+                 t_end: float | None = None) -> str:
+    """Every figure the paper reports, ours beside it (and other runs').
+
+    rot_part: " (here 50–56 s)" where this run covers only part of the rotation window
+    (:func:`_covered`), added to the names of the rows over it; t_end [s]: the run's last
+    sample, for a convergence that did not come by then."""
     rows = []
     spec = [
         ("TRIAD σ [deg]", "attitude_determination.triad.std_deg"),
+        ("TRIAD robust σ [deg] (not in paper)", "attitude_determination.triad.robust_std_deg"),
         ("QUEST σ [deg]", "attitude_determination.quest.std_deg"),
+        ("QUEST robust σ [deg] (not in paper)", "attitude_determination.quest.robust_std_deg"),
         ("rigid fit σ [deg] (not in paper)", "attitude_determination.rigid.std_deg"),
         ("TRIAD mean error [deg] (not in paper)", "attitude_determination.triad.mean_deg"),
         ("QUEST mean error [deg] (not in paper)", "attitude_determination.quest.mean_deg"),
@@ -220,9 +233,13 @@ def _paper_table(m: Mapping, others: Mapping[str, Mapping]) -> str:
         ("UKF rate error max [deg/s]", "rotation.ukf.omega_err_max_deg_s"),
         ("EKF rate error max [deg/s]", "rotation.ekf.omega_err_max_deg_s"),
     ]
+    conv_missing = _get(m, "translation") is not None and _get(m, "translation.converged_s") is None
     for name, path in spec:
         ours = _get(m, path)
-        row = [name, _fmt(_get(PAPER, path)), _fmt(ours)]
+        if path.startswith("rotation."):
+            name = name.replace(" [", rot_part.replace(" in it)", " in its window)") + " [")
+        row = [name, _fmt(_get(PAPER, path)),
+               (_not_converged(t_end) if "converged" in path and conv_missing else _fmt(ours))]
         row += [_fmt(_get(o, path)) for o in others.values()]
         row.append(_ratio(ours, _get(PAPER, path)) if "converged" not in path else "—")
         rows.append(row)
@@ -309,8 +326,8 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
     lines.append(
         f"- **TRIAD/QUEST σ.** With the paper's stated camera (f = {noise['focal_px']:.1f} px, "
         f"B = {noise['baseline_m']:.2f} m, σ = {noise['sigma_px']:g} px"
-        + (f" at {scn.camera.resolution_px[0]}×{scn.camera.resolution_px[1]}; this run "
-           f"renders {res_px[0]}×{res_px[1]} images and measures its own corner noise"
+        + (f" at {scn.camera.resolution_px[0]}×{scn.camera.resolution_px[1]}; this "
+           f"run's images are {res_px[0]}×{res_px[1]} renders and it measures their corner noise"
            if rendered else "")
         + f") at the feature "
         f"range {noise['range_m']:.2f} m, one point's depth σ is "
@@ -355,8 +372,8 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
                      f"the true ρ, b and attitude leaves only {_fmt(res)} mm RMS (no filter "
                      f"involved), so the KF does not reach its measurements' accuracy — its "
                      f"ρ/b separation, its attitude input or its tuning is at fault, not the "
-                     f"measurements or the evaluator (the NEES below says how overconfident "
-                     f"it is).")
+                     f"measurements or the evaluator (the NEES table below says whether its "
+                     f"stated covariance is too small or too large).")
         else:
             text += (f"Eq. (17) carries the attitude error (TRIAD tilt × |r_i + b|), so the "
                      f"larger single-frame attitude noise of the stated set-up propagates into "
@@ -369,10 +386,13 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
                   _get(m, "translation.com_err_final_across_spin_mm"))
         if al is not None and ac is not None:
             text += (f" At the end of the run the mass-centre error is {al:.1f} mm along the "
-                     f"mean spin axis and {ac:.1f} mm across it: eq. (17) sees C_t^o b, and "
-                     f"the component along the spin axis rotates only with the nutation and "
-                     f"the orbital rate, so within {scn.run.duration_s:g} s it is hard to "
-                     f"tell from ρ.")
+                     f"mean spin axis and {ac:.1f} mm across it")
+            if al > 3.0 * ac and al > 1.0:
+                text += (f": eq. (17) sees C_t^o b, and the component along the spin axis "
+                         f"rotates only with the nutation and the orbital rate, so within "
+                         f"{scn.run.duration_s:g} s it is hard to tell from ρ.")
+            else:
+                text += "."
         lines.append(text)
     e, u = _get(m, "rotation.ekf.attitude_err_max_deg"), _get(m, "rotation.ukf.attitude_err_max_deg")
     if e and u:
@@ -388,11 +408,12 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
             f"than the UKF. A large gap like the paper's more plausibly comes from how that EKF "
             f"was discretised (Φ = I + A T, eq. 38) or tuned than from the filter type; we did "
             f"not weaken either filter to reproduce it.")
-    lines.append(
-        "- **Table 3.** The filters estimate the ratios in Σf,0 axes (the only axes they can "
-        "know); the evaluator rotates the window mean back into body axes with the true "
-        "R_feat0_from_body for the paper's comparison. The paper prints two decimals, so "
-        "differences below 0.005 are not resolvable against it.")
+    if any(_get(m, f"rotation.{f}.inertia_ratios_body") for f in FILTERS):
+        lines.append(
+            "- **Table 3.** The filters estimate the ratios in Σf,0 axes (the only axes they "
+            "can know); the evaluator rotates the window mean back into body axes with the "
+            "true R_feat0_from_body for the paper's comparison. The paper prints two "
+            "decimals, so differences below 0.005 are not resolvable against it.")
     lines.append(
         "- **Convergence.** `converged_s` is the earliest time after which every axis of the "
         "position, velocity and mass-centre errors stays below 10 mm, 1 mm/s and 10 mm to the "
@@ -655,6 +676,20 @@ TIMING_LABELS = {
 }
 
 
+RENDER_ONLY_TIMING = ("render_s", "first_pair_s", "s_per_stereo_pair",
+                      "jit_misses_after_first_frame")   # meaningless where nothing rendered
+
+
+def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
+    """The line under Table 3 where no filter has an inertia estimate over its window."""
+    if any(_get(m, f"rotation.{f}.inertia_ratios_body") for f in FILTERS):
+        return ""
+    a, b = ev.inertia_window_s
+    return ("\nNo EKF or UKF estimate: the run has no sample in the inertia window "
+            f"({a:g}–{b:g} s)" + ("" if t_end is None else f"; it ends at {t_end:g} s")
+            + ".\n")
+
+
 def _covered(m: Mapping, path: str, window, t: np.ndarray) -> str:
     """" (no sample in it)" / " (here 50–60 s)" when the run (its samples ``t``) covers an
     evaluation window (metrics ``window_s``) not at all or only in part
@@ -682,7 +717,10 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     noise["triad_sim_sigma_deg"] = predicted_triad_sigma_deg(run_dir, scn,
                                                              np.random.default_rng(scn.run.seed))
     est_t = read_csv(run_dir / "estimates.csv")["t"]
+    fin_t = est_t[np.isfinite(est_t)]
+    t_end = float(fin_t[-1]) if len(fin_t) else None
     ev = scn.evaluation
+    rot_part = _covered(m, "rotation.ukf.window_s", ev.rotation_window_s, est_t)
     n_frames = {"kf": int(window_mask(ev.convergence_s, np.inf, est_t).sum()),
                 "rot": int(window_mask(*ev.rotation_window_s, est_t).sum())}
     method, noise_mode = attitude_and_noise(scn, m.get("mode", "synthetic"))
@@ -695,7 +733,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              f"{_covered(m, 'translation.window_s', (ev.convergence_s, np.inf), est_t)}, "
              f"rotation "
              f"{ev.rotation_window_s[0]:g}–{ev.rotation_window_s[1]:g} s"
-             f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, est_t)}, inertia "
+             f"{rot_part}, inertia "
              f"{ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s"
              f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, est_t)}. "
              f"Paper: Yu et al. 2014, section 6.\n",
@@ -706,13 +744,13 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              "Maxima are of |error| per axis over the window; σ are sample standard "
              "deviations about the mean error (given below them) over all frames with a "
              "measurement.\n",
-             _paper_table(m, others), _others_differ(compare_to, scn),
+             _paper_table(m, others, rot_part, t_end), _others_differ(compare_to, scn),
              "\n### Acceptance\n",
              "The project's limits for the paper's scenario (the rendered mode's on "
              "full-resolution images over the whole 300 s); each figure is over the window "
-             "the run covers, named in its row.\n", _acceptance(m),
+             "the run covers, named in its row.\n", _acceptance(m, t_end),
              "\n### Table 3 — inertia ratios (EKF and UKF, mean over the inertia window)\n",
-             _table3(m, others), "\n", _table_tgt(m),
+             _table3(m, others), "\n", _table_tgt(m), _no_inertia_estimate(m, ev, t_end),
              "\n## Why the numbers differ from the paper\n",
              _explanations(m, noise, scn, _reframes(run_dir), noise_mode),
              "\n## Consistency (this run)\n",
@@ -735,16 +773,26 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
                         f"; the map as a whole stands {turn:.2f}° off Σf,0 as its first frame "
                         f"defined it (the frame every attitude error here is measured in).")
                      + "\n\n")
-    tm = m.get("timing") or {}
+    tm = dict(m.get("timing") or {})
+    reused = tm.get("frames_rendered") == 0
+    if reused:              # every image was on disk: no render time to give
+        for k in RENDER_ONLY_TIMING:
+            tm.pop(k, None)
     if any(v is not None for v in tm.values()):
         parts.append("## Timing\n\n" + _table(
             ["stage", "value", "key (timing.json)"],
             [[TIMING_LABELS.get(k, k.replace("_", " ")), _fmt(v), f"`{k}`"]
-             for k, v in tm.items() if v is not None]) + "\n")
+             for k, v in tm.items() if v is not None]) + "\n"
+            + ("\nNo pair was rendered by this run: its images were on disk (rendered "
+               "before, or another directory's, `run --images`).\n" if reused else ""))
     if m.get("warnings"):
         parts.append("## Warnings\n\n" + "\n".join(f"- {w}" for w in m["warnings"]) + "\n\n")
     parts.append("## Figures\n\n")
     for name, cap in CAPTIONS.items():
+        if name in FIGURES[7:9] and _get(m, "rotation.ukf.inertia_window_s") is None:
+            cap = cap.replace("over the Table 3 window", "over the whole run (no sample in "
+                              f"the {ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s "
+                              "Table 3 window)")
         if (run_dir / "figures" / name).exists():
             parts.append(f"![{cap}](figures/{name})\n\n*{cap}*\n\n")
     path = run_dir / "report.md"

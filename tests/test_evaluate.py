@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import tomli_w
 from scipy.spatial.transform import Rotation
+from scipy.stats import median_abs_deviation
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, associate_detections, chi2_band,
                                converged_time, evaluate_run, matrix_to_ratios, rotate_ratios,
@@ -161,6 +162,18 @@ def test_ratios_round_trip_to_body_axes(paper):
     np.testing.assert_allclose(rotate_ratios(tgt, R_FEAT0_FROM_BODY_123.T), body, atol=1e-12)
 
 
+def test_robust_std_is_scipys_normal_scaled_mad_and_ignores_outlier_frames():
+    from pipeline.evaluate import robust_std
+    rng = np.random.default_rng(3)
+    e = 0.4 * rng.standard_normal((4000, 3))
+    np.testing.assert_allclose(robust_std(e, axis=0),
+                               median_abs_deviation(e, axis=0, scale="normal"), rtol=1e-12)
+    assert robust_std(e[:, 0]) == pytest.approx(0.4, rel=0.05)
+    e[:40] = 60.0                                  # 1 % of frames far out (few points)
+    assert robust_std(e[:, 0]) == pytest.approx(0.4, rel=0.07)
+    assert e[:, 0].std() > 10 * 0.4                # where the sample σ is set by them
+
+
 def test_metrics_recover_injected_errors(tmp_path, small):
     scn, truth = small
     err = make_fake_run(tmp_path, scn, truth)
@@ -171,6 +184,9 @@ def test_metrics_recover_injected_errors(tmp_path, small):
     for name in ("triad", "quest"):
         np.testing.assert_allclose(m["attitude_determination"][name]["std_deg"],
                                    np.rad2deg(err[name]).std(axis=0, ddof=1), atol=atol_deg)
+        np.testing.assert_allclose(   # scipy's MAD, scaled to a Gaussian's σ
+            m["attitude_determination"][name]["robust_std_deg"],
+            median_abs_deviation(np.rad2deg(err[name]), axis=0, scale="normal"), atol=atol_deg)
     win = t >= 5.0
     tr = m["translation"]
     np.testing.assert_allclose(tr["position_err_max_mm"],

@@ -73,6 +73,11 @@ def test_windows_are_clipped_to_the_run(tmp_path, figures, duration_s):
         else:                                     # rotation: 50–300 s
             has_data = duration_s > 50.0
         assert ("no data" in title) is (not has_data), (name, title)
+        if not has_data and name in plots.FIGURES[2:4] + plots.FIGURES[5:7]:
+            # the left column is the whole run's error: the empty window is not drawn again
+            assert not right.get_lines() and "no sample in the window" in _texts(right)[0]
+        elif not has_data:                        # beside the estimate: the whole run's error
+            assert right.get_lines(), name
         if has_data and name not in plots.FIGURES[2:4]:
             assert title.endswith(f"data 50–{t_end:g} s"), (name, title)   # cut at 60 s
             assert lo == pytest.approx(50.0) and hi == pytest.approx(t_end)

@@ -258,6 +258,15 @@ def test_windows_the_run_does_not_cover_are_said_and_clipped(tmp_path, small):
     assert f"| UKF attitude error, max over 50–{t_end:g} s [deg] |" in text
     assert "| UKF inertia ratios vs truth, max (no sample in its window) [-] | ≤ 0.02 | — |" in text
     assert "## Warnings" in text
+    # the paper table's rows over the rotation window say which part of it they are of
+    assert f"| UKF attitude error max (here 50–{t_end:g} s) [deg] |" in text
+    assert f"| EKF rate error max (here 50–{t_end:g} s) [deg/s] |" in text
+    # Table 3 and the inertia figures' captions say there is no estimate to show
+    assert ("No EKF or UKF estimate: the run has no sample in the inertia window "
+            f"(200–250 s); it ends at {t_end:g} s.") in text
+    assert "- **Table 3.**" not in text
+    assert "their error over the whole run (no sample in the 200–250 s Table 3 window)" in text
+    assert "their error over the Table 3 window" not in text
 
 
 def test_a_window_with_no_sample_has_no_consistency_band(tmp_path, small):
