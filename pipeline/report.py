@@ -299,9 +299,10 @@ def _nees_table(m: Mapping, n_frames: dict[str, int]) -> str:
 
 
 def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None = None,
-                  noise_mode: str = "paper") -> str:
+                  noise_mode: str = "paper", rot_part: str = "") -> str:
     """The paper-versus-us paragraphs; ``reframes`` feature_map.json's (the chained frames
-    TRIAD moved to), ``noise_mode`` the back end's measurement-noise mode."""
+    TRIAD moved to), ``noise_mode`` the back end's measurement-noise mode, ``rot_part``
+    " (here 50–56 s)" where the run covers only part of the rotation window."""
     lines = []
     tri = _get(m, "attitude_determination.triad.std_deg")
     que = _get(m, "attitude_determination.quest.std_deg")
@@ -399,7 +400,8 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
         r = np.asarray(e) / np.asarray(u)
         lines.append(
             f"- **EKF vs UKF.** The paper finds the UKF 4-5× better in attitude "
-            f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°). Here the EKF/UKF max-error ratio is "
+            f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°, over 50–300 s). Here the EKF/UKF "
+            f"max-error ratio{rot_part.replace(' (here ', ' (over ')} is "
             f"{_fmt(r, 2)}. Both filters share one model, one multiplicative error state and "
             f"the same noise; at {scn.run.camera_rate_hz:g} Hz the target turns "
             f"{np.rad2deg(np.linalg.norm(np.deg2rad(scn.target.omega0_deg_s))) / scn.run.camera_rate_hz:.2f}° "
@@ -752,7 +754,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              "\n### Table 3 — inertia ratios (EKF and UKF, mean over the inertia window)\n",
              _table3(m, others), "\n", _table_tgt(m), _no_inertia_estimate(m, ev, t_end),
              "\n## Why the numbers differ from the paper\n",
-             _explanations(m, noise, scn, _reframes(run_dir), noise_mode),
+             _explanations(m, noise, scn, _reframes(run_dir), noise_mode, rot_part),
              "\n## Consistency (this run)\n",
              "Time-averaged NEES/NIS over the windows against the 95 % χ² band of the average "
              "of that many independent samples (errors are correlated in time, so a single "

@@ -261,6 +261,7 @@ def test_windows_the_run_does_not_cover_are_said_and_clipped(tmp_path, small):
     # the paper table's rows over the rotation window say which part of it they are of
     assert f"| UKF attitude error max (here 50–{t_end:g} s) [deg] |" in text
     assert f"| EKF rate error max (here 50–{t_end:g} s) [deg/s] |" in text
+    assert f"Here the EKF/UKF max-error ratio (over 50–{t_end:g} s) is " in text
     # Table 3 and the inertia figures' captions say there is no estimate to show
     assert ("No EKF or UKF estimate: the run has no sample in the inertia window "
             f"(200–250 s); it ends at {t_end:g} s.") in text
