@@ -185,7 +185,10 @@ def _acceptance(m: Mapping, t_end: float | None = None) -> str:
     rows = []
     for name, v, lim in checks:
         if v is None and name.startswith("translation converged") and conv_missing:
-            rows.append([name, f"≤ {_fmt(lim)}", _not_converged(t_end), "FAIL"])
+            # a run that ends before the limit cannot fail it by not having converged yet
+            undecided = t_end is not None and t_end < lim
+            rows.append([name, f"≤ {_fmt(lim)}", _not_converged(t_end),
+                         "— (the run ends first)" if undecided else "FAIL"])
             continue
         rows.append([name, f"≤ {_fmt(lim)}", _fmt(v),
                      "—" if v is None else ("pass" if v <= lim else "FAIL")])

@@ -285,6 +285,28 @@ def test_a_window_with_no_sample_has_no_consistency_band(tmp_path, small):
     assert "| KF (ρ, ρ̇, b) | NEES | 9 | — |" not in text
 
 
+@pytest.mark.parametrize("duration_s", [10.0, 60.0])
+def test_a_convergence_the_run_did_not_reach_fails_only_if_the_run_outlasts_the_limit(
+        tmp_path, duration_s):
+    """The translation is not within its limits at the run's end: a 60 s run fails "converged
+    by 20 s"; a 10 s run cannot tell, and says so instead of failing."""
+    from pipeline.io import read_json
+    from pipeline.report import write_report
+    scn = small_scenario().with_overrides(**{
+        "run.duration_s": duration_s, "evaluation.rotation_window_s": [5.0, duration_s],
+        "evaluation.inertia_window_s": [5.0, duration_s]})
+    make_fake_run(tmp_path, scn, simulate_truth(scn))
+    build_report(tmp_path)
+    m = read_json(tmp_path / "metrics.json")
+    assert m["translation"]["converged_s"] is not None       # the fake run converges ...
+    m["translation"]["converged_s"] = None                    # ... this one does not
+    text = write_report(tmp_path, metrics=m).read_text()
+    verdict = "FAIL" if duration_s > 20.0 else "— (the run ends first)"
+    assert (f"| translation converged by 20 s [s] | ≤ 20 | not by {duration_s:g} s | "
+            f"{verdict} |") in text
+    assert f"| translation converged [s] | 20 | not by {duration_s:g} s | — |" in text
+
+
 def test_filters_that_never_started_are_said(tmp_path, small):
     from pipeline.io import read_csv, write_csv
     scn, truth = small
