@@ -307,6 +307,30 @@ def test_a_convergence_the_run_did_not_reach_fails_only_if_the_run_outlasts_the_
     assert f"| translation converged [s] | 20 | not by {duration_s:g} s | — |" in text
 
 
+@pytest.mark.parametrize("rendered_pairs", [0, 3])
+def test_the_timing_of_a_run_on_images_already_on_disk_gives_no_render_times(
+        tmp_path, small, rendered_pairs):
+    """Every image on disk (a resumed run, or `run --images`): no render time, kernel count
+    or per-pair render figure to give, and the report says why; a run that rendered some
+    pairs lists them."""
+    from pipeline.io import read_json
+    from pipeline.report import write_report
+    scn, truth = small
+    _fake_rendered(tmp_path, scn, truth)
+    build_report(tmp_path)
+    m = read_json(tmp_path / "metrics.json")
+    m["timing"] = {"wall_s": 9.0, "render_s": 4.0 * rendered_pairs, "front_end_s": 2.0,
+                   "frames_rendered": rendered_pairs, "first_pair_s": 5.0 if rendered_pairs else None,
+                   "s_per_stereo_pair": 4.0 if rendered_pairs else None,
+                   "jit_misses_after_first_frame": 0}
+    text = write_report(tmp_path, metrics=m).read_text()
+    timing = text.split("## Timing")[1].split("\n## ")[0]
+    assert "| stereo pairs rendered by this run |" in timing and "`front_end_s`" in timing
+    for key in ("render_s", "jit_misses_after_first_frame"):
+        assert (f"`{key}`" in timing) is bool(rendered_pairs), key
+    assert ("No pair was rendered by this run" in timing) is (not rendered_pairs)
+
+
 def test_filters_that_never_started_are_said(tmp_path, small):
     from pipeline.io import read_csv, write_csv
     scn, truth = small
