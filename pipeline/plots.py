@@ -460,6 +460,39 @@ def _nees(path: Path, s: Series) -> Path:
         return _save(fig, path)
 
 
+def _label_offsets(u: np.ndarray, v: np.ndarray, ax, size_pt: float = 7.0
+                   ) -> list[tuple[float, float]]:
+    """Where [points from its point] to put each point's id label so that no two labels
+    overlap: above right of the point, else below right, above left or below left, else
+    as few lines below the first of those as it takes (a label is taken as 3 digits ×
+    ``size_pt`` wide and ``size_pt`` high)."""
+    fig = ax.figure
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    bbox = ax.get_window_extent()
+    pt_u = bbox.width / max(abs(x1 - x0), 1e-9) * 72.0 / fig.dpi     # points per px
+    pt_v = bbox.height / max(abs(y1 - y0), 1e-9) * 72.0 / fig.dpi
+    w, h = 2.5 * size_pt, size_pt
+    tries = [(4.0, 4.0), (4.0, -4.0 - h), (-4.0 - w, 4.0), (-4.0 - w, -4.0 - h)]
+    placed: list[tuple[float, float]] = []   # labels' lower-left corners [points]
+    out = []
+    for x, y in zip(u, v):
+        px, py = x * pt_u, -y * pt_v          # image axes: v grows downwards
+
+        def free(dx: float, dy: float) -> bool:
+            return all(abs(px + dx - qx) >= w or abs(py + dy - qy) >= h for qx, qy in placed)
+
+        off = next((o for o in tries if free(*o)), None)
+        if off is None:
+            dy = tries[1][1]
+            while not free(4.0, dy):
+                dy -= h
+            off = (4.0, dy)
+        placed.append((px + off[0], py + off[1]))
+        out.append(off)
+    return out
+
+
 def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
                       frame: int | None = None) -> Path | None:
     """Detections over one left image with the labelled corners (○); None without images.
@@ -508,14 +541,14 @@ def detections_figure(run: RunData, path: Path, assoc: dict | None = None,
                    label="body-fixed, not a labelled corner")
         ax.scatter(u[~true_row], v[~true_row], marker="x", s=50, c="red", lw=0.8,
                    label="false match")
-        for x, y, i in zip(u, v, ids):
-            ax.annotate(str(int(i)), (x, y), xytext=(4, 4), textcoords="offset points",
-                        color="yellow", fontsize=6)
         H, W = img.shape[:2]
         if len(u):                     # the detections with a margin, inside the image
             pad = 0.1 * max(H, W)
             ax.set_xlim(max(u.min() - pad, -0.5), min(u.max() + pad, W - 0.5))
             ax.set_ylim(min(v.max() + pad, H - 0.5), max(v.min() - pad, -0.5))
+        for x, y, i, off in zip(u, v, ids, _label_offsets(u, v, ax)):
+            ax.annotate(str(int(i)), (x, y), xytext=off, textcoords="offset points",
+                        color="yellow", fontsize=6)
         ax.set_xlabel("u [px]")
         ax.set_ylabel("v [px]")
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, frameon=False)

@@ -251,3 +251,23 @@ def test_consistency_figure_reads_plainly_and_marks_its_window(tmp_path, monkeyp
             in row[0].get_title(loc="left")
     for ax in axes[2]:                                     # the UKF never reached its window
         assert "no steps in its evaluation window" in ax.get_title(loc="left")
+
+
+def test_id_labels_of_detections_close_together_do_not_overlap():
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.set_xlim(0, 2048)
+    ax.set_ylim(2048, 0)
+    u = np.array([100.0, 101.0, 102.0, 100.0, 103.0, 1500.0])
+    v = np.array([100.0, 100.5, 99.0, 101.0, 100.0, 900.0])
+    offs = plots._label_offsets(u, v, ax, size_pt=7.0)
+    bbox = ax.get_window_extent()
+    pt_u, pt_v = (bbox.width / 2048 * 72.0 / fig.dpi, bbox.height / 2048 * 72.0 / fig.dpi)
+    plt.close(fig)
+    assert offs[0] == (4.0, 4.0) and offs[-1] == (4.0, 4.0)   # alone: above right
+    boxes = [(x * pt_u + dx, -y * pt_v + dy) for (x, y), (dx, dy) in zip(zip(u, v), offs)]
+    for i in range(len(boxes)):
+        for j in range(i):
+            (ax_, ay), (bx, by) = boxes[i], boxes[j]
+            assert abs(ax_ - bx) >= 2.5 * 7.0 - 1e-9 or abs(ay - by) >= 7.0 - 1e-9, (i, j)
+    assert len(set(offs[:5])) == 5                # five labels at one spot, five places
