@@ -163,9 +163,7 @@ class Window:
         "whole run (no data in the 50–300 s window)"."""
         a, b = self.nominal
         if self.span is None:
-            if np.isinf(b):
-                return f"whole run (no data from {a:g} s on)"
-            return f"whole run (no data in the {a:g}–{b:g} s {name})"
+            return f"whole run ({self.empty_label(name)})"
         s0, s1 = self.span
         text = f"{name} {a:g}–{(s1 if np.isinf(b) else b):g} s"
         if self.cut:
@@ -269,9 +267,11 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                     if len(t) > 1:
                         ax.set_xlim(t[0], t[-1])
                     ax.set_yticks([])
-                    ax.text(0.5, 0.5, f"no sample in the window\n(the run ends at {t[-1]:g} s)"
-                            if len(t) else "no sample", transform=ax.transAxes,
-                            ha="center", va="center", color="0.4")
+                    text = "fewer than two samples in the window"
+                    if len(t) and t[-1] < win.nominal[0]:
+                        text += f"\n(the run ends at {t[-1]:g} s)"
+                    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center",
+                            va="center", color="0.4")
                     continue
                 for k, (label, err, sig, color) in enumerate(curves):
                     ax.plot(t, err[:, i], color=color, label=f"{label} error")
@@ -464,8 +464,10 @@ def _label_offsets(u: np.ndarray, v: np.ndarray, ax, size_pt: float = 7.0
                    ) -> list[tuple[float, float]]:
     """Where [points from its point] to put each point's id label so that no two labels
     overlap: above right of the point, else below right, above left or below left, else
-    as few lines below the first of those as it takes (a label is taken as 3 digits ×
-    ``size_pt`` wide and ``size_pt`` high)."""
+    as few lines below the first of those as it takes (a label is taken as 2.5 ×
+    ``size_pt`` wide — 4 digits of 6 pt text — and ``size_pt`` high).  The axes' limits
+    must be set: an image's equal aspect is applied here before the scale is taken."""
+    ax.apply_aspect()
     fig = ax.figure
     x0, x1 = ax.get_xlim()
     y0, y1 = ax.get_ylim()

@@ -163,8 +163,7 @@ def _acceptance(m: Mapping, t_end: float | None = None) -> str:
     def over(path):                      # the window the figure is of, as the run covers it
         w = _get(m, path)
         return "(no sample in its window)" if w is None else f"over {w[0]:g}–{w[1]:g} s"
-    checks = [("translation converged by 20 s [s]", _get(m, "translation.converged_s"), 20.0),
-              (f"mass-centre error per axis, max {over('translation.window_s')} [mm]",
+    checks = [(f"mass-centre error per axis, max {over('translation.window_s')} [mm]",
                worst("translation.com_err_mm"), 10.0)]
     for f in FILTERS:
         win = over(f"rotation.{f}.window_s")
@@ -181,24 +180,64 @@ def _acceptance(m: Mapping, t_end: float | None = None) -> str:
                    ("false-match rate [-]", _get(m, "front_end.false_match_rate"), 0.01),
                    ("longest gap with < 3 features [frames]",
                     _get(m, "front_end.longest_gap_fewer_than_3_frames"), 2)]
-    conv_missing = _get(m, "translation") is not None and _get(m, "translation.converged_s") is None
-    rows = []
+    rows = [_convergence_row(m, t_end)]
     for name, v, lim in checks:
-        if v is None and name.startswith("translation converged") and conv_missing:
-            # a run that ends before the limit cannot fail it by not having converged yet
-            undecided = t_end is not None and t_end < lim
-            rows.append([name, f"≤ {_fmt(lim)}", _not_converged(t_end),
-                         "— (the run ends first)" if undecided else "FAIL"])
-            continue
         rows.append([name, f"≤ {_fmt(lim)}", _fmt(v),
                      "—" if v is None else ("pass" if v <= lim else "FAIL")])
     return _table(["requirement", "limit",
                    "this run", "result"], rows)
 
 
+CONVERGED_BY_S = 20.0                    # the paper's "< 20 s" (section 6), the acceptance limit
+PAPER_ROTATION_WINDOW_S = (50.0, 300.0)  # the window of the paper's attitude maxima (section 6)
+
+
+def _convergence_row(m: Mapping, t_end: float | None) -> list[str]:
+    """The acceptance row of the translation's convergence (``converged_s``: the time after
+    which the errors stay within their limits to the run's end).  A run that ends before
+    the limit can tell neither way for sure: not converged yet is no failure, and within the
+    limits to its end is a pass only that far."""
+    lim = CONVERGED_BY_S
+    name = f"translation converged by {lim:g} s [s]"
+    v = _get(m, "translation.converged_s")
+    short = t_end is not None and t_end < lim
+    if _not_converged_yet(m):
+        return [name, f"≤ {lim:g}", _not_converged(t_end),
+                "— (the run ends first)" if short else "FAIL"]
+    verdict = "—" if v is None else ("FAIL" if v > lim else
+                                     f"pass (held to {t_end:g} s only)" if short else "pass")
+    return [name, f"≤ {lim:g}", _fmt(v), verdict]
+
+
+def _not_converged_yet(m: Mapping) -> bool:
+    """The run has translation figures but its errors are not within the limits at its end."""
+    return _get(m, "translation") is not None and _get(m, "translation.converged_s") is None
+
+
 def _not_converged(t_end: float | None) -> str:
     """The convergence cell of a run whose errors are not within the limits at its end."""
     return "never" if t_end is None else f"not by {t_end:g} s"
+
+
+def _run_end(m: Mapping) -> float | None:
+    """A run's last sample [s] as its metrics give it (the translation window's end)."""
+    w = _get(m, "translation.window_s")
+    return None if not w else float(w[1])
+
+
+def _rotation_note(m: Mapping) -> str:
+    """" (this run over 50–56 s)" where the run's rotation window (as it covers it) is not
+    the paper's 50–300 s, " (this run: no sample in its window)" where it has none."""
+    w = _get(m, "rotation.ukf.window_s")
+    if w is None:
+        return " (this run: no sample in its window)" if _get(m, "rotation") else ""
+    if tuple(w) == PAPER_ROTATION_WINDOW_S:
+        return ""
+    return f" (this run over {w[0]:g}–{w[1]:g} s)"
+
+
+def _has_inertia_estimate(m: Mapping) -> bool:
+    return any(_get(m, f"rotation.{f}.inertia_ratios_body") for f in FILTERS)
 
 
 def _ratio(ours, paper) -> str:
@@ -209,13 +248,12 @@ def _ratio(ours, paper) -> str:
         return "—"
 
 
-def _paper_table(m: Mapping, others: Mapping[str, Mapping], rot_part: str = "",
-                 t_end: float | None = None) -> str:
+def _paper_table(m: Mapping, others: Mapping[str, Mapping], t_end: float | None = None) -> str:
     """Every figure the paper reports, ours beside it (and other runs').
 
-    rot_part: " (here 50–56 s)" where this run covers only part of the rotation window
-    (:func:`_covered`), added to the names of the rows over it; t_end [s]: the run's last
-    sample, for a convergence that did not come by then."""
+    The rows over the rotation window name this run's part of it where that is not the
+    paper's (:func:`_rotation_note`); t_end [s]: the run's last sample, for a convergence
+    that did not come by then."""
     rows = []
     spec = [
         ("TRIAD σ [deg]", "attitude_determination.triad.std_deg"),
@@ -236,14 +274,19 @@ def _paper_table(m: Mapping, others: Mapping[str, Mapping], rot_part: str = "",
         ("UKF rate error max [deg/s]", "rotation.ukf.omega_err_max_deg_s"),
         ("EKF rate error max [deg/s]", "rotation.ekf.omega_err_max_deg_s"),
     ]
-    conv_missing = _get(m, "translation") is not None and _get(m, "translation.converged_s") is None
+    rot_note = _rotation_note(m)
+
+    def cell(mm: Mapping, path: str, end: float | None) -> str:
+        if path == "translation.converged_s" and _not_converged_yet(mm):
+            return _not_converged(end)
+        return _fmt(_get(mm, path))
+
     for name, path in spec:
         ours = _get(m, path)
         if path.startswith("rotation."):
-            name = name.replace(" [", rot_part.replace(" in it)", " in its window)") + " [")
-        row = [name, _fmt(_get(PAPER, path)),
-               (_not_converged(t_end) if "converged" in path and conv_missing else _fmt(ours))]
-        row += [_fmt(_get(o, path)) for o in others.values()]
+            name = name.replace(" [", rot_note + " [")
+        row = [name, _fmt(_get(PAPER, path)), cell(m, path, t_end)]
+        row += [cell(o, path, _run_end(o)) for o in others.values()]
         row.append(_ratio(ours, _get(PAPER, path)) if "converged" not in path else "—")
         rows.append(row)
     header = ["quantity (x / y / z)", "paper", f"this run ({m.get('mode', '?')})"]
@@ -302,10 +345,9 @@ def _nees_table(m: Mapping, n_frames: dict[str, int]) -> str:
 
 
 def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None = None,
-                  noise_mode: str = "paper", rot_part: str = "") -> str:
+                  noise_mode: str = "paper") -> str:
     """The paper-versus-us paragraphs; ``reframes`` feature_map.json's (the chained frames
-    TRIAD moved to), ``noise_mode`` the back end's measurement-noise mode, ``rot_part``
-    " (here 50–56 s)" where the run covers only part of the rotation window."""
+    TRIAD moved to), ``noise_mode`` the back end's measurement-noise mode."""
     lines = []
     tri = _get(m, "attitude_determination.triad.std_deg")
     que = _get(m, "attitude_determination.quest.std_deg")
@@ -403,8 +445,9 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
         r = np.asarray(e) / np.asarray(u)
         lines.append(
             f"- **EKF vs UKF.** The paper finds the UKF 4-5× better in attitude "
-            f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°, over 50–300 s). Here the EKF/UKF "
-            f"max-error ratio{rot_part.replace(' (here ', ' (over ')} is "
+            f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°, over "
+            f"{PAPER_ROTATION_WINDOW_S[0]:g}–{PAPER_ROTATION_WINDOW_S[1]:g} s). Here the EKF/UKF "
+            f"max-error ratio{_rotation_note(m).replace(' (this run over ', ' (over ')} is "
             f"{_fmt(r, 2)}. Both filters share one model, one multiplicative error state and "
             f"the same noise; at {scn.run.camera_rate_hz:g} Hz the target turns "
             f"{np.rad2deg(np.linalg.norm(np.deg2rad(scn.target.omega0_deg_s))) / scn.run.camera_rate_hz:.2f}° "
@@ -413,7 +456,7 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
             f"than the UKF. A large gap like the paper's more plausibly comes from how that EKF "
             f"was discretised (Φ = I + A T, eq. 38) or tuned than from the filter type; we did "
             f"not weaken either filter to reproduce it.")
-    if any(_get(m, f"rotation.{f}.inertia_ratios_body") for f in FILTERS):
+    if _has_inertia_estimate(m):
         lines.append(
             "- **Table 3.** The filters estimate the ratios in Σf,0 axes (the only axes they "
             "can know); the evaluator rotates the window mean back into body axes with the "
@@ -686,13 +729,18 @@ RENDER_ONLY_TIMING = ("render_s", "first_pair_s", "s_per_stereo_pair",
 
 
 def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
-    """The line under Table 3 where no filter has an inertia estimate over its window."""
-    if any(_get(m, f"rotation.{f}.inertia_ratios_body") for f in FILTERS):
+    """The line under Table 3 where no filter has an inertia estimate over its window: the
+    run has no sample in it, or the filters did not run through it (never started, stopped,
+    or no truth frame to compare in)."""
+    if _has_inertia_estimate(m):
         return ""
     a, b = ev.inertia_window_s
-    return ("\nNo EKF or UKF estimate: the run has no sample in the inertia window "
-            f"({a:g}–{b:g} s)" + ("" if t_end is None else f"; it ends at {t_end:g} s")
-            + ".\n")
+    if _get(m, "rotation.ukf.inertia_window_s") is None:
+        return ("\nNo EKF or UKF estimate: the run has no sample in the inertia window "
+                f"({a:g}–{b:g} s)" + ("" if t_end is None else f"; it ends at {t_end:g} s")
+                + ".\n")
+    return (f"\nNo EKF or UKF estimate over the inertia window ({a:g}–{b:g} s): the filters "
+            "did not run through it (see the top of the report and the warnings).\n")
 
 
 def _covered(m: Mapping, path: str, window, t: np.ndarray) -> str:
@@ -725,7 +773,6 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     fin_t = est_t[np.isfinite(est_t)]
     t_end = float(fin_t[-1]) if len(fin_t) else None
     ev = scn.evaluation
-    rot_part = _covered(m, "rotation.ukf.window_s", ev.rotation_window_s, est_t)
     n_frames = {"kf": int(window_mask(ev.convergence_s, np.inf, est_t).sum()),
                 "rot": int(window_mask(*ev.rotation_window_s, est_t).sum())}
     method, noise_mode = attitude_and_noise(scn, m.get("mode", "synthetic"))
@@ -738,7 +785,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              f"{_covered(m, 'translation.window_s', (ev.convergence_s, np.inf), est_t)}, "
              f"rotation "
              f"{ev.rotation_window_s[0]:g}–{ev.rotation_window_s[1]:g} s"
-             f"{rot_part}, inertia "
+             f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, est_t)}, inertia "
              f"{ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s"
              f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, est_t)}. "
              f"Paper: Yu et al. 2014, section 6.\n",
@@ -749,7 +796,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              "Maxima are of |error| per axis over the window; σ are sample standard "
              "deviations about the mean error (given below them) over all frames with a "
              "measurement.\n",
-             _paper_table(m, others, rot_part, t_end), _others_differ(compare_to, scn),
+             _paper_table(m, others, t_end), _others_differ(compare_to, scn),
              "\n### Acceptance\n",
              "The project's limits for the paper's scenario (the rendered mode's on "
              "full-resolution images over the whole 300 s); each figure is over the window "
@@ -757,7 +804,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              "\n### Table 3 — inertia ratios (EKF and UKF, mean over the inertia window)\n",
              _table3(m, others), "\n", _table_tgt(m), _no_inertia_estimate(m, ev, t_end),
              "\n## Why the numbers differ from the paper\n",
-             _explanations(m, noise, scn, _reframes(run_dir), noise_mode, rot_part),
+             _explanations(m, noise, scn, _reframes(run_dir), noise_mode),
              "\n## Consistency (this run)\n",
              "Time-averaged NEES/NIS over the windows against the 95 % χ² band of the average "
              "of that many independent samples (errors are correlated in time, so a single "

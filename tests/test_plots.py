@@ -75,7 +75,10 @@ def test_windows_are_clipped_to_the_run(tmp_path, figures, duration_s):
         assert ("no data" in title) is (not has_data), (name, title)
         if not has_data and name in plots.FIGURES[2:4] + plots.FIGURES[5:7]:
             # the left column is the whole run's error: the empty window is not drawn again
-            assert not right.get_lines() and "no sample in the window" in _texts(right)[0]
+            said = _texts(right)[0]
+            assert not right.get_lines() and said.startswith("fewer than two samples in the")
+            start = 20.0 if name in plots.FIGURES[2:4] else 50.0
+            assert ("the run ends at" in said) is (t_end < start), said
         elif not has_data:                        # beside the estimate: the whole run's error
             assert right.get_lines(), name
         if has_data and name not in plots.FIGURES[2:4]:
@@ -253,21 +256,25 @@ def test_consistency_figure_reads_plainly_and_marks_its_window(tmp_path, monkeyp
         assert "no steps in its evaluation window" in ax.get_title(loc="left")
 
 
-def test_id_labels_of_detections_close_together_do_not_overlap():
+@pytest.mark.parametrize("crop", [(0, 2048, 0, 2048), (100, 1900, 800, 1100)])
+def test_id_labels_of_detections_close_together_do_not_overlap(crop):
+    """Labels as detections_figure draws them, over an image whose crop is square or wide
+    (equal aspect: the axes shrink to it when drawn): none overlaps another."""
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 7))
-    ax.set_xlim(0, 2048)
-    ax.set_ylim(2048, 0)
-    u = np.array([100.0, 101.0, 102.0, 100.0, 103.0, 1500.0])
-    v = np.array([100.0, 100.5, 99.0, 101.0, 100.0, 900.0])
+    ax.imshow(np.zeros((2048, 2048)), cmap="gray")
+    x0, x1, y0, y1 = crop
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y1, y0)
+    u = np.array([500.0, 501.0, 502.0, 500.0, 503.0, 500.0, 1500.0])
+    v = np.array([950.0, 950.5, 949.0, 951.0, 950.0, 955.0, 1000.0])
     offs = plots._label_offsets(u, v, ax, size_pt=7.0)
-    bbox = ax.get_window_extent()
-    pt_u, pt_v = (bbox.width / 2048 * 72.0 / fig.dpi, bbox.height / 2048 * 72.0 / fig.dpi)
+    texts = [ax.annotate(str(1000 + k), (x, y), xytext=o, textcoords="offset points",
+                         fontsize=6) for k, (x, y, o) in enumerate(zip(u, v, offs))]
+    fig.canvas.draw()
+    boxes = [t.get_window_extent() for t in texts]
     plt.close(fig)
-    assert offs[0] == (4.0, 4.0) and offs[-1] == (4.0, 4.0)   # alone: above right
-    boxes = [(x * pt_u + dx, -y * pt_v + dy) for (x, y), (dx, dy) in zip(zip(u, v), offs)]
+    assert offs[-1] == (4.0, 4.0)                 # a label alone: above right of its point
     for i in range(len(boxes)):
         for j in range(i):
-            (ax_, ay), (bx, by) = boxes[i], boxes[j]
-            assert abs(ax_ - bx) >= 2.5 * 7.0 - 1e-9 or abs(ay - by) >= 7.0 - 1e-9, (i, j)
-    assert len(set(offs[:5])) == 5                # five labels at one spot, five places
+            assert not boxes[i].overlaps(boxes[j]), (i, j, offs[i], offs[j])

@@ -259,8 +259,8 @@ def test_windows_the_run_does_not_cover_are_said_and_clipped(tmp_path, small):
     assert "| UKF inertia ratios vs truth, max (no sample in its window) [-] | ≤ 0.02 | — |" in text
     assert "## Warnings" in text
     # the paper table's rows over the rotation window say which part of it they are of
-    assert f"| UKF attitude error max (here 50–{t_end:g} s) [deg] |" in text
-    assert f"| EKF rate error max (here 50–{t_end:g} s) [deg/s] |" in text
+    assert f"| UKF attitude error max (this run over 50–{t_end:g} s) [deg] |" in text
+    assert f"| EKF rate error max (this run over 50–{t_end:g} s) [deg/s] |" in text
     assert f"Here the EKF/UKF max-error ratio (over 50–{t_end:g} s) is " in text
     # Table 3 and the inertia figures' captions say there is no estimate to show
     assert ("No EKF or UKF estimate: the run has no sample in the inertia window "
@@ -285,11 +285,12 @@ def test_a_window_with_no_sample_has_no_consistency_band(tmp_path, small):
     assert "| KF (ρ, ρ̇, b) | NEES | 9 | — |" not in text
 
 
-@pytest.mark.parametrize("duration_s", [10.0, 60.0])
-def test_a_convergence_the_run_did_not_reach_fails_only_if_the_run_outlasts_the_limit(
-        tmp_path, duration_s):
-    """The translation is not within its limits at the run's end: a 60 s run fails "converged
-    by 20 s"; a 10 s run cannot tell, and says so instead of failing."""
+@pytest.mark.parametrize("duration_s", [10.0, 20.0, 60.0])
+def test_a_convergence_is_judged_only_as_far_as_the_run_goes(tmp_path, duration_s):
+    """"converged by 20 s": a run at least that long that is not within its limits at its
+    end fails; a shorter one cannot tell, and says so.  One that is within them to its end
+    passes, a shorter one only as far as it goes.  A 10 s run whose rotation window is the
+    whole run names that window in the paper table's rotation rows."""
     from pipeline.io import read_json
     from pipeline.report import write_report
     scn = small_scenario().with_overrides(**{
@@ -298,10 +299,15 @@ def test_a_convergence_the_run_did_not_reach_fails_only_if_the_run_outlasts_the_
     make_fake_run(tmp_path, scn, simulate_truth(scn))
     build_report(tmp_path)
     m = read_json(tmp_path / "metrics.json")
-    assert m["translation"]["converged_s"] is not None       # the fake run converges ...
+    conv = m["translation"]["converged_s"]
+    assert conv is not None and conv <= 20.0                  # the fake run converges ...
+    text = (tmp_path / "report.md").read_text()
+    verdict = "pass" if duration_s >= 20.0 else f"pass (held to {duration_s:g} s only)"
+    assert f"| translation converged by 20 s [s] | ≤ 20 | {conv:g} | {verdict} |" in text
+    assert f"| UKF attitude error max (this run over 5–{duration_s:g} s) [deg] |" in text
     m["translation"]["converged_s"] = None                    # ... this one does not
     text = write_report(tmp_path, metrics=m).read_text()
-    verdict = "FAIL" if duration_s > 20.0 else "— (the run ends first)"
+    verdict = "FAIL" if duration_s >= 20.0 else "— (the run ends first)"
     assert (f"| translation converged by 20 s [s] | ≤ 20 | not by {duration_s:g} s | "
             f"{verdict} |") in text
     assert f"| translation converged [s] | 20 | not by {duration_s:g} s | — |" in text
@@ -320,13 +326,13 @@ def test_the_timing_of_a_run_on_images_already_on_disk_gives_no_render_times(
     build_report(tmp_path)
     m = read_json(tmp_path / "metrics.json")
     m["timing"] = {"wall_s": 9.0, "render_s": 4.0 * rendered_pairs, "front_end_s": 2.0,
-                   "frames_rendered": rendered_pairs, "first_pair_s": 5.0 if rendered_pairs else None,
-                   "s_per_stereo_pair": 4.0 if rendered_pairs else None,
-                   "jit_misses_after_first_frame": 0}
+                   "frames_rendered": rendered_pairs, "first_pair_s": 5.0,
+                   "s_per_stereo_pair": 4.0, "jit_misses_after_first_frame": 0}
     text = write_report(tmp_path, metrics=m).read_text()
     timing = text.split("## Timing")[1].split("\n## ")[0]
     assert "| stereo pairs rendered by this run |" in timing and "`front_end_s`" in timing
-    for key in ("render_s", "jit_misses_after_first_frame"):
+    for key in ("render_s", "first_pair_s", "s_per_stereo_pair",
+                "jit_misses_after_first_frame"):
         assert (f"`{key}`" in timing) is bool(rendered_pairs), key
     assert ("No pair was rendered by this run" in timing) is (not rendered_pairs)
 
@@ -349,6 +355,10 @@ def test_filters_that_never_started_are_said(tmp_path, small):
     assert len(said) == 1 and f"no attitude estimate in {len(truth)} frames" in said[0]
     assert said[0] in text
     assert "a longer run" in said[0] and "is the target in the images" not in said[0]
+    # the window has samples, the filters none: Table 3 says so, not that the run is short
+    assert ("No EKF or UKF estimate over the inertia window (30–50 s): the filters did not "
+            "run through it") in text
+    assert "no sample in the inertia window" not in text
     est["n_features"] = np.zeros_like(est["n_features"])      # the cameras saw nothing
     write_csv(tmp_path / "estimates.csv", list(est), np.column_stack(list(est.values())))
     build_report(tmp_path)
