@@ -225,15 +225,18 @@ def _run_end(m: Mapping) -> float | None:
     return None if not w else float(w[1])
 
 
-def _rotation_note(m: Mapping) -> str:
+def _rotation_note(m: Mapping, who: str = "this run ") -> str:
     """" (this run over 50–56 s)" where the run's rotation window (as it covers it) is not
-    the paper's 50–300 s, " (this run: no sample in its window)" where it has none."""
+    the paper's 50–300 s, " (this run: no sample in its window)" where it has none; ``who``
+    starts the note ("" for " (over 50–56 s)")."""
     w = _get(m, "rotation.ukf.window_s")
     if w is None:
-        return " (this run: no sample in its window)" if _get(m, "rotation") else ""
+        if not _get(m, "rotation"):
+            return ""
+        return f" ({who.strip()}: no sample in its window)" if who else " (no sample in its window)"
     if tuple(w) == PAPER_ROTATION_WINDOW_S:
         return ""
-    return f" (this run over {w[0]:g}–{w[1]:g} s)"
+    return f" ({who}over {w[0]:g}–{w[1]:g} s)"
 
 
 def _has_inertia_estimate(m: Mapping) -> bool:
@@ -433,7 +436,7 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
         if al is not None and ac is not None:
             text += (f" At the end of the run the mass-centre error is {al:.1f} mm along the "
                      f"mean spin axis and {ac:.1f} mm across it")
-            if al > 3.0 * ac and al > 1.0:
+            if al > 3.0 * ac and al > 1.0:          # the part along the spin axis dominates
                 text += (f": eq. (17) sees C_t^o b, and the component along the spin axis "
                          f"rotates only with the nutation and the orbital rate, so within "
                          f"{scn.run.duration_s:g} s it is hard to tell from ρ.")
@@ -447,7 +450,7 @@ def _explanations(m: Mapping, noise: dict, scn: Scenario, reframes: list | None 
             f"- **EKF vs UKF.** The paper finds the UKF 4-5× better in attitude "
             f"(0.38/0.52/0.34° vs 0.08/0.12/0.08°, over "
             f"{PAPER_ROTATION_WINDOW_S[0]:g}–{PAPER_ROTATION_WINDOW_S[1]:g} s). Here the EKF/UKF "
-            f"max-error ratio{_rotation_note(m).replace(' (this run over ', ' (over ')} is "
+            f"max-error ratio{_rotation_note(m, who='')} is "
             f"{_fmt(r, 2)}. Both filters share one model, one multiplicative error state and "
             f"the same noise; at {scn.run.camera_rate_hz:g} Hz the target turns "
             f"{np.rad2deg(np.linalg.norm(np.deg2rad(scn.target.omega0_deg_s))) / scn.run.camera_rate_hz:.2f}° "
