@@ -33,9 +33,9 @@ CAPTIONS = {
     FIGURES[5]: "Fig. 8 — EKF vs UKF attitude error with ±3σ",
     FIGURES[6]: "Fig. 9 — EKF vs UKF angular-velocity error with ±3σ",
     FIGURES[7]: "Fig. 10 — EKF inertia-ratio estimates (Σf,0 axes) with ±3σ and truth; "
-                "their error over the Table 3 window",
+                "their error over {inertia_panel}",
     FIGURES[8]: "Fig. 11 — UKF inertia-ratio estimates (Σf,0 axes) with ±3σ and truth; "
-                "their error over the Table 3 window",
+                "their error over {inertia_panel}",
     FIGURES[9]: "NEES of KF, EKF and UKF against the single-run 95 % χ² band",
     "detections.png": "Detections and labelled corners over one left image",
 }
@@ -731,6 +731,11 @@ RENDER_ONLY_TIMING = ("render_s", "first_pair_s", "s_per_stereo_pair",
                       "jit_misses_after_first_frame")   # meaningless where nothing rendered
 
 
+def _inertia_window_empty(m: Mapping) -> bool:
+    """The run has no sample in the inertia (Table 3) window."""
+    return _get(m, "rotation.ukf.inertia_window_s") is None
+
+
 def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
     """The line under Table 3 where no filter has an inertia estimate over its window: the
     run has no sample in it, or the filters did not run through it (never started, stopped,
@@ -738,7 +743,7 @@ def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
     if _has_inertia_estimate(m):
         return ""
     a, b = ev.inertia_window_s
-    if _get(m, "rotation.ukf.inertia_window_s") is None:
+    if _inertia_window_empty(m):
         return ("\nNo EKF or UKF estimate: the run has no sample in the inertia window "
                 f"({a:g}–{b:g} s)" + ("" if t_end is None else f"; it ends at {t_end:g} s")
                 + ".\n")
@@ -843,11 +848,11 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
     if m.get("warnings"):
         parts.append("## Warnings\n\n" + "\n".join(f"- {w}" for w in m["warnings"]) + "\n\n")
     parts.append("## Figures\n\n")
+    a, b = ev.inertia_window_s
+    inertia_panel = (f"the whole run (no sample in the {a:g}–{b:g} s Table 3 window)"
+                     if _inertia_window_empty(m) else "the Table 3 window")
     for name, cap in CAPTIONS.items():
-        if name in FIGURES[7:9] and _get(m, "rotation.ukf.inertia_window_s") is None:
-            cap = cap.replace("over the Table 3 window", "over the whole run (no sample in "
-                              f"the {ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s "
-                              "Table 3 window)")
+        cap = cap.format(inertia_panel=inertia_panel)
         if (run_dir / "figures" / name).exists():
             parts.append(f"![{cap}](figures/{name})\n\n*{cap}*\n\n")
     path = run_dir / "report.md"
