@@ -116,6 +116,7 @@ def _err(path: Path, where: str, msg: str) -> ScenarioError:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file and every case's scenario (ScenarioError names the
     file, the case and the key)."""
+    from pipeline.frontend.config import front_end_config   # (cv2: not for --help)
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -192,6 +193,7 @@ def load_sweep(path: str | Path) -> Sweep:
         overrides = {**flatten_overrides(common), **flatten_overrides(over)}
         try:
             scn = base.with_overrides("the case's keys", **overrides) if overrides else base
+            front_end_config(scn.frontend)    # the [frontend] names: the front end's
         except ScenarioError as exc:
             raise _err(path, where, str(exc)) from None
         cases.append(Case(name, overrides, scn))
@@ -213,7 +215,7 @@ def load_sweep(path: str | Path) -> Sweep:
 def _scenario_value(scn: Scenario, key: str):
     node = scn
     for part in key.split("."):
-        node = getattr(node, part)
+        node = node[part] if isinstance(node, dict) else getattr(node, part)   # [frontend]
     return node
 
 

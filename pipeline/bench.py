@@ -46,6 +46,7 @@ def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3,
     that ``render.sampler`` instead of the scenario's)."""
     from pipeline import sensor as snr
     from pipeline.frontend import FrontEnd
+    from pipeline.frontend.config import front_end_config
     from pipeline.render import TargetRenderer, jit_misses
     from pipeline.render_run import camera_json
     from pipeline.truth import simulate_truth
@@ -62,7 +63,8 @@ def bench_render(scn: Scenario, resolution: int, spp: int, pairs: int = 3,
     dr = renderer.dr
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     jit_misses(dr)
-    front = FrontEnd(camera_json(renderer, scn), rng=np.random.default_rng(0))
+    front = FrontEnd(camera_json(renderer, scn), front_end_config(scn.frontend),
+                     rng=np.random.default_rng(0))
     s_cfg, c_cfg = scn.render.sensor, scn.camera
     rng = np.random.default_rng(0)
     render_s, front_s, misses = [], [], []

@@ -132,7 +132,14 @@ def _load(config: Path, duration: float | None, seed: int | None,
         over[key] = value
     given = [o for o, v in (("--duration", duration), ("--seed", seed)) if v is not None]
     given += ["--set"] if sets else []
-    return scn.with_overrides(f"{config} with {' / '.join(given)}", **over) if over else scn
+    source = f"{config} with {' / '.join(given)}" if given else str(config)
+    scn = scn.with_overrides(source, **over) if over else scn
+    from pipeline.frontend.config import front_end_config   # (cv2: not for --help)
+    try:
+        front_end_config(scn.frontend)        # its names are the front end's: checked here
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    return scn
 
 
 def _log(msg: str) -> None:

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from pipeline import sensor as snr
 from pipeline.io import atomic_path, read_json, write_json
 from pipeline.frontend import FrontEnd
+from pipeline.frontend.config import front_end_config
 from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
 from pipeline.render_run import iter_render
 from pipeline.synthetic import FrameRecord
@@ -52,7 +53,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
                 rendered.append(f)
             if front_end is None:       # camera.json exists once the first frame is written
                 camera = read_json(run_dir / "camera.json")
-                front_end = FrontEnd(camera, rng=rng)
+                front_end = FrontEnd(camera, front_end_config(scn.frontend), rng=rng)
             left = snr.read_png(f.png["left"], bit_depth)
             right = snr.read_png(f.png["right"], bit_depth)
             t0 = time.perf_counter()

@@ -751,6 +751,15 @@ def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
             "did not run through it (see the top of the report and the warnings).\n")
 
 
+def _front_end_settings(scn, mode: str | None) -> str:
+    """The rendered run's front-end settings that are not the defaults (the scenario's
+    [frontend] table), for the report's first lines; "" when there are none."""
+    if mode != "rendered" or not scn.frontend:
+        return ""
+    given = ", ".join(f"{k} = {v!r}" for k, v in sorted(scn.frontend.items()))
+    return f"Front end: {given} (the rest its defaults). "
+
+
 def _covered(m: Mapping, path: str, window, t: np.ndarray) -> str:
     """" (no sample in it)" / " (here 50–60 s)" when the run (its samples ``t``) covers an
     evaluation window (metrics ``window_s``) not at all or only in part
@@ -796,6 +805,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
              f"{_covered(m, 'rotation.ukf.window_s', ev.rotation_window_s, est_t)}, inertia "
              f"{ev.inertia_window_s[0]:g}–{ev.inertia_window_s[1]:g} s"
              f"{_covered(m, 'rotation.ukf.inertia_window_s', ev.inertia_window_s, est_t)}. "
+             f"{_front_end_settings(scn, m.get('mode'))}"
              f"Paper: Yu et al. 2014, section 6.\n",
              *[f"**The {name.upper()} stopped at t = {f['t']:g} s** ({f['error']}); its "
                f"rows after that are empty and its figures cover the time before.\n"

@@ -39,7 +39,7 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
 # end time (only the last steps differ: 150 s against 300 s, ≤ 1.1e-11 m in the relative
 # position, 2e-13 in the attitude quaternion), so a longer run renders only the frames
 # past the old end and a shorter one reads the first frames
-NOT_IN_IMAGES = ("meta", "synthetic", "estimation", "evaluation", "montecarlo",
+NOT_IN_IMAGES = ("meta", "synthetic", "frontend", "estimation", "evaluation", "montecarlo",
                  "run.duration_s")
 
 
@@ -401,7 +401,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
         raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     scn = resolve(scn, mode, source)
     from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
+    from pipeline.frontend.config import front_end_config
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
+    front_end_config(scn.frontend)                 # a bad [frontend] key: the same
     src = check_run_out(scn, mode, run_dir,        # a foreign --out: refused before the work
                         Path(images_from) if images_from is not None else None)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()

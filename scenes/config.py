@@ -12,7 +12,7 @@ import json
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator,
@@ -425,6 +425,9 @@ class MetaConfig(_Model):
     source: str = ""
 
 
+FREE_TABLE = "frontend"   # the one table whose keys are not fixed here: any key may be set
+
+
 class Scenario(_Model):
     meta: MetaConfig = MetaConfig()
     run: RunConfig
@@ -438,6 +441,11 @@ class Scenario(_Model):
     render: RenderConfig = RenderConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
     montecarlo: MonteCarloConfig = MonteCarloConfig()
+    # rendered mode's front-end settings: FrontEndConfig field -> value (the pipeline's
+    # front end checks the names and values, pipeline.frontend.config.front_end_config,
+    # wherever a scenario is loaded to run; scenes does not import pipeline).  Empty: the
+    # front end's own defaults.
+    frontend: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _cross(self):
@@ -479,6 +487,9 @@ class Scenario(_Model):
         for key, value in flatten_overrides(dotted).items():
             node = data
             *head, last = key.split(".")
+            if head == [FREE_TABLE]:            # its names are checked by the front end
+                data[FREE_TABLE][last] = value
+                continue
             for part in head:
                 if not isinstance(node, dict) or part not in node:
                     raise ScenarioError(f"override {key!r}: no such key")
@@ -486,7 +497,7 @@ class Scenario(_Model):
             if not isinstance(node, dict) or last not in node:
                 raise ScenarioError(f"override {key!r}: no such key")
             if isinstance(node[last], dict):
-                keys = ", ".join(f"{key}.{k}" for k in list(node[last])[:3])
+                keys = ", ".join(f"{key}.{k}" for k in list(node[last])[:3]) or f"{key}.<name>"
                 raise ScenarioError(f"override {key!r}: a table of keys ({keys}, ...), not "
                                     f"one value; set one of its keys")
             node[last] = value

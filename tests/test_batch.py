@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline import batch
-from pipeline.batch import load_sweep, run_batch
+from pipeline.batch import load_sweep, run_batch, sweep_keys
 from pipeline.cli import main
 from scenes.config import PAPER_SCENARIO, ScenarioError
 
@@ -45,6 +45,18 @@ def test_cases_are_the_grid_then_the_explicit_ones(tmp_path):
     assert sw.cases[4].scenario.camera.pixel_noise_px == 1.0
 
 
+def test_a_sweep_over_front_end_settings(tmp_path):
+    """[frontend] keys sweep like any other: each case's scenario holds its value, and the
+    summary's columns name the key."""
+    text = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\n[grid]\n'
+            '"frontend.ransac_iterations" = [60, 61]\n"frontend.edge_agree_px" = [0.125]\n')
+    sw = load_sweep(_write(tmp_path, text))
+    assert [c.scenario.frontend for c in sw.cases] == [
+        {"ransac_iterations": 60, "edge_agree_px": 0.125},
+        {"ransac_iterations": 61, "edge_agree_px": 0.125}]
+    assert sweep_keys(sw) == (["frontend.ransac_iterations"], {"frontend.edge_agree_px": 0.125})
+
+
 @pytest.mark.parametrize("text, needle", [
     ('config = "x"\nbogus = 1\n', "key 'bogus'"),
     ('mode = "synthetic"\n', "key 'config'"),
@@ -52,6 +64,8 @@ def test_cases_are_the_grid_then_the_explicit_ones(tmp_path):
     (f'config = "{PAPER_SCENARIO}"\n[grid]\n"run.seed" = 3\n', "[grid] key 'run.seed'"),
     (f'config = "{PAPER_SCENARIO}"\n[[case]]\n"run.sede" = 3\n', "[[case]] #1"),
     (f'config = "{PAPER_SCENARIO}"\n[[case]]\nname = "a"\n[[case]]\nname = "a"\n', "unique"),
+    (f'config = "{PAPER_SCENARIO}"\n[grid]\n"frontend.edge_agre_px" = [0.1, 0.2]\n',
+     "frontend.edge_agre_px"),
 ])
 def test_bad_sweeps_name_the_file_and_key(tmp_path, text, needle):
     p = _write(tmp_path, text)

@@ -326,6 +326,32 @@ def test_report_on_a_render_alone_says_how_to_estimate_from_it(rendered_run, tmp
         f"--config {d / 'scenario.toml'} --out {d}")
 
 
+@pytest.mark.render
+def test_a_rendered_run_takes_its_front_end_settings_from_the_scenario(rendered_run, tmp_path,
+                                                                       monkeypatch):
+    """--set frontend.* reaches the FrontEnd the rendered run builds, the run's
+    scenario.toml records it and its report says so (on the fixture's images, --images)."""
+    import pipeline.rendered as rendered
+    seen = []
+
+    class Recording(rendered.FrontEnd):
+        def __init__(self, camera, config=None, rng=None):
+            seen.append(config)
+            super().__init__(camera, config, rng=rng)
+    monkeypatch.setattr(rendered, "FrontEnd", Recording)
+    out = tmp_path / "fe"
+    res = invoke("run", "--mode", "rendered", "--duration", "0.2", "--set",
+                 "render.resolution_px=[96,96]", "--set", "frontend.ransac_iterations=61",
+                 "--set", "frontend.edge_agree_px=0.125", "--images", rendered_run, "-q",
+                 "--no-report", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert [(c.ransac_iterations, c.edge_agree_px) for c in seen] == [(61, 0.125)]
+    assert "edge_agree_px = 0.125" in (out / "scenario.toml").read_text()
+    assert invoke("report", out).exit_code == 0
+    assert ("Front end: edge_agree_px = 0.125, ransac_iterations = 61 (the rest its "
+            "defaults)") in (out / "report.md").read_text()
+
+
 REN = ["--mode", "rendered", "--set", "render.resolution_px=[96,96]"]
 
 

@@ -201,3 +201,58 @@ def test_jittered_samplers_need_counts_that_fill_their_strata(paper, over, key):
     for n in (2, 3, 4, 6, 8, 12, 16):          # grids Mitsuba's multijitter fills exactly
         assert paper.with_overrides(**{"render.sampler": "multijitter",
                                        "render.spp": n}).render.spp == n
+
+
+def test_frontend_settings_reach_the_front_end_config(paper):
+    """[frontend] keys set FrontEndConfig fields over its defaults; an integer for a float
+    field is that number; none set is the defaults."""
+    from pipeline.frontend.config import FrontEndConfig, front_end_config
+    assert front_end_config(paper.frontend) == FrontEndConfig()
+    scn = paper.with_overrides(**{"frontend.edge_agree_px": 1, "frontend.ransac_iterations": 61,
+                                  "frontend.edge_refine": False})
+    cfg = front_end_config(scn.frontend)
+    assert cfg == FrontEndConfig(edge_agree_px=1.0, ransac_iterations=61, edge_refine=False)
+    assert isinstance(cfg.edge_agree_px, float)
+    # a TOML table sets its keys, not the whole table
+    two = scn.with_overrides(frontend={"max_corners": 300})
+    assert front_end_config(two.frontend).ransac_iterations == 61
+    assert front_end_config(two.frontend).max_corners == 300
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("edge_agre_px", 0.1, "did you mean 'edge_agree_px'"),
+    ("ransac_iterations", 60.5, "must be an integer"),
+    ("ransac_iterations", True, "must be an integer"),
+    ("edge_refine", 1, "must be true or false"),
+    ("edge_agree_px", float("inf"), "must be a finite number"),
+    ("edge_agree_px", False, "must be a finite number"),
+    ("edge_agree_px", "abc", "must be a finite number"),
+    ("edge_agree_px", [1.0], "must be a finite number"),
+])
+def test_bad_frontend_setting_names_the_key(paper, key, value, needle):
+    from pipeline.frontend.config import front_end_config
+    scn = paper.with_overrides(**{f"frontend.{key}": value})
+    with pytest.raises(ScenarioError) as err:
+        front_end_config(scn.frontend)
+    assert f"frontend.{key}" in str(err.value) and needle in str(err.value)
+
+
+@pytest.mark.parametrize("cmd", [["run", "--mode", "rendered"], ["run"], ["render"]])
+def test_cli_refuses_a_bad_frontend_setting_before_writing(tmp_path, cmd):
+    res = CliRunner().invoke(main, [*cmd, "--duration", "0.2", "--set",
+                                    "frontend.edge_agre_px=0.1", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "frontend.edge_agre_px" in res.output, res.output
+    assert "Traceback" not in res.output and not (tmp_path / "o").exists()
+
+
+def test_frontend_settings_round_trip_and_keep_the_images(paper, tmp_path):
+    """A run's resolved scenario.toml keeps its [frontend] table, and a rendered run that
+    changes only front-end settings reuses the images (the front end runs again)."""
+    from pipeline.run import check_resumable, resolve, write_scenario
+    scn = resolve(paper.with_overrides(**{"frontend.edge_agree_px": 0.125}), "rendered")
+    write_scenario(scn, tmp_path)
+    back = load_scenario(tmp_path / "scenario.toml")
+    assert back == scn and back.frontend == {"edge_agree_px": 0.125}
+    (tmp_path / "images").mkdir()
+    check_resumable(resolve(paper.with_overrides(**{"frontend.ransac_iterations": 61}),
+                            "rendered"), tmp_path)

@@ -7,7 +7,13 @@ a 6 cm panel-frame bar at 10 m is ~12 px at 512 px and ~47 px at 2048 px).
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+
+from scenes.config import ScenarioError
 
 REFERENCE_WIDTH_PX = 512
 
@@ -351,3 +357,37 @@ class FrontEndConfig:
 def _above_1024(width_px: int) -> float:
     """1 up to 1024 px width, width / 1024 above."""
     return max(1.0, width_px / (2 * REFERENCE_WIDTH_PX))
+
+
+def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndConfig:
+    """The front end's configuration with a scenario's ``[frontend]`` table set on top of
+    the defaults (``Scenario.frontend``: field name -> value, ``*_px`` at 512 px width).
+
+    A name that is no field, or a value of the wrong type (a bool for a bool field, an
+    integer for an int field, a finite number for a float one), is a ScenarioError naming
+    ``frontend.<name>``; a field that is off by default (None) takes a number to turn it on.
+    """
+    fields = {f.name: f for f in dataclasses.fields(FrontEndConfig)}
+    given = {}
+    for name, value in (settings or {}).items():
+        key = f"frontend.{name}"
+        if name not in fields:
+            near = difflib.get_close_matches(name, list(fields), n=1)
+            hint = f"did you mean {near[0]!r}? " if near else ""
+            raise ScenarioError(f"{key}: no such front-end setting; {hint}the settings are "
+                                f"the fields of FrontEndConfig (pipeline/frontend/config.py)")
+        kind = str(fields[name].type).replace(" | None", "")
+        if kind == "bool":
+            ok = isinstance(value, bool)
+        elif kind == "int":
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+                  and math.isfinite(value))
+            value = float(value) if ok else value
+        if not ok:
+            want = {"bool": "true or false", "int": "an integer"}.get(kind, "a finite number")
+            raise ScenarioError(f"{key} = {value!r}: must be {want} (FrontEndConfig.{name} "
+                                f"is {fields[name].type}, default {fields[name].default!r})")
+        given[name] = value
+    return FrontEndConfig(**given)
