@@ -196,6 +196,10 @@ def load_sweep(path: str | Path) -> Sweep:
             front_end_config(scn.frontend)    # the [frontend] names: the front end's
         except ScenarioError as exc:
             raise _err(path, where, str(exc)) from None
+        fe_keys = [k for k in overrides if k.startswith("frontend.")]
+        if fe_keys and mode != "rendered":
+            raise _err(path, where, f"{fe_keys[0]}: a synthetic sweep has no front end, so "
+                       f"its cases would not differ; sweep it with mode = \"rendered\"")
         cases.append(Case(name, overrides, scn))
     images = data.get("images")
     if images is not None:
@@ -213,9 +217,12 @@ def load_sweep(path: str | Path) -> Sweep:
 
 
 def _scenario_value(scn: Scenario, key: str):
+    if key.startswith("frontend."):     # a case that leaves it unset has the default
+        from pipeline.frontend.config import front_end_config
+        return getattr(front_end_config(scn.frontend), key.split(".", 1)[1])
     node = scn
     for part in key.split("."):
-        node = node[part] if isinstance(node, dict) else getattr(node, part)   # [frontend]
+        node = getattr(node, part)
     return node
 
 

@@ -396,9 +396,9 @@ def bench(config, resolution, spp, out):
     if out is not None and not out.parent.is_dir():       # before minutes of measuring
         raise InputError(f"--out {out}: {out.parent} is not a directory; create it or "
                          f"choose another FILE")
+    scn = _load(config, None, None)       # [frontend] checked, the file named
     require_llvm()
-    run_bench(load_scenario(config), resolution=resolution, spp=spp, out=out, echo=click.echo,
-              log=_log)
+    run_bench(scn, resolution=resolution, spp=spp, out=out, echo=click.echo, log=_log)
 
 
 @main.command()

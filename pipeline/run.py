@@ -404,6 +404,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     from pipeline.frontend.config import front_end_config
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     front_end_config(scn.frontend)                 # a bad [frontend] key: the same
+    if mode == "synthetic" and scn.frontend:
+        warn(f"[frontend] ({', '.join(sorted(scn.frontend))}) is set, but a synthetic run "
+             f"has no front end: ignored")
     src = check_run_out(scn, mode, run_dir,        # a foreign --out: refused before the work
                         Path(images_from) if images_from is not None else None)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()

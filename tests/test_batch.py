@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline import batch
-from pipeline.batch import load_sweep, run_batch, sweep_keys
+from pipeline.batch import load_sweep, run_batch, summary_rows, sweep_keys
 from pipeline.cli import main
 from scenes.config import PAPER_SCENARIO, ScenarioError
 
@@ -55,6 +55,16 @@ def test_a_sweep_over_front_end_settings(tmp_path):
         {"ransac_iterations": 60, "edge_agree_px": 0.125},
         {"ransac_iterations": 61, "edge_agree_px": 0.125}]
     assert sweep_keys(sw) == (["frontend.ransac_iterations"], {"frontend.edge_agree_px": 0.125})
+    # a key only some cases set: the others have the front end's default
+    mixed = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\n[[case]]\nname = "a"\n'
+             '[[case]]\nname = "b"\n"frontend.edge_agree_px" = 0.125\n')
+    sw = load_sweep(_write(tmp_path, mixed, "mixed.toml"))
+    assert sweep_keys(sw) == (["frontend.edge_agree_px"], {})
+    rows = summary_rows(sw, tmp_path, {}, ["frontend.edge_agree_px"])
+    assert [r["frontend.edge_agree_px"] for r in rows] == [None, 0.125]
+    # a synthetic sweep has no front end: its cases would not differ
+    with pytest.raises(ScenarioError, match="a synthetic sweep has no front end"):
+        load_sweep(_write(tmp_path, mixed.replace('"rendered"', '"synthetic"'), "syn.toml"))
 
 
 @pytest.mark.parametrize("text, needle", [

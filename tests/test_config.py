@@ -217,6 +217,10 @@ def test_frontend_settings_reach_the_front_end_config(paper):
     two = scn.with_overrides(frontend={"max_corners": 300})
     assert front_end_config(two.frontend).ransac_iterations == 61
     assert front_end_config(two.frontend).max_corners == 300
+    # false turns off a setting whose None means off (TOML has no null)
+    off = paper.with_overrides(**{"frontend.emit_residual_max_px": False})
+    assert FrontEndConfig().emit_residual_max_px is not None
+    assert front_end_config(off.frontend).emit_residual_max_px is None
 
 
 @pytest.mark.parametrize("key, value, needle", [
@@ -225,8 +229,10 @@ def test_frontend_settings_reach_the_front_end_config(paper):
     ("ransac_iterations", True, "must be an integer"),
     ("edge_refine", 1, "must be true or false"),
     ("edge_agree_px", float("inf"), "must be a finite number"),
-    ("edge_agree_px", False, "must be a finite number"),
-    ("edge_agree_px", "abc", "must be a finite number"),
+    ("edge_agree_px", True, "must be a finite number"),
+    ("edge_agree_px", "abc", "must be a finite number (or false: off)"),
+    ("max_corners", False, "must be an integer"),
+    ("seed", 3, "run.seed"),
     ("edge_agree_px", [1.0], "must be a finite number"),
 ])
 def test_bad_frontend_setting_names_the_key(paper, key, value, needle):
@@ -256,3 +262,12 @@ def test_frontend_settings_round_trip_and_keep_the_images(paper, tmp_path):
     (tmp_path / "images").mkdir()
     check_resumable(resolve(paper.with_overrides(**{"frontend.ransac_iterations": 61}),
                             "rendered"), tmp_path)
+
+
+def test_a_synthetic_run_says_it_ignores_the_frontend_table(tmp_path):
+    res = CliRunner().invoke(main, ["run", "--duration", "0.3", "-q", "--no-report",
+                                    "--set", "frontend.ransac_iterations=61",
+                                    "--out", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert ("[frontend] (ransac_iterations) is set, but a synthetic run has no front end: "
+            "ignored") in res.output

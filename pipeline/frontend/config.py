@@ -361,11 +361,15 @@ def _above_1024(width_px: int) -> float:
 
 def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndConfig:
     """The front end's configuration with a scenario's ``[frontend]`` table set on top of
-    the defaults (``Scenario.frontend``: field name -> value, ``*_px`` at 512 px width).
+    the defaults (``Scenario.frontend``: field name -> value, in the field's own units: most
+    ``*_px`` at 512 px width, some in the run's pixels, as each field's comment says).
 
     A name that is no field, or a value of the wrong type (a bool for a bool field, an
     integer for an int field, a finite number for a float one), is a ScenarioError naming
-    ``frontend.<name>``; a field that is off by default (None) takes a number to turn it on.
+    ``frontend.<name>``; a field whose None means off (``float | None``) takes a number to
+    turn it on and ``false`` to turn it off (TOML has no null).  ``seed`` is refused: the
+    rendered run draws the front end's randomness from ``run.seed``.  Values are checked
+    by type only, not range.
     """
     fields = {f.name: f for f in dataclasses.fields(FrontEndConfig)}
     given = {}
@@ -376,6 +380,13 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
             hint = f"did you mean {near[0]!r}? " if near else ""
             raise ScenarioError(f"{key}: no such front-end setting; {hint}the settings are "
                                 f"the fields of FrontEndConfig (pipeline/frontend/config.py)")
+        if name == "seed":
+            raise ScenarioError(f"{key}: the rendered run seeds the front end from run.seed; "
+                                f"set that instead")
+        optional = str(fields[name].type).endswith(" | None")
+        if optional and value is False:
+            given[name] = None
+            continue
         kind = str(fields[name].type).replace(" | None", "")
         if kind == "bool":
             ok = isinstance(value, bool)
@@ -387,6 +398,7 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
             value = float(value) if ok else value
         if not ok:
             want = {"bool": "true or false", "int": "an integer"}.get(kind, "a finite number")
+            want += " (or false: off)" if optional else ""
             raise ScenarioError(f"{key} = {value!r}: must be {want} (FrontEndConfig.{name} "
                                 f"is {fields[name].type}, default {fields[name].default!r})")
         given[name] = value
