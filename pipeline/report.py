@@ -752,11 +752,12 @@ def _no_inertia_estimate(m: Mapping, ev, t_end: float | None) -> str:
 
 
 def _front_end_settings(scn, mode: str | None) -> str:
-    """The rendered run's front-end settings that are not the defaults (the scenario's
-    [frontend] table), for the report's first lines; "" when there are none."""
+    """The front-end settings a rendered run's scenario sets (its [frontend] table, as TOML
+    writes them), for the report's first lines; "" when it sets none."""
     if mode != "rendered" or not scn.frontend:
         return ""
-    given = ", ".join(f"{k} = {v!r}" for k, v in sorted(scn.frontend.items()))
+    given = ", ".join(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}"
+                      for k, v in sorted(scn.frontend.items()))
     return f"Front end: {given} (the rest its defaults). "
 
 
