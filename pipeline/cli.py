@@ -428,7 +428,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     on a rigid body).  Resumable: seeds whose run directory is complete are not run again.
     Exit code 1 when a seed failed (the others are still averaged)."""
     from pipeline.montecarlo import check_montecarlo_dir, monte_carlo
-    from pipeline.run import run_scenario
+    from pipeline.run import frontend_ignored, run_scenario
     from tqdm import tqdm
     # the option, else a --set of the key, else the textbook test ("drawn")
     given = flatten_overrides(_parse_sets(sets))
@@ -446,6 +446,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
     check_montecarlo_dir(out)             # (again in monte_carlo): before the progress bar
     _check_windows(scn, _log, inertia=False)
+    if scn.frontend:                      # once here: its seeds' runs are quiet
+        _log(frontend_ignored(scn))
     bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
     log = (lambda s: None) if quiet else _log
 

@@ -81,6 +81,12 @@ def same_scenario(run_dir: Path, scn: Scenario, ignore: tuple[str, ...] = ("meta
     return scenario_difference(run_dir, scn, ignore) is None
 
 
+def frontend_ignored(scn: Scenario) -> str:
+    """The warning for a synthetic run (or Monte Carlo) whose scenario sets [frontend]."""
+    return (f"[frontend] ({', '.join(sorted(scn.frontend))}) is set, but a synthetic run has "
+            f"no front end: ignored")
+
+
 def check_resumable(scn: Scenario, run_dir: Path) -> None:
     """Refuse to resume rendered frames that another scenario produced.
 
@@ -405,8 +411,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
     front_end_config(scn.frontend)                 # a bad [frontend] key: the same
     if mode == "synthetic" and scn.frontend:
-        warn(f"[frontend] ({', '.join(sorted(scn.frontend))}) is set, but a synthetic run "
-             f"has no front end: ignored")
+        warn(frontend_ignored(scn))
     src = check_run_out(scn, mode, run_dir,        # a foreign --out: refused before the work
                         Path(images_from) if images_from is not None else None)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()

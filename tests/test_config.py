@@ -271,3 +271,12 @@ def test_a_synthetic_run_says_it_ignores_the_frontend_table(tmp_path):
     assert res.exit_code == 0, res.output
     assert ("[frontend] (ransac_iterations) is set, but a synthetic run has no front end: "
             "ignored") in res.output
+
+
+def test_monte_carlo_says_once_that_it_ignores_the_frontend_table(tmp_path):
+    res = CliRunner().invoke(main, ["montecarlo", "--seeds", "2", "--duration", "0.3",
+                                    "--set", "frontend.ransac_iterations=61",
+                                    "--out", str(tmp_path / "mc")])
+    assert res.exit_code == 0, res.output
+    assert res.output.count("[frontend] (ransac_iterations) is set, but a synthetic run "
+                            "has no front end: ignored") == 1
