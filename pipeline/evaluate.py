@@ -44,6 +44,7 @@ the signs of the rate and ratio parts are flipped there; the KF NEES uses [ρ̂�
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -532,8 +533,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
       off the target's mesh (``n_not_rigid``, ``n_off_surface`` rows of each kind);
     surface_distance_rms_mm: RMS distance of every row's body point to the mesh;
     frames_with_fewer_than_3_features and the longest such gap, track lengths in frames.
-    windows: points per frame, false-match rate, pixel error and short frames per phase of
-      the run (:func:`_front_end_windows`).
+    windows: points per frame, false-match rate, pixel error (and its split, taken within
+      the window) and short frames per phase of the run (:func:`_front_end_windows`).
     by_kind: the labelled rows per kind of model corner (:func:`_pixel_err_by_kind`).
     lighting: n_correct_points, pixel_err_rms_px and match_rate for corners lit by the sun,
       corners in shadow (``unlit``), of those the ones in sunlit frames (``self_shadow``),
@@ -579,7 +580,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     ids = meas["id"].astype(int)
     pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
-    windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc)
+    windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc,
+                                 lambda rows: _pixel_err_split(meas, labels, assoc, rows))
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
@@ -713,9 +715,13 @@ def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
 
 
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
-                       slid: np.ndarray, n_feat: np.ndarray, assoc: dict) -> list[dict]:
+                       slid: np.ndarray, n_feat: np.ndarray, assoc: dict,
+                       split: Callable[[np.ndarray], dict]) -> list[dict]:
     """The front end's figures per phase of the run (where it loses points or matches):
-    windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS."""
+    windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS.
+    ``split`` (labelled rows mask -> :func:`_pixel_err_split`'s dict) splits each window's
+    corner error over the tracks' rows within it: in which phase the error is a body point
+    off its vertex and in which it moves from frame to frame."""
     t = np.asarray(t, float)
     if not len(t):
         return []
@@ -737,7 +743,7 @@ def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, fals
                     "labelled_per_frame": float(g.sum() / n),
                     "false_match_rate": float(false[rows].mean()) if rows.any() else None,
                     "sliding_point_rate": float(slid[rows].mean()) if rows.any() else None,
-                    "pixel_err_rms_px": _pixel_err_rms(assoc, g),
+                    "pixel_err_rms_px": _pixel_err_rms(assoc, g), **split(g),
                     "frames_with_fewer_than_3_features": int((np.asarray(n_feat)[k] < 3).sum())})
     return out
 

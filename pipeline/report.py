@@ -13,8 +13,9 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, chi2_band, compute_metrics,
-                               json_safe, run_series, window_cut_short, window_mask)
+from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, SPLIT_MIN_ROWS, chi2_band,
+                               compute_metrics, json_safe, run_series, window_cut_short,
+                               window_mask)
 from pipeline.estimation import attitude_and_noise
 from pipeline.io import RunFileError, read_csv, read_json, write_json, write_text
 from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
@@ -648,11 +649,16 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
     wrows = [[f"{_fmt(w['t0_s'])}–{_fmt(w['t1_s'])}", _fmt(w["points_per_frame"]),
               _fmt(w["labelled_per_frame"]), _fmt(w["false_match_rate"]),
               _fmt(w.get("sliding_point_rate")),
-              _fmt(w["pixel_err_rms_px"]), str(w["frames_with_fewer_than_3_features"])]
+              _fmt(w["pixel_err_rms_px"]), _fmt(w.get("pixel_err_track_offset_rms_px")),
+              _fmt(w.get("pixel_err_about_track_rms_px")),
+              str(w["frames_with_fewer_than_3_features"])]
              for w in win]
-    wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.\n\n"
+    wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.  "
+            "The pixel error's split is taken within each window (tracks with at least "
+            f"{SPLIT_MIN_ROWS} labelled rows there).\n\n"
             + _table(["window [s]", "points / frame", "labelled / frame", "false-match rate",
-                      "off their track", "pixel error RMS [px]", "frames with < 3"], wrows)
+                      "off their track", "pixel error RMS [px]", "constant along the track",
+                      "varying", "frames with < 3"], wrows)
             if wrows else "")
     bk = (fe.get("bookkeeping") or {}).get("counters") or {}
     btext = ("\nFront-end bookkeeping (front_end.json): " + ", ".join(

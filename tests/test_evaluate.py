@@ -469,6 +469,38 @@ def test_corner_error_splits_into_a_track_offset_and_the_frame_to_frame_rest():
     assert none["pixel_err_track_offset_rms_px"] is None and none["pixel_err_split_row_share"] == 0.0
 
 
+def test_each_phase_splits_its_corner_error_within_the_phase():
+    """A track off its vertex by (0.3, 0.4) px for 5 s and by the opposite for the next 5 s:
+    over the whole run all of it moves (a zero mean), within each 5 s phase all of it is
+    constant.  The phase table takes the split over each phase's rows only."""
+    from pipeline.evaluate import Labels, _front_end_windows, _pixel_err_split
+    frames = np.arange(20)
+    t = 0.5 * frames
+    R = len(frames)
+    err = np.where((frames < 10)[:, None], [0.3, 0.4], [-0.3, -0.4])
+    uv_true = np.column_stack([100.0 + frames, np.full(R, 50.0)])
+    meas = {"id": np.ones(R), "frame": frames.astype(float),
+            "u_left": uv_true[:, 0] + err[:, 0], "v_left": uv_true[:, 1] + err[:, 1],
+            "u_right": uv_true[:, 0] - 20.0 + err[:, 0], "v_right": uv_true[:, 1] + err[:, 1]}
+    labels = Labels(frame=frames, corner=np.ones(R, int), p_body=np.zeros((R, 3)),
+                    uv_left=uv_true, uv_right=uv_true - [20.0, 0.0], vis_left=np.ones(R, bool),
+                    vis_right=np.ones(R, bool), lit=np.ones(R, bool))
+    assoc = {"label_row": np.arange(R), "dist_left": np.full(R, 0.5),
+             "dist_right": np.full(R, 0.5)}
+    split = lambda rows: _pixel_err_split(meas, labels, assoc, rows)
+    whole = split(np.ones(R, bool))
+    assert whole["pixel_err_track_offset_rms_px"] == pytest.approx(0.0, abs=1e-12)
+    assert whole["pixel_err_about_track_rms_px"] == pytest.approx(0.5, rel=1e-9)
+    no = np.zeros(R, bool)
+    win = _front_end_windows(t, frames, np.ones(R, bool), no, no, np.ones(R), assoc, split)
+    assert [(w["t0_s"], w["n_frames"]) for w in win] == [(0.0, 10), (5.0, 10)]
+    for w in win:
+        assert w["pixel_err_rms_px"] == pytest.approx(0.5, rel=1e-9)
+        assert w["pixel_err_track_offset_rms_px"] == pytest.approx(0.5, rel=1e-9)
+        assert w["pixel_err_about_track_rms_px"] == pytest.approx(0.0, abs=1e-12)
+        assert w["pixel_err_split_row_share"] == pytest.approx(1.0)
+
+
 def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
     """glints.npz for the fake rendered run: a glint pixel ``offset_px`` to the right of
     Table 2 corner ``corner_id`` in every left image it lies in, none in the right images.
@@ -830,6 +862,10 @@ def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp
     assert "By phase of the run" in text
     w0 = m["front_end"]["windows"][0]
     assert f"| 0–{w0['t1_s']:g} | {w0['points_per_frame']:g} |" in text
+    from pipeline.report import _fmt       # the window's own split beside its RMS
+    assert w0["pixel_err_track_offset_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    assert (f"| {_fmt(w0['pixel_err_rms_px'])} | {_fmt(w0['pixel_err_track_offset_rms_px'])} | "
+            f"{_fmt(w0['pixel_err_about_track_rms_px'])} |") in text
     # the kind table: one row per kind of model corner, with its share of the mean square
     assert "By kind of model corner" in text
     share = m["front_end"]["by_kind"]["window"]["mean_square_share"]
