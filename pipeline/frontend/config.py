@@ -68,7 +68,10 @@ class FrontEndConfig:
                                          # 1.31 / 0.07 -> 1.27 / 0.00 %, but UKF attitude
                                          # max 0.17 / 0.17 -> 0.16 / 0.24° (x), 0.10 / 0.11
                                          # -> 0.16 / 0.20° (y); 512², 10 s: points halved
-                                         # at 0.25, UKF worse at 1.0 (notes §41)
+                                         # at 0.25, UKF worse at 1.0 (notes §41).  Seed
+                                         # 2014 2048² 0-25 s, 0.125: 0.40 -> 0.37 px, but
+                                         # the sparse phase's UKF max 0.18 / 0.17 -> 0.42 /
+                                         # 0.29° (y / z), false rows up to 0.87 % (§51)
     edge_check_half_window_px: float = 3.0   # the check's window (scaled as the edge_*
     edge_check_band_px: float = 1.0          # ones: at 2048² half 6, band 3, hole 1 px)
     edge_check_hole_px: float = 0.25
