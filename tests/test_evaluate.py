@@ -472,27 +472,31 @@ def test_corner_error_splits_into_a_track_offset_and_the_frame_to_frame_rest():
 def test_each_phase_splits_its_corner_error_within_the_phase():
     """A track off its vertex by (0.3, 0.4) px for 5 s and by the opposite for the next 5 s:
     over the whole run all of it moves (a zero mean), within each 5 s phase all of it is
-    constant.  The phase table takes the split over each phase's rows only."""
+    constant.  The phase table takes the split over each phase's labelled rows only: a
+    second track, 2 px off but not labelled, stays out of it."""
     from pipeline.evaluate import Labels, _front_end_windows, _pixel_err_split
-    frames = np.arange(20)
-    t = 0.5 * frames
+    frames = np.concatenate([np.arange(20), np.arange(10)])
+    ids = np.repeat([1.0, 2.0], [20, 10])
+    t = 0.5 * np.arange(20)
     R = len(frames)
     err = np.where((frames < 10)[:, None], [0.3, 0.4], [-0.3, -0.4])
+    err[ids == 2] = [2.0, 0.0]
+    good = ids == 1
     uv_true = np.column_stack([100.0 + frames, np.full(R, 50.0)])
-    meas = {"id": np.ones(R), "frame": frames.astype(float),
+    meas = {"id": ids, "frame": frames.astype(float),
             "u_left": uv_true[:, 0] + err[:, 0], "v_left": uv_true[:, 1] + err[:, 1],
             "u_right": uv_true[:, 0] - 20.0 + err[:, 0], "v_right": uv_true[:, 1] + err[:, 1]}
     labels = Labels(frame=frames, corner=np.ones(R, int), p_body=np.zeros((R, 3)),
                     uv_left=uv_true, uv_right=uv_true - [20.0, 0.0], vis_left=np.ones(R, bool),
                     vis_right=np.ones(R, bool), lit=np.ones(R, bool))
-    assoc = {"label_row": np.arange(R), "dist_left": np.full(R, 0.5),
-             "dist_right": np.full(R, 0.5)}
+    d = np.linalg.norm(err, axis=1)
+    assoc = {"label_row": np.arange(R), "dist_left": d, "dist_right": d}
     split = lambda rows: _pixel_err_split(meas, labels, assoc, rows)
-    whole = split(np.ones(R, bool))
+    whole = split(good)
     assert whole["pixel_err_track_offset_rms_px"] == pytest.approx(0.0, abs=1e-12)
     assert whole["pixel_err_about_track_rms_px"] == pytest.approx(0.5, rel=1e-9)
     no = np.zeros(R, bool)
-    win = _front_end_windows(t, frames, np.ones(R, bool), no, no, np.ones(R), assoc, split)
+    win = _front_end_windows(t, frames, good, no, no, np.ones(20), assoc, split)
     assert [(w["t0_s"], w["n_frames"]) for w in win] == [(0.0, 10), (5.0, 10)]
     for w in win:
         assert w["pixel_err_rms_px"] == pytest.approx(0.5, rel=1e-9)

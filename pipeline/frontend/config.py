@@ -71,7 +71,8 @@ class FrontEndConfig:
                                          # at 0.25, UKF worse at 1.0 (notes §41).  Seed
                                          # 2014 2048² 0-25 s, 0.125: 0.40 -> 0.37 px, but
                                          # the sparse phase's UKF max 0.18 / 0.17 -> 0.42 /
-                                         # 0.29° (y / z), false rows up to 0.87 % (§51)
+                                         # 0.29° (y / z), false rows 0.87 % over the run,
+                                         # up to 4.1 % in a 5 s phase (§51)
     edge_check_half_window_px: float = 3.0   # the check's window (scaled as the edge_*
     edge_check_band_px: float = 1.0          # ones: at 2048² half 6, band 3, hole 1 px)
     edge_check_hole_px: float = 0.25
