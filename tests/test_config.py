@@ -221,6 +221,13 @@ def test_frontend_settings_reach_the_front_end_config(paper):
     off = paper.with_overrides(**{"frontend.emit_residual_max_px": False})
     assert FrontEndConfig().emit_residual_max_px is not None
     assert front_end_config(off.frontend).emit_residual_max_px is None
+    # every field but seed can be set to its default as TOML would write it (a field of a
+    # type the check does not know fails here, not in a user's run)
+    import dataclasses
+    for f in dataclasses.fields(FrontEndConfig):
+        if f.name != "seed":
+            value = False if f.default is None else f.default
+            assert front_end_config({f.name: value}) == FrontEndConfig(), f.name
 
 
 @pytest.mark.parametrize("key, value, needle", [

@@ -396,10 +396,12 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
             ok = isinstance(value, bool)
         elif kind == "int":
             ok = isinstance(value, int) and not isinstance(value, bool)
-        else:
+        elif kind == "float":
             ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
                   and math.isfinite(value))
             value = float(value) if ok else value
+        else:                   # a field of another type needs its own check here
+            raise TypeError(f"FrontEndConfig.{name}: {fields[name].type} is not checked")
         if not ok:
             want = {"bool": "true or false", "int": "an integer"}.get(kind, "a finite number")
             want += " (or false: off)" if optional else ""
