@@ -442,17 +442,18 @@ def _true_points_cam(truth_row: dict, scn: Scenario, p_body: np.ndarray) -> np.n
     return p_body @ R_cam_from_body.T + p_com
 
 
-def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
-               ) -> list[np.ndarray] | None:
+def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
+               what: str = "glint") -> list[np.ndarray] | None:
     """For each query (frames (N,), uv (N, 2) [px], camera "left" | "right"): (N,) bool, a
-    glint in that image near uv: in uv's glint cell or one of its 8 neighbours, cells of
-    ``cell_px`` (3 px at 512 px width, scaled; at least that far around uv, at most twice).
+    glint (``what`` "glint") or a face in saturation (``what`` "face") in that image near
+    uv: in uv's cell or one of its 8 neighbours, cells of ``cell_px`` (3 px at 512 px width,
+    scaled; at least that far around uv, at most twice).
 
-    The glints are the run's glints.npz, written in the rendered mode's pass over the images
-    (:func:`pipeline.frontend.detect.glint_cells`: small regions saturated in the raw image,
-    not a face in saturation; no truth).  None — no figure rather than a wrong one — when
-    the run has none (written before it existed), when it lacks a queried frame, or when
-    its image size is not the run's camera.json's.
+    The cells are the run's glints.npz, written in the rendered mode's pass over the images
+    (:func:`pipeline.frontend.detect.saturation_cells`: small regions saturated in the raw
+    image, and larger ones; no truth).  None — no figure rather than a wrong one — when the
+    run has none (written before it existed, or before it held saturated faces), when it
+    lacks a queried frame, or when its image size is not the run's camera.json's.
     """
     import cv2
 
@@ -461,8 +462,11 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
     if not path.exists():
         return None
     z = read_npz(path)
+    prefix = {"glint": "", "face": "face_"}[what]
+    if f"{prefix}left" not in z:
+        return None
     frames, c = z["frames"], int(z["cell_px"])
-    packed = {"left": z["left"], "right": z["right"]}
+    packed = {"left": z[f"{prefix}left"], "right": z[f"{prefix}right"]}
     shape = [int(x) for x in z["image_shape"]]
     w = -(-shape[1] // c)                              # cells per row
     cam = run_dir / "camera.json"
@@ -498,6 +502,26 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]]
                 ok = (cu >= 0) & (cv_ >= 0) & (cu < near.shape[1]) & (cv_ < near.shape[0])
                 out[j][sel[ok]] = near[cv_[ok], cu[ok]]
     return out
+
+
+def saturated_fraction(run: RunData) -> dict | None:
+    """How much of the images the sensor clipped: the mean and the largest fraction of
+    saturated pixels (the larger of the two images of a pair) and the time of the largest,
+    from the run's glints.npz (``saturated_fraction``); None where it has none."""
+    path = Path(run.run_dir) / "glints.npz"
+    if not path.exists():
+        return None
+    z = read_npz(path)
+    if "saturated_fraction" not in z:
+        return None
+    frac = np.asarray(z["saturated_fraction"], float).max(axis=1)
+    frames = np.asarray(z["frames"], int)
+    t = np.asarray(run.truth["t"], float)
+    if len(frac) == 0 or frames.max() >= len(t):
+        return None
+    k = int(np.argmax(frac))
+    return {"mean": float(frac.mean()), "max": float(frac[k]),
+            "t_max_s": float(t[frames[k]])}
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -539,8 +563,11 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     lighting: n_correct_points, pixel_err_rms_px and match_rate for corners lit by the sun,
       corners in shadow (``unlit``), of those the ones in sunlit frames (``self_shadow``),
       frames in eclipse and (:func:`near_glint`, the run's glints.npz)
-      rows and corners near a glint in either image or away from any; for the last three
-      also n_points and false_match_rate over all their rows.
+      rows and corners near a glint in either image or away from any, and the same for a
+      face in saturation (``near_saturated_face``, ``away_from_saturated_face``); for the
+      eclipse frames and these also n_points and false_match_rate over all their rows.
+    saturated_fraction: how much of the images the sensor clipped
+      (:func:`saturated_fraction`).
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
@@ -604,6 +631,18 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
         lab_g = np.zeros(len(labels.frame), bool)
         lab_g[np.flatnonzero(both)] = glint[2] | glint[3]
         phases += [("near_glint", row_g, lab_g, True), ("away_from_glint", ~row_g, ~lab_g, True)]
+    # faces in saturation: the same, for the larger saturated regions
+    face = near_glint(run, [
+        (frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),
+        (frames, np.column_stack([meas["u_right"], meas["v_right"]]), "right"),
+        (labels.frame[both], labels.uv_left[both], "left"),
+        (labels.frame[both], labels.uv_right[both], "right")], what="face")
+    if face is not None:
+        row_s = face[0] | face[1]
+        lab_s = np.zeros(len(labels.frame), bool)
+        lab_s[np.flatnonzero(both)] = face[2] | face[3]
+        phases += [("near_saturated_face", row_s, lab_s, True),
+                   ("away_from_saturated_face", ~row_s, ~lab_s, True)]
     lighting = {}
     for name, row_sel, lab_sel, every_row in phases:
         g = good & row_sel
@@ -618,6 +657,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
                 "false_match_rate": float(false[row_sel].mean()) if row_sel.any() else None})
     return {
         "lighting": lighting,
+        "saturated_fraction": saturated_fraction(run),
         "pixel_err_rms_px": _pixel_err_rms(assoc, good),
         **_pixel_err_split(meas, labels, assoc, good),
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,

@@ -18,7 +18,7 @@ from pipeline import sensor as snr
 from pipeline.io import atomic_path, read_json, write_json
 from pipeline.frontend import FrontEnd
 from pipeline.frontend.config import front_end_config
-from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
+from pipeline.frontend.detect import GLINT_CELL_PX, saturation_cells
 from pipeline.render_run import iter_render
 from pipeline.synthetic import FrameRecord
 from pipeline.truth import Truth
@@ -31,8 +31,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     """Render (resuming what is on disk; ``render`` False: the images are another
     directory's, :func:`~pipeline.render_run.iter_render`) and run the front end frame by
     frame; writes
-    front_end.json (its bookkeeping) and glints.npz (where every image has glints,
-    :func:`write_glints`).
+    front_end.json (its bookkeeping) and glints.npz (where every image has glints and
+    saturated faces, :func:`write_glints`).
 
     Returns the frame records and a timing block: render_s and front_end_s in all [s],
     s_per_stereo_pair (Mitsuba, pairs after the first, which compiles the kernels),
@@ -45,6 +45,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     front_end = None
     bit_depth = scn.render.sensor.bit_depth
     glints: list[tuple[int, list[np.ndarray]]] = []   # (frame, [left, right] packed cells)
+    faces: list[list[np.ndarray]] = []                 # [left, right] saturated-face cells
+    clipped: list[list[float]] = []                    # [left, right] saturated fraction
     bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
     frames = iter_render(scn, truth, run_dir, seed=scn.run.seed, render=render)
     try:
@@ -58,9 +60,11 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             right = snr.read_png(f.png["right"], bit_depth)
             t0 = time.perf_counter()
             frame, obs = front_end.process(f.t, left, right)
-            glints.append((f.index, [np.packbits(glint_cells(img, 2.0 ** bit_depth - 1,
-                                                             front_end.cfg), axis=1)
-                                     for img in (left, right)]))
+            sat = [saturation_cells(img, 2.0 ** bit_depth - 1, front_end.cfg)
+                   for img in (left, right)]
+            glints.append((f.index, [np.packbits(g, axis=1) for g, _, _ in sat]))
+            faces.append([np.packbits(a, axis=1) for _, a, _ in sat])
+            clipped.append([x for _, _, x in sat])
             t_front += time.perf_counter() - t0
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
             bar.update(1)
@@ -74,7 +78,7 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     if front_end is not None and glints:
         write_glints(run_dir / "glints.npz", glints, front_end.cfg.win(GLINT_CELL_PX,
                                                                        front_end.rig.width),
-                     (front_end.rig.height, front_end.rig.width))
+                     (front_end.rig.height, front_end.rig.width), faces, clipped)
     if front_end is not None:
         # the front end's bookkeeping (tracks started, lost, re-identified, dropped, emission
         # fallbacks) and its time per stage: evaluate.compute_metrics puts them in metrics.json
@@ -94,14 +98,25 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
 
 
 def write_glints(path: Path, glints: list[tuple[int, list[np.ndarray]]], cell_px: int,
-                 image_shape: tuple[int, int]) -> None:
+                 image_shape: tuple[int, int], faces: list[list[np.ndarray]] | None = None,
+                 clipped: list[list[float]] | None = None) -> None:
     """glints.npz: ``frames`` (N,), ``left`` and ``right`` (N, rows, ceil(cols / 8)) uint8 —
     the :func:`~pipeline.frontend.detect.glint_cells` of each image (rows × cols cells),
     bit-packed along rows (``np.unpackbits(..., axis=-1)[..., :cols]``) — ``cell_px`` and
-    ``image_shape`` (H, W) [px]."""
+    ``image_shape`` (H, W) [px].  With ``faces`` (per frame, [left, right] packed cells) and
+    ``clipped`` (per frame, [left, right] fractions) also ``face_left``, ``face_right`` (the
+    cells of saturated faces, packed the same way) and ``saturated_fraction`` (N, 2): what
+    :func:`~pipeline.frontend.detect.saturation_cells` found."""
+    extra = {}
+    if faces is not None:
+        extra["face_left"] = np.stack([f[0] for f in faces])
+        extra["face_right"] = np.stack([f[1] for f in faces])
+    if clipped is not None:
+        extra["saturated_fraction"] = np.array(clipped, float).reshape(-1, 2)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, frames=np.array([k for k, _ in glints], int),
                                 left=np.stack([g[0] for _, g in glints]),
                                 right=np.stack([g[1] for _, g in glints]),
-                                cell_px=np.array(cell_px), image_shape=np.array(image_shape))
+                                cell_px=np.array(cell_px), image_shape=np.array(image_shape),
+                                **extra)

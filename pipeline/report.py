@@ -545,10 +545,11 @@ def _pct(x) -> str:
     return "—" if x is None else f"{100.0 * x:.1f} %"
 
 
-def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
-    """Sentences on what shadows, glints and the eclipse cost the front end (and the
-    filters), from ``front_end.lighting`` and ``eclipse``; a line only where both sides of
-    its comparison have corners."""
+def _lighting_summary(light: Mapping, eclipse: Mapping | None,
+                      saturated: Mapping | None = None) -> list[str]:
+    """Sentences on what shadows, glints, saturated faces and the eclipse cost the front
+    end (and the filters), from ``front_end.lighting``, ``front_end.saturated_fraction`` and
+    ``eclipse``; a line only where both sides of its comparison have corners."""
     def versus(a: Mapping, b: Mapping, b_is: str) -> str:
         out = (f"is matched {_pct(a['match_rate'])} of the time against "
                f"{_pct(b['match_rate'])} {b_is}")
@@ -570,6 +571,19 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None) -> list[str]:
                    f"(summed over the frames), "
                    f"{_pct(near.get('false_match_rate'))} of them false "
                    f"({_pct(away.get('false_match_rate'))} away).")
+    near, away = light.get("near_saturated_face") or {}, light.get("away_from_saturated_face") or {}
+    if near.get("match_rate") is not None and away.get("match_rate") is not None:
+        clip = ""
+        if saturated:
+            clip = (f"; the sensor clipped {_pct(saturated.get('mean'))} of an image on "
+                    f"average, at most {_pct(saturated.get('max'))} "
+                    f"(t = {_fmt(saturated.get('t_max_s'))} s)")
+        out.append("Saturated faces: a corner with a face in saturation near it (a saturated "
+                   "region larger than a glint, within one to two coarse corner windows) "
+                   + versus(near, away, "away from them")
+                   + f"; {near.get('n_points')} points near one were handed over, "
+                   f"{_pct(near.get('false_match_rate'))} of them false "
+                   f"({_pct(away.get('false_match_rate'))} away){clip}.")
     ecl = light.get("eclipse_frames") or {}
     if eclipse and ecl.get("match_rate") is not None:
         sun, dark = eclipse.get("sunlit") or {}, eclipse.get("eclipse") or {}
@@ -629,12 +643,13 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             "with a glint (a small region saturated in the raw image) within one to two "
             "coarse corner windows (the 3 px cell, scaled with the width, and its neighbours) "
             "in either image "
-            "or away from any. Lit and shadowed are told apart only for labelled corners, so "
+            "or away from any, and the same for a face in saturation (a larger saturated "
+            "region). Lit and shadowed are told apart only for labelled corners, so "
             "their points and false-match rate are left out.\n\n"
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate",
                       "points", "false-match rate"], lrows)
             if lrows else "")
-    hurt = _lighting_summary(light, m.get("eclipse"))
+    hurt = _lighting_summary(light, m.get("eclipse"), fe.get("saturated_fraction"))
     ltab += ("\nWhich lighting hurts, and how much:\n\n" + "\n".join(f"- {h}" for h in hurt)
              + "\n") if hurt else ""
     kinds = fe.get("by_kind") or {}

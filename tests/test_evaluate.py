@@ -505,10 +505,12 @@ def test_each_phase_splits_its_corner_error_within_the_phase():
         assert w["pixel_err_split_row_share"] == pytest.approx(1.0)
 
 
-def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float):
+def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: float,
+                  face: bool = False):
     """glints.npz for the fake rendered run: a glint pixel ``offset_px`` to the right of
-    Table 2 corner ``corner_id`` in every left image it lies in, none in the right images.
-    Returns the frames with a glint."""
+    Table 2 corner ``corner_id`` in every left image it lies in, none in the right images
+    (``face``: a pixel of a face in saturation there instead, no glints, and a saturated
+    fraction of 0.01 k in frame k's right image).  Returns the frames with one."""
     from pipeline.frontend.config import FrontEndConfig
     from pipeline.frontend.detect import GLINT_CELL_PX
     from pipeline.rendered import write_glints
@@ -517,7 +519,8 @@ def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: f
     c = FrontEndConfig().win(GLINT_CELL_PX, rig.width)
     p = scn.target.feature_positions()[corner_id]
     shape = (-(-rig.height // c), -(-rig.width // c))
-    glints, frames = [], []
+    glints, faces, frames = [], [], []
+    none = np.packbits(np.zeros(shape, bool), axis=1)
     for k in range(len(truth)):
         uv, _ = rig.project((truth.R_cam_from_body[k] @ p + truth.p_com_cam[k])[None], "left")
         u, v = np.rint(uv[0] + [offset_px, 0.0]).astype(int)
@@ -525,8 +528,11 @@ def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: f
         if 0 <= u < rig.width and 0 <= v < rig.height:
             left[v // c, u // c] = True
             frames.append(k)
-        glints.append((k, [np.packbits(left, axis=1), np.packbits(np.zeros(shape, bool), axis=1)]))
-    write_glints(run_dir / "glints.npz", glints, c, (rig.height, rig.width))
+        cells = [np.packbits(left, axis=1), none]
+        glints.append((k, [none, none] if face else cells))
+        faces.append(cells if face else [none, none])
+    clipped = [[0.0, 0.01 * k] for k in range(len(truth))]
+    write_glints(run_dir / "glints.npz", glints, c, (rig.height, rig.width), faces, clipped)
     return frames
 
 
@@ -551,6 +557,28 @@ def test_glint_cells_small_saturated_blobs_only():
     big[1000, 1000] = 4095
     assert glint_cells(big, 4095.0, cfg).shape == (171, 171)        # 12 px cells at 2048²
     assert np.flatnonzero(glint_cells(big, 4095.0, cfg).ravel()).tolist() == [83 * 171 + 83]
+
+
+def test_saturation_cells_tell_glints_from_saturated_faces():
+    """saturation_cells: glint cells as glint_cells, the cells of larger saturated regions
+    (faces in saturation) apart, and the image's saturated fraction."""
+    from pipeline.frontend.config import FrontEndConfig
+    from pipeline.frontend.detect import glint_cells, saturation_cells
+
+    cfg = FrontEndConfig()
+    img = np.zeros((512, 512), np.uint16)
+    img[99:102, 99:104] = 4095                               # a 3 x 5 glint
+    img[300:321, 300:320] = 4095                             # 420 px: more than a glint
+    img[400:420, 400:420] = 4095                             # 400 px: still a glint
+    img[50, 50] = 4000                                       # below 98 % of full scale
+    glint, face, frac = saturation_cells(img, 4095.0, cfg)
+    np.testing.assert_array_equal(glint, glint_cells(img, 4095.0, cfg))
+    assert glint[33, 33] and glint[133, 133] and not glint[100, 100]
+    assert sorted(set(zip(*np.nonzero(face)))) == [(r, c) for r in range(100, 107)
+                                                   for c in range(100, 107)]
+    assert frac == pytest.approx((15 + 420 + 400) / 512 ** 2)
+    g0, f0, x0 = saturation_cells(np.zeros((64, 64), np.uint16), 4095.0, cfg)
+    assert not g0.any() and not f0.any() and x0 == 0.0
 
 
 def test_near_glint_neighbouring_cells(tmp_path):
@@ -583,6 +611,13 @@ def test_near_glint_neighbouring_cells(tmp_path):
     assert near_glint(run, q) is not None
     write_json(tmp_path / "camera.json", {"width": 1024, "height": 1024})
     assert near_glint(run, q) is None
+    # a file written before it held saturated faces: no face figure
+    write_json(tmp_path / "camera.json", {"width": 512, "height": 512})
+    assert near_glint(run, q, what="face") is None
+    write_glints(tmp_path / "glints.npz", [(0, [np.packbits(none, axis=1)] * 2)], 3,
+                 (512, 512), faces=[[np.packbits(grid, axis=1), np.packbits(none, axis=1)]])
+    face, = near_glint(run, [(f, uv, "left")], what="face")
+    assert face.tolist() == left.tolist() and not near_glint(run, q)[0].any()
 
 
 def test_front_end_lighting_near_glint(tmp_path, small):
@@ -602,6 +637,8 @@ def test_front_end_lighting_near_glint(tmp_path, small):
     assert away["n_points"] == n_rows - g and away["n_correct_points"] == 6 * n - 1 - g
     assert away["false_match_rate"] == pytest.approx((2 * n + 1) / (n_rows - g))
     assert light["eclipse_frames"]["n_points"] == 0                    # no eclipse in 60 s
+    assert light["near_saturated_face"]["n_points"] == 0            # none written there
+    assert light["away_from_saturated_face"]["n_points"] == n_rows
     from pipeline.report import write_report
     write_json(tmp_path / "metrics.json", m)
     text = write_report(tmp_path, metrics=m).read_text()
@@ -609,6 +646,37 @@ def test_front_end_lighting_near_glint(tmp_path, small):
             "windows) is matched 100.0 % of the time against "
             f"{100 * away['match_rate']:.1f} % away from glints, at 0.2 px RMS") in text
     assert "- Eclipse:" not in text
+    assert "- Saturated faces:" not in text               # no corner near one to compare
+
+
+def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
+    """The same with a face in saturation 2 px beside corner 2 instead of a glint: its rows
+    are near a saturated face and near no glint, and the report says what it costs and how
+    much of the images the sensor clipped."""
+    scn, truth = small
+    n = len(truth)
+    n_rows = _fake_rendered(tmp_path, scn, truth)
+    g = len(_write_glints(tmp_path, scn, truth, corner_id=2, offset_px=2.0, face=True))
+    m = evaluate_run(tmp_path)
+    light = m["front_end"]["lighting"]
+    near, away = light["near_saturated_face"], light["away_from_saturated_face"]
+    assert near["n_points"] == g and near["n_correct_points"] == g
+    assert near["pixel_err_rms_px"] == pytest.approx(0.2, abs=1e-6)
+    assert away["n_points"] == n_rows - g and away["n_correct_points"] == 6 * n - 1 - g
+    assert light["near_glint"]["n_points"] == 0
+    sat = m["front_end"]["saturated_fraction"]
+    assert sat["max"] == pytest.approx(0.01 * (n - 1))
+    assert sat["mean"] == pytest.approx(0.005 * (n - 1))
+    assert sat["t_max_s"] == pytest.approx(truth.t[-1])
+    from pipeline.report import write_report
+    write_json(tmp_path / "metrics.json", m)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert ("- Saturated faces: a corner with a face in saturation near it (a saturated "
+            "region larger than a glint, within one to two coarse corner windows) is matched "
+            f"100.0 % of the time against {100 * away['match_rate']:.1f} % away from them, at "
+            "0.2 px RMS") in text
+    assert (f"the sensor clipped {100 * sat['mean']:.1f} % of an image on average, at most "
+            f"{100 * sat['max']:.1f} % (t = {truth.t[-1]:.3g} s)") in text
 
 
 def test_front_end_lighting_in_eclipse_frames(tmp_path, small):

@@ -84,12 +84,13 @@ def test_rendered_sequence_ids_matches_and_chi2(rendered):
 
 def test_rendered_measurements_write_the_glints_of_every_image(rendered):
     """The rendered mode's pass over the images (on disk: nothing re-rendered) writes
-    glints.npz: every image's glint_cells, bit-packed, by frame and camera."""
+    glints.npz: every image's saturation_cells (glints, saturated faces, bit-packed, and
+    the saturated fraction), by frame and camera."""
     from pipeline.frontend.config import FrontEndConfig
     from types import SimpleNamespace
 
     from pipeline.evaluate import near_glint
-    from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells
+    from pipeline.frontend.detect import GLINT_CELL_PX, glint_cells, saturation_cells
     from pipeline.rendered import rendered_measurements
 
     camera, pairs, _, truth, scn, out = rendered
@@ -104,10 +105,13 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
         assert int(z["cell_px"]) == FrontEndConfig().win(GLINT_CELL_PX, RES)
         n_glint = 0
         for k, (_, L, R) in enumerate(pairs):
-            for side, img in (("left", L), ("right", R)):
-                expect = glint_cells(img, full, FrontEndConfig())
+            for j, (side, img) in enumerate((("left", L), ("right", R))):
+                expect, face, frac = saturation_cells(img, full, FrontEndConfig())
                 got = np.unpackbits(z[side][k], axis=-1)[:, :expect.shape[1]].astype(bool)
                 np.testing.assert_array_equal(got, expect)
+                got = np.unpackbits(z[f"face_{side}"][k], axis=-1)[:, :face.shape[1]]
+                np.testing.assert_array_equal(got.astype(bool), face)
+                assert z["saturated_fraction"][k, j] == pytest.approx(frac, abs=0.0)
                 n_glint += int(expect.sum())
     assert n_glint > 0                                # the sun glints off the target
     # the evaluation reads it back: a pixel of a glint is near one, a far corner is not

@@ -265,16 +265,24 @@ def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig
     return out, bad
 
 
-def _glint_pixels(sat: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
-    """(H, W) bool: the saturated pixels ``sat`` (H, W) bool that belong to a connected
-    saturated region of at most ``cfg.glint_max_area_px`` (scaled with the image area)."""
+def _saturated_regions(sat: np.ndarray, cfg: FrontEndConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Two (H, W) bool masks of the saturated pixels ``sat`` (H, W) bool: those of connected
+    saturated regions of at most ``cfg.glint_max_area_px`` (scaled with the image area;
+    glints and render fireflies), and those of larger ones (faces driven into saturation)."""
     if not sat.any():
-        return np.zeros(sat.shape, bool)
+        return np.zeros(sat.shape, bool), np.zeros(sat.shape, bool)
     max_area = cfg.glint_max_area_px * (sat.shape[1] / REFERENCE_WIDTH_PX) ** 2
     _, lab, stats, _ = cv2.connectedComponentsWithStats(sat.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] <= max_area
-    small[0] = False                                      # background label
-    return small[lab]
+    large = ~small
+    small[0] = large[0] = False                           # background label
+    return small[lab], large[lab]
+
+
+def _glint_pixels(sat: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """(H, W) bool: the saturated pixels ``sat`` (H, W) bool that belong to a connected
+    saturated region of at most ``cfg.glint_max_area_px`` (scaled with the image area)."""
+    return _saturated_regions(sat, cfg)[0]
 
 
 def glint_mask(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
@@ -293,12 +301,27 @@ def glint_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig) -> np.nd
     W)``) of one raw image ``dn`` (H, W), saturated value ``full_scale`` (e.g. 4095 DN), that
     hold a glint pixel by :func:`glint_mask`'s rule (on the unblurred image).  A compact
     record of what the camera saw, for the evaluation's lighting figures."""
+    return saturation_cells(dn, full_scale, cfg)[0]
+
+
+def saturation_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """What one raw image ``dn`` (H, W) (saturated value ``full_scale``) holds of saturated
+    pixels (>= ``cfg.saturation`` of full scale), in :func:`glint_cells`' cells: the cells
+    holding a glint pixel, the cells holding a pixel of a face driven into saturation (a
+    saturated region larger than a glint: the fixed exposure clips its edge profile, so a
+    corner beside it is measured off its true place) and the fraction of the image's
+    pixels that are saturated."""
     H, W = dn.shape
     c = cfg.win(GLINT_CELL_PX, W)
-    out = np.zeros((-(-H // c), -(-W // c)), bool)
-    v, u = np.nonzero(_glint_pixels(dn >= cfg.saturation * full_scale, cfg))
-    out[v // c, u // c] = True
-    return out
+    sat = dn >= cfg.saturation * full_scale
+    cells = []
+    for px in _saturated_regions(sat, cfg):
+        out = np.zeros((-(-H // c), -(-W // c)), bool)
+        v, u = np.nonzero(px)
+        out[v // c, u // c] = True
+        cells.append(out)
+    return cells[0], cells[1], float(sat.mean())
 
 
 def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
