@@ -284,8 +284,8 @@ def _labels_from(data) -> Labels:
 RENDERED_FILES = (
     ("labels.json", "the front-end figures (pixel error, match and false-match rates, "
                     "lighting) are"),
-    ("glints.npz", "the glint figures are"),
-    ("camera.json", "the glint figures' image-size check is"),
+    ("glints.npz", "the glint and saturated-face figures and the saturated fraction are"),
+    ("camera.json", "the glint and saturated-face figures' image-size check is"),
     ("front_end.json", "the front end's bookkeeping is"))
 
 
@@ -351,6 +351,11 @@ def load_run(run_dir: str | Path, with_labels: bool = True) -> RunData:
                            f"run writes; was it edited? Re-run the run that wrote it")
     warn = [f"{name} missing: {what} left out" for name, what in RENDERED_FILES
             if mode == "rendered" and not (run_dir / name).exists()]
+    glints = run_dir / "glints.npz"
+    if mode == "rendered" and glints.exists() and "face_left" not in read_npz(glints):
+        warn.append("glints.npz holds no saturated faces (written before they were "
+                    "recorded): the saturated-face figures and the saturated fraction are "
+                    f"left out; `satpose run --mode rendered --out {run_dir}` writes it again")
     images = run_dir / "images"
     if mode == "rendered" and not (images / "left").is_dir():
         warn.append(f"images/ links to {images.resolve()}, which is not there (moved or "
@@ -463,7 +468,8 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
         return None
     z = read_npz(path)
     prefix = {"glint": "", "face": "face_"}[what]
-    if f"{prefix}left" not in z:
+    if f"{prefix}left" not in z or any(len(z[f"{prefix}{side}"]) != len(z["frames"])
+                                       for side in ("left", "right")):
         return None
     frames, c = z["frames"], int(z["cell_px"])
     packed = {"left": z[f"{prefix}left"], "right": z[f"{prefix}right"]}
@@ -505,22 +511,24 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
 
 
 def saturated_fraction(run: RunData) -> dict | None:
-    """How much of the images the sensor clipped: the mean and the largest fraction of
-    saturated pixels (the larger of the two images of a pair) and the time of the largest,
-    from the run's glints.npz (``saturated_fraction``); None where it has none."""
+    """How much of the images the sensor clipped, from the run's glints.npz
+    (``saturated_fraction``, per frame and camera): the fraction of saturated pixels over
+    all images (``mean``), the largest of any image (``max``) and its frame's time
+    (``t_max_s``).  None where the file has none, or rows for frames the run lacks."""
     path = Path(run.run_dir) / "glints.npz"
     if not path.exists():
         return None
     z = read_npz(path)
     if "saturated_fraction" not in z:
         return None
-    frac = np.asarray(z["saturated_fraction"], float).max(axis=1)
+    frac = np.asarray(z["saturated_fraction"], float)
     frames = np.asarray(z["frames"], int)
     t = np.asarray(run.truth["t"], float)
-    if len(frac) == 0 or frames.max() >= len(t):
+    if (len(frames) == 0 or frac.shape != (len(frames), 2) or frames.min() < 0
+            or frames.max() >= len(t)):
         return None
-    k = int(np.argmax(frac))
-    return {"mean": float(frac.mean()), "max": float(frac[k]),
+    k = int(np.argmax(frac.max(axis=1)))
+    return {"mean": float(frac.mean()), "max": float(frac[k].max()),
             "t_max_s": float(t[frames[k]])}
 
 
@@ -620,29 +628,20 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
               ("unlit", ~lit_row, ~labels.lit, False),
               ("self_shadow", ~lit_row & ~row_ecl, ~labels.lit & ~lab_ecl, False),
               ("eclipse_frames", row_ecl, lab_ecl, True)]
-    # glints: a row near one in either image; a visible corner near one in either image
-    glint = near_glint(run, [
-        (frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),
-        (frames, np.column_stack([meas["u_right"], meas["v_right"]]), "right"),
-        (labels.frame[both], labels.uv_left[both], "left"),
-        (labels.frame[both], labels.uv_right[both], "right")])
-    if glint is not None:
-        row_g = glint[0] | glint[1]
-        lab_g = np.zeros(len(labels.frame), bool)
-        lab_g[np.flatnonzero(both)] = glint[2] | glint[3]
-        phases += [("near_glint", row_g, lab_g, True), ("away_from_glint", ~row_g, ~lab_g, True)]
-    # faces in saturation: the same, for the larger saturated regions
-    face = near_glint(run, [
-        (frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),
-        (frames, np.column_stack([meas["u_right"], meas["v_right"]]), "right"),
-        (labels.frame[both], labels.uv_left[both], "left"),
-        (labels.frame[both], labels.uv_right[both], "right")], what="face")
-    if face is not None:
-        row_s = face[0] | face[1]
-        lab_s = np.zeros(len(labels.frame), bool)
-        lab_s[np.flatnonzero(both)] = face[2] | face[3]
-        phases += [("near_saturated_face", row_s, lab_s, True),
-                   ("away_from_saturated_face", ~row_s, ~lab_s, True)]
+    # glints, then faces in saturation (larger saturated regions): a row near one in either
+    # image; a visible corner near one in either image
+    queries = [(frames, np.column_stack([meas["u_left"], meas["v_left"]]), "left"),
+               (frames, np.column_stack([meas["u_right"], meas["v_right"]]), "right"),
+               (labels.frame[both], labels.uv_left[both], "left"),
+               (labels.frame[both], labels.uv_right[both], "right")]
+    for what, name in (("glint", "glint"), ("face", "saturated_face")):
+        near = near_glint(run, queries, what)
+        if near is not None:
+            row_n = near[0] | near[1]
+            lab_n = np.zeros(len(labels.frame), bool)
+            lab_n[np.flatnonzero(both)] = near[2] | near[3]
+            phases += [(f"near_{name}", row_n, lab_n, True),
+                       (f"away_from_{name}", ~row_n, ~lab_n, True)]
     lighting = {}
     for name, row_sel, lab_sel, every_row in phases:
         g = good & row_sel

@@ -60,11 +60,11 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             right = snr.read_png(f.png["right"], bit_depth)
             t0 = time.perf_counter()
             frame, obs = front_end.process(f.t, left, right)
-            sat = [saturation_cells(img, 2.0 ** bit_depth - 1, front_end.cfg)
-                   for img in (left, right)]
-            glints.append((f.index, [np.packbits(g, axis=1) for g, _, _ in sat]))
-            faces.append([np.packbits(a, axis=1) for _, a, _ in sat])
-            clipped.append([x for _, _, x in sat])
+            cells = [saturation_cells(img, 2.0 ** bit_depth - 1, front_end.cfg)
+                     for img in (left, right)]
+            glints.append((f.index, [np.packbits(g, axis=1) for g, _, _ in cells]))
+            faces.append([np.packbits(a, axis=1) for _, a, _ in cells])
+            clipped.append([x for _, _, x in cells])
             t_front += time.perf_counter() - t0
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
             bar.update(1)

@@ -573,17 +573,16 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None,
                    f"({_pct(away.get('false_match_rate'))} away).")
     near, away = light.get("near_saturated_face") or {}, light.get("away_from_saturated_face") or {}
     if near.get("match_rate") is not None and away.get("match_rate") is not None:
-        clip = ""
-        if saturated:
-            clip = (f"; the sensor clipped {_pct(saturated.get('mean'))} of an image on "
-                    f"average, at most {_pct(saturated.get('max'))} "
-                    f"(t = {_fmt(saturated.get('t_max_s'))} s)")
         out.append("Saturated faces: a corner with a face in saturation near it (a saturated "
                    "region larger than a glint, within one to two coarse corner windows) "
                    + versus(near, away, "away from them")
-                   + f"; {near.get('n_points')} points near one were handed over, "
-                   f"{_pct(near.get('false_match_rate'))} of them false "
-                   f"({_pct(away.get('false_match_rate'))} away){clip}.")
+                   + f"; {near.get('n_points')} points near one were handed over (summed over "
+                   f"the frames), {_pct(near.get('false_match_rate'))} of them false "
+                   f"({_pct(away.get('false_match_rate'))} away).")
+    if saturated and saturated.get("max"):
+        out.append(f"Saturation: the sensor clipped {_pct(saturated.get('mean'))} of the "
+                   f"pixels over all images, at most {_pct(saturated.get('max'))} of one "
+                   f"(t = {_fmt(saturated.get('t_max_s'))} s).")
     ecl = light.get("eclipse_frames") or {}
     if eclipse and ecl.get("match_rate") is not None:
         sun, dark = eclipse.get("sunlit") or {}, eclipse.get("eclipse") or {}

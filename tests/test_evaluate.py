@@ -509,8 +509,8 @@ def _write_glints(run_dir: Path, scn, truth: Truth, corner_id: int, offset_px: f
                   face: bool = False):
     """glints.npz for the fake rendered run: a glint pixel ``offset_px`` to the right of
     Table 2 corner ``corner_id`` in every left image it lies in, none in the right images
-    (``face``: a pixel of a face in saturation there instead, no glints, and a saturated
-    fraction of 0.01 k in frame k's right image).  Returns the frames with one."""
+    (``face``: a pixel of a face in saturation there instead, and no glints); a saturated
+    fraction of 0.01 k in frame k's right image.  Returns the frames with one."""
     from pipeline.frontend.config import FrontEndConfig
     from pipeline.frontend.detect import GLINT_CELL_PX
     from pipeline.rendered import write_glints
@@ -573,12 +573,35 @@ def test_saturation_cells_tell_glints_from_saturated_faces():
     img[50, 50] = 4000                                       # below 98 % of full scale
     glint, face, frac = saturation_cells(img, 4095.0, cfg)
     np.testing.assert_array_equal(glint, glint_cells(img, 4095.0, cfg))
-    assert glint[33, 33] and glint[133, 133] and not glint[100, 100]
+    assert sorted(zip(*np.nonzero(glint))) == [(33, 33), (33, 34)] + [
+        (r, c) for r in range(133, 140) for c in range(133, 140)]
     assert sorted(set(zip(*np.nonzero(face)))) == [(r, c) for r in range(100, 107)
                                                    for c in range(100, 107)]
     assert frac == pytest.approx((15 + 420 + 400) / 512 ** 2)
     g0, f0, x0 = saturation_cells(np.zeros((64, 64), np.uint16), 4095.0, cfg)
     assert not g0.any() and not f0.any() and x0 == 0.0
+
+
+def test_saturated_fraction_by_frame(tmp_path):
+    """saturated_fraction: over all images, the largest one's and the time of its frame (the
+    file's frames, not its rows); None without the record or with a frame the run lacks."""
+    from types import SimpleNamespace
+
+    from pipeline.evaluate import saturated_fraction
+    from pipeline.rendered import write_glints
+
+    run = SimpleNamespace(run_dir=tmp_path, truth={"t": np.array([0.0, 0.1, 0.2, 0.3])})
+    assert saturated_fraction(run) is None
+    cells = [np.packbits(np.zeros((4, 4), bool), axis=1)] * 2
+    write_glints(tmp_path / "glints.npz", [(3, cells), (1, cells)], 3, (12, 12))
+    assert saturated_fraction(run) is None                    # written before the record
+    write_glints(tmp_path / "glints.npz", [(3, cells), (1, cells)], 3, (12, 12),
+                 clipped=[[0.1, 0.0], [0.05, 0.3]])
+    sat = saturated_fraction(run)
+    assert sat["mean"] == pytest.approx(0.1125) and sat["max"] == pytest.approx(0.3)
+    assert sat["t_max_s"] == pytest.approx(0.1)
+    write_glints(tmp_path / "glints.npz", [(4, cells)], 3, (12, 12), clipped=[[0.1, 0.0]])
+    assert saturated_fraction(run) is None                    # no frame 4 in this run
 
 
 def test_near_glint_neighbouring_cells(tmp_path):
@@ -666,7 +689,7 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
     assert light["near_glint"]["n_points"] == 0
     sat = m["front_end"]["saturated_fraction"]
     assert sat["max"] == pytest.approx(0.01 * (n - 1))
-    assert sat["mean"] == pytest.approx(0.005 * (n - 1))
+    assert sat["mean"] == pytest.approx(0.0025 * (n - 1))     # left images: none
     assert sat["t_max_s"] == pytest.approx(truth.t[-1])
     from pipeline.report import write_report
     write_json(tmp_path / "metrics.json", m)
@@ -675,8 +698,21 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
             "region larger than a glint, within one to two coarse corner windows) is matched "
             f"100.0 % of the time against {100 * away['match_rate']:.1f} % away from them, at "
             "0.2 px RMS") in text
-    assert (f"the sensor clipped {100 * sat['mean']:.1f} % of an image on average, at most "
-            f"{100 * sat['max']:.1f} % (t = {truth.t[-1]:.3g} s)") in text
+    assert (f"- Saturation: the sensor clipped {100 * sat['mean']:.1f} % of the pixels over "
+            f"all images, at most {100 * sat['max']:.1f} % of one (t = {truth.t[-1]:.3g} s)."
+            ) in text
+    # a glints.npz written before it held saturated faces: those figures left out, said so
+    from pipeline.evaluate import load_run
+    from pipeline.rendered import write_glints
+    with np.load(tmp_path / "glints.npz") as z:
+        old = [(int(k), [z["left"][j], z["right"][j]]) for j, k in enumerate(z["frames"])]
+        cell, shape = int(z["cell_px"]), tuple(z["image_shape"])
+    write_glints(tmp_path / "glints.npz", old, cell, shape)
+    m = evaluate_run(tmp_path)
+    assert "near_saturated_face" not in m["front_end"]["lighting"]
+    assert "near_glint" in m["front_end"]["lighting"]
+    assert m["front_end"]["saturated_fraction"] is None
+    assert any("glints.npz holds no saturated faces" in w for w in load_run(tmp_path).warnings)
 
 
 def test_front_end_lighting_in_eclipse_frames(tmp_path, small):

@@ -85,7 +85,8 @@ def test_rendered_sequence_ids_matches_and_chi2(rendered):
 def test_rendered_measurements_write_the_glints_of_every_image(rendered):
     """The rendered mode's pass over the images (on disk: nothing re-rendered) writes
     glints.npz: every image's saturation_cells (glints, saturated faces, bit-packed, and
-    the saturated fraction), by frame and camera."""
+    the saturated fraction), by frame and camera.  (These few early small frames may hold
+    no saturated face: the face cells are checked against saturation_cells all the same.)"""
     from pipeline.frontend.config import FrontEndConfig
     from types import SimpleNamespace
 
@@ -103,6 +104,8 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
         assert z["frames"].tolist() == list(range(N_FRAMES))
         assert z["image_shape"].tolist() == [RES, RES]
         assert int(z["cell_px"]) == FrontEndConfig().win(GLINT_CELL_PX, RES)
+        assert z["saturated_fraction"].shape == (N_FRAMES, 2)
+        assert z["saturated_fraction"].max() > 0.0
         n_glint = 0
         for k, (_, L, R) in enumerate(pairs):
             for j, (side, img) in enumerate((("left", L), ("right", R))):
@@ -111,7 +114,7 @@ def test_rendered_measurements_write_the_glints_of_every_image(rendered):
                 np.testing.assert_array_equal(got, expect)
                 got = np.unpackbits(z[f"face_{side}"][k], axis=-1)[:, :face.shape[1]]
                 np.testing.assert_array_equal(got.astype(bool), face)
-                assert z["saturated_fraction"][k, j] == pytest.approx(frac, abs=0.0)
+                assert z["saturated_fraction"][k, j] == frac
                 n_glint += int(expect.sum())
     assert n_glint > 0                                # the sun glints off the target
     # the evaluation reads it back: a pixel of a glint is near one, a far corner is not

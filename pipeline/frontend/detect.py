@@ -265,24 +265,26 @@ def _refine_edges(gray: np.ndarray, uv: np.ndarray, cfg: FrontEndConfig
     return out, bad
 
 
-def _saturated_regions(sat: np.ndarray, cfg: FrontEndConfig) -> tuple[np.ndarray, np.ndarray]:
+def _saturated_regions(sat: np.ndarray, cfg: FrontEndConfig, faces: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray | None]:
     """Two (H, W) bool masks of the saturated pixels ``sat`` (H, W) bool: those of connected
     saturated regions of at most ``cfg.glint_max_area_px`` (scaled with the image area;
-    glints and render fireflies), and those of larger ones (faces driven into saturation)."""
+    glints and render fireflies), and (``faces``, else None) those of larger ones: faces
+    driven into saturation."""
     if not sat.any():
-        return np.zeros(sat.shape, bool), np.zeros(sat.shape, bool)
+        return np.zeros(sat.shape, bool), np.zeros(sat.shape, bool) if faces else None
     max_area = cfg.glint_max_area_px * (sat.shape[1] / REFERENCE_WIDTH_PX) ** 2
     _, lab, stats, _ = cv2.connectedComponentsWithStats(sat.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] <= max_area
     large = ~small
     small[0] = large[0] = False                           # background label
-    return small[lab], large[lab]
+    return small[lab], large[lab] if faces else None
 
 
 def _glint_pixels(sat: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     """(H, W) bool: the saturated pixels ``sat`` (H, W) bool that belong to a connected
     saturated region of at most ``cfg.glint_max_area_px`` (scaled with the image area)."""
-    return _saturated_regions(sat, cfg)[0]
+    return _saturated_regions(sat, cfg, faces=False)[0]
 
 
 def glint_mask(gray: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
@@ -309,9 +311,8 @@ def saturation_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig
     """What one raw image ``dn`` (H, W) (saturated value ``full_scale``) holds of saturated
     pixels (>= ``cfg.saturation`` of full scale), in :func:`glint_cells`' cells: the cells
     holding a glint pixel, the cells holding a pixel of a face driven into saturation (a
-    saturated region larger than a glint: the fixed exposure clips its edge profile, so a
-    corner beside it is measured off its true place) and the fraction of the image's
-    pixels that are saturated."""
+    saturated region larger than a glint; a corner beside one is likely measured off its
+    vertex, notes §51) and the fraction of the image's pixels that are saturated."""
     H, W = dn.shape
     c = cfg.win(GLINT_CELL_PX, W)
     sat = dn >= cfg.saturation * full_scale
