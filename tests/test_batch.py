@@ -152,6 +152,23 @@ def test_the_example_sweep_is_valid():
     assert {c.scenario.estimation.measurement_noise for c in sw.cases} == {"paper", "propagated"}
 
 
+def test_the_exposure_sweep_differs_in_the_exposure_only():
+    """scenes/exposure_sweep.toml: the paper scenario at full resolution over 25 s, once at
+    the fixed exposure, once with auto-exposure that may only shorten it."""
+    from pathlib import Path
+    sw = load_sweep(Path(PAPER_SCENARIO).parent / "exposure_sweep.toml")
+    assert [c.name for c in sw.cases] == ["fixed-exposure", "auto-exposure-0.2ms"]
+    fixed, ae = (c.scenario for c in sw.cases)
+    assert sw.mode == "rendered" and fixed.run.duration_s == 25.0
+    assert fixed.render.resolution_px == (2048, 2048)
+    assert not fixed.render.sensor.auto_exposure and ae.render.sensor.auto_exposure
+    assert ae.render.sensor.exposure_max_s == fixed.render.sensor.exposure_s
+    # nothing else differs: the same truth, seed and front end
+    assert ae.with_overrides(**{"render.sensor.auto_exposure": False,
+                                "render.sensor.exposure_max_s":
+                                    fixed.render.sensor.exposure_max_s}) == fixed
+
+
 def test_the_eclipse_sweep_enters_the_shadow_at_20_s():
     """scenes/eclipse_sweep.toml: its two cases put the eclipse entry at 20.0 s (the truth's
     cylindrical shadow) and differ only in the exposure."""
