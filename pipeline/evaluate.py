@@ -510,11 +510,10 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
     return out
 
 
-def saturated_fraction(run: RunData) -> dict | None:
-    """How much of the images the sensor clipped, from the run's glints.npz
-    (``saturated_fraction``, per frame and camera): the fraction of saturated pixels over
-    all images (``mean``), the largest of any image (``max``) and its frame's time
-    (``t_max_s``).  None where the file has none, or rows for frames the run lacks."""
+def _clipped_by_frame(run: RunData) -> np.ndarray | None:
+    """(n_frames, 2) the saturated fraction of each frame's left and right image, from the
+    run's glints.npz (``saturated_fraction``; NaN for a frame it lacks), or None where the
+    file has no such record or rows for frames the run lacks."""
     path = Path(run.run_dir) / "glints.npz"
     if not path.exists():
         return None
@@ -523,13 +522,29 @@ def saturated_fraction(run: RunData) -> dict | None:
         return None
     frac = np.asarray(z["saturated_fraction"], float)
     frames = np.asarray(z["frames"], int)
-    t = np.asarray(run.truth["t"], float)
+    n = len(run.truth["t"])
     if (len(frames) == 0 or frac.shape != (len(frames), 2) or frames.min() < 0
-            or frames.max() >= len(t)):
+            or frames.max() >= n):
         return None
-    k = int(np.argmax(frac.max(axis=1)))
-    return {"mean": float(frac.mean()), "max": float(frac[k].max()),
-            "t_max_s": float(t[frames[k]])}
+    out = np.full((n, 2), np.nan)
+    out[frames] = frac
+    return out
+
+
+def saturated_fraction(run: RunData, clipped: np.ndarray | None = None) -> dict | None:
+    """How much of the images the sensor clipped (:func:`_clipped_by_frame`, or its result
+    ``clipped``): the fraction of saturated pixels over all images (``mean``), the largest
+    of any image (``max``) and its frame's time (``t_max_s``).  None where the run has no
+    such record."""
+    clipped = _clipped_by_frame(run) if clipped is None else clipped
+    if clipped is None:
+        return None
+    k = np.flatnonzero(np.isfinite(clipped).all(axis=1))
+    if not len(k):
+        return None
+    worst = k[int(np.argmax(clipped[k].max(axis=1)))]
+    return {"mean": float(clipped[k].mean()), "max": float(clipped[worst].max()),
+            "t_max_s": float(np.asarray(run.truth["t"], float)[worst])}
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -615,8 +630,10 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     ids = meas["id"].astype(int)
     pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
+    clipped = _clipped_by_frame(run)
     windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc,
-                                 lambda rows: _pixel_err_split(meas, labels, assoc, rows))
+                                 lambda rows: _pixel_err_split(meas, labels, assoc, rows),
+                                 clipped)
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
@@ -656,7 +673,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
                 "false_match_rate": float(false[row_sel].mean()) if row_sel.any() else None})
     return {
         "lighting": lighting,
-        "saturated_fraction": saturated_fraction(run),
+        "saturated_fraction": saturated_fraction(run, clipped),
         "pixel_err_rms_px": _pixel_err_rms(assoc, good),
         **_pixel_err_split(meas, labels, assoc, good),
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
@@ -755,12 +772,15 @@ def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
 
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
                        slid: np.ndarray, n_feat: np.ndarray, assoc: dict,
-                       split: Callable[[np.ndarray], dict]) -> list[dict]:
+                       split: Callable[[np.ndarray], dict],
+                       clipped: np.ndarray | None = None) -> list[dict]:
     """The front end's figures per phase of the run (where it loses points or matches):
     windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS.
     ``split`` (labelled rows mask -> :func:`_pixel_err_split`'s dict) splits each window's
     corner error over the tracks' rows within it: in which phase the error is a body point
-    off its vertex and in which it moves from frame to frame."""
+    off its vertex and in which it moves from frame to frame.  ``clipped`` (frames, 2), the
+    images' saturated fractions (:func:`_clipped_by_frame`), gives each window's share of
+    saturated pixels (``saturated_fraction``, None without it)."""
     t = np.asarray(t, float)
     if not len(t):
         return []
@@ -777,7 +797,9 @@ def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, fals
         rows = np.isin(frames, k)
         g = good & rows
         n = len(k)
+        clip = clipped[k][np.isfinite(clipped[k]).all(axis=1)] if clipped is not None else []
         out.append({"t0_s": t0, "t1_s": float(min(t0 + w, t[-1])), "n_frames": int(n),
+                    "saturated_fraction": float(np.mean(clip)) if len(clip) else None,
                     "points_per_frame": float(rows.sum() / n),
                     "labelled_per_frame": float(g.sum() / n),
                     "false_match_rate": float(false[rows].mean()) if rows.any() else None,

@@ -666,15 +666,17 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
               _fmt(w["pixel_err_rms_px"]), _fmt(w.get("pixel_err_track_offset_rms_px")),
               _fmt(w.get("pixel_err_about_track_rms_px")),
               _fmt(w.get("pixel_err_split_row_share")),
-              str(w["frames_with_fewer_than_3_features"])]
+              str(w["frames_with_fewer_than_3_features"]), _pct(w.get("saturated_fraction"))]
              for w in win]
     wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.  "
             "The pixel error's split is taken within each window, over the tracks with at "
             f"least {SPLIT_MIN_ROWS} labelled rows there (that share of the labelled rows: "
-            "where it is below 1 the two parts do not add up to the RMS).\n\n"
+            "where it is below 1 the two parts do not add up to the RMS); the share of the "
+            "images' pixels the sensor clipped.\n\n"
             + _table(["window [s]", "points / frame", "labelled / frame", "false-match rate",
                       "off their track", "pixel error RMS [px]", "constant along the track",
-                      "varying", "rows in the split", "frames with < 3"], wrows)
+                      "varying", "rows in the split", "frames with < 3", "clipped pixels"],
+                     wrows)
             if wrows else "")
     bk = (fe.get("bookkeeping") or {}).get("counters") or {}
     btext = ("\nFront-end bookkeeping (front_end.json): " + ", ".join(

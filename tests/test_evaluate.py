@@ -691,6 +691,14 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
     assert sat["max"] == pytest.approx(0.01 * (n - 1))
     assert sat["mean"] == pytest.approx(0.0025 * (n - 1))     # left images: none
     assert sat["t_max_s"] == pytest.approx(truth.t[-1])
+    # per phase: the share of its frames' pixels clipped, 0.005 k on average in frame k
+    win = m["front_end"]["windows"]
+    assert len(win) > 1
+    w0 = win[0]
+    k0 = np.flatnonzero((truth.t >= w0["t0_s"] - 1e-9) & (truth.t < w0["t1_s"] - 1e-9))
+    assert len(k0) == w0["n_frames"]
+    assert w0["saturated_fraction"] == pytest.approx(0.005 * k0.mean())
+    assert win[-1]["saturated_fraction"] > w0["saturated_fraction"]
     from pipeline.report import write_report
     write_json(tmp_path / "metrics.json", m)
     text = write_report(tmp_path, metrics=m).read_text()
@@ -701,6 +709,8 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
     assert (f"- Saturation: the sensor clipped {100 * sat['mean']:.1f} % of the pixels over "
             f"all images, at most {100 * sat['max']:.1f} % of one (t = {truth.t[-1]:.3g} s)."
             ) in text
+    short, clip = w0["frames_with_fewer_than_3_features"], 100 * w0["saturated_fraction"]
+    assert f"| {short} | {clip:.1f} % |" in text                   # the phase table's last column
     # a glints.npz written before it held saturated faces: those figures left out, said so
     from pipeline.evaluate import load_run
     from pipeline.rendered import write_glints
@@ -712,6 +722,7 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
     assert "near_saturated_face" not in m["front_end"]["lighting"]
     assert "near_glint" in m["front_end"]["lighting"]
     assert m["front_end"]["saturated_fraction"] is None
+    assert all(w["saturated_fraction"] is None for w in m["front_end"]["windows"])
     assert any("glints.npz holds no saturated faces" in w for w in load_run(tmp_path).warnings)
 
 
