@@ -447,8 +447,14 @@ def _true_points_cam(truth_row: dict, scn: Scenario, p_body: np.ndarray) -> np.n
     return p_body @ R_cam_from_body.T + p_com
 
 
+def _read_glints(run: RunData) -> dict | None:
+    """The run's glints.npz (name -> array), or None where it has none."""
+    path = Path(run.run_dir) / "glints.npz"
+    return read_npz(path) if path.exists() else None
+
+
 def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
-               what: str = "glint") -> list[np.ndarray] | None:
+               what: str = "glint", glints: dict | None = None) -> list[np.ndarray] | None:
     """For each query (frames (N,), uv (N, 2) [px], camera "left" | "right"): (N,) bool, a
     glint (``what`` "glint") or a face in saturation (``what`` "face") in that image near
     uv: in uv's cell or one of its 8 neighbours, cells of ``cell_px`` (3 px at 512 px width,
@@ -459,14 +465,14 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
     image, and larger ones; no truth).  None — no figure rather than a wrong one — when the
     run has none (written before it existed, or before it held saturated faces), when it
     lacks a queried frame, or when its image size is not the run's camera.json's.
+    ``glints``: the file as :func:`_read_glints` gives it, if already read.
     """
     import cv2
 
     run_dir = Path(run.run_dir)
-    path = run_dir / "glints.npz"
-    if not path.exists():
+    z = _read_glints(run) if glints is None else glints
+    if z is None:
         return None
-    z = read_npz(path)
     prefix = {"glint": "", "face": "face_"}[what]
     if f"{prefix}left" not in z or any(len(z[f"{prefix}{side}"]) != len(z["frames"])
                                        for side in ("left", "right")):
@@ -510,15 +516,13 @@ def near_glint(run: RunData, queries: list[tuple[np.ndarray, np.ndarray, str]],
     return out
 
 
-def _clipped_by_frame(run: RunData) -> np.ndarray | None:
+def _clipped_by_frame(run: RunData, glints: dict | None = None) -> np.ndarray | None:
     """(n_frames, 2) the saturated fraction of each frame's left and right image, from the
-    run's glints.npz (``saturated_fraction``; NaN for a frame it lacks), or None where the
-    file has no such record or rows for frames the run lacks."""
-    path = Path(run.run_dir) / "glints.npz"
-    if not path.exists():
-        return None
-    z = read_npz(path)
-    if "saturated_fraction" not in z:
+    run's glints.npz (``saturated_fraction``; NaN for a frame it lacks; ``glints``: the file
+    if already read), or None where the file has no such record or rows for frames the run
+    lacks."""
+    z = _read_glints(run) if glints is None else glints
+    if z is None or "saturated_fraction" not in z:
         return None
     frac = np.asarray(z["saturated_fraction"], float)
     frames = np.asarray(z["frames"], int)
@@ -630,7 +634,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     ids = meas["id"].astype(int)
     pairs = np.unique(np.column_stack([ids, frames]), axis=0)           # (track, frame)
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
-    clipped = _clipped_by_frame(run)
+    glints = _read_glints(run)                    # read once: glints, faces, clipping
+    clipped = _clipped_by_frame(run, glints)
     windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc,
                                  lambda rows: _pixel_err_split(meas, labels, assoc, rows),
                                  clipped)
@@ -652,7 +657,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
                (labels.frame[both], labels.uv_left[both], "left"),
                (labels.frame[both], labels.uv_right[both], "right")]
     for what, name in (("glint", "glint"), ("face", "saturated_face")):
-        near = near_glint(run, queries, what)
+        near = near_glint(run, queries, what, glints)
         if near is not None:
             row_n = near[0] | near[1]
             lab_n = np.zeros(len(labels.frame), bool)

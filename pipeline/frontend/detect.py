@@ -303,7 +303,18 @@ def glint_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig) -> np.nd
     W)``) of one raw image ``dn`` (H, W), saturated value ``full_scale`` (e.g. 4095 DN), that
     hold a glint pixel by :func:`glint_mask`'s rule (on the unblurred image).  A compact
     record of what the camera saw, for the evaluation's lighting figures."""
-    return saturation_cells(dn, full_scale, cfg)[0]
+    return _cells(_glint_pixels(dn >= cfg.saturation * full_scale, cfg), cfg)
+
+
+def _cells(px: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """The :func:`glint_cells` grid of an (H, W) bool pixel mask: True where a cell holds
+    one of its pixels."""
+    H, W = px.shape
+    c = cfg.win(GLINT_CELL_PX, W)
+    out = np.zeros((-(-H // c), -(-W // c)), bool)
+    v, u = np.nonzero(px)
+    out[v // c, u // c] = True
+    return out
 
 
 def saturation_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig
@@ -313,16 +324,9 @@ def saturation_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig
     holding a glint pixel, the cells holding a pixel of a face driven into saturation (a
     saturated region larger than a glint; a corner beside one is likely measured off its
     vertex, notes §51) and the fraction of the image's pixels that are saturated."""
-    H, W = dn.shape
-    c = cfg.win(GLINT_CELL_PX, W)
     sat = dn >= cfg.saturation * full_scale
-    cells = []
-    for px in _saturated_regions(sat, cfg):
-        out = np.zeros((-(-H // c), -(-W // c)), bool)
-        v, u = np.nonzero(px)
-        out[v // c, u // c] = True
-        cells.append(out)
-    return cells[0], cells[1], float(sat.mean())
+    glints, faces = _saturated_regions(sat, cfg)
+    return _cells(glints, cfg), _cells(faces, cfg), float(sat.mean())
 
 
 def refine_corners(gray: np.ndarray, uv0: np.ndarray, cfg: FrontEndConfig,
