@@ -311,10 +311,10 @@ def _cells(px: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     one of its pixels."""
     H, W = px.shape
     c = cfg.win(GLINT_CELL_PX, W)
-    out = np.zeros((-(-H // c), -(-W // c)), bool)
-    v, u = np.nonzero(px)
-    out[v // c, u // c] = True
-    return out
+    h, w = -(-H // c), -(-W // c)
+    padded = np.zeros((h * c, w * c), bool)
+    padded[:H, :W] = px
+    return padded.reshape(h, c, w, c).any(axis=(1, 3))
 
 
 def saturation_cells(dn: np.ndarray, full_scale: float, cfg: FrontEndConfig
