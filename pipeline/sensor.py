@@ -86,7 +86,13 @@ class AutoExposure:
 
     The chosen percentile of the pixels that see the target (DN above 2 % of full scale)
     is driven to ``auto_exposure_target`` of full scale; a frame without such pixels
-    doubles the exposure.  Exposures stay within [exposure_min_s, exposure_max_s].
+    doubles the exposure.  Where that percentile is clipped, its level is unknown and the
+    exposure is multiplied by ``auto_exposure_clipped_step`` (by default the target, as if
+    the level were full scale).  Exposures stay within [exposure_min_s, exposure_max_s].
+
+    A target near 1 with a step of ~0.5 is a highlight metering: at most (100 - percentile)
+    % of the lit pixels clipped, and with an ``exposure_max_s`` the exposure stays there
+    until a face would clip (notes §53).
     """
 
     def __init__(self, cfg: SensorConfig):
@@ -102,7 +108,10 @@ class AutoExposure:
             new = 2.0 * exposure_s
         else:
             level = np.percentile(lit, cfg.auto_exposure_percentile) / full
-            new = exposure_s * cfg.auto_exposure_target / max(level, 1e-6)
+            if level >= 1.0 and cfg.auto_exposure_clipped_step is not None:
+                new = exposure_s * cfg.auto_exposure_clipped_step
+            else:
+                new = exposure_s * cfg.auto_exposure_target / max(level, 1e-6)
         return float(np.clip(new, cfg.exposure_min_s, cfg.exposure_max_s))
 
 

@@ -154,11 +154,12 @@ def test_the_example_sweep_is_valid():
 
 def test_the_exposure_sweep_differs_in_the_exposure_only():
     """scenes/exposure_sweep.toml: the paper scenario at full resolution over 25 s, once at
-    the fixed exposure, once with auto-exposure that may only shorten it."""
+    the fixed exposure, then with two meterings that may only shorten it."""
     from pathlib import Path
     sw = load_sweep(Path(PAPER_SCENARIO).parent / "exposure_sweep.toml")
-    assert [c.name for c in sw.cases] == ["fixed-exposure", "auto-exposure-0.2ms"]
-    fixed, ae = (c.scenario for c in sw.cases)
+    assert [c.name for c in sw.cases] == ["fixed-exposure", "auto-exposure-0.2ms",
+                                          "highlight-metering-0.2ms"]
+    fixed, ae, hl = (c.scenario for c in sw.cases)
     assert sw.mode == "rendered" and fixed.run.duration_s == 25.0
     assert fixed.render.resolution_px == (2048, 2048)
     assert not fixed.render.sensor.auto_exposure and ae.render.sensor.auto_exposure
@@ -167,6 +168,11 @@ def test_the_exposure_sweep_differs_in_the_exposure_only():
     assert ae.with_overrides(**{"render.sensor.auto_exposure": False,
                                 "render.sensor.exposure_max_s":
                                     fixed.render.sensor.exposure_max_s}) == fixed
+    # the highlight metering: the same capped auto-exposure, target 0.9, halving when clipped
+    assert hl.render.sensor.auto_exposure_target == 0.9
+    assert hl.render.sensor.auto_exposure_clipped_step == 0.5
+    assert hl.with_overrides(**{"render.sensor.auto_exposure_target": 0.5,
+                                "render.sensor.auto_exposure_clipped_step": None}) == ae
 
 
 def test_the_eclipse_sweep_enters_the_shadow_at_20_s():

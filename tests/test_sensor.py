@@ -79,6 +79,44 @@ def test_auto_exposure_drives_the_percentile_to_the_target():
     assert abs(level - cfg.auto_exposure_target) < 0.03
 
 
+def test_highlight_metering_keeps_the_cap_until_a_face_clips():
+    # target near 1 with a clipped step: the fixed exposure (the cap) while nothing clips,
+    # halving while the 99th percentile is at full scale, then at most ~1 % clipped
+    cfg = SensorConfig(auto_exposure=True, exposure_s=2e-4, exposure_max_s=2e-4,
+                       auto_exposure_target=0.9, auto_exposure_clipped_step=0.5,
+                       read_noise_e=0.0)
+    ae = snr.AutoExposure(cfg)
+    rng = np.random.default_rng(2)
+    full = 4095
+    rad = np.zeros((64, 64))
+    rad[8:56, 8:56] = 200.0                    # a dim target: 99th percentile well below
+    exposure = cfg.exposure_s
+    dn = snr.digitise(rad, cfg, F_MM, PIX_UM, exposure, rng)
+    assert np.percentile(dn[dn > 0.02 * full], 99) < 0.8 * full
+    assert ae.next(dn, exposure) == cfg.exposure_max_s
+    rad[8:40, 8:40] = 1e4                      # a face turns to the sun: 44 % of it clips
+    exposures, clipped = [], []
+    for _ in range(12):
+        dn = snr.digitise(rad, cfg, F_MM, PIX_UM, exposure, rng)
+        clipped.append(np.mean(dn[dn > 0.02 * full] >= full))
+        exposures.append(exposure)
+        exposure = ae.next(dn, exposure)
+    assert clipped[0] > 0.4
+    assert exposures[1] == 0.5 * exposures[0] and exposures[2] == 0.25 * exposures[0]
+    assert max(clipped[-3:]) <= 0.011
+    level = np.percentile(dn[dn > 0.02 * full], 99) / full
+    assert abs(level - 0.9) < 0.03
+
+
+def test_clipped_step_unset_is_the_plain_rule():
+    # without the step a clipped percentile reads as full scale: exposure x target
+    cfg = SensorConfig(auto_exposure=True, exposure_s=1e-4, read_noise_e=0.0)
+    dn = np.full((16, 16), 4095, dtype=np.uint16)
+    assert snr.AutoExposure(cfg).next(dn, 1e-4) == pytest.approx(1e-4 * 0.5)
+    stepped = cfg.model_copy(update={"auto_exposure_clipped_step": 0.25})
+    assert snr.AutoExposure(stepped).next(dn, 1e-4) == pytest.approx(1e-4 * 0.25)
+
+
 def test_eight_bit_png_is_eight_bit(tmp_path):
     cfg = SensorConfig(bit_depth=8)
     dn = snr.digitise(np.full((8, 8), 30.0), cfg, F_MM, PIX_UM, 2e-4, np.random.default_rng(0))
