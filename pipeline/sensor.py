@@ -90,9 +90,10 @@ class AutoExposure:
     exposure is multiplied by ``auto_exposure_clipped_step`` (by default the target, as if
     the level were full scale).  Exposures stay within [exposure_min_s, exposure_max_s].
 
-    A target near 1 with a step of ~0.5 is a highlight metering: at most (100 - percentile)
-    % of the lit pixels clipped, and with an ``exposure_max_s`` the exposure stays there
-    until a face would clip (notes §53).
+    A target near 1 with a step of ~0.5 is a highlight metering: about (100 - percentile) %
+    of the lit pixels clipped once settled, and with an ``exposure_max_s`` the exposure
+    stays there until that percentile passes the target (notes §53).  A step above the
+    target cuts less than the plain rule would.
     """
 
     def __init__(self, cfg: SensorConfig):

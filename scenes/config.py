@@ -320,8 +320,8 @@ class SensorConfig(_Model):
     auto_exposure_percentile: Annotated[float, Field(gt=0.0, le=100.0)] = 99.0
     # factor of the next exposure when the metered percentile is clipped (its level is then
     # unknown); None: auto_exposure_target, i.e. the plain rule with the level read as full
-    # scale.  With a target near 1 (highlight metering: at most 100 - percentile % of the
-    # lit pixels clipped) the plain rule would cut too slowly; 0.5 halves per frame
+    # scale.  With a target near 1 (highlight metering: about 100 - percentile % of the lit
+    # pixels clipped once settled) the plain rule would cut too slowly; 0.5 halves a frame
     auto_exposure_clipped_step: Annotated[float, Field(gt=0.0, lt=1.0)] | None = None
     exposure_min_s: PosFloat = 1.0e-6
     exposure_max_s: PosFloat = 0.1

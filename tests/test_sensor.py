@@ -110,9 +110,10 @@ def test_highlight_metering_keeps_the_cap_until_a_face_clips():
 
 def test_clipped_step_unset_is_the_plain_rule():
     # without the step a clipped percentile reads as full scale: exposure x target
-    cfg = SensorConfig(auto_exposure=True, exposure_s=1e-4, read_noise_e=0.0)
+    cfg = SensorConfig(auto_exposure=True, exposure_s=1e-4, read_noise_e=0.0,
+                       auto_exposure_target=0.7)
     dn = np.full((16, 16), 4095, dtype=np.uint16)
-    assert snr.AutoExposure(cfg).next(dn, 1e-4) == pytest.approx(1e-4 * 0.5)
+    assert snr.AutoExposure(cfg).next(dn, 1e-4) == pytest.approx(1e-4 * 0.7)
     stepped = cfg.model_copy(update={"auto_exposure_clipped_step": 0.25})
     assert snr.AutoExposure(stepped).next(dn, 1e-4) == pytest.approx(1e-4 * 0.25)
 
