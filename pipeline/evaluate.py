@@ -198,6 +198,8 @@ class Labels:
     lit : (M,) bool — lit by the sun (not in eclipse, a face toward the sun, unblocked).
     kinds : model-corner id -> kind ("corner", "window", "bus_vertex", … from labels.json's
     model header; empty when the file has none).
+    exposure_s : frame -> the sensor's exposure [s] of that frame's images (a camera
+    setting, not truth; empty when the file has none).
     """
 
     frame: np.ndarray
@@ -209,6 +211,7 @@ class Labels:
     vis_right: np.ndarray
     lit: np.ndarray
     kinds: dict[int, str] = field(default_factory=dict)
+    exposure_s: dict[int, float] = field(default_factory=dict)
 
     def body_positions(self) -> dict[int, np.ndarray]:
         """Model-corner id -> body position (3,) [m]."""
@@ -246,9 +249,11 @@ def _labels_from(data) -> Labels:
     header = data.get("model", {}).get("corners", []) if isinstance(data, dict) else []
     model = {int(c["id"]): c["position_body_m"] for c in header}
     kinds = {int(c["id"]): str(c["kind"]) for c in header if "kind" in c}
-    rows = []
+    rows, exposure = [], {}
     for k, fr in enumerate(frames):
         kf = int(_pick(fr, "frame", "index", default=k))
+        if fr.get("exposure_s") is not None:
+            exposure[kf] = float(fr["exposure_s"])
         lit = {int(i): bool(v) for i, v in (fr.get("lit") or {}).items()}
         if "cameras" in fr:
             per = {}
@@ -271,13 +276,14 @@ def _labels_from(data) -> Labels:
     if not rows:
         z = np.zeros((0,))
         return Labels(z.astype(int), z.astype(int), np.zeros((0, 3)), np.zeros((0, 2)),
-                      np.zeros((0, 2)), z.astype(bool), z.astype(bool), z.astype(bool), kinds)
+                      np.zeros((0, 2)), z.astype(bool), z.astype(bool), z.astype(bool), kinds,
+                      exposure)
     f, c, p, ul, ur, vl, vr, li = zip(*rows)
     nan2 = [np.nan, np.nan]
     return Labels(np.array(f), np.array(c), np.array(p, float),
                   np.array([u if u is not None else nan2 for u in ul], float),
                   np.array([u if u is not None else nan2 for u in ur], float),
-                  np.array(vl), np.array(vr), np.array(li), kinds)
+                  np.array(vl), np.array(vr), np.array(li), kinds, exposure)
 
 
 # what a rendered run's evaluation takes from each of its other files, when there
@@ -551,6 +557,32 @@ def saturated_fraction(run: RunData, clipped: np.ndarray | None = None) -> dict 
             "t_max_s": float(np.asarray(run.truth["t"], float)[worst])}
 
 
+def _exposure_by_frame(run: RunData) -> np.ndarray | None:
+    """(n_frames,) each frame's exposure [s] as labels.json records it (NaN for a frame it
+    lacks), or None where it records none."""
+    rec = run.labels.exposure_s if run.labels is not None else {}
+    n = len(run.truth["t"])
+    k = [f for f in rec if 0 <= f < n]
+    if not k:
+        return None
+    out = np.full(n, np.nan)
+    out[k] = [rec[f] for f in k]
+    return out
+
+
+def exposure(run: RunData, by_frame: np.ndarray | None = None) -> dict | None:
+    """The images' exposures (:func:`_exposure_by_frame`, or its result ``by_frame``): the
+    median, shortest and longest [s] over the run's frames and the shortest one's time; None
+    where labels.json records none.  With auto-exposure it shows how far the metering went."""
+    e = _exposure_by_frame(run) if by_frame is None else by_frame
+    if e is None:
+        return None
+    k = np.flatnonzero(np.isfinite(e))
+    short = k[int(np.argmin(e[k]))]
+    return {"median": float(np.median(e[k])), "min": float(e[short]), "max": float(e[k].max()),
+            "t_min_s": float(np.asarray(run.truth["t"], float)[short])}
+
+
 def _longest_run(mask: np.ndarray) -> int:
     best = cur = 0
     for m in mask:
@@ -594,7 +626,8 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
       face in saturation (``near_saturated_face``, ``away_from_saturated_face``); for the
       eclipse frames and these also n_points and false_match_rate over all their rows.
     saturated_fraction: how much of the images the sensor clipped
-      (:func:`saturated_fraction`).
+      (:func:`saturated_fraction`); exposure_s: the images' exposures (:func:`exposure`),
+      and each window's median.
     """
     meas, labels, scn = run.meas, run.labels, run.scn
     if assoc is None:
@@ -636,9 +669,10 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     lengths = np.unique(pairs[:, 0], return_counts=True)[1] if len(pairs) else np.zeros(0, int)
     glints = _read_glints(run)                    # read once: glints, faces, clipping
     clipped = _clipped_by_frame(run, glints)
+    exposed = _exposure_by_frame(run)
     windows = _front_end_windows(run.truth["t"], frames, good, false, slid, n_feat, assoc,
                                  lambda rows: _pixel_err_split(meas, labels, assoc, rows),
-                                 clipped)
+                                 clipped, exposed)
     # lighting: the same figures for lit / unlit corners and for frames in eclipse
     eclipse = np.asarray(run.truth.get("eclipse", np.zeros(n_frames)), bool)
     lit_row = np.zeros(len(good), bool)
@@ -679,6 +713,7 @@ def front_end_metrics(run: RunData, assoc: dict | None = None) -> dict:
     return {
         "lighting": lighting,
         "saturated_fraction": saturated_fraction(run, clipped),
+        "exposure_s": exposure(run, exposed),
         "pixel_err_rms_px": _pixel_err_rms(assoc, good),
         **_pixel_err_split(meas, labels, assoc, good),
         "match_rate": len(matched & vis_pairs) / n_visible if n_visible else None,
@@ -778,14 +813,16 @@ def _pixel_err_by_kind(assoc: dict, labels: Labels, rows: np.ndarray) -> dict:
 def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, false: np.ndarray,
                        slid: np.ndarray, n_feat: np.ndarray, assoc: dict,
                        split: Callable[[np.ndarray], dict],
-                       clipped: np.ndarray | None = None) -> list[dict]:
+                       clipped: np.ndarray | None = None,
+                       exposed: np.ndarray | None = None) -> list[dict]:
     """The front end's figures per phase of the run (where it loses points or matches):
     windows of the shortest FE_WINDOWS_S length that gives at most FE_MAX_WINDOWS.
     ``split`` (labelled rows mask -> :func:`_pixel_err_split`'s dict) splits each window's
     corner error over the tracks' rows within it: in which phase the error is a body point
     off its vertex and in which it moves from frame to frame.  ``clipped`` (frames, 2), the
     images' saturated fractions (:func:`_clipped_by_frame`), gives each window's share of
-    saturated pixels (``saturated_fraction``, None without it)."""
+    saturated pixels (``saturated_fraction``, None without it); ``exposed`` (frames,), the
+    exposures (:func:`_exposure_by_frame`), each window's median (``exposure_s``)."""
     t = np.asarray(t, float)
     if not len(t):
         return []
@@ -803,8 +840,10 @@ def _front_end_windows(t: np.ndarray, frames: np.ndarray, good: np.ndarray, fals
         g = good & rows
         n = len(k)
         clip = clipped[k][np.isfinite(clipped[k]).all(axis=1)] if clipped is not None else []
+        exp_k = exposed[k][np.isfinite(exposed[k])] if exposed is not None else []
         out.append({"t0_s": t0, "t1_s": float(min(t0 + w, t[-1])), "n_frames": int(n),
                     "saturated_fraction": float(np.mean(clip)) if len(clip) else None,
+                    "exposure_s": float(np.median(exp_k)) if len(exp_k) else None,
                     "points_per_frame": float(rows.sum() / n),
                     "labelled_per_frame": float(g.sum() / n),
                     "false_match_rate": float(false[rows].mean()) if rows.any() else None,

@@ -545,11 +545,17 @@ def _pct(x) -> str:
     return "—" if x is None else f"{100.0 * x:.1f} %"
 
 
+def _us(x) -> str:
+    return "—" if x is None else f"{1e6 * x:.0f} µs"
+
+
 def _lighting_summary(light: Mapping, eclipse: Mapping | None,
-                      saturated: Mapping | None = None) -> list[str]:
+                      saturated: Mapping | None = None,
+                      exposure: Mapping | None = None) -> list[str]:
     """Sentences on what shadows, glints, saturated faces and the eclipse cost the front
-    end (and the filters), from ``front_end.lighting``, ``front_end.saturated_fraction`` and
-    ``eclipse``; a line only where both sides of its comparison have corners."""
+    end (and the filters), from ``front_end.lighting``, ``front_end.saturated_fraction``,
+    ``front_end.exposure_s`` and ``eclipse``; a line only where both sides of its
+    comparison have corners."""
     def versus(a: Mapping, b: Mapping, b_is: str) -> str:
         out = (f"is matched {_pct(a['match_rate'])} of the time against "
                f"{_pct(b['match_rate'])} {b_is}")
@@ -583,6 +589,14 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None,
         out.append(f"Saturation: the sensor clipped {_pct(saturated.get('mean'))} of the "
                    f"pixels over all images, at most {_pct(saturated.get('max'))} of one "
                    f"(t = {_fmt(saturated.get('t_max_s'))} s).")
+    if exposure and exposure.get("median") is not None:
+        if exposure["min"] == exposure["max"]:
+            out.append(f"Exposure: fixed at {_us(exposure['min'])}.")
+        else:
+            out.append(f"Exposure: {_us(exposure['min'])} to {_us(exposure['max'])} "
+                       f"(median {_us(exposure['median'])}), shortest at "
+                       f"t = {_fmt(exposure.get('t_min_s'))} s; the phase table gives each "
+                       f"phase's median.")
     ecl = light.get("eclipse_frames") or {}
     if eclipse and ecl.get("match_rate") is not None:
         sun, dark = eclipse.get("sunlit") or {}, eclipse.get("eclipse") or {}
@@ -648,7 +662,8 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
             + _table(["corners", "correct points", "pixel error RMS [px]", "match rate",
                       "points", "false-match rate"], lrows)
             if lrows else "")
-    hurt = _lighting_summary(light, m.get("eclipse"), fe.get("saturated_fraction"))
+    hurt = _lighting_summary(light, m.get("eclipse"), fe.get("saturated_fraction"),
+                             fe.get("exposure_s"))
     ltab += ("\nWhich lighting hurts, and how much:\n\n" + "\n".join(f"- {h}" for h in hurt)
              + "\n") if hurt else ""
     kinds = fe.get("by_kind") or {}
@@ -666,16 +681,18 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
               _fmt(w["pixel_err_rms_px"]), _fmt(w.get("pixel_err_track_offset_rms_px")),
               _fmt(w.get("pixel_err_about_track_rms_px")),
               _fmt(w.get("pixel_err_split_row_share")),
-              str(w["frames_with_fewer_than_3_features"]), _pct(w.get("saturated_fraction"))]
+              str(w["frames_with_fewer_than_3_features"]), _pct(w.get("saturated_fraction")),
+              _us(w.get("exposure_s"))]
              for w in win]
     wtab = ("\nBy phase of the run: where the front end loses points, matches or accuracy.  "
             "The pixel error's split is taken within each window, over the tracks with at "
             f"least {SPLIT_MIN_ROWS} labelled rows there (that share of the labelled rows: "
             "where it is below 1 the two parts do not add up to the RMS); the share of the "
-            "images' pixels the sensor clipped.\n\n"
+            "images' pixels the sensor clipped, and the images' median exposure.\n\n"
             + _table(["window [s]", "points / frame", "labelled / frame", "false-match rate",
                       "off their track", "pixel error RMS [px]", "constant along the track",
-                      "varying", "rows in the split", "frames with < 3", "clipped pixels"],
+                      "varying", "rows in the split", "frames with < 3", "clipped pixels",
+                      "exposure"],
                      wrows)
             if wrows else "")
     bk = (fe.get("bookkeeping") or {}).get("counters") or {}

@@ -726,6 +726,45 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
     assert any("glints.npz holds no saturated faces" in w for w in load_run(tmp_path).warnings)
 
 
+def test_front_end_exposure_from_labels(tmp_path, small):
+    """labels.json's per-frame exposure (a camera setting the renderer records): the run's
+    median, shortest and longest and when, each phase's median, and the report's line and
+    column; a fixed exposure is said to be fixed, and a file without it gives none."""
+    from pipeline.io import read_json
+    from pipeline.report import write_report
+    scn, truth = small
+    n = len(truth)
+    _fake_rendered(tmp_path, scn, truth)
+    m = evaluate_run(tmp_path)
+    assert m["front_end"]["exposure_s"] is None
+    assert all(w["exposure_s"] is None for w in m["front_end"]["windows"])
+    labels = read_json(tmp_path / "labels.json")
+    exp = np.where(np.arange(n) < n // 2, 2e-4, 5e-5)          # a face turns in at mid-run
+    exp[n - 3] = 3.5e-5
+    for fr in labels["frames"]:
+        fr["exposure_s"] = float(exp[fr["frame"]])
+    write_json(tmp_path / "labels.json", labels)
+    m = evaluate_run(tmp_path)
+    e = m["front_end"]["exposure_s"]
+    assert e["min"] == pytest.approx(3.5e-5) and e["max"] == pytest.approx(2e-4)
+    assert e["median"] == pytest.approx(np.median(exp))
+    assert e["t_min_s"] == pytest.approx(truth.t[n - 3])
+    win = m["front_end"]["windows"]
+    assert win[0]["exposure_s"] == pytest.approx(2e-4)
+    assert win[-1]["exposure_s"] == pytest.approx(5e-5)
+    write_json(tmp_path / "metrics.json", m)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert (f"- Exposure: 35 µs to 200 µs (median {1e6 * np.median(exp):.0f} µs), shortest at "
+            f"t = {truth.t[n - 3]:.3g} s") in text
+    assert "| 200 µs |" in text and "| 50 µs |" in text           # the phase table's column
+    for fr in labels["frames"]:
+        fr["exposure_s"] = 2e-4
+    write_json(tmp_path / "labels.json", labels)
+    m = evaluate_run(tmp_path)
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert "- Exposure: fixed at 200 µs." in text
+
+
 def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
     """An eclipse at 30-45 s in the fake rendered run's truth: its frames' rows (labelled or
     not) make the eclipse figures, and self-shadow keeps the unlit corner's sunlit rows."""
