@@ -253,7 +253,10 @@ def _labels_from(data) -> Labels:
     for k, fr in enumerate(frames):
         kf = int(_pick(fr, "frame", "index", default=k))
         if fr.get("exposure_s") is not None:
-            exposure[kf] = float(fr["exposure_s"])
+            v = fr["exposure_s"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < np.inf:
+                raise ValueError(f"frame {kf}: exposure_s {v!r} is no exposure in seconds")
+            exposure[kf] = float(v)
         lit = {int(i): bool(v) for i, v in (fr.get("lit") or {}).items()}
         if "cameras" in fr:
             per = {}
@@ -572,15 +575,18 @@ def _exposure_by_frame(run: RunData) -> np.ndarray | None:
 
 def exposure(run: RunData, by_frame: np.ndarray | None = None) -> dict | None:
     """The images' exposures (:func:`_exposure_by_frame`, or its result ``by_frame``): the
-    median, shortest and longest [s] over the run's frames and the shortest one's time; None
-    where labels.json records none.  With auto-exposure it shows how far the metering went."""
+    median, shortest and longest [s] over the frames that record one (``n_frames`` of
+    them), the time the shortest first occurs, and whether the scenario's auto-exposure
+    set them; None where labels.json records none.  With auto-exposure it shows how far the
+    metering went."""
     e = _exposure_by_frame(run) if by_frame is None else by_frame
-    if e is None:
+    k = np.flatnonzero(np.isfinite(e)) if e is not None else []
+    if not len(k):
         return None
-    k = np.flatnonzero(np.isfinite(e))
     short = k[int(np.argmin(e[k]))]
     return {"median": float(np.median(e[k])), "min": float(e[short]), "max": float(e[k].max()),
-            "t_min_s": float(np.asarray(run.truth["t"], float)[short])}
+            "t_min_s": float(np.asarray(run.truth["t"], float)[short]), "n_frames": len(k),
+            "auto": bool(run.scn.render.sensor.auto_exposure)}
 
 
 def _longest_run(mask: np.ndarray) -> int:

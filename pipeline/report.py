@@ -546,7 +546,7 @@ def _pct(x) -> str:
 
 
 def _us(x) -> str:
-    return "—" if x is None else f"{1e6 * x:.0f} µs"
+    return "—" if x is None else f"{1e6 * x:.3g} µs"
 
 
 def _lighting_summary(light: Mapping, eclipse: Mapping | None,
@@ -590,8 +590,10 @@ def _lighting_summary(light: Mapping, eclipse: Mapping | None,
                    f"pixels over all images, at most {_pct(saturated.get('max'))} of one "
                    f"(t = {_fmt(saturated.get('t_max_s'))} s).")
     if exposure and exposure.get("median") is not None:
-        if exposure["min"] == exposure["max"]:
-            out.append(f"Exposure: fixed at {_us(exposure['min'])}.")
+        if _us(exposure["min"]) == _us(exposure["max"]):
+            out.append(f"Exposure: auto-exposure, at {_us(exposure['max'])} in every frame."
+                       if exposure.get("auto") else
+                       f"Exposure: fixed at {_us(exposure['max'])}.")
         else:
             out.append(f"Exposure: {_us(exposure['min'])} to {_us(exposure['max'])} "
                        f"(median {_us(exposure['median'])}), shortest at "

@@ -729,9 +729,18 @@ def test_front_end_lighting_near_a_saturated_face(tmp_path, small):
 def test_front_end_exposure_from_labels(tmp_path, small):
     """labels.json's per-frame exposure (a camera setting the renderer records): the run's
     median, shortest and longest and when, each phase's median, and the report's line and
-    column; a fixed exposure is said to be fixed, and a file without it gives none."""
-    from pipeline.io import read_json
+    column; a fixed exposure is said to be fixed, a file without it gives none, and a value
+    that is no exposure is the file's error."""
+    import json
+
+    from pipeline.evaluate import load_run
+    from pipeline.io import RunFileError, read_json
     from pipeline.report import write_report
+
+    def phase_rows(text):
+        table = text.split("By phase of the run:")[1].split("\n\n")[1].splitlines()
+        return [[c.strip() for c in r.strip("|").split("|")] for r in table]
+
     scn, truth = small
     n = len(truth)
     _fake_rendered(tmp_path, scn, truth)
@@ -743,26 +752,42 @@ def test_front_end_exposure_from_labels(tmp_path, small):
     exp[n - 3] = 3.5e-5
     for fr in labels["frames"]:
         fr["exposure_s"] = float(exp[fr["frame"]])
+    labels["frames"][1].pop("exposure_s")                      # a frame without the record
+    exp[labels["frames"][1]["frame"]] = np.nan
     write_json(tmp_path / "labels.json", labels)
     m = evaluate_run(tmp_path)
     e = m["front_end"]["exposure_s"]
     assert e["min"] == pytest.approx(3.5e-5) and e["max"] == pytest.approx(2e-4)
-    assert e["median"] == pytest.approx(np.median(exp))
-    assert e["t_min_s"] == pytest.approx(truth.t[n - 3])
+    assert e["median"] == pytest.approx(np.nanmedian(exp)) and e["n_frames"] == n - 1
+    assert e["t_min_s"] == pytest.approx(truth.t[n - 3]) and e["auto"] is False
     win = m["front_end"]["windows"]
     assert win[0]["exposure_s"] == pytest.approx(2e-4)
     assert win[-1]["exposure_s"] == pytest.approx(5e-5)
     write_json(tmp_path / "metrics.json", m)
     text = write_report(tmp_path, metrics=m).read_text()
-    assert (f"- Exposure: 35 µs to 200 µs (median {1e6 * np.median(exp):.0f} µs), shortest at "
-            f"t = {truth.t[n - 3]:.3g} s") in text
-    assert "| 200 µs |" in text and "| 50 µs |" in text           # the phase table's column
+    assert (f"- Exposure: 35 µs to 200 µs (median {1e6 * np.nanmedian(exp):.3g} µs), "
+            f"shortest at t = {truth.t[n - 3]:.3g} s") in text
+    rows = phase_rows(text)                      # header, rule, one row per window
+    assert rows[0][-1] == "exposure" and len(rows) == len(win) + 2
+    assert all(len(r) == len(rows[0]) for r in rows)
+    assert rows[2][-1] == "200 µs" and rows[-1][-1] == "50 µs"
     for fr in labels["frames"]:
         fr["exposure_s"] = 2e-4
     write_json(tmp_path / "labels.json", labels)
     m = evaluate_run(tmp_path)
+    e = m["front_end"]["exposure_s"]
+    assert e["min"] == e["max"] == e["median"] == 2e-4 and e["n_frames"] == n
+    assert all(w["exposure_s"] == 2e-4 for w in m["front_end"]["windows"])
     text = write_report(tmp_path, metrics=m).read_text()
     assert "- Exposure: fixed at 200 µs." in text
+    m["front_end"]["exposure_s"]["auto"] = True        # an auto-exposure that never moved
+    text = write_report(tmp_path, metrics=m).read_text()
+    assert "- Exposure: auto-exposure, at 200 µs in every frame." in text
+    for bad in (float("nan"), 0.0, True, "2e-4"):
+        labels["frames"][2]["exposure_s"] = bad
+        (tmp_path / "labels.json").write_text(json.dumps(labels))   # NaN as JSON's NaN
+        with pytest.raises(RunFileError, match="labels.json.*exposure_s"):
+            load_run(tmp_path)
 
 
 def test_front_end_lighting_in_eclipse_frames(tmp_path, small):
