@@ -60,12 +60,13 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             right = snr.read_png(f.png["right"], bit_depth)
             t0 = time.perf_counter()
             frame, obs = front_end.process(f.t, left, right)
+            t_front += time.perf_counter() - t0
+            # the evaluation's record of saturation (not the front end's work: not timed)
             cells = [saturation_cells(img, 2.0 ** bit_depth - 1, front_end.cfg)
                      for img in (left, right)]
             glints.append((f.index, [np.packbits(g, axis=1) for g, _, _ in cells]))
             faces.append([np.packbits(a, axis=1) for _, a, _ in cells])
             clipped.append([x for _, _, x in cells])
-            t_front += time.perf_counter() - t0
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
             bar.update(1)
             bar.set_postfix(points=len(frame.ids))
