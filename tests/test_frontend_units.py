@@ -563,16 +563,16 @@ def test_reidentify_finds_the_lost_point_among_many_and_skips_ambiguous_detectio
     assert claimed_l.tolist() == [True, False, False, False]
 
 
-def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residual(rig):
+def _sliding_point_run(rig, cfg, depth_noise_m=0.0):
     """FrontEnd._fit_map over 30 frames of a target that turns and moves: eight body-fixed
-    points and one that slides across the view at 0.3 px a frame, every row fused into its
-    map point, all under a stated σ of 15 mm (wide, as the σ stated at 2048² is: notes
-    §34), and each frame a new track not in the map ahead of them.  The map point follows
-    the slide, so its χ² stays under drift_gate (the run-ahead is ~4.5 px = 24 mm at 30
-    frames) and, with drift_gate_px off (the default), the point is kept to the end.  Its
-    pixel residual, taken before the frame's row is fused, averaged over drift_window
-    frames, passes drift_gate_px = 1.5 px once the run-ahead has grown to it (frame ~12);
-    the fixed points, with 0.3 px of corner noise, are never dropped."""
+    points and one (id 8) that slides across the view at 0.3 px a frame, every row fused
+    into its map point, all under a stated σ of 15 mm (wide, as the σ stated at 2048² is:
+    notes §34), and each frame a new track not in the map ahead of them.  The corners
+    have 0.3 px of noise; the 3-D points are the true ones with 1 mm of noise and
+    ``depth_noise_m`` [m] more along the line of sight (the triangulation's error is
+    mostly in depth), so the map points carry a depth error.  Returns {id: frame dropped}, the counters, and (drift_gate_px
+    on) point 0's pixel residual at frame 1 as kept and as recomputed, and px_now with
+    the larger of the two images' residuals."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     P = np.column_stack([np.random.default_rng(11).uniform(-0.6, 0.6, (9, 2)),
@@ -584,54 +584,130 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
         return (Rotation.from_rotvec([0.002 * k, 0.008 * k, -0.004 * k]).as_matrix(),
                 np.array([0.01 * k, -0.005 * k, 10.0 + 0.002 * k]))
 
-    def run(cfg):
-        rng = np.random.default_rng(13)
-        fe = FrontEnd(rig.to_json(), cfg, rng=np.random.default_rng(0))
-        fe.tracks = [_Track(id=i, uv_l=np.zeros(2), uv_r=np.zeros(2)) for i in range(9)]
-        R0, t0 = pose(0)
-        for i in range(9):
-            fe.map.add_or_update(i, R0 @ P[i] + t0, C, R0, t0)
-        fe._poses, fe._n_fits = [(0, R0, t0)], 10
-        dropped_at, first = {}, None
-        for k in range(1, 31):
-            Rk, tk = pose(k)
-            body = P.copy()
-            body[8] += k * slide
-            new = _Track(id=100 + k, uv_l=np.zeros(2), uv_r=np.zeros(2))
-            seen = [new] + list(fe.tracks)
-            pts = {tr.id: Rk @ body[tr.id] + tk for tr in seen if tr.id < 100}
-            pts[new.id] = Rk @ np.array([0.7, 0.7, 0.0]) + tk
-            for tr in seen:
-                tr.uv_l = rig.project(pts[tr.id][None], "left")[0][0] + rng.normal(0, 0.3, 2)
-                tr.uv_r = rig.project(pts[tr.id][None], "right")[0][0] + rng.normal(0, 0.3, 2)
-            before = fe.map.points(np.array([0]))[0]
-            fe._frame = k
-            p = np.array([pts[tr.id] for tr in seen]) + rng.normal(0, 1e-3, (len(seen), 3))
-            fe._fit_map(seen, p, np.tile(C, (len(seen), 1, 1)))
-            if k == 1 and cfg.drift_gate_px > 0:   # residual of point 0 before its fusion
-                R, t = fe._pose
-                q = (R @ before + t)[None]
-                tr0 = seen[1]
-                e_l = tr0.uv_l - rig.project(q, "left")[0][0]
-                e_r = tr0.uv_r - rig.project(q, "right")[0][0]
-                first = (tr0.px_hist[-1], (e_l + e_r) / 2, tr0.px_now,
-                         max(np.linalg.norm(e_l), np.linalg.norm(e_r)))
-            for i in {tr.id for tr in seen if tr.id < 100} - {tr.id for tr in fe.tracks}:
-                dropped_at[i] = k
-        return dropped_at, fe.timing.counters, first
+    rng = np.random.default_rng(13)
+    fe = FrontEnd(rig.to_json(), cfg, rng=np.random.default_rng(0))
+    fe.tracks = [_Track(id=i, uv_l=np.zeros(2), uv_r=np.zeros(2)) for i in range(9)]
+    R0, t0 = pose(0)
+    for i in range(9):
+        fe.map.add_or_update(i, R0 @ P[i] + t0, C, R0, t0)
+    fe._poses, fe._n_fits = [(0, R0, t0)], 10
+    dropped_at, first = {}, None
+    for k in range(1, 31):
+        Rk, tk = pose(k)
+        body = P.copy()
+        body[8] += k * slide
+        new = _Track(id=100 + k, uv_l=np.zeros(2), uv_r=np.zeros(2))
+        seen = [new] + list(fe.tracks)
+        pts = {tr.id: Rk @ body[tr.id] + tk for tr in seen if tr.id < 100}
+        pts[new.id] = Rk @ np.array([0.7, 0.7, 0.0]) + tk
+        for tr in seen:
+            tr.uv_l = rig.project(pts[tr.id][None], "left")[0][0] + rng.normal(0, 0.3, 2)
+            tr.uv_r = rig.project(pts[tr.id][None], "right")[0][0] + rng.normal(0, 0.3, 2)
+        before = fe.map.points(np.array([0]))[0] if k == 1 else None
+        fe._frame = k
+        p = np.array([pts[tr.id] for tr in seen])
+        p += (rng.normal(0, 1e-3, (len(seen), 3)) + rng.normal(0, depth_noise_m, (len(seen), 1))
+              * p / np.linalg.norm(p, axis=1, keepdims=True))
+        fe._fit_map(seen, p, np.tile(C, (len(seen), 1, 1)))
+        if k == 1 and cfg.drift_gate_px > 0:   # residual of point 0 before its fusion
+            R, t = fe._pose
+            q = (R @ before + t)[None]
+            tr0 = seen[1]
+            e_l = tr0.uv_l - rig.project(q, "left")[0][0]
+            e_r = tr0.uv_r - rig.project(q, "right")[0][0]
+            first = (tr0.px_hist[-1], (e_l + e_r) / 2, tr0.px_now,
+                     max(np.linalg.norm(e_l), np.linalg.norm(e_r)))
+        for i in {tr.id for tr in seen if tr.id < 100} - {tr.id for tr in fe.tracks}:
+            dropped_at[i] = k
+    return dropped_at, fe.timing.counters, first
 
+
+def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residual(rig):
+    """_sliding_point_run: the map point follows the slide, so its χ² stays under
+    drift_gate (the run-ahead is ~4.5 px = 24 mm at 30 frames) and, with drift_gate_px
+    off (the default), the point is kept to the end.  Its pixel residual, taken before the
+    frame's row is fused, averaged over drift_window frames, passes drift_gate_px = 1.5 px
+    once the run-ahead has grown to it (frame ~12); the fixed points, with 0.3 px of
+    corner noise, are never dropped."""
     # emit_residual_max_px (an emission gate, set far off here) keeps each image's
     # residual too: px_now, the larger of the two (without the refit, the raw one)
-    dropped, counters, first = run(replace(FrontEndConfig(), drift_gate_px=1.5,
-                                           emit_residual_max_px=1e9,
-                                           emit_residual_refit=False))
+    dropped, counters, first = _sliding_point_run(
+        rig, replace(FrontEndConfig(), drift_gate_px=1.5, emit_residual_max_px=1e9,
+                     emit_residual_refit=False))
     assert list(dropped) == [8] and 8 <= dropped[8] <= 16
     assert counters["dropped_sliding_px"] == 1 and counters["dropped_drifting"] == 0
     np.testing.assert_allclose(first[0], first[1], atol=1e-9)
     np.testing.assert_allclose(first[2], first[3], atol=1e-9)
     assert first[3] > 0.05                    # 0.3 px corner noise: not a zero by accident
-    dropped, counters, _ = run(FrontEndConfig())
+    dropped, counters, _ = _sliding_point_run(rig, FrontEndConfig())
     assert dropped == {} and counters["dropped_drifting"] == 0
+
+
+@pytest.mark.parametrize("depth_noise_m", [0.0, 0.015])
+def test_a_point_sliding_on_the_target_is_dropped_by_its_slide_rate(rig, depth_noise_m):
+    """_sliding_point_run with slide_rate_px = 0.15 and slide_window = 10 (the other
+    slide tests off): the sliding point's ten map-frame points, projected into the frame,
+    run at 0.3 px a frame and it is dropped as soon as the window is full (frame 10, or
+    11 on noise), counted as dropped_sliding_rate; the fixed ones (slope σ ~0.03 px a
+    frame) are kept, also when the 3-D points carry 15 mm of depth error (whose turn with
+    the view a fixed reference would read as ~0.07 px a frame at the map point's 5 mm)."""
+    cfg = replace(FrontEndConfig(), slide_rate_px=0.15, slide_window=10)
+    dropped, counters, _ = _sliding_point_run(rig, cfg, depth_noise_m)
+    assert list(dropped) == [8] and 10 <= dropped[8] <= 11
+    assert counters["dropped_sliding_rate"] == 1
+    assert counters["dropped_drifting"] == counters["dropped_sliding_px"] == 0
+
+
+def test_the_slide_rate_is_the_drift_left_by_a_fitted_fixed_point(rig):
+    """FrontEnd._slide_rate against scipy's least_squares on the model it linearises: a
+    point 0.05 m off its map point (in depth mostly) that slides 0.3 px a frame in both
+    images, seen at twelve irregular frames (a track misses some) under a pose that turns
+    0.5° a frame, corners with 0.05 px of noise.  The full non-linear fit of a fixed
+    point plus a pixel drift gives the same drift, and both find the 0.3 px a frame;
+    without the point's correction (its map point as it is) the depth error alone would
+    read as a drift of its own."""
+    from scipy.optimize import least_squares
+    from pipeline.frontend import FrontEnd
+    fe = FrontEnd(rig.to_json(), FrontEndConfig())
+    rng = np.random.default_rng(5)
+    f = np.array([3, 4, 5, 7, 8, 9, 10, 12, 13, 14, 15, 17], float)
+    m = np.array([0.3, -0.2, 0.1])                       # the map point [m, map frame]
+    b = m + np.array([0.004, -0.003, 0.05])              # where the corner really is
+    drift = np.array([0.24, -0.18])                      # 0.3 px a frame
+
+    def pose(k):
+        return (Rotation.from_rotvec(np.radians([0.3, -0.4, 0.1]) * k).as_matrix(),
+                np.array([0.2, -0.1, 10.0]))
+
+    def pixels(point, s, k):
+        R, t = pose(k)
+        P = (R @ point + t)[None]
+        fm = f.mean()
+        return (rig.project(P, "left")[0][0] + s * (k - fm),
+                rig.project(P, "right")[0][0] + s * (k - fm))
+
+    hist = []
+    for k in f:
+        uv_l, uv_r = pixels(b, drift, k)
+        hist.append((int(k), uv_l + rng.normal(0, 0.05, 2), uv_r + rng.normal(0, 0.05, 2),
+                     *pose(k)))
+
+    def resid(x):
+        return np.concatenate([np.concatenate(pixels(x[:3], x[3:], k)) - np.concatenate(h[1:3])
+                               for k, h in zip(f, hist)])
+
+    ref = least_squares(resid, np.concatenate([m, [0.0, 0.0]]), x_scale=[0.01] * 3 + [0.1] * 2,
+                        xtol=1e-12, ftol=1e-12).x[3:]
+    got = fe._slide_rate(hist, m)
+    np.testing.assert_allclose(got, ref, atol=0.01)
+    np.testing.assert_allclose(got, drift, atol=0.03)
+    # the same corners against the uncorrected map point: a drift that is not there
+    still = [(k, *pixels(b, np.zeros(2), k), *pose(k)) for k in f.astype(int)]
+    uv = np.array([(h[1] + h[2]) / 2 for h in still])
+    P = np.array([pose(k)[0] @ m + pose(k)[1] for k in f])
+    raw = np.polyfit(f, uv - (rig.project(P, "left")[0] + rig.project(P, "right")[0]) / 2, 1)[0]
+    assert np.linalg.norm(raw) > 0.05
+    assert np.linalg.norm(fe._slide_rate(still, m)) < 0.01
 
 
 def test_the_pixel_space_pose_correction_leaves_the_corner_noise_and_the_hop(rig):

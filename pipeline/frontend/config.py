@@ -293,6 +293,16 @@ class FrontEndConfig:
                                          # phase at 2048²: 10.7 -> 7.7 % at 25 % fewer
                                          # points; 512² 40 s, seeds 7 / 23: 2.6 / 6.2 %
                                          # fewer points and the UKF worse (notes §39)
+    slide_rate_px: float = 0.0           # |steady slide| of a mapped point against the
+                                         # target [px a frame of the run's images, not
+                                         # scaled with the width] (FrontEnd._slide_rate: a
+                                         # drift of its corners over the last slide_window
+                                         # inlier frames away from a fixed point, fitted
+                                         # together with a correction of its map point)
+                                         # above which it is dropped and leaves the map
+                                         # (counted as dropped_sliding_rate); 0: off
+    slide_window: int = 10               # ... over this many inlier frames (the drift's σ
+                                         # is ~0.1 × the corner noise at 10)
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed

@@ -87,6 +87,8 @@ class _Track:
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
     px_hist: list = field(default_factory=list)   # pixel residual (2,) [px], last drift_window
+    slide_hist: list = field(default_factory=list)  # (frame, uv_l, uv_r, R, t) of the last
+                                                    # slide_window inlier frames (pose: map)
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
     m2_stated: float = np.inf  # ... with the stated covariances only (no map floor)
     px_now: float = np.inf     # the larger of the two images' pixel residuals this frame [px]
@@ -109,7 +111,8 @@ class Timing:
     counters: dict = field(default_factory=lambda: {"reidentified": 0, "new_tracks": 0,
                                                     "dropped_outliers": 0, "map_resets": 0,
                                                     "dropped_drifting": 0,
-                                                    "dropped_sliding_px": 0, "lost_klt": 0,
+                                                    "dropped_sliding_px": 0,
+                                                    "dropped_sliding_rate": 0, "lost_klt": 0,
                                                     "lost_refine": 0, "klt_fallback": 0,
                                                     "emit_fallback": 0, "emit_young": 0,
                                                     "held_back_residual": 0})
@@ -118,6 +121,23 @@ class Timing:
         n = max(self.frames, 1)
         return {k: getattr(self, k) / n for k in ("detect_s", "track_s", "map_s", "match_s",
                                                     "total_s")}
+
+
+def _after_correction(e_l: np.ndarray, e_r: np.ndarray, x: np.ndarray, A: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel residuals (N, 2), (N, 2) [px] less the motion A x (N, 4) of a pose correction
+    (:meth:`FrontEnd._pixel_pose_fit`)."""
+    r = np.concatenate([e_l, e_r], axis=1) - A @ x
+    return r[:, :2], r[:, 2:]
+
+
+def _corrected_pose(pose: tuple[np.ndarray, np.ndarray], x: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The pose (R_cam_from_map, t_cam) after the correction x = (ω, τ) of
+    :meth:`FrontEnd._pixel_pose_fit`, which moves a camera-frame point P to P + ω × P + τ
+    (the rotation taken exactly)."""
+    dR = cv2.Rodrigues(np.asarray(x[:3], float))[0]
+    return dR @ pose[0], dR @ pose[1] + x[3:]
 
 
 class FrontEnd:
@@ -341,6 +361,8 @@ class FrontEnd:
                 if len(self.map) and self._n_fits >= self.cfg.n_confirm:
                     self.timing.counters["map_resets"] += 1     # a settled map was lost
                 self.map.clear()
+                for tr in self.tracks:
+                    tr.slide_hist = []                  # points in the old map frame
                 self._poses = [(self._frame, np.eye(3), np.zeros(3))]
                 self._n_fits = 0
                 pose = self._poses[-1][1:]
@@ -352,17 +374,23 @@ class FrontEnd:
         m2_stated = np.full(len(seen), np.inf)
         e_px = np.full((len(seen), 2), np.nan)
         px_now = np.full(len(seen), np.inf)
+        slide_pose = pose          # the pose the slide-rate test keeps (corrected in pixels)
         if fit is not None:
             r, S = self.map.residual(ids, p[in_map], C[in_map], *pose)
             m2_stated[in_map] = mahalanobis2(r, S)
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
-            if cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None:
+            if (cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None
+                    or cfg.slide_rate_px > 0):
                 mapped = [seen[k] for k in in_map]
                 e_l, e_r = self._pixel_residual(mapped, pose)
                 e_px[in_map] = (e_l + e_r) / 2
-                if cfg.emit_residual_refit:
-                    e_l, e_r = self._refit_residual(mapped, pose, e_l, e_r, inlier[in_map])
+                fit_px = (self._pixel_pose_fit(mapped, pose, e_l, e_r, inlier[in_map])
+                          if cfg.emit_residual_refit or cfg.slide_rate_px > 0 else None)
+                if fit_px is not None:
+                    if cfg.emit_residual_refit:
+                        e_l, e_r = _after_correction(e_l, e_r, *fit_px)
+                    slide_pose = _corrected_pose(pose, fit_px[0])
                 px_now[in_map] = np.maximum(np.linalg.norm(e_l, axis=1),
                                             np.linalg.norm(e_r, axis=1))
         for k, tr in enumerate(seen):
@@ -384,12 +412,20 @@ class FrontEnd:
                           and np.mean(tr.m2_hist) > cfg.drift_gate)
                 slides = (cfg.drift_gate_px > 0 and len(tr.px_hist) == cfg.drift_window
                           and np.linalg.norm(np.mean(tr.px_hist, axis=0)) > cfg.drift_gate_px)
-                if drifts or slides:
+                if cfg.slide_rate_px > 0:
+                    tr.slide_hist = (tr.slide_hist + [(self._frame, tr.uv_l, tr.uv_r,
+                                                       *slide_pose)])[-cfg.slide_window:]
+                runs = (cfg.slide_rate_px > 0 and len(tr.slide_hist) == cfg.slide_window
+                        and np.linalg.norm(self._slide_rate(tr.slide_hist,
+                                                            self.map.points([tr.id])[0]))
+                        > cfg.slide_rate_px)
+                if drifts or slides or runs:
                     drop.add(id(tr))                # not body-fixed (step 3 of the doc)
                     self.map.remove(tr.id)
                     inlier[k] = False
-                    self.timing.counters["dropped_drifting" if drifts
-                                         else "dropped_sliding_px"] += 1
+                    self.timing.counters["dropped_drifting" if drifts else
+                                         "dropped_sliding_px" if slides
+                                         else "dropped_sliding_rate"] += 1
                     continue
                 tr.outlier_streak = 0
                 tr.inlier_frames += 1
@@ -423,6 +459,42 @@ class FrontEnd:
         uv_r = np.array([tr.uv_r for tr in tracks])
         return uv_l - self.rig.project(P, "left")[0], uv_r - self.rig.project(P, "right")[0]
 
+    def _slide_rate(self, hist: list, p_map: np.ndarray) -> np.ndarray:
+        """(2,) [px a frame]: the steady slide of a track against the target over ``hist``
+        [(frame, uv_l (2,), uv_r (2,), R_cam_from_map (3, 3), t_cam (3,))], its corners and
+        the fitted poses of its last inlier frames: the least-squares fit to their pixel
+        residuals from the map point ``p_map`` (3,) [m] of a correction δ of that point
+        and a drift s shared by both images,
+
+            e_k = J_k R_k δ + s (k − k̄),   e_k = (uv_l, uv_r)_k − π(R_k p_map + t_k),
+
+        J_k the projection's Jacobian in the left and right cameras (4 × 3), linearised
+        at the map point (a few px off at most).  What the slide-rate test
+        (``slide_rate_px``) bounds:
+
+        A point that slides over the target (a cast shadow's corner, 0.25–0.4 px a frame
+        at 2048², notes §53) runs away from any fixed point in one direction.  The map
+        point alone is no reference: it is fused from the same rows and follows the slide,
+        and its depth error, seen from a turning view, moves its projection steadily too
+        (~0.1 px a frame for 1 cm at 2048² as the target tumbles at 6°/s; the same from
+        each frame's own triangulation, 1 cm deep at 2048²).  δ takes that up, the stereo
+        disparity pinning its depth; what is left of s is the slide.  Under 0.3 px of
+        corner noise its σ is ~0.03 px a frame over 10 frames.
+        """
+        n = len(hist)
+        f = np.array([h[0] for h in hist], float)
+        R = np.array([h[3] for h in hist])
+        P = np.einsum("nij,j->ni", R, p_map) + np.array([h[4] for h in hist])
+        e = np.concatenate([np.array([h[1] for h in hist]) - self.rig.project(P, "left")[0],
+                            np.array([h[2] for h in hist]) - self.rig.project(P, "right")[0]],
+                           axis=1)                                               # (n, 4)
+        J = np.concatenate([self.rig.projection_jacobian(P, "left"),
+                            self.rig.projection_jacobian(P, "right")], axis=1)   # (n, 4, 3)
+        A = np.zeros((n, 4, 5))
+        A[:, :, :3] = J @ R
+        A[:, :, 3:] = (f - f.mean())[:, None, None] * np.vstack([np.eye(2), np.eye(2)])
+        return np.linalg.lstsq(A.reshape(-1, 5), e.reshape(-1), rcond=None)[0][3:]
+
     def _refit_residual(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray],
                         e_l: np.ndarray, e_r: np.ndarray, use: np.ndarray,
                         n_trim: int = 3, trim: float = 2.5) -> tuple[np.ndarray, np.ndarray]:
@@ -438,16 +510,24 @@ class FrontEnd:
         move its pixel by J(P) (ω × P + τ) = J(P) (−[P×] ω + τ), J the projection's
         Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than 4 rows to
         fit: the residuals as they were."""
+        fit = self._pixel_pose_fit(tracks, pose, e_l, e_r, use, n_trim, trim)
+        return (e_l, e_r) if fit is None else _after_correction(e_l, e_r, *fit)
+
+    def _pixel_pose_fit(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray],
+                        e_l: np.ndarray, e_r: np.ndarray, use: np.ndarray,
+                        n_trim: int = 3, trim: float = 2.5
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`_refit_residual`'s pose correction: x = (ω, τ) (6,) [rad, m, cam] and the
+        rows' Jacobian A (N, 4, 6) [px], or None with fewer than 4 rows to fit."""
         use = np.asarray(use, bool).copy()
         if use.sum() < 4:
-            return e_l, e_r
+            return None
         P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
         G = np.concatenate([-skew(P), np.broadcast_to(np.eye(3), (len(P), 3, 3))],
                            axis=2)                               # d(P)/d(ω, τ): (N, 3, 6)
         A = np.concatenate([self.rig.projection_jacobian(P, "left") @ G,
                             self.rig.projection_jacobian(P, "right") @ G], axis=1)  # (N,4,6)
         b = np.concatenate([e_l, e_r], axis=1)                                        # (N, 4)
-        r = b
         for _ in range(n_trim):
             x = np.linalg.lstsq(A[use].reshape(-1, 6), b[use].reshape(-1), rcond=None)[0]
             r = b - A @ x
@@ -456,7 +536,7 @@ class FrontEnd:
             if keep.sum() < 4:
                 break
             use = keep
-        return r[:, :2], r[:, 2:]
+        return x, A
 
     def _reidentify(self, gl, gr, cl: Corners, cr: Corners, claimed_l, claimed_r) -> None:
         cfg, W = self.cfg, self.rig.width
