@@ -250,6 +250,17 @@ def test_bad_frontend_setting_names_the_key(paper, key, value, needle):
     assert f"frontend.{key}" in str(err.value) and needle in str(err.value)
 
 
+def test_a_slide_window_too_short_for_a_drift_is_refused_while_the_test_is_on(paper):
+    """frontend.slide_window below 3 frames is the key's error only while slide_rate_px
+    turns the test on (off, the window is unused)."""
+    from pipeline.frontend.config import front_end_config
+    with pytest.raises(ScenarioError) as err:
+        front_end_config({"slide_rate_px": 0.3, "slide_window": 2})
+    assert "frontend.slide_window = 2" in str(err.value) and "at least 3" in str(err.value)
+    assert front_end_config({"slide_window": 2}).slide_window == 2
+    assert front_end_config({"slide_rate_px": 0.3, "slide_window": 3}).slide_window == 3
+
+
 @pytest.mark.parametrize("cmd", [["run", "--mode", "rendered"], ["run"], ["render"]])
 def test_cli_refuses_a_bad_frontend_setting_before_writing(tmp_path, cmd):
     res = CliRunner().invoke(main, [*cmd, "--duration", "0.2", "--set",

@@ -300,9 +300,17 @@ class FrontEndConfig:
                                          # inlier frames away from a fixed point, fitted
                                          # together with a correction of its map point)
                                          # above which it is dropped and leaves the map
-                                         # (counted as dropped_sliding_rate); 0: off
+                                         # (counted as dropped_sliding_rate); 0: off.
+                                         # 2048², seed 2014, 0-25 s, 0.15 (10 frames), two
+                                         # renders × two RANSAC draws: false rows 0.03-0.69
+                                         # -> 0.00-0.07 %, rows off their track 1.0-2.0 ->
+                                         # 0.2-0.6 %, but 11-18 % fewer points, corner RMS
+                                         # 0.38-0.41 -> 0.41-0.43 px and the UKF attitude
+                                         # max 5-25 s 0.20-0.40 -> 0.51-1.91° (notes §54):
+                                         # the true corners drift too (median 0.06, p95
+                                         # 0.21 px a frame; the false rows 0.15-0.34)
     slide_window: int = 10               # ... over this many inlier frames (the drift's σ
-                                         # is ~0.1 × the corner noise at 10)
+                                         # is ~0.1 × the corner noise at 10; at least 3)
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed
@@ -383,7 +391,8 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
     ``frontend.<name>``; a field whose None means off (``float | None``) takes a number to
     turn it on and ``false`` to turn it off (TOML has no null).  ``seed`` is refused: the
     rendered run draws the front end's randomness from ``run.seed``.  Values are checked
-    by type only, not range.
+    by type only, not range, but for ``slide_window`` (at least 3 frames while
+    ``slide_rate_px`` is on).
     """
     fields = {f.name: f for f in dataclasses.fields(FrontEndConfig)}
     given = {}
@@ -418,4 +427,9 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
             raise ScenarioError(f"{key} = {value!r}: must be {want} (FrontEndConfig.{name} "
                                 f"is {fields[name].type}, default {fields[name].default!r})")
         given[name] = value
-    return FrontEndConfig(**given)
+    cfg = FrontEndConfig(**given)
+    if cfg.slide_rate_px > 0 and cfg.slide_window < 3:
+        raise ScenarioError(f"frontend.slide_window = {cfg.slide_window}: the slide-rate test "
+                            f"(frontend.slide_rate_px = {cfg.slide_rate_px}) fits a drift "
+                            f"over the window and needs at least 3 frames")
+    return cfg
