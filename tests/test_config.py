@@ -251,12 +251,19 @@ def test_bad_frontend_setting_names_the_key(paper, key, value, needle):
 
 
 def test_a_slide_window_too_short_for_a_drift_is_refused_while_the_test_is_on(paper):
-    """frontend.slide_window below 3 frames is the key's error only while slide_rate_px
-    turns the test on (off, the window is unused)."""
-    from pipeline.frontend.config import front_end_config
+    """frontend.slide_window below 3 frames is the key's error only while the slide rate
+    is measured (slide_rate_px or emit_sigma_per_rate on; off, the window is unused); a
+    negative rate or gain is refused too, also when the config is built directly."""
+    from pipeline.frontend.config import FrontEndConfig, front_end_config
     with pytest.raises(ScenarioError) as err:
         front_end_config({"slide_rate_px": 0.3, "slide_window": 2})
     assert "frontend.slide_window = 2" in str(err.value) and "at least 3" in str(err.value)
+    with pytest.raises(ScenarioError, match="frontend.slide_window = 1"):
+        front_end_config({"emit_sigma_per_rate": 4.0, "slide_window": 1})
+    with pytest.raises(ScenarioError, match="frontend.emit_sigma_per_rate = -1.0"):
+        front_end_config({"emit_sigma_per_rate": -1.0})
+    with pytest.raises(ValueError, match="frontend.slide_rate_px"):
+        FrontEndConfig(slide_rate_px=-0.1)
     assert front_end_config({"slide_window": 2}).slide_window == 2
     assert front_end_config({"slide_rate_px": 0.3, "slide_window": 3}).slide_window == 3
 

@@ -500,6 +500,37 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
     assert emitted(replace(FrontEndConfig(), emit_gate_stated=np.inf)) == ([0, 1, 2, 3], 0)
 
 
+def test_the_sigma_handed_over_widens_with_the_slide_rate(rig):
+    """emit_sigma_per_rate = 4: rows whose tracks drift 0.2 and 0.1 px a frame are handed
+    over with σ = hypot(σ, 4 × rate) and the covariance of that σ (the triangulation's
+    scales with σ²), the others as built; the same rows either way."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
+    rate = [0.0, 0.2, 0.0, 0.1]
+
+    def emitted(cfg):
+        fe = FrontEnd(rig.to_json(), cfg)
+        for i in range(4):
+            fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
+                                 np.eye(3), np.zeros(3))
+        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
+                            uv_r=np.array([180.0 + 20 * i, 250.0]), sigma=0.5,
+                            inlier_frames=9, m2_now=1.0, m2_stated=1.0, rate_now_px=rate[i],
+                            ncc_sum=0.99 * 10_000, ncc_n=10_000) for i in range(4)]
+        fe._inlier_now, fe._n_fits = set(range(4)), 10
+        return fe._emit(0.0, g, g)
+
+    base, obs0 = emitted(FrontEndConfig())
+    wide, obs = emitted(replace(FrontEndConfig(), emit_sigma_per_rate=4.0))
+    assert list(wide.ids) == list(base.ids) == [0, 1, 2, 3]
+    want = np.hypot(0.5, 4.0 * np.array(rate))
+    np.testing.assert_allclose(obs.sigma_px, want)
+    np.testing.assert_allclose(obs0.sigma_px, 0.5)
+    np.testing.assert_allclose(wide.p_cam, base.p_cam)
+    np.testing.assert_allclose(wide.cov_cam, base.cov_cam * (want / 0.5)[:, None, None] ** 2)
+
+
 def test_rows_off_their_map_points_projection_are_held_back_down_to_the_keep_count(rig):
     """emit_residual_max_px = 1 px: of twelve rows that pass every other gate, the four
     whose corners lie 1.2-3 px from their map point's projection (px_now) are held back;
@@ -570,9 +601,10 @@ def _sliding_point_run(rig, cfg, depth_noise_m=0.0):
     notes §34), and each frame a new track not in the map ahead of them.  The corners
     have 0.3 px of noise; the 3-D points are the true ones with 1 mm of noise and
     ``depth_noise_m`` [m] more along the line of sight (the triangulation's error is
-    mostly in depth), so the map points carry a depth error.  Returns {id: frame dropped}, the counters, and (drift_gate_px
-    on) point 0's pixel residual at frame 1 as kept and as recomputed, and px_now with
-    the larger of the two images' residuals."""
+    mostly in depth), so the map points carry a depth error.  Returns {id: frame
+    dropped}, the counters, (drift_gate_px on) point 0's pixel residual at frame 1 as kept
+    and as recomputed and px_now with the larger of the two images' residuals, and the
+    front end."""
     from pipeline.frontend import FrontEnd
     from pipeline.frontend.frontend import _Track
     P = np.column_stack([np.random.default_rng(11).uniform(-0.6, 0.6, (9, 2)),
@@ -619,7 +651,7 @@ def _sliding_point_run(rig, cfg, depth_noise_m=0.0):
                      max(np.linalg.norm(e_l), np.linalg.norm(e_r)))
         for i in {tr.id for tr in seen if tr.id < 100} - {tr.id for tr in fe.tracks}:
             dropped_at[i] = k
-    return dropped_at, fe.timing.counters, first
+    return dropped_at, fe.timing.counters, first, fe
 
 
 def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residual(rig):
@@ -631,7 +663,7 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
     corner noise, are never dropped."""
     # emit_residual_max_px (an emission gate, set far off here) keeps each image's
     # residual too: px_now, the larger of the two (without the refit, the raw one)
-    dropped, counters, first = _sliding_point_run(
+    dropped, counters, first, _ = _sliding_point_run(
         rig, replace(FrontEndConfig(), drift_gate_px=1.5, emit_residual_max_px=1e9,
                      emit_residual_refit=False))
     assert list(dropped) == [8] and 8 <= dropped[8] <= 16
@@ -639,7 +671,7 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
     np.testing.assert_allclose(first[0], first[1], atol=1e-9)
     np.testing.assert_allclose(first[2], first[3], atol=1e-9)
     assert first[3] > 0.05                    # 0.3 px corner noise: not a zero by accident
-    dropped, counters, _ = _sliding_point_run(rig, FrontEndConfig())
+    dropped, counters, _, _ = _sliding_point_run(rig, FrontEndConfig())
     assert dropped == {} and counters["dropped_drifting"] == 0
 
 
@@ -649,13 +681,21 @@ def test_a_point_sliding_on_the_target_is_dropped_by_its_slide_rate(rig, depth_n
     slide tests off): the sliding point's ten map-frame points, projected into the frame,
     run at 0.3 px a frame and it is dropped as soon as the window is full (frame 10, or
     11 on noise), counted as dropped_sliding_rate; the fixed ones (slope σ ~0.03 px a
-    frame) are kept, also when the 3-D points carry 15 mm of depth error (whose turn with
-    the view a fixed reference would read as ~0.07 px a frame at the map point's 5 mm)."""
+    frame) are kept, also when the 3-D points carry 15 mm of depth error.  Measured
+    only (emit_sigma_per_rate), nothing is dropped and the sliding point's rate stands
+    out."""
     cfg = replace(FrontEndConfig(), slide_rate_px=0.15, slide_window=10)
-    dropped, counters, _ = _sliding_point_run(rig, cfg, depth_noise_m)
+    dropped, counters, _, _ = _sliding_point_run(rig, cfg, depth_noise_m)
     assert list(dropped) == [8] and 10 <= dropped[8] <= 11
     assert counters["dropped_sliding_rate"] == 1
     assert counters["dropped_drifting"] == counters["dropped_sliding_px"] == 0
+    # measured for the σ handed over only (emit_sigma_per_rate): nothing is dropped, and
+    # the rates are the slide's and the noise's
+    dropped, _, _, fe = _sliding_point_run(
+        rig, replace(FrontEndConfig(), emit_sigma_per_rate=4.0, slide_window=10), depth_noise_m)
+    rate = {tr.id: tr.rate_now_px for tr in fe.tracks if tr.id < 100}
+    assert dropped == {} and rate[8] > 0.2
+    assert np.median([v for i, v in rate.items() if i != 8]) < 0.05
 
 
 def test_the_slide_rate_is_the_drift_left_by_a_fitted_fixed_point(rig):

@@ -311,9 +311,32 @@ class FrontEndConfig:
                                          # 0.21 px a frame; the false rows 0.15-0.34)
     slide_window: int = 10               # ... over this many inlier frames (the drift's σ
                                          # is ~0.1 × the corner noise at 10; at least 3)
+    emit_sigma_per_rate: float = 0.0     # the σ a row is handed over with is
+                                         # hypot(σ, this × its track's slide rate) [frames:
+                                         # px of σ per px a frame]: the rate as
+                                         # slide_rate_px's (the test need not be on), which
+                                         # a track has once it has been in slide_window
+                                         # fits (none before: σ as built); the front end's
+                                         # map and gates keep σ; 0: off
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed
+
+    def __post_init__(self) -> None:
+        for name in ("slide_rate_px", "emit_sigma_per_rate"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"frontend.{name} = {getattr(self, name)}: must be 0 (off) "
+                                 f"or positive")
+        if self.slide_rate_on and self.slide_window < 3:
+            raise ValueError(f"frontend.slide_window = {self.slide_window}: the slide rate "
+                             f"(frontend.slide_rate_px, frontend.emit_sigma_per_rate) is a "
+                             f"drift fitted over the window and needs at least 3 frames")
+
+    @property
+    def slide_rate_on(self) -> bool:
+        """Whether the front end measures each track's slide rate (``slide_rate_px`` or
+        ``emit_sigma_per_rate`` above 0)."""
+        return self.slide_rate_px > 0 or self.emit_sigma_per_rate > 0
 
     def px(self, value_px: float, width_px: int) -> float:
         """A ``*_px`` value at this image width."""
@@ -391,8 +414,9 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
     ``frontend.<name>``; a field whose None means off (``float | None``) takes a number to
     turn it on and ``false`` to turn it off (TOML has no null).  ``seed`` is refused: the
     rendered run draws the front end's randomness from ``run.seed``.  Values are checked
-    by type only, not range, but for ``slide_window`` (at least 3 frames while
-    ``slide_rate_px`` is on).
+    by type only, not range, but for the slide rate's (``FrontEndConfig.__post_init__``:
+    ``slide_rate_px`` and ``emit_sigma_per_rate`` not negative, ``slide_window`` at least 3
+    frames while the rate is measured).
     """
     fields = {f.name: f for f in dataclasses.fields(FrontEndConfig)}
     given = {}
@@ -427,9 +451,7 @@ def front_end_config(settings: Mapping[str, object] | None = None) -> FrontEndCo
             raise ScenarioError(f"{key} = {value!r}: must be {want} (FrontEndConfig.{name} "
                                 f"is {fields[name].type}, default {fields[name].default!r})")
         given[name] = value
-    cfg = FrontEndConfig(**given)
-    if cfg.slide_rate_px > 0 and cfg.slide_window < 3:
-        raise ScenarioError(f"frontend.slide_window = {cfg.slide_window}: the slide-rate test "
-                            f"(frontend.slide_rate_px = {cfg.slide_rate_px}) fits a drift "
-                            f"over the window and needs at least 3 frames")
-    return cfg
+    try:
+        return FrontEndConfig(**given)
+    except ValueError as err:
+        raise ScenarioError(str(err)) from None

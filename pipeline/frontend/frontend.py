@@ -87,11 +87,10 @@ class _Track:
     seen: bool = True          # refined in both images this frame
     m2_hist: list = field(default_factory=list)   # map-residual χ²(3), last drift_window
     px_hist: list = field(default_factory=list)   # pixel residual (2,) [px], last drift_window
-    slide_hist: list = field(default_factory=list)  # (frame, uv_l, uv_r, R, t) of the last
-                                                    # slide_window inlier frames (pose: map)
     m2_now: float = np.inf     # map-residual χ²(3) this frame (inf: no fit this frame)
     m2_stated: float = np.inf  # ... with the stated covariances only (no map floor)
     px_now: float = np.inf     # the larger of the two images' pixel residuals this frame [px]
+    rate_now_px: float = 0.0   # |slide rate| this frame [px a frame] (0: not measured)
     ncc_sum: float = 0.0       # left-right NCC summed over the frames the track was seen
     ncc_n: int = 0             # ... and those frames
     offset_sum: float = 0.0    # epipolar patch offset [rectified px] summed over those frames
@@ -131,11 +130,38 @@ def _after_correction(e_l: np.ndarray, e_r: np.ndarray, x: np.ndarray, A: np.nda
     return r[:, :2], r[:, 2:]
 
 
+def _drift_left(uv: np.ndarray, drift: np.ndarray, n_trim: int = 2, trim: float = 2.5
+                ) -> np.ndarray:
+    """(M, 2) [px a frame]: the drifts ``drift`` (M, 2) of tracks at pixels ``uv`` (M, 2)
+    less the image motion all of them share: a small rigid turn of the whole view moves
+    the pixels of a distant target by a near-similarity field, t + [[a, −b], [b, a]]
+    (uv − ū), fitted by least squares to 5 or more tracks, trimmed ``n_trim`` times to those
+    within ``trim`` × the median residual; to 3 or 4, their median drift (t alone)."""
+    if len(uv) < 5:
+        return drift - np.median(drift, axis=0)
+    d = uv - uv.mean(axis=0)
+    A = np.zeros((len(uv), 2, 4))
+    A[:, 0, 0] = A[:, 1, 1] = 1.0
+    A[:, 0, 2], A[:, 0, 3] = d[:, 0], -d[:, 1]
+    A[:, 1, 2], A[:, 1, 3] = d[:, 1], d[:, 0]
+    use = np.ones(len(uv), bool)
+    r = drift
+    for _ in range(n_trim + 1):
+        x = np.linalg.lstsq(A[use].reshape(-1, 4), drift[use].reshape(-1), rcond=None)[0]
+        r = drift - A @ x
+        n = np.linalg.norm(r, axis=1)
+        keep = n <= trim * np.median(n)
+        if keep.sum() < 5:
+            break
+        use = keep
+    return r
+
+
 def _corrected_pose(pose: tuple[np.ndarray, np.ndarray], x: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """The pose (R_cam_from_map, t_cam) after the correction x = (ω, τ) of
-    :meth:`FrontEnd._pixel_pose_fit`, which moves a camera-frame point P to P + ω × P + τ
-    (the rotation taken exactly)."""
+    """The pose (R_cam_from_map (3, 3), t_cam (3,) [m]) after the correction x = (ω [rad],
+    τ [m]) (6,) of :meth:`FrontEnd._pixel_pose_fit`, which moves a camera-frame point P to
+    P + ω × P + τ (the rotation taken exactly)."""
     dR = cv2.Rodrigues(np.asarray(x[:3], float))[0]
     return dR @ pose[0], dR @ pose[1] + x[3:]
 
@@ -167,6 +193,8 @@ class FrontEnd:
         self._frame = 0
         self._n_fits = 0               # pose fits since the map was anchored
         self._inlier_now: set[int] = set()
+        # (frame, R_cam_from_map, t_cam, {id: (uv_l, uv_r)}) of the last slide_window fits
+        self._slide_frames: list[tuple[int, np.ndarray, np.ndarray, dict]] = []
 
     # ------------------------------------------------------------------------------------
     def process(self, t: float, img_left: np.ndarray, img_right: np.ndarray
@@ -202,12 +230,16 @@ class FrontEnd:
         return frame, obs
 
     # ------------------------------------------------------------------------------------
-    def _triangulate(self, tracks: list[_Track]) -> tuple[np.ndarray, np.ndarray]:
+    def _triangulate(self, tracks: list[_Track], sigma: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Points (N, 3) [m, cam] and covariances (N, 3, 3) [m²] of ``tracks``, with
+        their corners' σ (default) or ``sigma`` (N,) [px]."""
         if not tracks:
             return np.zeros((0, 3)), np.zeros((0, 3, 3))
         uv_l = np.array([tr.uv_l for tr in tracks])
         uv_r = np.array([tr.uv_r for tr in tracks])
-        sigma = np.array([tr.sigma for tr in tracks])
+        if sigma is None:
+            sigma = np.array([tr.sigma for tr in tracks])
         p, _ = self.rig.triangulate(uv_l, uv_r, sigma)
         return p, self._stereo_cov(p, sigma)
 
@@ -361,8 +393,7 @@ class FrontEnd:
                 if len(self.map) and self._n_fits >= self.cfg.n_confirm:
                     self.timing.counters["map_resets"] += 1     # a settled map was lost
                 self.map.clear()
-                for tr in self.tracks:
-                    tr.slide_hist = []                  # points in the old map frame
+                self._slide_frames = []                 # poses in the old map frame
                 self._poses = [(self._frame, np.eye(3), np.zeros(3))]
                 self._n_fits = 0
                 pose = self._poses[-1][1:]
@@ -374,25 +405,24 @@ class FrontEnd:
         m2_stated = np.full(len(seen), np.inf)
         e_px = np.full((len(seen), 2), np.nan)
         px_now = np.full(len(seen), np.inf)
-        slide_pose = pose          # the pose the slide-rate test keeps (corrected in pixels)
         if fit is not None:
             r, S = self.map.residual(ids, p[in_map], C[in_map], *pose)
             m2_stated[in_map] = mahalanobis2(r, S)
             m2[in_map] = mahalanobis2(r, S + floor_cov(p[in_map], cfg.map_floor_m,
                                                        cfg.map_floor_across(W)))
-            if (cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None
-                    or cfg.slide_rate_px > 0):
+            if cfg.drift_gate_px > 0 or cfg.emit_residual_max_px is not None:
                 mapped = [seen[k] for k in in_map]
                 e_l, e_r = self._pixel_residual(mapped, pose)
                 e_px[in_map] = (e_l + e_r) / 2
-                fit_px = (self._pixel_pose_fit(mapped, pose, e_l, e_r, inlier[in_map])
-                          if cfg.emit_residual_refit or cfg.slide_rate_px > 0 else None)
-                if fit_px is not None:
-                    if cfg.emit_residual_refit:
-                        e_l, e_r = _after_correction(e_l, e_r, *fit_px)
-                    slide_pose = _corrected_pose(pose, fit_px[0])
+                if cfg.emit_residual_refit:
+                    e_l, e_r = self._refit_residual(mapped, pose, e_l, e_r, inlier[in_map])
                 px_now[in_map] = np.maximum(np.linalg.norm(e_l, axis=1),
                                             np.linalg.norm(e_r, axis=1))
+        for tr in seen:
+            tr.rate_now_px = 0.0
+        if cfg.slide_rate_on and fit is not None:
+            self._measure_slides([tr for k, tr in enumerate(seen)
+                                  if inlier[k] and tr.id in self.map], pose)
         for k, tr in enumerate(seen):
             tr.m2_now = float(m2[k])
             tr.m2_stated = float(m2_stated[k])
@@ -412,13 +442,7 @@ class FrontEnd:
                           and np.mean(tr.m2_hist) > cfg.drift_gate)
                 slides = (cfg.drift_gate_px > 0 and len(tr.px_hist) == cfg.drift_window
                           and np.linalg.norm(np.mean(tr.px_hist, axis=0)) > cfg.drift_gate_px)
-                if cfg.slide_rate_px > 0:
-                    tr.slide_hist = (tr.slide_hist + [(self._frame, tr.uv_l, tr.uv_r,
-                                                       *slide_pose)])[-cfg.slide_window:]
-                runs = (cfg.slide_rate_px > 0 and len(tr.slide_hist) == cfg.slide_window
-                        and np.linalg.norm(self._slide_rate(tr.slide_hist,
-                                                            self.map.points([tr.id])[0]))
-                        > cfg.slide_rate_px)
+                runs = tr.rate_now_px > cfg.slide_rate_px > 0
                 if drifts or slides or runs:
                     drop.add(id(tr))                # not body-fixed (step 3 of the doc)
                     self.map.remove(tr.id)
@@ -459,12 +483,58 @@ class FrontEnd:
         uv_r = np.array([tr.uv_r for tr in tracks])
         return uv_l - self.rig.project(P, "left")[0], uv_r - self.rig.project(P, "right")[0]
 
+    def _measure_slides(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray]
+                        ) -> None:
+        """Sets ``rate_now_px`` [px a frame] of ``tracks`` (mapped, rigid-fit inliers this
+        frame under the fitted ``pose``): each frame of the last ``slide_window`` with a
+        fit keeps its inliers' corners and its fitted pose; now each of those poses is
+        corrected in pixel space to the map as it is now (:meth:`_pixel_pose_fit`), and
+        each track with a row in every one of them gets its drift (:meth:`_slide_rate`)
+        less what at least 3 such tracks share (:func:`_drift_left`); the others stay 0
+        (not measured).
+
+        The poses are refitted to the current map because the map points move as rows are
+        fused into them: a pose corrected at frame k to the map of frame k is off the map of
+        now by what their depth errors, turning with the view, have become since, and read
+        against the map of now that reads as a drift of every track (notes §54).
+        """
+        cfg = self.cfg
+        rows = {tr.id: (tr.uv_l, tr.uv_r) for tr in tracks}
+        self._slide_frames = (self._slide_frames + [(self._frame, *pose, rows)]
+                              )[-cfg.slide_window:]
+        if len(self._slide_frames) < cfg.slide_window:
+            return
+        poses = []
+        for _, R, t, kept in self._slide_frames:
+            ids = np.array([i for i in kept if i in self.map], dtype=int)
+            if len(ids) < 4:
+                poses.append((R, t))
+                continue
+            P = self.map.points(ids) @ R.T + t
+            e_l = np.array([kept[i][0] for i in ids]) - self.rig.project(P, "left")[0]
+            e_r = np.array([kept[i][1] for i in ids]) - self.rig.project(P, "right")[0]
+            fit = self._pixel_pose_fit(ids, (R, t), e_l, e_r, np.ones(len(ids), bool))
+            poses.append((R, t) if fit is None else _corrected_pose((R, t), fit[0]))
+        full, drift = [], []
+        for tr in tracks:
+            if all(tr.id in kept for *_, kept in self._slide_frames):
+                hist = [(f, *kept[tr.id], *ps)
+                        for (f, _, _, kept), ps in zip(self._slide_frames, poses)]
+                full.append(tr)
+                drift.append(self._slide_rate(hist, self.map.points([tr.id])[0]))
+        if len(full) < 3:
+            return
+        rel = np.linalg.norm(_drift_left(np.array([tr.uv_l for tr in full]), np.array(drift)),
+                             axis=1)
+        for tr, r in zip(full, rel):
+            tr.rate_now_px = float(r)
+
     def _slide_rate(self, hist: list, p_map: np.ndarray) -> np.ndarray:
         """(2,) [px a frame]: the steady slide of a track against the target over ``hist``
-        [(frame, uv_l (2,), uv_r (2,), R_cam_from_map (3, 3), t_cam (3,))], its corners and
-        the fitted poses of its last inlier frames: the least-squares fit to their pixel
-        residuals from the map point ``p_map`` (3,) [m] of a correction δ of that point
-        and a drift s shared by both images,
+        [(frame, uv_l (2,) [px], uv_r (2,) [px], R_cam_from_map (3, 3), t_cam (3,) [m])],
+        its corners and the poses of the window's frames (:meth:`_measure_slides`): the
+        least-squares fit to their pixel residuals from the map point ``p_map`` (3,) [m]
+        of a correction δ [m] of that point and a drift s shared by both images,
 
             e_k = J_k R_k δ + s (k − k̄),   e_k = (uv_l, uv_r)_k − π(R_k p_map + t_k),
 
@@ -478,8 +548,9 @@ class FrontEnd:
         and its depth error, seen from a turning view, moves its projection steadily too
         (~0.1 px a frame for 1 cm at 2048² as the target tumbles at 6°/s; the same from
         each frame's own triangulation, 1 cm deep at 2048²).  δ takes that up, the stereo
-        disparity pinning its depth; what is left of s is the slide.  Under 0.3 px of
-        corner noise its σ is ~0.03 px a frame over 10 frames.
+        disparity pinning its depth; what is left of s is the slide, and what the poses
+        share (:meth:`_measure_slides`).  Under 0.3 px of corner noise its σ is ~0.03 px a
+        frame over 10 frames (notes §54).
         """
         n = len(hist)
         f = np.array([h[0] for h in hist], float)
@@ -510,19 +581,22 @@ class FrontEnd:
         move its pixel by J(P) (ω × P + τ) = J(P) (−[P×] ω + τ), J the projection's
         Jacobian in either camera; 6 unknowns, 4 equations a row.  Fewer than 4 rows to
         fit: the residuals as they were."""
-        fit = self._pixel_pose_fit(tracks, pose, e_l, e_r, use, n_trim, trim)
+        fit = self._pixel_pose_fit(np.array([tr.id for tr in tracks]), pose, e_l, e_r, use,
+                                   n_trim, trim)
         return (e_l, e_r) if fit is None else _after_correction(e_l, e_r, *fit)
 
-    def _pixel_pose_fit(self, tracks: list[_Track], pose: tuple[np.ndarray, np.ndarray],
+    def _pixel_pose_fit(self, ids: np.ndarray, pose: tuple[np.ndarray, np.ndarray],
                         e_l: np.ndarray, e_r: np.ndarray, use: np.ndarray,
                         n_trim: int = 3, trim: float = 2.5
                         ) -> tuple[np.ndarray, np.ndarray] | None:
-        """:meth:`_refit_residual`'s pose correction: x = (ω, τ) (6,) [rad, m, cam] and the
-        rows' Jacobian A (N, 4, 6) [px], or None with fewer than 4 rows to fit."""
+        """:meth:`_refit_residual`'s pose correction to the map points ``ids`` (N,): x =
+        (ω [rad], τ [m]) (6,) in cam and the rows' Jacobian A (N, 4, 6) [px/rad, px/m], or
+        None with fewer than 4 rows to fit."""
         use = np.asarray(use, bool).copy()
         if use.sum() < 4:
             return None
-        P = self.map.points(np.array([tr.id for tr in tracks])) @ pose[0].T + pose[1]
+        x = np.zeros(6)
+        P = self.map.points(ids) @ pose[0].T + pose[1]
         G = np.concatenate([-skew(P), np.broadcast_to(np.eye(3), (len(P), 3, 3))],
                            axis=2)                               # d(P)/d(ω, τ): (N, 3, 6)
         A = np.concatenate([self.rig.projection_jacobian(P, "left") @ G,
@@ -696,10 +770,14 @@ class FrontEnd:
             out = [tr for tr in out if id(tr) not in held]
             self.timing.counters["held_back_residual"] += len(held)
         out.sort(key=lambda tr: tr.id)
-        p, C = self._triangulate(out)
+        # the σ handed over widens with the track's drift (emit_sigma_per_rate); the front
+        # end's own map and gates keep the σ as built
+        sigma = np.array([np.hypot(tr.sigma, cfg.emit_sigma_per_rate * tr.rate_now_px)
+                          for tr in out])
+        p, C = self._triangulate(out, sigma)
         ids = np.array([tr.id for tr in out], dtype=int)
         obs = FrameObservations(t=float(t), ids=ids,
                                 uv_left=np.array([tr.uv_l for tr in out]).reshape(-1, 2),
                                 uv_right=np.array([tr.uv_r for tr in out]).reshape(-1, 2),
-                                sigma_px=np.array([tr.sigma for tr in out]))
+                                sigma_px=sigma)
         return StereoFrame(t=float(t), ids=ids, p_cam=p, cov_cam=C), obs
