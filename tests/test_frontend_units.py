@@ -500,6 +500,27 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
     assert emitted(replace(FrontEndConfig(), emit_gate_stated=np.inf)) == ([0, 1, 2, 3], 0)
 
 
+def test_the_drift_all_tracks_share_is_taken_out():
+    """_drift_left: nine tracks over a 400 px wide view whose drifts are one small turn
+    of the whole view (a shift and a rotation-scale about the centre, up to 0.2 px a
+    frame) with 0.01 px of noise, and a tenth that slides 0.3 px a frame more: the nine are
+    left with their noise, the tenth with its slide; with three tracks, their median."""
+    from pipeline.frontend.frontend import _drift_left
+    rng = np.random.default_rng(3)
+    uv = rng.uniform(800, 1200, (10, 2))
+    d = uv - uv.mean(axis=0)
+    field = np.array([0.05, -0.03]) + d @ np.array([[2e-4, 3e-4], [-3e-4, 2e-4]])
+    drift = field + rng.normal(0, 0.01, (10, 2))
+    drift[4] += [0.3, 0.0]
+    left = _drift_left(uv, drift)
+    assert np.abs(field).max() > 0.1                  # the shared part is not small
+    np.testing.assert_allclose(np.delete(left, 4, axis=0), 0.0, atol=0.04)
+    np.testing.assert_allclose(left[4], [0.3, 0.0], atol=0.04)
+    three = np.array([[0.1, 0.0], [0.12, 0.01], [0.5, 0.0]])
+    np.testing.assert_allclose(_drift_left(uv[:3], three),
+                               three - np.median(three, axis=0))
+
+
 def test_the_sigma_handed_over_widens_with_the_slide_rate(rig):
     """emit_sigma_per_rate = 4: rows whose tracks drift 0.2 and 0.1 px a frame are handed
     over with σ = hypot(σ, 4 × rate) and the covariance of that σ (the triangulation's

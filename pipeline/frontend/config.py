@@ -295,29 +295,34 @@ class FrontEndConfig:
                                          # fewer points and the UKF worse (notes §39)
     slide_rate_px: float = 0.0           # |steady slide| of a mapped point against the
                                          # target [px a frame of the run's images, not
-                                         # scaled with the width] (FrontEnd._slide_rate: a
-                                         # drift of its corners over the last slide_window
-                                         # inlier frames away from a fixed point, fitted
-                                         # together with a correction of its map point)
-                                         # above which it is dropped and leaves the map
-                                         # (counted as dropped_sliding_rate); 0: off.
-                                         # 2048², seed 2014, 0-25 s, 0.15 (10 frames), two
-                                         # renders × two RANSAC draws: false rows 0.03-0.69
-                                         # -> 0.00-0.07 %, rows off their track 1.0-2.0 ->
-                                         # 0.2-0.6 %, but 11-18 % fewer points, corner RMS
-                                         # 0.38-0.41 -> 0.41-0.43 px and the UKF attitude
-                                         # max 5-25 s 0.20-0.40 -> 0.51-1.91° (notes §54):
-                                         # the true corners drift too (median 0.06, p95
-                                         # 0.21 px a frame; the false rows 0.15-0.34)
-    slide_window: int = 10               # ... over this many inlier frames (the drift's σ
-                                         # is ~0.1 × the corner noise at 10; at least 3)
+                                         # scaled with the width] (FrontEnd._measure_slides:
+                                         # a drift of its corners over the last
+                                         # slide_window fits away from a fixed point, fitted
+                                         # with a correction of its map point, the window's
+                                         # poses refitted to the map of now, less what all
+                                         # tracks share) above which it is dropped and
+                                         # leaves the map (dropped_sliding_rate); 0: off.
+                                         # 2048², seed 2014, 0-25 s, 0.15 over 10 frames,
+                                         # two renders × two RANSAC draws: false rows
+                                         # 0.03-0.69 -> 0.00-0.07 %, rows off their track
+                                         # 1.0-2.0 -> 0.2-0.5 %, but corner RMS -0.004 to
+                                         # +0.008 px, up to 12 % fewer points and the UKF
+                                         # attitude max 5-25 s per axis 0.40 / 0.18-0.37 /
+                                         # 0.15-0.17 -> 0.47 / 0.32-0.64 / 0.20-0.30°
+                                         # (notes §54): labelled corners drift too (median
+                                         # 0.05, p95 0.16-0.18 px a frame; false rows
+                                         # 0.03-0.23), and each drop ends a mapped point
+    slide_window: int = 10               # ... over this many fits (the drift's σ is ~0.1 ×
+                                         # the corner noise at 10; at least 3)
     emit_sigma_per_rate: float = 0.0     # the σ a row is handed over with is
                                          # hypot(σ, this × its track's slide rate) [frames:
                                          # px of σ per px a frame]: the rate as
                                          # slide_rate_px's (the test need not be on), which
                                          # a track has once it has been in slide_window
                                          # fits (none before: σ as built); the front end's
-                                         # map and gates keep σ; 0: off
+                                         # map and gates keep σ; 0: off.  4, on the rate's
+                                         # first form, 2048² 0-25 s: the UKF no better (y
+                                         # 0.18 -> 0.23° on one render; notes §54)
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed
