@@ -501,23 +501,23 @@ def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(ri
 
 
 def test_the_drift_all_tracks_share_is_taken_out():
-    """_drift_left: nine tracks over a 400 px wide view whose drifts are one small turn
-    of the whole view (a shift and a rotation-scale about the centre, up to 0.2 px a
+    """_drift_less_shared: nine tracks over a 400 px wide view whose drifts are one small
+    turn of the whole view (a shift and a rotation-scale about the centre, up to 0.2 px a
     frame) with 0.01 px of noise, and a tenth that slides 0.3 px a frame more: the nine are
     left with their noise, the tenth with its slide; with three tracks, their median."""
-    from pipeline.frontend.frontend import _drift_left
+    from pipeline.frontend.frontend import _drift_less_shared
     rng = np.random.default_rng(3)
     uv = rng.uniform(800, 1200, (10, 2))
     d = uv - uv.mean(axis=0)
     field = np.array([0.05, -0.03]) + d @ np.array([[2e-4, 3e-4], [-3e-4, 2e-4]])
     drift = field + rng.normal(0, 0.01, (10, 2))
     drift[4] += [0.3, 0.0]
-    left = _drift_left(uv, drift)
+    left = _drift_less_shared(uv, drift)
     assert np.abs(field).max() > 0.1                  # the shared part is not small
     np.testing.assert_allclose(np.delete(left, 4, axis=0), 0.0, atol=0.04)
     np.testing.assert_allclose(left[4], [0.3, 0.0], atol=0.04)
     three = np.array([[0.1, 0.0], [0.12, 0.01], [0.5, 0.0]])
-    np.testing.assert_allclose(_drift_left(uv[:3], three),
+    np.testing.assert_allclose(_drift_less_shared(uv[:3], three),
                                three - np.median(three, axis=0))
 
 
@@ -658,9 +658,10 @@ def _sliding_point_run(rig, cfg, depth_noise_m=0.0):
             tr.uv_r = rig.project(pts[tr.id][None], "right")[0][0] + rng.normal(0, 0.3, 2)
         before = fe.map.points(np.array([0]))[0] if k == 1 else None
         fe._frame = k
-        p = np.array([pts[tr.id] for tr in seen])
-        p += (rng.normal(0, 1e-3, (len(seen), 3)) + rng.normal(0, depth_noise_m, (len(seen), 1))
-              * p / np.linalg.norm(p, axis=1, keepdims=True))
+        p = np.array([pts[tr.id] for tr in seen]) + rng.normal(0, 1e-3, (len(seen), 3))
+        if depth_noise_m > 0:
+            p += (rng.normal(0, depth_noise_m, (len(seen), 1))
+                  * p / np.linalg.norm(p, axis=1, keepdims=True))
         fe._fit_map(seen, p, np.tile(C, (len(seen), 1, 1)))
         if k == 1 and cfg.drift_gate_px > 0:   # residual of point 0 before its fusion
             R, t = fe._pose
@@ -699,9 +700,9 @@ def test_a_point_sliding_under_a_wide_covariance_is_dropped_by_its_pixel_residua
 @pytest.mark.parametrize("depth_noise_m", [0.0, 0.015])
 def test_a_point_sliding_on_the_target_is_dropped_by_its_slide_rate(rig, depth_noise_m):
     """_sliding_point_run with slide_rate_px = 0.15 and slide_window = 10 (the other
-    slide tests off): the sliding point's ten map-frame points, projected into the frame,
-    run at 0.3 px a frame and it is dropped as soon as the window is full (frame 10, or
-    11 on noise), counted as dropped_sliding_rate; the fixed ones (slope σ ~0.03 px a
+    slide tests off): the sliding point's corners run away from any fixed point at 0.3 px
+    a frame, and it is dropped as soon as the window is full (frame 10, or 11 on noise),
+    counted as dropped_sliding_rate; the fixed ones (slope σ ~0.03 px a
     frame) are kept, also when the 3-D points carry 15 mm of depth error.  Measured
     only (emit_sigma_per_rate), nothing is dropped and the sliding point's rate stands
     out."""

@@ -130,14 +130,15 @@ def _after_correction(e_l: np.ndarray, e_r: np.ndarray, x: np.ndarray, A: np.nda
     return r[:, :2], r[:, 2:]
 
 
-def _drift_left(uv: np.ndarray, drift: np.ndarray, n_trim: int = 2, trim: float = 2.5
-                ) -> np.ndarray:
+def _drift_less_shared(uv: np.ndarray, drift: np.ndarray, n_trim: int = 2,
+                       trim: float = 2.5) -> np.ndarray:
     """(M, 2) [px a frame]: the drifts ``drift`` (M, 2) of tracks at pixels ``uv`` (M, 2)
-    less the image motion all of them share: a small rigid turn of the whole view moves
-    the pixels of a distant target by a near-similarity field, t + [[a, −b], [b, a]]
-    (uv − ū), fitted by least squares to 5 or more tracks, trimmed ``n_trim`` times to those
-    within ``trim`` × the median residual; to 3 or 4, their median drift (t alone)."""
-    if len(uv) < 5:
+    [px] less the image motion all of them share: a small rigid turn of the whole view
+    moves the pixels of a distant target by a near-similarity field, t + [[a, −b], [b, a]]
+    (uv − ū), fitted by least squares to 8 or more tracks and refitted ``n_trim`` times on
+    those within ``trim`` × the median residual (while at least 7 are left); to 3–7, their
+    median drift (t alone: with 5 or 6, the four parameters would take up a slide)."""
+    if len(uv) < 8:
         return drift - np.median(drift, axis=0)
     d = uv - uv.mean(axis=0)
     A = np.zeros((len(uv), 2, 4))
@@ -145,13 +146,12 @@ def _drift_left(uv: np.ndarray, drift: np.ndarray, n_trim: int = 2, trim: float 
     A[:, 0, 2], A[:, 0, 3] = d[:, 0], -d[:, 1]
     A[:, 1, 2], A[:, 1, 3] = d[:, 1], d[:, 0]
     use = np.ones(len(uv), bool)
-    r = drift
-    for _ in range(n_trim + 1):
+    for k in range(n_trim + 1):
         x = np.linalg.lstsq(A[use].reshape(-1, 4), drift[use].reshape(-1), rcond=None)[0]
         r = drift - A @ x
         n = np.linalg.norm(r, axis=1)
-        keep = n <= trim * np.median(n)
-        if keep.sum() < 5:
+        keep = n <= trim * np.median(n[use])
+        if k == n_trim or keep.sum() < 7 or (keep == use).all():
             break
         use = keep
     return r
@@ -490,8 +490,9 @@ class FrontEnd:
         fit keeps its inliers' corners and its fitted pose; now each of those poses is
         corrected in pixel space to the map as it is now (:meth:`_pixel_pose_fit`), and
         each track with a row in every one of them gets its drift (:meth:`_slide_rate`)
-        less what at least 3 such tracks share (:func:`_drift_left`); the others stay 0
-        (not measured).
+        less what at least 3 such tracks share (:func:`_drift_less_shared`)
+        (:meth:`_relative_drifts`); the others stay 0 (not measured).  Then once more with
+        the poses refitted without the tracks over 3 × the median, which would tilt them.
 
         The poses are refitted to the current map because the map points move as rows are
         fused into them: a pose corrected at frame k to the map of frame k is off the map of
@@ -504,12 +505,27 @@ class FrontEnd:
                               )[-cfg.slide_window:]
         if len(self._slide_frames) < cfg.slide_window:
             return
+        rel = self._relative_drifts(tracks, exclude=set())
+        if rel and len(rel) >= 3:
+            # the poses were refitted on every row, the sliding ones' too: once more
+            # without the tracks that stand out, so that they do not tilt the poses
+            med = float(np.median(list(rel.values())))
+            out = {i for i, r in rel.items() if r > max(3.0 * med, 1e-9)}
+            if out and len(rel) - len(out) >= 4:
+                rel = self._relative_drifts(tracks, exclude=out) or rel
+        for tr in tracks:
+            tr.rate_now_px = float(rel.get(tr.id, 0.0))
+
+    def _relative_drifts(self, tracks: list[_Track], exclude: set[int]) -> dict[int, float]:
+        """{id: |drift − shared| [px a frame]} of the ``tracks`` with a row in every frame
+        of the window (:meth:`_measure_slides`), the window's poses refitted in pixel space
+        to the map of now on all its mapped rows but those of ``exclude``; {} with fewer
+        than 3 such tracks, or a window frame left with fewer than 4 rows to refit on."""
         poses = []
         for _, R, t, kept in self._slide_frames:
-            ids = np.array([i for i in kept if i in self.map], dtype=int)
+            ids = np.array([i for i in kept if i in self.map and i not in exclude], dtype=int)
             if len(ids) < 4:
-                poses.append((R, t))
-                continue
+                return {}
             P = self.map.points(ids) @ R.T + t
             e_l = np.array([kept[i][0] for i in ids]) - self.rig.project(P, "left")[0]
             e_r = np.array([kept[i][1] for i in ids]) - self.rig.project(P, "right")[0]
@@ -523,11 +539,10 @@ class FrontEnd:
                 full.append(tr)
                 drift.append(self._slide_rate(hist, self.map.points([tr.id])[0]))
         if len(full) < 3:
-            return
-        rel = np.linalg.norm(_drift_left(np.array([tr.uv_l for tr in full]), np.array(drift)),
-                             axis=1)
-        for tr, r in zip(full, rel):
-            tr.rate_now_px = float(r)
+            return {}
+        rel = np.linalg.norm(_drift_less_shared(np.array([tr.uv_l for tr in full]),
+                                                np.array(drift)), axis=1)
+        return {tr.id: float(r) for tr, r in zip(full, rel)}
 
     def _slide_rate(self, hist: list, p_map: np.ndarray) -> np.ndarray:
         """(2,) [px a frame]: the steady slide of a track against the target over ``hist``
