@@ -473,26 +473,33 @@ def test_emission_makes_up_three_points_with_young_tracks_only_when_they_suffice
     assert emitted(replace(FrontEndConfig(), emit_young_fallback=False), range(5)) == ([0, 1], 0)
 
 
+def _four_mapped_tracks(rig, cfg, **fields):
+    """A FrontEnd whose map holds four points at ~10 m and whose four seen tracks on them
+    are rigid-fit inliers of 9 frames with a long NCC history (this frame's is noise) and
+    map residuals of 1; ``fields``: a track field -> its four values, set over those."""
+    from pipeline.frontend import FrontEnd
+    from pipeline.frontend.frontend import _Track
+    fe = FrontEnd(rig.to_json(), cfg)
+    for i in range(4):
+        fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
+                             np.eye(3), np.zeros(3))
+    base = dict(inlier_frames=9, m2_now=1.0, m2_stated=1.0, ncc_sum=0.99 * 10_000,
+                ncc_n=10_000)
+    fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
+                        uv_r=np.array([180.0 + 20 * i, 250.0]),
+                        **(base | {k: v[i] for k, v in fields.items()})) for i in range(4)]
+    fe._inlier_now, fe._n_fits = set(range(4)), 10
+    return fe
+
+
 def test_a_row_its_own_covariance_cannot_hold_on_its_map_point_is_not_emitted(rig):
     """emit_gate_stated: inside the map's floor (m2_now below emit_gate) but 20 > 16.27
     with the stated covariance alone (the end of a sliding track): held back; with the gate
     off it is emitted, and no fallback fills its place while three others pass."""
-    from pipeline.frontend import FrontEnd
-    from pipeline.frontend.frontend import _Track
     g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
-    stated = {0: 1.0, 1: 20.0, 2: 3.0, 3: 16.0}
 
     def emitted(cfg):
-        fe = FrontEnd(rig.to_json(), cfg)
-        for i in range(4):
-            fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
-                                 np.eye(3), np.zeros(3))
-        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
-                            uv_r=np.array([180.0 + 20 * i, 250.0]), inlier_frames=9,
-                            m2_now=2.0, m2_stated=stated[i], ncc_sum=0.99 * 10_000,
-                            ncc_n=10_000)            # long history: this frame's is noise
-                     for i in range(4)]
-        fe._inlier_now, fe._n_fits = set(range(4)), 10
+        fe = _four_mapped_tracks(rig, cfg, m2_now=[2.0] * 4, m2_stated=[1.0, 20.0, 3.0, 16.0])
         frame, _ = fe._emit(0.0, g, g)
         return list(frame.ids), fe.timing.counters["emit_fallback"]
 
@@ -525,22 +532,11 @@ def test_the_sigma_handed_over_widens_with_the_slide_rate(rig):
     """emit_sigma_per_rate = 4: rows whose tracks drift 0.2 and 0.1 px a frame are handed
     over with σ = hypot(σ, 4 × rate) and the covariance of that σ (the triangulation's
     scales with σ²), the others as built; the same rows either way."""
-    from pipeline.frontend import FrontEnd
-    from pipeline.frontend.frontend import _Track
     g = np.random.default_rng(5).uniform(0.2, 0.8, (512, 512)).astype(np.float32)
     rate = [0.0, 0.2, 0.0, 0.1]
 
     def emitted(cfg):
-        fe = FrontEnd(rig.to_json(), cfg)
-        for i in range(4):
-            fe.map.add_or_update(i, np.array([0.1 * i, 0.05 * i, 10.0]), np.eye(3) * 1e-6,
-                                 np.eye(3), np.zeros(3))
-        fe.tracks = [_Track(id=i, uv_l=np.array([200.0 + 20 * i, 250.0]),
-                            uv_r=np.array([180.0 + 20 * i, 250.0]), sigma=0.5,
-                            inlier_frames=9, m2_now=1.0, m2_stated=1.0, rate_now_px=rate[i],
-                            ncc_sum=0.99 * 10_000, ncc_n=10_000) for i in range(4)]
-        fe._inlier_now, fe._n_fits = set(range(4)), 10
-        return fe._emit(0.0, g, g)
+        return _four_mapped_tracks(rig, cfg, sigma=[0.5] * 4, rate_now_px=rate)._emit(0.0, g, g)
 
     base, obs0 = emitted(FrontEndConfig())
     wide, obs = emitted(replace(FrontEndConfig(), emit_sigma_per_rate=4.0))

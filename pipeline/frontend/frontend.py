@@ -14,7 +14,8 @@ Per stereo pair (``FrontEnd.process``):
    ``drift_window`` frames exceeds ``drift_gate``, or whose pixel residual (the corners
    against the map point's projection, the mean of the two images), averaged as a vector
    over those frames, is longer than ``drift_gate_px`` (when it is above 0; off by
-   default);
+   default), or whose corners drift steadily away from a fixed point, against the rest,
+   faster than ``slide_rate_px`` over the last ``slide_window`` fits (off by default);
    without a fit the pose is predicted (constant rotation rate and centroid velocity) for
    up to ``max_coast_frames`` frames, and only then is a new map anchored;
 4. re-identify mapped points that are not tracked from their predicted pixels, with their
@@ -561,9 +562,8 @@ class FrontEnd:
         at 2048², notes §53) runs away from any fixed point in one direction.  The map
         point alone is no reference: it is fused from the same rows and follows the slide,
         and its depth error, seen from a turning view, moves its projection steadily too
-        (~0.1 px a frame for 1 cm at 2048² as the target tumbles at 6°/s; the same from
-        each frame's own triangulation, 1 cm deep at 2048²).  δ takes that up, the stereo
-        disparity pinning its depth; what is left of s is the slide, and what the poses
+        (~0.1 px a frame for 1 cm at 2048² as the target tumbles at 6°/s).  δ takes that
+        up, the stereo disparity pinning its depth; what is left of s is the slide, and what the poses
         share (:meth:`_measure_slides`).  Under 0.3 px of corner noise its σ is ~0.03 px a
         frame over 10 frames (notes §54).
         """
