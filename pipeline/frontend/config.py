@@ -304,14 +304,15 @@ class FrontEndConfig:
                                          # leaves the map (dropped_sliding_rate); 0: off.
                                          # 2048², seed 2014, 0-25 s, 0.15 over 10 frames,
                                          # two renders × two RANSAC draws: false rows
-                                         # 0.03-0.69 -> 0.00-0.07 %, rows off their track
-                                         # 1.0-2.0 -> 0.2-0.5 %, but corner RMS -0.004 to
-                                         # +0.008 px, up to 12 % fewer points and the UKF
-                                         # attitude max 5-25 s per axis 0.40 / 0.18-0.37 /
-                                         # 0.15-0.17 -> 0.47 / 0.32-0.64 / 0.20-0.30°
-                                         # (notes §54): labelled corners drift too (median
-                                         # 0.05, p95 0.16-0.18 px a frame; false rows
-                                         # 0.03-0.23), and each drop ends a mapped point
+                                         # 0.03-0.69 -> 0.00-0.06 %, rows off their track
+                                         # 1.0-2.0 -> 0.3-0.5 %, mass centre closer, but
+                                         # corner RMS -0.007 to +0.026 px, up to 10 % fewer
+                                         # points, and the UKF attitude max 5-25 s on the
+                                         # fixed-exposure render 0.40 / 0.18 / 0.17 ->
+                                         # 0.33 / 0.71 / 0.40° (better on the other; notes
+                                         # §54): labelled corners drift too (median 0.045,
+                                         # p95 0.16-0.19 px a frame; false rows 0.04-0.23),
+                                         # and each drop ends a mapped point
     slide_window: int = 10               # ... over this many fits (the drift's σ is ~0.1 ×
                                          # the corner noise at 10; at least 3)
     emit_sigma_per_rate: float = 0.0     # the σ a row is handed over with is
