@@ -309,9 +309,10 @@ class FrontEndConfig:
                                          # corner RMS -0.007 to +0.026 px, up to 10 % fewer
                                          # points, and the UKF attitude max 5-25 s on the
                                          # fixed-exposure render 0.40 / 0.18 / 0.17 ->
-                                         # 0.33 / 0.71 / 0.40° (better on the other; notes
-                                         # §54): labelled corners drift too (median 0.045,
-                                         # p95 0.16-0.19 px a frame; false rows 0.04-0.23),
+                                         # 0.33 / 0.71 / 0.40° (on the other x, y better,
+                                         # z worse; notes §54): labelled corners drift too
+                                         # (median 0.045-0.046, p95 0.16-0.19 px a frame;
+                                         # false rows 0.04-0.23),
                                          # and each drop ends a mapped point
     slide_window: int = 10               # ... over this many fits (the drift's σ is ~0.1 ×
                                          # the corner noise at 10; at least 3)
