@@ -312,8 +312,8 @@ class FrontEndConfig:
                                          # 0.33 / 0.71 / 0.40° (on the other x, y better,
                                          # z worse; notes §54): labelled corners drift too
                                          # (median 0.045-0.046, p95 0.16-0.19 px a frame;
-                                         # false rows 0.04-0.23),
-                                         # and each drop ends a mapped point
+                                         # false rows 0.04-0.23), and each drop ends a
+                                         # mapped point
     slide_window: int = 10               # ... over this many fits (the drift's σ is ~0.1 ×
                                          # the corner noise at 10; at least 3)
     emit_sigma_per_rate: float = 0.0     # the σ a row is handed over with is
