@@ -322,10 +322,10 @@ class FrontEndConfig:
                                          # slide_rate_px's (the test need not be on), which
                                          # a track has while it is an inlier of each of the
                                          # last slide_window fits (else σ as built); the
-                                         # front end's map and gates keep σ; 0: off.  4,
-                                         # on the rate's first form, 2048² 0-25 s: the UKF
-                                         # no better (y 0.18 -> 0.23° on one render; notes
-                                         # §54)
+                                         # front end's map and gates keep σ; 0: off.
+                                         # 2048² 0-25 s, 4 on the rate's first form and 6
+                                         # on this one: the same rows, the UKF worse on
+                                         # both renders (x 0.40 -> 0.48° at 6; notes §54)
     reid_gate_px: float = 2.5            # predicted pixel of a mapped point -> detection
     reid_ncc_min: float = 0.8            # left-right similarity of a re-identified point
     seed: int = 0                        # RANSAC generator seed when no rng is passed
