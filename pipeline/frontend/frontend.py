@@ -123,14 +123,6 @@ class Timing:
                                                     "total_s")}
 
 
-def _after_correction(e_l: np.ndarray, e_r: np.ndarray, x: np.ndarray, A: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel residuals (N, 2), (N, 2) [px] less the motion A x (N, 4) of a pose correction
-    (:meth:`FrontEnd._pixel_pose_fit`)."""
-    r = np.concatenate([e_l, e_r], axis=1) - A @ x
-    return r[:, :2], r[:, 2:]
-
-
 def _drift_less_shared(uv: np.ndarray, drift: np.ndarray, n_trim: int = 2,
                        trim: float = 2.5) -> np.ndarray:
     """(M, 2) [px a frame]: the drifts ``drift`` (M, 2) of tracks at pixels ``uv`` (M, 2)
@@ -507,7 +499,7 @@ class FrontEnd:
         if len(self._slide_frames) < cfg.slide_window:
             return
         rel = self._relative_drifts(tracks, exclude=set())
-        if rel and len(rel) >= 3:
+        if rel:
             # the poses were refitted on every row, the sliding ones' too: once more
             # without the tracks that stand out, so that they do not tilt the poses
             med = float(np.median(list(rel.values())))
@@ -598,7 +590,11 @@ class FrontEnd:
         fit: the residuals as they were."""
         fit = self._pixel_pose_fit(np.array([tr.id for tr in tracks]), pose, e_l, e_r, use,
                                    n_trim, trim)
-        return (e_l, e_r) if fit is None else _after_correction(e_l, e_r, *fit)
+        if fit is None:
+            return e_l, e_r
+        x, A = fit
+        r = np.concatenate([e_l, e_r], axis=1) - A @ x
+        return r[:, :2], r[:, 2:]
 
     def _pixel_pose_fit(self, ids: np.ndarray, pose: tuple[np.ndarray, np.ndarray],
                         e_l: np.ndarray, e_r: np.ndarray, use: np.ndarray,
