@@ -211,26 +211,37 @@ def main():
               help="rendered mode: estimate from the images of DIR (a 'satpose render' "
                    "directory, or a rendered run's), which must hold every frame of this "
                    "run; nothing is written there, and the run directory links to them")
+@click.option("--measurements", "measurements_from", type=_Path(path_type=Path),
+              default=None, metavar="DIR",
+              help="rendered mode: estimate from the front end's output of the rendered run "
+                   "DIR (its measurements.csv) without rendering or running the front end; "
+                   "the scenario may differ from DIR's only in [estimation] and "
+                   "[evaluation]; nothing is written there")
 @click.option("--no-report", is_flag=True, help="skip metrics, figures and report.md")
 @click.option("--quiet", "-q", is_flag=True,
               help="no progress bars or log lines (warnings still go to stderr)")
 @_user_errors
-def run(config, mode, duration, seed, sets, out, images_from, no_report, quiet):
+def run(config, mode, duration, seed, sets, out, images_from, measurements_from, no_report,
+        quiet):
     """Run a scenario end to end and write a run directory.
 
     With --images, the estimation of a rendered sequence is run again, or on its first
-    seconds (--duration) while the rest is still rendering, without touching it."""
+    seconds (--duration) while the rest is still rendering, without touching it.  With
+    --measurements, only the back end and the evaluation run again, on another rendered
+    run's measurements: a study of estimator settings on one sequence."""
     scn = _load(config, duration, seed, sets)
     out = out or Path("outputs") / f"{Path(config).stem}_{mode}_seed{scn.run.seed}"
     from pipeline.run import check_run_out, run_scenario
-    check_run_out(scn, mode, out, images_from)  # (again in run_scenario): one error first
+    # (again in run_scenario): one error first
+    check_run_out(scn, mode, out, images_from, measurements_from)
     _check_windows(scn, _log)
-    if mode == "rendered":
+    if mode == "rendered" and measurements_from is None:    # (nothing renders with it)
         from pipeline.llvm_check import require_llvm
         require_llvm()
     log = (lambda s: None) if quiet else _log
     timing = run_scenario(scn, mode, out, progress=not quiet, report=not no_report,
-                          source=str(config), log=log, warn=_log, images_from=images_from)
+                          source=str(config), log=log, warn=_log, images_from=images_from,
+                          measurements_from=measurements_from)
     if not no_report:                 # what the report warns of (a window said so above)
         _report_warnings(out, windows=False)
     log(f"done in {timing['wall_s'] + timing.get('report_s', 0.0):.1f} s")

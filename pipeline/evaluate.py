@@ -1666,6 +1666,10 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         fe_file = Path(run.run_dir) / "front_end.json"
         if fe_file.exists():             # the front end's own bookkeeping (pipeline/rendered.py)
             m["front_end"]["bookkeeping"] = read_json(fe_file)
+        # `run --measurements`: the run whose front-end output this one estimated from
+        src = getattr(getattr(run.scn, "meta", None), "measurements_from", "")
+        if src:
+            m["front_end"]["measurements_from"] = src
     warnings = run.warnings + _window_warnings(run, s) + _never_started(run, s)
     if warnings:
         m["warnings"] = sorted(set(warnings))

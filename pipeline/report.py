@@ -704,7 +704,11 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
         f"{_get(m, 'frame.n_reidentified_ids')}; loop closures of the map: "
         f"{_get(m, 'frame.n_loop_closures')} ({_get(m, 'frame.n_map_adjustments')} of them "
         f"adjusting the whole map).\n" if bk else "")
-    return ("## Front end (rendered mode, truth used for evaluation only)\n\n"
+    src = fe.get("measurements_from")
+    reused = (f"The front end did not run in this run: its measurements, bookkeeping and "
+              f"labels are those of `{src}` (`satpose run --measurements`), on the same "
+              f"images and front-end settings.\n\n" if src else "")
+    return ("## Front end (rendered mode, truth used for evaluation only)\n\n" + reused +
             f"Pixel error, match rate and triangulation error: detections associated with "
             f"labelled model corners within {fe.get('association_tol_px')} px.  False "
             f"matches need no labels: a point handed to the estimators is false when, in "

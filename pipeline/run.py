@@ -42,6 +42,15 @@ def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
 NOT_IN_IMAGES = ("meta", "synthetic", "frontend", "estimation", "evaluation", "montecarlo",
                  "run.duration_s")
 
+# what a rendered run's measurements do not depend on: a run whose scenario differs from
+# another rendered run's only here may estimate from that run's front-end output
+# (``satpose run --measurements``, :func:`check_measurements_from`) instead of running the
+# front end again on the same images
+NOT_IN_MEASUREMENTS = ("meta", "synthetic", "estimation", "evaluation", "montecarlo")
+# what such a run takes from the other beside measurements.csv: the front end's bookkeeping
+# and the truth labels, glints and rig the evaluation reads (glints.npz where it was written)
+FRONT_END_FILES = ("camera.json", "labels.json", "front_end.json", "glints.npz")
+
 
 UNREADABLE = "its scenario.toml does not read (cut short or edited?)"
 
@@ -234,17 +243,28 @@ def check_render_dir(run_dir: Path) -> None:
 
 
 def check_run_out(scn: Scenario, mode: Mode, run_dir: Path,
-                  images_from: Path | None = None) -> Path | None:
+                  images_from: Path | None = None,
+                  measurements_from: Path | None = None) -> Path | None:
     """The checks of ``run_dir`` that :func:`run_scenario` makes first (a foreign directory,
-    images of another scenario, another directory's images: :func:`check_images_from`), for
-    a caller that has something to say before the run: one error, not a warning and then
-    the error.  Returns the directory the run's images come from when they are another's
-    (``images_from``, else the one run_dir/images links to), else None.  Raises
-    ScenarioError."""
+    images of another scenario, another directory's images: :func:`check_images_from`,
+    another run's measurements: :func:`check_measurements_from`), for a caller that has
+    something to say before the run: one error, not a warning and then the error.  Returns
+    the directory the run's images come from when they are another's (``images_from``, else
+    the one run_dir/images links to; None with ``measurements_from``, which brings its
+    own), else None.  Raises ScenarioError."""
     scn = resolve(scn, mode)
-    if images_from is not None and mode != "rendered":
-        raise ScenarioError(f"--images {images_from}: only with --mode rendered (a synthetic "
-                            f"run measures without images)")
+    for option, value in (("--images", images_from), ("--measurements", measurements_from)):
+        if value is not None and mode != "rendered":
+            raise ScenarioError(f"{option} {value}: only with --mode rendered (a synthetic "
+                                f"run measures without images)")
+    if measurements_from is not None:
+        if images_from is not None:
+            raise ScenarioError(f"--images {images_from} and --measurements "
+                                f"{measurements_from}: give one of them (a run on another's "
+                                f"measurements takes that run's images with them)")
+        _usable_dir(run_dir)
+        check_measurements_from(scn, Path(measurements_from), run_dir)
+        return None
     src = images_from if images_from is not None else linked_images(run_dir)
     if src is None or mode != "rendered" or not (run_dir / "images").is_symlink():
         check_resumable(scn, run_dir)       # (a link's images: check_images_from's source)
@@ -348,6 +368,97 @@ def link_images(src: Path, run_dir: Path) -> None:
     tmp.replace(link)
 
 
+def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None) -> None:
+    """Refuse to estimate in ``run_dir`` from the front end's output in ``src`` (``satpose
+    run --measurements``) unless src is another rendered run's directory holding its
+    measurements.csv and ``FRONT_END_FILES`` (glints.npz aside), of the same scenario but for
+    ``NOT_IN_MEASUREMENTS`` (so the same images, front-end settings, seed and duration), and
+    run_dir lies outside it and holds no images of its own.  Nothing is written into src.
+    Raises ScenarioError naming src and the fix."""
+    src = Path(src)
+    name = f"--measurements {src}"
+    if not src.is_dir():
+        raise ScenarioError(f"{name}: no such directory; give a rendered run's directory")
+    if run_dir is not None and Path(run_dir).resolve().is_relative_to(src.resolve()):
+        where = "that directory" if Path(run_dir).resolve() == src.resolve() else "inside it"
+        raise ScenarioError(f"{name}: the run's --out {run_dir} is {where}, and a run on its "
+                            f"measurements writes nothing there; choose an --out outside it")
+    there = _written_scenario(src)
+    missing = [f for f in ("measurements.csv",) + FRONT_END_FILES
+               if f != "glints.npz" and not (src / f).is_file()]
+    if there is None or there.meta.mode != "rendered" or missing:
+        why = ("no scenario.toml of satpose's" if there is None else
+               f"a {there.meta.mode or 'unnamed'} run" if there.meta.mode != "rendered" else
+               f"no {missing[0]}: its front end did not finish")
+        raise ScenarioError(f"{name}: not a rendered run's directory ({why}); give the --out "
+                            f"of a finished `satpose run --mode rendered`")
+    diff = scenario_difference(src, scn, ignore=NOT_IN_MEASUREMENTS)
+    if diff is not None:
+        raise ScenarioError(f"{name}: holds the measurements of another scenario ({diff}); "
+                            f"only [estimation] and [evaluation] may differ: run with the "
+                            f"scenario they were made with (--config {src / 'scenario.toml'}, "
+                            f"then --set estimation.… for the rest)")
+    if run_dir is None:
+        return
+    images = Path(run_dir) / "images"
+    if images.exists() and not images.is_symlink():
+        raise ScenarioError(f"{name}: {run_dir} holds images of its own; choose another --out "
+                            f"for a run on the measurements of {src}")
+
+
+def read_measurements(path: Path, truth: Truth) -> list[FrameRecord]:
+    """The frame records of a rendered run's measurements.csv (:func:`write_measurements`),
+    one per truth frame, each at its truth time.  Raises RunFileError naming the file when
+    its columns or frames are not those of a run of this truth."""
+    from estimators.stereo_frame import StereoFrame
+    from pipeline.io import RunFileError, read_csv
+    m = read_csv(path)
+    if list(m) != MEASUREMENT_COLUMNS:
+        raise RunFileError(f"{path}: its columns are not those of measurements.csv "
+                           f"({', '.join(MEASUREMENT_COLUMNS)}); re-run the command that "
+                           f"wrote it")
+    n = len(truth)
+    frame = m["frame"].astype(int)
+    bad = np.flatnonzero((frame < 0) | (frame >= n) | (m["frame"] != frame))
+    if not len(bad):
+        bad = np.flatnonzero(np.abs(m["t"] - truth.t[np.clip(frame, 0, n - 1)]) > 1e-9)
+    if len(bad):
+        k = int(bad[0])
+        raise RunFileError(f"{path}: line {k + 2} (frame {m['frame'][k]:g}, t = {m['t'][k]:g} "
+                           f"s) is no frame of this run's {n} (t = 0–{truth.t[-1]:g} s); was "
+                           f"it written by the run of that directory's scenario.toml?")
+    c = np.stack([m[f"cov_{a}"] for a in ("xx", "xy", "xz", "xy", "yy", "yz", "xz", "yz",
+                                          "zz")], axis=-1).reshape(-1, 3, 3)
+    p = np.column_stack([m["x_cam"], m["y_cam"], m["z_cam"]])
+    uv_l = np.column_stack([m["u_left"], m["v_left"]])
+    uv_r = np.column_stack([m["u_right"], m["v_right"]])
+    order = np.argsort(frame, kind="stable")
+    cuts = np.searchsorted(frame[order], np.arange(n + 1))
+    records = []
+    for k in range(n):
+        rows = order[cuts[k]:cuts[k + 1]]
+        records.append(FrameRecord(StereoFrame(float(truth.t[k]), m["id"][rows].astype(int),
+                                               p[rows], c[rows]), uv_l[rows], uv_r[rows]))
+    return records
+
+
+def take_front_end_files(src: Path, run_dir: Path) -> None:
+    """What a run in ``run_dir`` on the measurements of the rendered run ``src`` (checked by
+    :func:`check_measurements_from`) takes from it beside them: ``FRONT_END_FILES`` copied,
+    and run_dir/images linked to the images src's are (where they still are: the
+    detections figure reads one)."""
+    from pipeline.io import atomic_path
+    for name in FRONT_END_FILES:
+        if (src / name).is_file():
+            with atomic_path(run_dir / name) as tmp:
+                shutil.copyfile(src / name, tmp)
+    images = linked_images(src) or src
+    if (images / "images" / "left").is_dir():
+        link_images(images, run_dir)
+    elif (run_dir / "images").is_symlink():         # an earlier run's link: not these images
+        (run_dir / "images").unlink()
+
+
 def check_target_in_front(truth: Truth) -> None:
     """ScenarioError when the target's centre is behind the cameras (or in their plane)
     at every frame: a sign slip in the chaser's orbit (ahead of the target instead of
@@ -385,27 +496,37 @@ def write_truth(truth: Truth, run_dir: Path) -> None:
 
 
 def write_measurements(records: list[FrameRecord], run_dir: Path) -> None:
+    """measurements.csv, at the digits that read back as the same doubles (%.17g), so that a
+    run on it (:func:`read_measurements`) estimates what this run does."""
     rows = [r.rows(k) for k, r in enumerate(records)]
     table = np.vstack(rows) if rows else np.zeros((0, len(MEASUREMENT_COLUMNS)))
-    write_csv(run_dir / "measurements.csv", MEASUREMENT_COLUMNS, table)
+    write_csv(run_dir / "measurements.csv", MEASUREMENT_COLUMNS, table, fmt="%.17g")
 
 
 def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bool = True,
                  report: bool = True, source: str = "",
                  log: Callable[[str], None] = lambda s: None,
                  warn: Callable[[str], None] | None = None,
-                 images_from: str | Path | None = None) -> dict:
+                 images_from: str | Path | None = None,
+                 measurements_from: str | Path | None = None) -> dict:
     """Run one scenario end to end; returns the timing block written to timing.json.
     ``log``: progress lines; ``warn``: what the user must hear even when ``log`` is quiet
     (a finished run replaced; default ``log``).  ``images_from`` (rendered mode): estimate
     from the images of that directory (:func:`check_images_from`), which run_dir/images
-    then links to; a run directory with such a link keeps taking its images from there."""
+    then links to; a run directory with such a link keeps taking its images from there.
+    ``measurements_from`` (rendered mode): estimate from that rendered run's front-end
+    output (:func:`check_measurements_from`, :func:`take_measurements`): nothing is
+    rendered and the front end does not run, so only the back end and the evaluation
+    differ from that run's."""
     warn = warn or log
     run_dir = Path(run_dir)
     t_start = time.perf_counter()
     if mode not in ("synthetic", "rendered"):
         raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     scn = resolve(scn, mode, source)
+    m_src = None if measurements_from is None else Path(measurements_from)
+    if m_src is not None:
+        scn = scn.with_overrides(**{"meta.measurements_from": str(m_src)})
     from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
     from pipeline.frontend.config import front_end_config
     refuse_drawn_outside_synthetic(scn, mode)      # before anything is rendered or written
@@ -413,7 +534,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     if mode == "synthetic" and scn.frontend:
         warn(frontend_ignored(scn))
     src = check_run_out(scn, mode, run_dir,        # a foreign --out: refused before the work
-                        Path(images_from) if images_from is not None else None)
+                        Path(images_from) if images_from is not None else None, m_src)
     diff = (scenario_difference(run_dir, scn) if (run_dir / "estimates.csv").is_file()
             else None)
     rng = np.random.default_rng(scn.run.seed)
@@ -429,6 +550,11 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
         warn(f"the target's features span {span:.2g} px at t = 0 ({rng_m:.3g} m away; the "
              f"paper's: ~2000 px at 9.4 m): its attitude cannot be resolved; check "
              f"orbit.chaser against orbit.target")
+    if m_src is not None:               # read before anything is written, as a bad file
+        records = read_measurements(m_src / "measurements.csv", truth)      # is refused
+        log(f"front end: the measurements of {m_src} "
+            f"({sum(len(r.frame.ids) for r in records)} points over {len(records)} frames)")
+        timing = {}                     # neither rendered nor a front end: no time of theirs
     if mode == "synthetic":
         # measured before anything is written: a geometry whose cameras never see the
         # target is refused with nothing half-written
@@ -448,7 +574,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     if src is not None:                  # every frame is there (checked): nothing renders
         link_images(src, run_dir)
         log(f"images: those of {src}")
-    if mode == "rendered":
+    if m_src is not None:
+        take_front_end_files(m_src, run_dir)
+    elif mode == "rendered":
         from pipeline.rendered import rendered_measurements
         records, render_timing = rendered_measurements(scn, truth, run_dir, rng,
                                                        progress=progress, log=log,

@@ -428,6 +428,9 @@ class MetaConfig(_Model):
     satpose_version: str = ""
     mode: str = ""
     source: str = ""
+    # rendered mode, `run --measurements DIR`: the run whose front-end output it estimated
+    # from (its images were not read again); "" where the front end ran
+    measurements_from: str = ""
 
 
 FREE_TABLE = "frontend"   # the one table whose keys are not fixed here: any key may be set

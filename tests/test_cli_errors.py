@@ -484,6 +484,111 @@ def test_a_frame_gone_from_the_linked_images_mid_run_is_an_error_not_a_render(
     assert not (src / "images/left/000002.png").exists()
 
 
+REN256 = ["--mode", "rendered", "--duration", "2.5", "--set", "render.resolution_px=[256,256]"]
+
+
+@pytest.fixture(scope="module")
+def run_256(tmp_path_factory):
+    """A rendered run with attitude estimates: 26 frames at 256² (the rotational filters
+    start at frame 15)."""
+    out = tmp_path_factory.mktemp("cli") / "r256"
+    res = invoke("run", *REN256, "-q", "--no-report", "--out", out)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.mark.render
+def test_a_run_on_another_runs_measurements_runs_no_front_end_and_estimates_the_same(
+        run_256, tmp_path, monkeypatch):
+    """--measurements: no image is rendered or read by a front end, nothing is written in
+    the other run's directory, and with the same settings the estimates are that run's to
+    the byte (measurements.csv reads back as the same doubles); another [estimation]
+    setting estimates anew; the report says whose measurements they were."""
+    import pipeline.rendered as rendered
+    import pipeline.render_run as render_run
+
+    def no(*a, **k):
+        raise AssertionError("the front end or the renderer ran")
+    monkeypatch.setattr(rendered, "FrontEnd", no)
+    monkeypatch.setattr(render_run, "TargetRenderer", no)
+    before = _files(run_256)
+    out = tmp_path / "same"
+    res = invoke("run", *REN256, "--measurements", run_256, "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert _files(run_256) == before
+    for name in ("measurements.csv", "estimates.csv", "covariances.npz", "feature_map.json",
+                 "front_end.json", "labels.json", "camera.json", "glints.npz"):
+        assert (out / name).read_bytes() == (run_256 / name).read_bytes(), name
+    assert (out / "images").resolve() == (run_256 / "images").resolve()
+    assert f"measurements_from = \"{run_256}\"" in (out / "scenario.toml").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["front_end"]["measurements_from"] == str(run_256)
+    assert f"are those of `{run_256}`" in (out / "report.md").read_text()
+    assert metrics["timing"]["front_end_s"] is None      # it did not run: no time of its own
+    est = (run_256 / "estimates.csv").read_text().splitlines()
+    q = est[0].split(",").index("ukf_q_w")
+    assert sum(r.split(",")[q] != "nan" for r in est[1:]) >= 5          # the UKF ran
+    paper = tmp_path / "paper_noise"
+    res = invoke("run", *REN256, "--set", "estimation.measurement_noise_rendered=paper",
+                 "--measurements", out, "-q", "--no-report", "--out", paper)
+    assert res.exit_code == 0, res.output
+    assert (paper / "measurements.csv").read_bytes() == (run_256 / "measurements.csv"
+                                                         ).read_bytes()
+    assert (paper / "estimates.csv").read_text() != "\n".join(est) + "\n"
+
+
+@pytest.mark.render
+def test_a_run_on_another_runs_measurements_is_refused_where_they_are_not_its_own(
+        rendered_run, synthetic_run, tmp_path):
+    """--measurements is refused, with nothing written, for a synthetic run, beside
+    --images, for another front-end setting, seed or duration (naming the key), a synthetic
+    run's or an unfinished render's directory, the other run's own directory or one inside
+    it, and an --out with images of its own; a measurements.csv of another run's frames is
+    named by file and line."""
+    src = rendered_run
+    out = tmp_path / "out"
+    bad(invoke("run", "--duration", "0.2", "--measurements", src, "--out", out),
+        "--measurements", "only with --mode rendered")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--images", src,
+               "--out", out), "give one of them")
+    for more, key in ((["--set", "frontend.ransac_iterations=61"], "frontend"),
+                      (["--seed", "3"], "run.seed"), (["--duration", "0.1"], "run.duration_s"),
+                      (["--set", "render.spp=4"], "render.spp")):
+        args = ["--duration", "0.2"] + more if more[0] != "--duration" else more
+        bad(invoke("run", *REN, *args, "--measurements", src, "--out", out),
+            "holds the measurements of another scenario", key,
+            "only [estimation] and [evaluation] may differ")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", synthetic_run, "--out",
+               out), "not a rendered run's directory", "a synthetic run")
+    render_only = tmp_path / "render_only"
+    assert invoke("render", "--duration", "0.2", "--set", "render.resolution_px=[96,96]",
+                  "-q", "--out", render_only).exit_code == 0
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", render_only, "--out", out),
+        "not a rendered run's directory")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--out", src),
+        f"the run's --out {src} is that directory")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--out", src / "s"),
+        "is inside it")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", tmp_path / "gone",
+               "--out", out), "no such directory")
+    own = copy_run(rendered_run, tmp_path / "own")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--out", own),
+        f"{own} holds images of its own")
+    assert not out.exists()
+    other = copy_run(rendered_run, tmp_path / "other")
+    rows = (other / "measurements.csv").read_text().splitlines()
+    frame = rows[0].split(",").index("frame")
+    if len(rows) > 1:
+        f = rows[1].split(",")
+        f[frame] = "7"
+        rows[1] = ",".join(f)
+    else:
+        rows.append(",".join(["0.1", "7"] + ["1"] * (len(rows[0].split(",")) - 2)))
+    (other / "measurements.csv").write_text("\n".join(rows) + "\n")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", other, "--out", out),
+        f"{other / 'measurements.csv'}: line 2 (frame 7", "no frame of this run's 3")
+
+
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
     other = copy_run(synthetic_run, tmp_path / "other")
     assert invoke("report", other).exit_code == 0
