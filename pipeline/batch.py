@@ -22,7 +22,10 @@ A rendered sweep may add ``images = "DIR"`` (relative to the sweep file): every 
 estimates from the images of that render (``satpose run --images``), which must hold every
 frame of every case and be of the cases' image part (a case that renders other images is
 refused before anything runs): a study of the front end or the estimators on one
-rendered sequence, which renders nothing.
+rendered sequence, which renders nothing.  ``measurements = "DIR"`` instead takes a
+rendered run's front-end output (``satpose run --measurements``): the cases may differ from
+that run only in [estimation] and [evaluation], and only the back end runs — a study of the
+estimators that neither renders nor runs the front end.
 
 Cases are the grid's combinations (the first key varies slowest) followed by the explicit
 cases; each runs into ``OUT/<name>/`` (default name ``case-NNN``) with
@@ -68,12 +71,13 @@ from typing import Callable, Literal
 
 from pipeline.io import (RunFileError, error_text, read_json, remove_stale_temporaries,
                          write_text)
-from pipeline.run import (check_group_dir, check_images_from, check_resumable, resolve,
+from pipeline.run import (check_group_dir, check_images_from, check_measurements_from,
+                          check_resumable, resolve,
                           same_scenario, scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
-SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case", "images"}
+SWEEP_KEYS = {"config", "mode", "outputs", "set", "grid", "case", "images", "measurements"}
 
 # (column, dotted path in metrics.json, index into a list value or None)
 SUMMARY_METRICS: list[tuple[str, str, int | None]] = [
@@ -107,6 +111,8 @@ class Sweep:
     outputs: Literal["metrics", "report"]
     cases: list[Case]
     images: Path | None = None     # the render every case estimates from ("images")
+    # the rendered run whose front-end output every case estimates from ("measurements")
+    measurements: Path | None = None
 
 
 def _err(path: Path, where: str, msg: str) -> ScenarioError:
@@ -213,7 +219,23 @@ def load_sweep(path: str | Path) -> Sweep:
         for case, (_, where, _) in zip(cases, raw):
             check_images_from(resolve(case.scenario, mode), images, None,
                               f"{path}: {where}: key 'images' ({images})", in_sweep=True)
-    return Sweep(path, mode, outputs, cases, images)
+    measurements = data.get("measurements")
+    if measurements is not None:
+        if not isinstance(measurements, str) or not measurements.strip():
+            raise _err(path, "key 'measurements'", "must be a directory's path (a rendered "
+                       "run's, relative to the sweep file)")
+        if mode != "rendered":
+            raise _err(path, "key 'measurements'", "only with mode = \"rendered\" (a "
+                       "synthetic case measures without images)")
+        if images is not None:
+            raise _err(path, "keys 'images' and 'measurements'", "give one of them (the "
+                       "cases on a run's measurements take its images with them)")
+        measurements = (Path(measurements) if Path(measurements).is_absolute()
+                        else path.parent / measurements)
+        for case, (_, where, _) in zip(cases, raw):
+            check_measurements_from(resolve(case.scenario, mode), measurements, None,
+                                    f"{path}: {where}: key 'measurements' ({measurements})")
+    return Sweep(path, mode, outputs, cases, images, measurements)
 
 
 def _scenario_value(scn: Scenario, key: str):
@@ -300,9 +322,10 @@ def _pool_worker_init(threads: int, rendered: bool) -> None:
 
 
 def run_case(case: Case, mode: str, outputs: str, run_dir: Path,
-             images: Path | None = None) -> dict:
+             images: Path | None = None, measurements: Path | None = None) -> dict:
     """Run one case (in a worker process; ``images``: the sweep's render, whose images it
-    estimates from); returns its summary row's status fields: the run's wall_s
+    estimates from; ``measurements``: the rendered run whose front-end output it estimates
+    from); returns its summary row's status fields: the run's wall_s
     (timing.json's, as metrics.json and the report give it) and
     wall_with_report_s, with the metrics/report step (recorded as timing.json's report_s,
     as ``satpose run`` does); a failed case's wall_s is the time until it failed."""
@@ -317,7 +340,8 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path,
     (run_dir / "metrics.json").unlink(missing_ok=True)
     try:
         timing = run_scenario(case.scenario, mode, run_dir, progress=False, report=False,
-                              source=f"batch case {case.name}", images_from=images)
+                              source=f"batch case {case.name}", images_from=images,
+                              measurements_from=measurements)
         t1 = time.perf_counter()
         if outputs == "report":
             build_report(run_dir)
@@ -413,6 +437,9 @@ def _markdown(sweep: Sweep, rows: list[dict], varying: list[str], common: dict) 
     if sweep.images is not None:
         lines += [f"Images: those of {sweep.images} (the sweep's images: its cases render "
                   f"nothing).", ""]
+    if sweep.measurements is not None:
+        lines += [f"Measurements: those of {sweep.measurements} (the sweep's measurements: "
+                  f"its cases neither render nor run the front end).", ""]
     if common:
         lines += ["All cases: " + ", ".join(f"{k} = {fmt(v)}" for k, v in common.items()), ""]
     lines += ["| " + " | ".join(short.get(c, c) for c in cols) + " |", "|" + "---|" * len(cols)]
@@ -441,7 +468,7 @@ class SchedulerError(Exception):
 
 def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
                   per_host: dict[str, int] | None = None, stop: str | None = None,
-                  images: Path | None = None) -> dict:
+                  images: Path | None = None, measurements: Path | None = None) -> dict:
     """:func:`run_case` on a dask worker (of one task thread: :func:`_check_workers`);
     a rendered case gets its machine's cores over the workers on that machine
     (``per_host``: host -> workers, from the scheduler) as drjit threads, set once per
@@ -454,12 +481,12 @@ def run_on_worker(case: Case, mode: str, outputs: str, run_dir: Path,
         if Event(stop).is_set():
             return {"status": "stopped", "wall_s": None, "error": "the batch was stopped",
                     "wall_with_report_s": None}
-    if mode == "rendered" and not _WORKER_THREADS_SET:
+    if mode == "rendered" and measurements is None and not _WORKER_THREADS_SET:
         from distributed import get_worker
         share = (per_host or {}).get(_host(get_worker().address), 1)
         _worker_init(max(1, (os.cpu_count() or 1) // max(1, share)), True)
         _WORKER_THREADS_SET = True
-    return run_case(case, mode, outputs, run_dir, images)
+    return run_case(case, mode, outputs, run_dir, images, measurements)
 
 
 def _host(address: str) -> str:
@@ -625,6 +652,10 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
                 check_images_from(resolve(case.scenario, sweep.mode), sweep.images, run_dir,
                                   f"{sweep.path}: case {case.name}: key 'images' "
                                   f"({sweep.images})", in_sweep=True)
+            elif sweep.measurements is not None:
+                check_measurements_from(resolve(case.scenario, sweep.mode), sweep.measurements,
+                                        run_dir, f"{sweep.path}: case {case.name}: key "
+                                        f"'measurements' ({sweep.measurements})")
             elif (run_dir / "images").is_dir() and not (run_dir / "images").is_symlink():
                 check_resumable(resolve(case.scenario, sweep.mode), run_dir)
             todo.append(case)
@@ -643,13 +674,13 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
         return _run_on_scheduler(sweep, out_dir, todo, status, on_case, *dask)
     workers = max(1, min(workers, len(todo)))
     threads = max(1, (os.cpu_count() or 1) // workers)
-    rendered = sweep.mode == "rendered"
+    rendered = sweep.mode == "rendered" and sweep.measurements is None   # drjit renders
     if workers == 1:
         if rendered:
             _worker_init(threads, rendered)
         for case in todo:
             status[case.name] = run_case(case, sweep.mode, sweep.outputs, out_dir / case.name,
-                                         sweep.images)
+                                         sweep.images, sweep.measurements)
             rows = write_summary(sweep, out_dir, status)
             on_case(case.name, status[case.name])
     else:
@@ -659,7 +690,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
                                    initargs=(threads, rendered))
         try:
             futures = {pool.submit(run_case, c, sweep.mode, sweep.outputs, out_dir / c.name,
-                                   sweep.images): c for c in todo}
+                                   sweep.images, sweep.measurements): c for c in todo}
             for fut in as_completed(futures):
                 case = futures[fut]
                 status[case.name] = fut.result()
@@ -690,6 +721,8 @@ def _run_on_scheduler(sweep: Sweep, out_dir: Path, todo: list[Case], status: dic
             fut = client.submit(run_on_worker, c, sweep.mode, sweep.outputs, base / c.name,
                                 per_host, stop.name,
                                 sweep.images.resolve() if sweep.images is not None else None,
+                                (sweep.measurements.resolve()
+                                 if sweep.measurements is not None else None),
                                 pure=False,
                                 key=f"satpose-{c.name}-{os.getpid()}-{time.time_ns()}")
             futures[fut] = c

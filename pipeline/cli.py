@@ -530,7 +530,7 @@ def batch(sweep, workers, out, scheduler, quiet):
                "case" + "s" * (len(names) > 1) + " " + ", ".join(names[:5])
                + (f" and {len(names) - 5} more" if len(names) > 5 else ""))
         _log(f"{who}: {msg}")
-    if sw.mode == "rendered":
+    if sw.mode == "rendered" and sw.measurements is None:    # (nothing renders with it)
         from pipeline.llvm_check import require_llvm
         require_llvm()
     bar = tqdm(total=len(sw.cases), desc="batch", unit="case", disable=quiet)

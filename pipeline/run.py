@@ -368,15 +368,17 @@ def link_images(src: Path, run_dir: Path) -> None:
     tmp.replace(link)
 
 
-def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None) -> None:
+def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None,
+                            via: str | None = None) -> None:
     """Refuse to estimate in ``run_dir`` from the front end's output in ``src`` (``satpose
     run --measurements``) unless src is another rendered run's directory holding its
     measurements.csv and ``FRONT_END_FILES`` (glints.npz aside), of the same scenario but for
     ``NOT_IN_MEASUREMENTS`` (so the same images, front-end settings, seed and duration), and
-    run_dir lies outside it and holds no images of its own.  Nothing is written into src.
-    Raises ScenarioError naming src and the fix."""
+    run_dir lies outside it and holds no images of its own (run_dir None: src alone is
+    checked).  Nothing is written into src.  Raises ScenarioError naming src (``via``: how
+    the run came to it, for the message; default the option) and the fix."""
     src = Path(src)
-    name = f"--measurements {src}"
+    name = f"--measurements {src}" if via is None else via
     if not src.is_dir():
         raise ScenarioError(f"{name}: no such directory; give a rendered run's directory")
     if run_dir is not None and Path(run_dir).resolve().is_relative_to(src.resolve()):

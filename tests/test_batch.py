@@ -590,3 +590,51 @@ def test_a_sweep_on_one_renders_images_renders_nothing_and_refuses_other_images(
             load_sweep(_write(tmp_path, text, "bad.toml"))
         for w in ("bad.toml", *words):
             assert w in str(err.value), (w, str(err.value))
+
+
+@pytest.mark.render
+def test_a_sweep_on_one_runs_measurements_runs_only_the_back_end_and_refuses_other_ones(
+        tmp_path, monkeypatch):
+    """``measurements``: every case of a rendered sweep estimates from one rendered run's
+    front-end output (no front end runs, nothing is written there, summary.md says so); a
+    case that differs from that run in more than [estimation] and [evaluation], a sweep that
+    also names ``images``, or a synthetic one, is refused before anything runs, naming the
+    sweep file, the case and the key."""
+    base = ["--duration", "0.2", "--set", "render.resolution_px=[96,96]"]
+    res = CliRunner().invoke(main, ["run", "--mode", "rendered", *base, "-q", "--no-report",
+                                    "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    before = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
+    import pipeline.rendered as rendered
+
+    def no(*a, **k):
+        raise AssertionError("the front end ran")
+    monkeypatch.setattr(rendered, "FrontEnd", no)
+    head = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\nmeasurements = "r"\n[set]\n'
+            f'"run.duration_s" = 0.2\n"render.resolution_px" = [96, 96]\n')
+    p = _write(tmp_path, head + '[grid]\n"estimation.kf.z_bias_rendered_mm" = [5.0, 2.0]\n')
+    rows = run_batch(load_sweep(p), tmp_path / "b")
+    assert [r["status"] for r in rows] == ["done", "done"], rows
+    for case in ("case-000", "case-001"):
+        d = tmp_path / "b" / case
+        assert (d / "measurements.csv").read_bytes() == (tmp_path / "r/measurements.csv"
+                                                         ).read_bytes()
+        assert json.loads((d / "metrics.json").read_text())["front_end"][
+            "measurements_from"] == str(tmp_path / "r")
+    after = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
+    assert after == before
+    assert f"Measurements: those of {tmp_path / 'r'}" in (tmp_path / "b/summary.md").read_text()
+    for text, words in (
+            (head + '[grid]\n"frontend.ransac_iterations" = [61, 62]\n',
+             ["grid frontend.ransac_iterations=61: key 'measurements'",
+              "holds the measurements of another scenario", "frontend"]),
+            (head + '[[case]]\n"run.duration_s" = 0.1\n',
+             ["[[case]] #1: key 'measurements'", "run.duration_s = 0.2 there, 0.1 here"]),
+            (head.replace('measurements = "r"', 'measurements = "r"\nimages = "r"'),
+             ["keys 'images' and 'measurements'", "give one of them"]),
+            (head.replace('"rendered"', '"synthetic"'), ["key 'measurements'",
+                                                         "only with mode"])):
+        with pytest.raises(ScenarioError) as err:
+            load_sweep(_write(tmp_path, text, "bad.toml"))
+        for w in ("bad.toml", *words):
+            assert w in str(err.value), (w, str(err.value))
