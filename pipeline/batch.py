@@ -281,14 +281,21 @@ def _short_names(keys: list[str], taken: set[str]) -> dict[str, str]:
 BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 
 
-def _finished(case: Case, mode: str, run_dir: Path) -> dict | None:
+def _finished(case: Case, mode: str, run_dir: Path,
+              measurements: Path | None = None) -> dict | None:
     """This case's finished run in run_dir as a done status (with the times of the run that
-    did it), or None: no metrics.json, another scenario, or a run file that does not read
+    did it), or None: no metrics.json, another scenario, measurements of another run than
+    the sweep's ``measurements`` (or a front end's own where the sweep names one, and the
+    other way round: [meta] ``measurements_from``), or a run file that does not read
     (metrics.json, timing.json, or one the evaluation reads, labels.json aside:
     :func:`load_run`; cut short or edited: the case runs again)."""
     from pipeline.evaluate import load_run
     if not ((run_dir / "metrics.json").is_file()
             and same_scenario(run_dir, resolve(case.scenario, mode))):
+        return None
+    made = load_scenario(run_dir / "scenario.toml").meta.measurements_from
+    if (made == "") != (measurements is None) or (
+            made and Path(made).resolve() != Path(measurements).resolve()):
         return None
     tpath = run_dir / "timing.json"
     try:
@@ -640,7 +647,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
     todo, unreadable = [], []
     for case in sweep.cases:
         run_dir = out_dir / case.name
-        done = _finished(case, sweep.mode, run_dir)
+        done = _finished(case, sweep.mode, run_dir, sweep.measurements)
         if done is not None:
             status[case.name] = done
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})

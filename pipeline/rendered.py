@@ -25,6 +25,22 @@ from pipeline.truth import Truth
 from scenes.config import Scenario
 
 
+def front_end_record(cfg) -> dict:
+    """What made a run's measurements, for front_end.json: the front end's settings in full
+    (``config``: the defaults with the scenario's [frontend] on top, non-finite values as
+    None) and a digest of its code (``code_sha256``: the sources of pipeline/frontend).  A
+    run on those measurements (``run --measurements``) compares them with its own
+    (:func:`pipeline.run.front_end_difference`): a default or the code may have changed
+    since, which the scenario does not show."""
+    import dataclasses
+    import hashlib
+    from pipeline.evaluate import json_safe
+    h = hashlib.sha256()
+    for path in sorted((Path(__file__).parent / "frontend").glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return {"config": json_safe(dataclasses.asdict(cfg)), "code_sha256": h.hexdigest()}
+
+
 def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,
                           progress: bool = True, log: Callable[[str], None] = lambda s: None,
                           render: bool = True) -> tuple[list[FrameRecord], dict]:
@@ -85,7 +101,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
         # fallbacks) and its time per stage: evaluate.compute_metrics puts them in metrics.json
         write_json(run_dir / "front_end.json",
                    {"counters": dict(front_end.timing.counters),
-                    "per_pair_s": front_end.timing.per_frame()})
+                    "per_pair_s": front_end.timing.per_frame(),
+                    **front_end_record(front_end.cfg)})
     steady = [f.render_s for f in rendered[1:]]
     timing = {"render_s": float(sum(f.render_s for f in rendered)), "front_end_s": t_front,
               "front_end_s_per_pair": t_front / max(len(records), 1),

@@ -30,7 +30,7 @@ Mode = Literal["synthetic", "rendered"]
 def resolve(scn: Scenario, mode: Mode, source: str = "") -> Scenario:
     """The scenario as this run uses it, with version, mode and source recorded."""
     return scn.with_overrides(**{"meta.satpose_version": __version__, "meta.mode": mode,
-                                 "meta.source": source})
+                                 "meta.source": source, "meta.measurements_from": ""})
 
 
 # what the images of a rendered run do not depend on: a run whose scenario differs only
@@ -230,7 +230,7 @@ def check_render_dir(run_dir: Path) -> None:
     src = linked_images(run_dir)
     if src is not None:
         raise ScenarioError(f"{run_dir}: its images are those of {src} (a run made with "
-                            f"--images); render there (`satpose render --out {src}`), or "
+                            f"--images or --measurements); render there (`satpose render --out {src}`), or "
                             f"choose another --out")
     if scn is None or not (run_dir / "estimates.csv").exists():
         return
@@ -397,15 +397,51 @@ def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None,
     diff = scenario_difference(src, scn, ignore=NOT_IN_MEASUREMENTS)
     if diff is not None:
         raise ScenarioError(f"{name}: holds the measurements of another scenario ({diff}); "
-                            f"only [estimation] and [evaluation] may differ: run with the "
-                            f"scenario they were made with (--config {src / 'scenario.toml'}, "
-                            f"then --set estimation.… for the rest)")
+                            f"only [estimation] and [evaluation] may differ: start from "
+                            f"the scenario they were made with ({src / 'scenario.toml'}) and "
+                            f"set estimation.… on top")
+    with open(src / "measurements.csv", encoding="utf-8", errors="replace") as fh:
+        header = fh.readline().strip().split(",")
+    if header != MEASUREMENT_COLUMNS:
+        raise ScenarioError(f"{name}: {src / 'measurements.csv'} has not the columns of "
+                            f"measurements.csv ({', '.join(MEASUREMENT_COLUMNS)}); re-run "
+                            f"`satpose run --mode rendered --out {src}`")
     if run_dir is None:
         return
     images = Path(run_dir) / "images"
-    if images.exists() and not images.is_symlink():
-        raise ScenarioError(f"{name}: {run_dir} holds images of its own; choose another --out "
-                            f"for a run on the measurements of {src}")
+    if (images.exists() or images.is_symlink()) and linked_images(run_dir) is None:
+        raise ScenarioError(f"{name}: {run_dir} holds images of its own (a directory, or a "
+                            f"link made by hand); choose another --out for a run on the "
+                            f"measurements of {src}")
+
+
+def front_end_difference(src: Path, scn: Scenario) -> str | None:
+    """A warning when the front end that made the measurements of ``src`` is not the one
+    this scenario would run (front_end.json's record, :func:`pipeline.rendered.front_end_record`):
+    its code, or a setting the scenario leaves at a default that has changed, differs; or
+    the file records neither (written before 2026-12-25).  None when they agree."""
+    from pipeline.frontend.config import front_end_config
+    from pipeline.io import read_json
+    from pipeline.rendered import front_end_record
+    there = read_json(src / "front_end.json")
+    here = front_end_record(front_end_config(scn.frontend))
+    if "config" not in there or "code_sha256" not in there:
+        return (f"{src / 'front_end.json'} does not record the front end that made its "
+                f"measurements (written before 2026-12-25): they are estimated as they are, "
+                f"whatever front end made them")
+    keys = sorted(k for k in set(there["config"]) | set(here["config"])
+                  if there["config"].get(k) != here["config"].get(k))
+    if keys:
+        k = keys[0]
+        more = f", and {len(keys) - 1} more" if len(keys) > 1 else ""
+        return (f"the measurements of {src} were made with frontend.{k} = "
+                f"{there['config'].get(k)!r}, this front end's is {here['config'].get(k)!r}"
+                f"{more} (a default changed since): they are estimated as they are")
+    if there["code_sha256"] != here["code_sha256"]:
+        return (f"the measurements of {src} were made by another version of the front end's "
+                f"code (pipeline/frontend): they are estimated as they are, not as this "
+                f"front end would make them")
+    return None
 
 
 def read_measurements(path: Path, truth: Truth) -> list[FrameRecord]:
@@ -454,10 +490,12 @@ def take_front_end_files(src: Path, run_dir: Path) -> None:
         if (src / name).is_file():
             with atomic_path(run_dir / name) as tmp:
                 shutil.copyfile(src / name, tmp)
+        else:                           # (glints.npz): not an earlier run's left beside these
+            (run_dir / name).unlink(missing_ok=True)
     images = linked_images(src) or src
     if (images / "images" / "left").is_dir():
         link_images(images, run_dir)
-    elif (run_dir / "images").is_symlink():         # an earlier run's link: not these images
+    elif (run_dir / "images").is_symlink():   # an earlier run's link (checked): not these
         (run_dir / "images").unlink()
 
 
@@ -526,8 +564,8 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
     if mode not in ("synthetic", "rendered"):
         raise ValueError(f"mode must be 'synthetic' or 'rendered', got {mode!r}")
     scn = resolve(scn, mode, source)
-    m_src = None if measurements_from is None else Path(measurements_from)
-    if m_src is not None:
+    m_src = None if measurements_from is None else Path(measurements_from).absolute()
+    if m_src is not None:               # (resolve() cleared one a --config file carried)
         scn = scn.with_overrides(**{"meta.measurements_from": str(m_src)})
     from pipeline.estimation import first_defining_frame, refuse_drawn_outside_synthetic
     from pipeline.frontend.config import front_end_config
@@ -554,6 +592,9 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
              f"orbit.chaser against orbit.target")
     if m_src is not None:               # read before anything is written, as a bad file
         records = read_measurements(m_src / "measurements.csv", truth)      # is refused
+        other = front_end_difference(m_src, scn)
+        if other is not None:
+            warn(other)
         log(f"front end: the measurements of {m_src} "
             f"({sum(len(r.frame.ids) for r in records)} points over {len(records)} frames)")
         timing = {}                     # neither rendered nor a front end: no time of theirs

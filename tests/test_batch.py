@@ -605,22 +605,26 @@ def test_a_sweep_on_one_runs_measurements_runs_only_the_back_end_and_refuses_oth
                                     "--out", str(tmp_path / "r")])
     assert res.exit_code == 0, res.output
     before = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
+    head = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\nmeasurements = "r"\n[set]\n'
+            f'"run.duration_s" = 0.2\n"render.resolution_px" = [96, 96]\n')
+    grid = '[grid]\n"estimation.kf.z_bias_rendered_mm" = [5.0, 2.0]\n'
+    own = _write(tmp_path, head.replace('measurements = "r"', 'images = "r"') + grid,
+                 "own.toml")                     # the cases' own front end, on r's images
+    assert [r["status"] for r in run_batch(load_sweep(own), tmp_path / "b")] == ["done"] * 2
     import pipeline.rendered as rendered
 
     def no(*a, **k):
         raise AssertionError("the front end ran")
     monkeypatch.setattr(rendered, "FrontEnd", no)
-    head = (f'config = "{PAPER_SCENARIO}"\nmode = "rendered"\nmeasurements = "r"\n[set]\n'
-            f'"run.duration_s" = 0.2\n"render.resolution_px" = [96, 96]\n')
-    p = _write(tmp_path, head + '[grid]\n"estimation.kf.z_bias_rendered_mm" = [5.0, 2.0]\n')
-    rows = run_batch(load_sweep(p), tmp_path / "b")
+    p = _write(tmp_path, head + grid)
+    rows = run_batch(load_sweep(p), tmp_path / "b")   # not done yet: their own front end's
     assert [r["status"] for r in rows] == ["done", "done"], rows
     for case in ("case-000", "case-001"):
         d = tmp_path / "b" / case
         assert (d / "measurements.csv").read_bytes() == (tmp_path / "r/measurements.csv"
                                                          ).read_bytes()
         assert json.loads((d / "metrics.json").read_text())["front_end"][
-            "measurements_from"] == str(tmp_path / "r")
+            "measurements_from"] == str((tmp_path / "r").absolute())
     after = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
     assert after == before
     assert f"Measurements: those of {tmp_path / 'r'}" in (tmp_path / "b/summary.md").read_text()

@@ -589,6 +589,56 @@ def test_a_run_on_another_runs_measurements_is_refused_where_they_are_not_its_ow
         f"{other / 'measurements.csv'}: line 2 (frame 7", "no frame of this run's 3")
 
 
+@pytest.mark.render
+def test_a_run_on_another_runs_measurements_leaves_no_stale_file_and_says_whose_front_end(
+        rendered_run, run_256, tmp_path):
+    """A run on another's measurements, into an --out an --images run wrote, keeps none of
+    that run's files the other lacks (glints.npz); a run from its scenario.toml without
+    --measurements does not claim them; an --out whose images are a link made by hand is
+    refused; and a front end other than this one (a setting's default, its code, or no
+    record in front_end.json) is warned of, naming the setting."""
+    src = copy_run(rendered_run, tmp_path / "src")
+    (src / "glints.npz").unlink()
+    out = tmp_path / "out"
+    assert invoke("run", *REN, "--duration", "0.2", "--images", rendered_run, "--no-report",
+                  "-q", "--out", out).exit_code == 0
+    assert (out / "glints.npz").is_file()
+    res = invoke("run", *REN, "--duration", "0.2", "--measurements", src, "-q", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert not (out / "glints.npz").exists()
+    again = tmp_path / "again"
+    res = invoke("run", "--mode", "rendered", "--config", out / "scenario.toml", "--images",
+                 rendered_run, "-q", "--out", again)
+    assert res.exit_code == 0, res.output
+    assert "measurements_from" not in json.loads((again / "metrics.json").read_text()
+                                                 )["front_end"]
+    assert "The front end did not run" not in (again / "report.md").read_text()
+    hand = copy_run(rendered_run, tmp_path / "hand")     # its images kept on another disk
+    (hand / "images").rename(tmp_path / "store")
+    (hand / "images").symlink_to(tmp_path / "store", target_is_directory=True)
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--out", hand),
+        "holds images of its own (a directory, or a link made by hand)")
+    assert (hand / "images").resolve() == (tmp_path / "store").resolve()
+    other = copy_run(run_256, tmp_path / "r256")
+    fe = json.loads((other / "front_end.json").read_text())
+    res = invoke("run", *REN256, "--measurements", other, "-q", "--no-report",
+                 "--out", tmp_path / "m0")
+    assert res.exit_code == 0 and "front end" not in res.output, res.output
+    for change, words in ((lambda d: d["config"].update(ransac_iterations=7),
+                           ["made with frontend.ransac_iterations = 7", "a default changed"]),
+                          (lambda d: d.update(code_sha256="0" * 64),
+                           ["another version of the front end's code"]),
+                          (lambda d: d.pop("config"), ["does not record the front end"])):
+        d = json.loads(json.dumps(fe))
+        change(d)
+        (other / "front_end.json").write_text(json.dumps(d))
+        res = invoke("run", *REN256, "--measurements", other, "-q", "--no-report",
+                     "--out", tmp_path / "m")
+        assert res.exit_code == 0, res.output
+        for w in words:
+            assert w in res.output, (w, res.output)
+
+
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
     other = copy_run(synthetic_run, tmp_path / "other")
     assert invoke("report", other).exit_code == 0
