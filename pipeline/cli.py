@@ -533,6 +533,12 @@ def batch(sweep, workers, out, scheduler, quiet):
     if sw.mode == "rendered" and sw.measurements is None:    # (nothing renders with it)
         from pipeline.llvm_check import require_llvm
         require_llvm()
+    if sw.measurements is not None and sw.cases:   # (their [frontend] is the measurements')
+        from pipeline.run import front_end_difference
+        other = front_end_difference(sw.measurements / "front_end.json", sw.cases[0].scenario,
+                                     sw.measurements)
+        if other is not None:
+            _log(f"every case: {other}")
     bar = tqdm(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
 
     def on_case(name, st):

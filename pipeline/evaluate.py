@@ -1669,7 +1669,12 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
         # `run --measurements`: the run whose front-end output this one estimated from
         src = getattr(getattr(run.scn, "meta", None), "measurements_from", "")
         if src:
+            from pipeline.run import front_end_difference
             m["front_end"]["measurements_from"] = src
+            # whether the front end that made them is this one (its record, copied here)
+            m["front_end"]["measurements_front_end_differs"] = (
+                front_end_difference(fe_file, run.scn, Path(src)) if fe_file.exists() else
+                f"{fe_file} is missing: which front end made the measurements is not known")
     warnings = run.warnings + _window_warnings(run, s) + _never_started(run, s)
     if warnings:
         m["warnings"] = sorted(set(warnings))

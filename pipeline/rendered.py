@@ -25,20 +25,34 @@ from pipeline.truth import Truth
 from scenes.config import Scenario
 
 
+# the code that turns a rendered run's images into its measurements, beside pipeline/frontend
+# (whose test-only image synthesis is left out): for front_end_record's digest
+MEASUREMENT_CODE = ("pipeline/rendered.py", "pipeline/rig.py", "pipeline/sensor.py",
+                    "estimators/stereo_frame.py")
+
+
 def front_end_record(cfg) -> dict:
     """What made a run's measurements, for front_end.json: the front end's settings in full
     (``config``: the defaults with the scenario's [frontend] on top, non-finite values as
-    None) and a digest of its code (``code_sha256``: the sources of pipeline/frontend).  A
-    run on those measurements (``run --measurements``) compares them with its own
-    (:func:`pipeline.run.front_end_difference`): a default or the code may have changed
-    since, which the scenario does not show."""
+    None), a digest of the code that makes them (``code_sha256``: pipeline/frontend and
+    ``MEASUREMENT_CODE``) and the versions of the libraries it calls (``libraries``).  A run
+    on those measurements (``run --measurements``) compares them with its own
+    (:func:`pipeline.run.front_end_difference`): a default, the code or a library may have
+    changed since, which the scenario does not show."""
     import dataclasses
     import hashlib
+    import cv2
+    import scipy
     from pipeline.evaluate import json_safe
+    root = Path(__file__).resolve().parent.parent
+    files = sorted(p for p in (root / "pipeline" / "frontend").glob("*.py")
+                   if p.name != "synthetic_images.py") + [root / f for f in MEASUREMENT_CODE]
     h = hashlib.sha256()
-    for path in sorted((Path(__file__).parent / "frontend").glob("*.py")):
-        h.update(path.name.encode() + b"\0" + path.read_bytes())
-    return {"config": json_safe(dataclasses.asdict(cfg)), "code_sha256": h.hexdigest()}
+    for path in files:
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return {"config": json_safe(dataclasses.asdict(cfg)), "code_sha256": h.hexdigest(),
+            "libraries": {"opencv": cv2.__version__, "numpy": np.__version__,
+                          "scipy": scipy.__version__}}
 
 
 def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.random.Generator,

@@ -704,10 +704,12 @@ def _front_end_section(m: Mapping, others: Mapping[str, Mapping]) -> str:
         f"{_get(m, 'frame.n_reidentified_ids')}; loop closures of the map: "
         f"{_get(m, 'frame.n_loop_closures')} ({_get(m, 'frame.n_map_adjustments')} of them "
         f"adjusting the whole map).\n" if bk else "")
-    src = fe.get("measurements_from")
+    src, differs = fe.get("measurements_from"), fe.get("measurements_front_end_differs")
     reused = (f"The front end did not run in this run: its measurements, bookkeeping and "
               f"labels are those of `{src}` (`satpose run --measurements`), on the same "
-              f"images and front-end settings.\n\n" if src else "")
+              f"images" + (f"; but {differs}.\n\n" if differs else
+                           ", by this front end (settings, code and libraries).\n\n")
+              if src else "")
     return ("## Front end (rendered mode, truth used for evaluation only)\n\n" + reused +
             f"Pixel error, match rate and triangulation error: detections associated with "
             f"labelled model corners within {fe.get('association_tol_px')} px.  False "

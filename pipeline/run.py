@@ -230,8 +230,8 @@ def check_render_dir(run_dir: Path) -> None:
     src = linked_images(run_dir)
     if src is not None:
         raise ScenarioError(f"{run_dir}: its images are those of {src} (a run made with "
-                            f"--images or --measurements); render there (`satpose render --out {src}`), or "
-                            f"choose another --out")
+                            f"--images or --measurements); render there (`satpose render "
+                            f"--out {src}`), or choose another --out")
     if scn is None or not (run_dir / "estimates.csv").exists():
         return
     if scn.meta.mode == "synthetic":
@@ -409,38 +409,51 @@ def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None,
     if run_dir is None:
         return
     images = Path(run_dir) / "images"
-    if (images.exists() or images.is_symlink()) and linked_images(run_dir) is None:
+    ours = images.is_symlink() and images.resolve() == ((linked_images(src) or src)
+                                                         / "images").resolve()
+    if (images.exists() or images.is_symlink()) and not ours and linked_images(run_dir) is None:
         raise ScenarioError(f"{name}: {run_dir} holds images of its own (a directory, or a "
                             f"link made by hand); choose another --out for a run on the "
                             f"measurements of {src}")
 
 
-def front_end_difference(src: Path, scn: Scenario) -> str | None:
-    """A warning when the front end that made the measurements of ``src`` is not the one
-    this scenario would run (front_end.json's record, :func:`pipeline.rendered.front_end_record`):
-    its code, or a setting the scenario leaves at a default that has changed, differs; or
-    the file records neither (written before 2026-12-25).  None when they agree."""
+def front_end_difference(fe_file: Path, scn: Scenario, made_in: Path) -> str | None:
+    """A warning when the front end that made the measurements of the run ``made_in`` (its
+    front_end.json, ``fe_file``: :func:`pipeline.rendered.front_end_record`) is not the one
+    this scenario would run: a setting the scenario leaves at a default that has changed,
+    the code, or a library's version differs; or the file records none of it (written
+    before 2026-12-25).  None when they agree.  Raises RunFileError when fe_file does not
+    read as JSON."""
     from pipeline.frontend.config import front_end_config
     from pipeline.io import read_json
     from pipeline.rendered import front_end_record
-    there = read_json(src / "front_end.json")
+    there = read_json(fe_file)
     here = front_end_record(front_end_config(scn.frontend))
-    if "config" not in there or "code_sha256" not in there:
-        return (f"{src / 'front_end.json'} does not record the front end that made its "
-                f"measurements (written before 2026-12-25): they are estimated as they are, "
+    if not (isinstance(there, dict) and isinstance(there.get("config"), dict)
+            and isinstance(there.get("code_sha256"), str)):
+        return (f"{fe_file} does not record the front end that made the measurements of "
+                f"{made_in} (written before 2026-12-25): they are estimated as they are, "
                 f"whatever front end made them")
     keys = sorted(k for k in set(there["config"]) | set(here["config"])
                   if there["config"].get(k) != here["config"].get(k))
     if keys:
         k = keys[0]
         more = f", and {len(keys) - 1} more" if len(keys) > 1 else ""
-        return (f"the measurements of {src} were made with frontend.{k} = "
+        return (f"the measurements of {made_in} were made with frontend.{k} = "
                 f"{there['config'].get(k)!r}, this front end's is {here['config'].get(k)!r}"
                 f"{more} (a default changed since): they are estimated as they are")
     if there["code_sha256"] != here["code_sha256"]:
-        return (f"the measurements of {src} were made by another version of the front end's "
-                f"code (pipeline/frontend): they are estimated as they are, not as this "
-                f"front end would make them")
+        return (f"the measurements of {made_in} were made by another version of the code "
+                f"that makes them (pipeline/frontend, the rig, the rendered loop, the PNG "
+                f"reader): they are "
+                f"estimated as they are, not as this front end would make them")
+    libs = there.get("libraries")
+    libs = libs if isinstance(libs, dict) else {}
+    moved = [f"{k} {libs.get(k)} there, {v} here" for k, v in here["libraries"].items()
+             if libs.get(k) != v]
+    if moved:
+        return (f"the measurements of {made_in} were made with other libraries "
+                f"({'; '.join(moved)}): they are estimated as they are")
     return None
 
 
@@ -592,7 +605,7 @@ def run_scenario(scn: Scenario, mode: Mode, run_dir: str | Path, *, progress: bo
              f"orbit.chaser against orbit.target")
     if m_src is not None:               # read before anything is written, as a bad file
         records = read_measurements(m_src / "measurements.csv", truth)      # is refused
-        other = front_end_difference(m_src, scn)
+        other = front_end_difference(m_src / "front_end.json", scn, m_src)
         if other is not None:
             warn(other)
         log(f"front end: the measurements of {m_src} "

@@ -628,6 +628,13 @@ def test_a_sweep_on_one_runs_measurements_runs_only_the_back_end_and_refuses_oth
     after = {p: p.read_bytes() for p in sorted((tmp_path / "r").rglob("*")) if p.is_file()}
     assert after == before
     assert f"Measurements: those of {tmp_path / 'r'}" in (tmp_path / "b/summary.md").read_text()
+    fe = json.loads((tmp_path / "r/front_end.json").read_text())
+    fe["config"]["ransac_iterations"] = 7        # as if a default had changed since
+    (tmp_path / "r/front_end.json").write_text(json.dumps(fe))
+    res = CliRunner().invoke(main, ["batch", str(p), "-q", "--out", str(tmp_path / "b3")])
+    assert res.exit_code == 0, res.output
+    assert "every case: the measurements of" in res.output, res.output
+    assert "frontend.ransac_iterations = 7" in res.output
     for text, words in (
             (head + '[grid]\n"frontend.ransac_iterations" = [61, 62]\n',
              ["grid frontend.ransac_iterations=61: key 'measurements'",

@@ -587,11 +587,15 @@ def test_a_run_on_another_runs_measurements_is_refused_where_they_are_not_its_ow
     (other / "measurements.csv").write_text("\n".join(rows) + "\n")
     bad(invoke("run", *REN, "--duration", "0.2", "--measurements", other, "--out", out),
         f"{other / 'measurements.csv'}: line 2 (frame 7", "no frame of this run's 3")
+    (other / "measurements.csv").write_text("t,frame,id\n")
+    bad(invoke("run", *REN, "--duration", "0.2", "--measurements", other, "--out", out),
+        f"{other / 'measurements.csv'} has not the columns of measurements.csv")
+    assert not out.exists()
 
 
 @pytest.mark.render
 def test_a_run_on_another_runs_measurements_leaves_no_stale_file_and_says_whose_front_end(
-        rendered_run, run_256, tmp_path):
+        rendered_run, run_256, tmp_path, monkeypatch):
     """A run on another's measurements, into an --out an --images run wrote, keeps none of
     that run's files the other lacks (glints.npz); a run from its scenario.toml without
     --measurements does not claim them; an --out whose images are a link made by hand is
@@ -603,9 +607,12 @@ def test_a_run_on_another_runs_measurements_leaves_no_stale_file_and_says_whose_
     assert invoke("run", *REN, "--duration", "0.2", "--images", rendered_run, "--no-report",
                   "-q", "--out", out).exit_code == 0
     assert (out / "glints.npz").is_file()
-    res = invoke("run", *REN, "--duration", "0.2", "--measurements", src, "-q", "--out", out)
+    monkeypatch.chdir(tmp_path)                  # a relative DIR is recorded as absolute
+    res = invoke("run", *REN, "--duration", "0.2", "--measurements", "src", "-q", "--out", out)
     assert res.exit_code == 0, res.output
     assert not (out / "glints.npz").exists()
+    assert json.loads((out / "metrics.json").read_text())["front_end"][
+        "measurements_from"] == str(src.absolute())
     again = tmp_path / "again"
     res = invoke("run", "--mode", "rendered", "--config", out / "scenario.toml", "--images",
                  rendered_run, "-q", "--out", again)
@@ -619,24 +626,34 @@ def test_a_run_on_another_runs_measurements_leaves_no_stale_file_and_says_whose_
     bad(invoke("run", *REN, "--duration", "0.2", "--measurements", src, "--out", hand),
         "holds images of its own (a directory, or a link made by hand)")
     assert (hand / "images").resolve() == (tmp_path / "store").resolve()
+    twice = tmp_path / "twice"                   # on those: its link is its own, a rerun runs
+    for _ in range(2):
+        res = invoke("run", *REN, "--duration", "0.2", "--measurements", hand, "-q",
+                     "--no-report", "--out", twice)
+        assert res.exit_code == 0, res.output
+    assert (twice / "images").resolve() == (tmp_path / "store").resolve()
     other = copy_run(run_256, tmp_path / "r256")
     fe = json.loads((other / "front_end.json").read_text())
-    res = invoke("run", *REN256, "--measurements", other, "-q", "--no-report",
-                 "--out", tmp_path / "m0")
-    assert res.exit_code == 0 and "front end" not in res.output, res.output
+    res = invoke("run", *REN256, "--measurements", other, "-q", "--out", tmp_path / "m0")
+    assert res.exit_code == 0 and "measurements of" not in res.output, res.output
+    assert "by this front end (settings, code and libraries)" in (tmp_path / "m0" / "report.md"
+                                                                  ).read_text()
     for change, words in ((lambda d: d["config"].update(ransac_iterations=7),
                            ["made with frontend.ransac_iterations = 7", "a default changed"]),
                           (lambda d: d.update(code_sha256="0" * 64),
-                           ["another version of the front end's code"]),
-                          (lambda d: d.pop("config"), ["does not record the front end"])):
+                           ["another version of the code that makes them"]),
+                          (lambda d: d["libraries"].update(opencv="1.0"),
+                           ["other libraries (opencv 1.0 there"]),
+                          (lambda d: d.pop("config"), ["does not record the front end"]),
+                          (lambda d: d.clear(), ["does not record the front end"])):
         d = json.loads(json.dumps(fe))
         change(d)
-        (other / "front_end.json").write_text(json.dumps(d))
-        res = invoke("run", *REN256, "--measurements", other, "-q", "--no-report",
-                     "--out", tmp_path / "m")
+        (other / "front_end.json").write_text(json.dumps(d) if d else "null")
+        res = invoke("run", *REN256, "--measurements", other, "-q", "--out", tmp_path / "m")
         assert res.exit_code == 0, res.output
         for w in words:
             assert w in res.output, (w, res.output)
+            assert w in (tmp_path / "m" / "report.md").read_text().replace("\n", " ")
 
 
 def test_a_cut_short_metrics_file_to_compare_to_is_named(synthetic_run, tmp_path):
