@@ -222,6 +222,10 @@ class BackEndConfig:
         KF's b block with what that drift does to the mass centre's map coordinates
         (:func:`kf_map_drift_consider_covariance`)
     closure_seed : seed of the loop closure's RANSAC draws (``FeatureFrameTracker``)
+    map_drift_noise : attitude method "rigid" only: the EKF/UKF's attitude measurement noise
+        adds the map frame's drift covariance of the last fit (the consider term of
+        ``map_drift_consider``), so that a measurement in a map that has drifted counts less
+        against the dynamics (:meth:`BackEnd._with_map_drift`, notes §55)
     """
 
     n_rad_s: float
@@ -249,6 +253,7 @@ class BackEndConfig:
     rot_refilter_min_move_deg: float = np.inf
     map_drift_consider: bool = False
     closure_seed: int = 0
+    map_drift_noise: bool = False
 
 
 @dataclass(frozen=True)
@@ -588,7 +593,8 @@ class BackEnd:
             kf_nis = self._kf_step(t, z, C, R_kf, M, C_gain)
             if rigid and self.kf is not None:
                 self._drift_lever = r.mean(axis=0) + self.kf.x[6:9]
-            ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt, R_rot)
+            ekf_nis, ukf_nis = self._rot_step(t, q_meas_eci_from_tgt,
+                                              self._with_map_drift(R_rot))
         if rigid and m is not None:
             # map with the UKF's updated attitude (FeatureFrameTracker.map_pending); a new
             # point's map drift adds that attitude's covariance and the fit's error from its
@@ -601,7 +607,7 @@ class BackEnd:
             else:
                 R_map, att_cov = None, self.R_rot if R_rot is None else R_rot
             drift = self.tracker.map_pending(R_map, att_cov)
-            if cfg.map_drift_consider and drift is not None:
+            if (cfg.map_drift_consider or cfg.map_drift_noise) and drift is not None:
                 self._map_drift = drift                          # of this frame's fit
             if cfg.loop_closure and ref is not None:
                 lc = self.tracker.close_loop()
@@ -629,6 +635,23 @@ class BackEnd:
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+
+    def _with_map_drift(self, R_rot: np.ndarray | None) -> np.ndarray | None:
+        """The rotational filters' measurement noise R_rot [rad²] with ``map_drift_noise``:
+        plus the map frame's drift covariance of the last fit (:meth:`FeatureFrameTracker.
+        map_drift_cov`, Σf,0 axes), the error of the frame this attitude is measured in.
+        It is a bias shared by the frames until their points turn over, not white noise,
+        so this only weighs the measurement down where the map has drifted: the filters
+        lean on the dynamics there, and new points are mapped with an attitude that follows
+        the map's drift less.  Not in the record the re-filters run over: after a map
+        adjustment the attitudes are re-fitted to a map with other drifts.  Measured (512²,
+        seed 2014, 300 s, three loop-closure seeds; notes §55): UKF attitude max over
+        50–300 s 0.64 / 0.72 / 0.76° → 0.46 / 0.43 / 0.69° per axis, but over 25–50 s,
+        before the dynamics are known, 1.21 → 2.23°; only after the first loop closure it
+        was worse (z 1.04° on one seed).  One stream, so off by default."""
+        if R_rot is None or not self.cfg.map_drift_noise or not self._map_drift.any():
+            return R_rot
+        return R_rot + self._map_drift
 
     def _follow_closure(self, lc: LoopClosure) -> None:
         """The recent part of the map moved by X -> D X + d (``close_loop``): the axes the

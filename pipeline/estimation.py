@@ -224,7 +224,8 @@ def build_back_end(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
                         rot_refilter_growth=est.rotation_refilter_growth,
                         rot_refilter_min_move_deg=est.rotation_refilter_min_move_deg,
                         map_drift_consider=method == "rigid" and est.map_drift_consider,
-                        closure_seed=est.loop_closure_seed)
+                        closure_seed=est.loop_closure_seed,
+                        map_drift_noise=method == "rigid" and est.map_drift_noise)
     return BackEnd(cfg)
 
 

@@ -296,6 +296,9 @@ class EstimationConfig(_Model):
     # the map frame's drift against Σf,0 as a consider term (estimators/feature_frame.py,
     # map_drift_cov; estimators/back_end.py)
     map_drift_consider: bool = True
+    # "rigid" attitude only: that drift covariance is added to the EKF/UKF's attitude
+    # measurement noise (estimators/back_end.py, BackEnd._with_map_drift; notes §55)
+    map_drift_noise: bool = False
     # "rigid" with loop_closure: the seed of the registration's RANSAC draws.  On seed
     # 2014's 512² measurements the UKF attitude maximum moves by up to 2x between seeds
     # (seed 7: 10 %; notes §45), so compare variants over several seeds, not on one run

@@ -523,6 +523,46 @@ def test_map_drift_consider_covers_the_error_of_a_map_that_turns_over(paper, pap
         assert np.all((ratio > lo) & (ratio < hi)), (consider, ratio)
 
 
+def test_map_drift_noise_weighs_a_drifted_map_down_and_only_where_asked(paper, paper_truth):
+    """estimation.map_drift_noise on §22's turning-over cloud (the map frame drifts as each
+    generation is mapped): it hands the EKF/UKF the attitude noise plus the map drift of
+    the last fit, so their innovations are smaller against what they are told (UKF NIS
+    lower over the second half) and the estimate differs; off, it is the default's to the
+    bit; the scenario key reaches the back end in rigid mode only."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from pipeline.estimation import build_back_end, mean_motion
+    from pipeline.rig import StereoRig
+    rig = StereoRig.from_config(paper.camera)
+    poses = chaser_poses(paper_truth)
+    life, every = 4.0, 0.4
+    out = {}
+    for name, more in (("default", {}), ("off", {"map_drift_noise": False}),
+                       ("on", {"map_drift_noise": True})):
+        rng = np.random.default_rng(3)
+        X = rng.uniform(-0.8, 0.8, (60, 3))
+        born = np.arange(60) * every - (life - every)
+        be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                                   attitude_method="rigid", noise_mode="propagated",
+                                   omega_init_frames=15, map_drift_consider=True, **more))
+        nis = []
+        for k in range(121):
+            t = paper_truth.t[k]
+            ids = np.flatnonzero((born <= t + 1e-9) & (t < born + life - 1e-9))
+            e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.3), poses[k])
+            nis.append(e.ukf_nis)
+        out[name] = (e.ukf.x.copy(), np.array(nis), np.trace(be._map_drift))
+    assert out["off"][2] > 0                              # the map frame has drifted
+    assert np.array_equal(out["default"][0], out["off"][0])
+    assert not np.array_equal(out["on"][0], out["off"][0])
+    late = slice(60, None)
+    assert np.nanmean(out["on"][1][late]) < np.nanmean(out["off"][1][late])
+    on = paper.with_overrides(**{"estimation.map_drift_noise": True})
+    assert not build_back_end(paper, None, [], "rendered").cfg.map_drift_noise
+    assert build_back_end(on, None, [], "rendered").cfg.map_drift_noise
+    quest = on.with_overrides(**{"estimation.attitude_method_rendered": "quest"})
+    assert not build_back_end(quest, None, [], "rendered").cfg.map_drift_noise
+
+
 def test_kf_gain_attitude_key_reaches_the_back_end_per_mode(paper):
     """estimation.kf.h_attitude_rendered: the KF's gain takes the UKF's predicted attitude
     in rendered mode by default (notes section 23), the measured one with the key."""
