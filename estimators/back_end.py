@@ -225,7 +225,8 @@ class BackEndConfig:
     map_drift_noise : attitude method "rigid" only: the EKF/UKF's attitude measurement noise
         adds the map frame's drift covariance of the last fit (the consider term of
         ``map_drift_consider``), so that a measurement in a map that has drifted counts less
-        against the dynamics (:meth:`BackEnd._with_map_drift`, notes §55)
+        against the dynamics (:meth:`BackEnd._with_map_drift`, notes §55); it keeps that
+        drift also where ``map_drift_consider`` is off, so bridged points carry it too
     """
 
     n_rad_s: float
