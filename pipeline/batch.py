@@ -115,6 +115,22 @@ class Sweep:
     measurements: Path | None = None
 
 
+def _sweep_dir(data: dict, key: str, whose: str, mode: str, path: Path) -> Path | None:
+    """The directory a rendered sweep's ``key`` ("images", "measurements") names, relative
+    to the sweep file ``path``, or None where the key is not given; a ScenarioError naming
+    the file and key when it is no path or the sweep is not rendered."""
+    value = data.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value.strip():
+        raise _err(path, f"key '{key}'", f"must be a directory's path ({whose}, relative to "
+                   f"the sweep file)")
+    if mode != "rendered":
+        raise _err(path, f"key '{key}'", "only with mode = \"rendered\" (a synthetic case "
+                   "measures without images)")
+    return Path(value) if Path(value).is_absolute() else path.parent / value
+
+
 def _err(path: Path, where: str, msg: str) -> ScenarioError:
     return ScenarioError(f"{path}: {where}: {msg}")
 
@@ -207,31 +223,16 @@ def load_sweep(path: str | Path) -> Sweep:
             raise _err(path, where, f"{fe_keys[0]}: a synthetic sweep has no front end, so "
                        f"its cases would not differ; sweep it with mode = \"rendered\"")
         cases.append(Case(name, overrides, scn))
-    images = data.get("images")
+    images = _sweep_dir(data, "images", "a render's", mode, path)
     if images is not None:
-        if not isinstance(images, str) or not images.strip():
-            raise _err(path, "key 'images'", "must be a directory's path (a render's, "
-                       "relative to the sweep file)")
-        if mode != "rendered":
-            raise _err(path, "key 'images'", "only with mode = \"rendered\" (a synthetic "
-                       "case measures without images)")
-        images = Path(images) if Path(images).is_absolute() else path.parent / images
         for case, (_, where, _) in zip(cases, raw):
             check_images_from(resolve(case.scenario, mode), images, None,
                               f"{path}: {where}: key 'images' ({images})", in_sweep=True)
-    measurements = data.get("measurements")
+    measurements = _sweep_dir(data, "measurements", "a rendered run's", mode, path)
     if measurements is not None:
-        if not isinstance(measurements, str) or not measurements.strip():
-            raise _err(path, "key 'measurements'", "must be a directory's path (a rendered "
-                       "run's, relative to the sweep file)")
-        if mode != "rendered":
-            raise _err(path, "key 'measurements'", "only with mode = \"rendered\" (a "
-                       "synthetic case measures without images)")
         if images is not None:
             raise _err(path, "keys 'images' and 'measurements'", "give one of them (the "
                        "cases on a run's measurements take its images with them)")
-        measurements = (Path(measurements) if Path(measurements).is_absolute()
-                        else path.parent / measurements)
         for case, (_, where, _) in zip(cases, raw):
             check_measurements_from(resolve(case.scenario, mode), measurements, None,
                                     f"{path}: {where}: key 'measurements' ({measurements})")
