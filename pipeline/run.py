@@ -445,8 +445,8 @@ def front_end_difference(fe_file: Path, scn: Scenario, made_in: Path) -> str | N
     if there["code_sha256"] != here["code_sha256"]:
         return (f"the measurements of {made_in} were made by another version of the code "
                 f"that makes them (pipeline/frontend, the rig, the rendered loop, the PNG "
-                f"reader): they are "
-                f"estimated as they are, not as this front end would make them")
+                f"reader): they are estimated as they are, not as this front end would make "
+                f"them")
     libs = there.get("libraries")
     libs = libs if isinstance(libs, dict) else {}
     moved = [f"{k} {libs.get(k)} there, {v} here" for k, v in here["libraries"].items()
