@@ -72,8 +72,7 @@ from typing import Callable, Literal
 from pipeline.io import (RunFileError, error_text, read_json, remove_stale_temporaries,
                          write_text)
 from pipeline.run import (check_group_dir, check_images_from, check_measurements_from,
-                          check_resumable, resolve,
-                          same_scenario, scenario_unreadable)
+                          check_resumable, differing_keys, resolve, scenario_unreadable)
 from pipeline.signals import stopped_by_signal
 from scenes.config import Scenario, ScenarioError, flatten_overrides, load_scenario
 
@@ -291,10 +290,15 @@ def _finished(case: Case, mode: str, run_dir: Path,
     (metrics.json, timing.json, or one the evaluation reads, labels.json aside:
     :func:`load_run`; cut short or edited: the case runs again)."""
     from pipeline.evaluate import load_run
-    if not ((run_dir / "metrics.json").is_file()
-            and same_scenario(run_dir, resolve(case.scenario, mode))):
+    if not (run_dir / "metrics.json").is_file():
         return None
-    made = load_scenario(run_dir / "scenario.toml").meta.measurements_from
+    try:
+        there = load_scenario(run_dir / "scenario.toml")
+    except ScenarioError:
+        return None
+    if differing_keys(there, resolve(case.scenario, mode)):
+        return None
+    made = there.meta.measurements_from
     if (made == "") != (measurements is None) or (
             made and Path(made).resolve() != Path(measurements).resolve()):
         return None

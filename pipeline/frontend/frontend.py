@@ -555,9 +555,9 @@ class FrontEnd:
         point alone is no reference: it is fused from the same rows and follows the slide,
         and its depth error, seen from a turning view, moves its projection steadily too
         (~0.1 px a frame for 1 cm at 2048² as the target tumbles at 6°/s).  δ takes that
-        up, the stereo disparity pinning its depth; what is left of s is the slide, and what the poses
-        share (:meth:`_measure_slides`).  Under 0.3 px of corner noise its σ is ~0.03 px a
-        frame over 10 frames (notes §54).
+        up, the stereo disparity pinning its depth; what is left of s is the slide and the
+        drift all tracks share, which :meth:`_measure_slides` takes out.  Under 0.3 px of
+        corner noise its σ is ~0.03 px a frame over 10 frames (notes §54).
         """
         n = len(hist)
         f = np.array([h[0] for h in hist], float)
