@@ -288,6 +288,10 @@ class StepEstimate:
         "rigid" mode: of the map frame's drift, ``map_drift_consider``)
     kf_P_consider : (9, 9) the KF's (:func:`kf_chain_consider_covariance`; in "rigid" mode
         :func:`kf_map_drift_consider_covariance`), or None
+    fit_ids, fit_X_feat0_m, fit_w : "rigid" mode, a frame with an attitude: the rigid fit's
+        points (n,) under the ids of the frame handed in (before re-identification), their
+        map coordinates (n, 3) [m, feat0] as the fit read them, and its weights (n,); else
+        None.  For the evaluation (the map frame's turn against Σf,0, notes §56).
     """
 
     t: float
@@ -305,6 +309,9 @@ class StepEstimate:
     ekf_P_consider: np.ndarray | None = None
     ukf_P_consider: np.ndarray | None = None
     kf_P_consider: np.ndarray | None = None
+    fit_ids: np.ndarray | None = None
+    fit_X_feat0_m: np.ndarray | None = None
+    fit_w: np.ndarray | None = None
 
 
 def kf_chain_sensitivity_update(S: np.ndarray, K: np.ndarray, H: np.ndarray,
@@ -520,7 +527,9 @@ class BackEnd:
         cfg = self.cfg
         t = float(frame.t)
         rigid = cfg.attitude_method == "rigid"
-        frame = self.tracker.canonical(frame)       # re-identified ids (reidentify)
+        raw_ids = np.asarray(frame.ids)
+        frame = self.tracker.canonical(frame)       # re-identified ids (reidentify), in order
+        fit = None                                  # (ids as handed in, X, w) of the rigid fit
         m = self.tracker.process(frame, defer_mapping=rigid)
         if m is not None and self.assumed_com is None:
             self.assumed_com = self.tracker.centroid0_feat0.copy()
@@ -558,6 +567,11 @@ class BackEnd:
             used = [i for i in m.used_ids]
             obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
             X, _ = self.tracker.coords(used)
+            if rigid:
+                raw = dict(zip((int(i) for i in frame.ids), (int(i) for i in raw_ids)))
+                w = self.tracker._weights(used)
+                fit = (np.array([raw[int(i)] for i in used], int), X.copy(),
+                       np.ones(len(used)) if w is None else np.asarray(w, float))
             r = X - self.assumed_com                                      # r_i in Σr
             rho_i = self._rho_points(np.array([obs[i] for i in used]), chaser)  # eq. (16)
             z = np.mean(r @ C.T - rho_i, axis=0)                          # eq. (17)
@@ -635,7 +649,9 @@ class BackEnd:
                             frame_k=-1 if m is None else m.frame_k,
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,
-                            ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis)
+                            ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis,
+                            **({} if fit is None else dict(zip(
+                                ("fit_ids", "fit_X_feat0_m", "fit_w"), fit))))
 
     def _with_map_drift(self, R_rot: np.ndarray | None) -> np.ndarray | None:
         """The rotational filters' measurement noise R_rot [rad²] with ``map_drift_noise``:

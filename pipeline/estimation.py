@@ -11,6 +11,10 @@ Files (all atomic, via pipeline.io):
                     instead (FeatureFrameTracker.map_drift_cov; for the KF its share in b,
                     back_end.kf_map_drift_consider_covariance)
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
+  map_fits.npz      "rigid" attitude only (rendered): every frame's rigid fit, one row per
+                    point: frame (R,) index, id (R,) the measurement's track id, X_feat0_m
+                    (R, 3) [m] its map coordinates as the fit read them, w (R,) the fit's
+                    weight — for the evaluation's map frame turn (notes §56)
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
   KF  : e = [ρ_true − ρ̂, ρ̇_true − ρ̂̇, b_true − b̂] in target LVLH / tgt axes, NEES = eᵀ P_kf⁻¹ e
@@ -293,6 +297,26 @@ def first_defining_frame(scn: Scenario, frames: list[StereoFrame], truth: Truth)
         f"and the camera's field of view")
 
 
+MAP_FITS_FILE = "map_fits.npz"
+
+
+def write_map_fits(run_dir: Path, fits: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
+                   ) -> None:
+    """run_dir/map_fits.npz (module doc) of the rigid fits (frame, ids, X, w); without any
+    (another attitude method) an earlier run's file is removed, so none is left beside
+    estimates it does not belong to."""
+    path = run_dir / MAP_FITS_FILE
+    if not fits:
+        path.unlink(missing_ok=True)
+        return
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, frame=np.concatenate([np.full(len(i), k) for k, i, _, _ in fits]),
+                     id=np.concatenate([i for _, i, _, _ in fits]),
+                     X_feat0_m=np.concatenate([X for _, _, X, _ in fits]),
+                     w=np.concatenate([w for _, _, _, w in fits]))
+
+
 def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame],
                    chaser_poses: list[ChaserPose], run_dir: str | Path, mode: str) -> dict:
     """Run the back end over the frames and write estimates.csv, covariances.npz and
@@ -303,8 +327,11 @@ def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
     t0 = time.perf_counter()
     be = build_back_end(scn, truth if mode == "synthetic" else None, frames, mode)
     rows, P_kf, P_ekf, P_ukf = [], [], [], []
-    for f, c in zip(frames, chaser_poses):
+    fits = []                                   # (frame, ids, X, w) of each rigid fit
+    for k, (f, c) in enumerate(zip(frames, chaser_poses)):
         e = be.step(f, c)
+        if e.fit_ids is not None:
+            fits.append((k, e.fit_ids, e.fit_X_feat0_m, e.fit_w))
         rows.append(estimate_row(e))
         P_kf.append(kf_covariance(e))
         P_ekf.append(rot_covariance(e, "ekf"))
@@ -316,5 +343,6 @@ def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
             np.savez(fh, t=np.array([f.t for f in frames]), P_kf=np.array(P_kf),
                      P_ekf=np.array(P_ekf), P_ukf=np.array(P_ukf))
     write_json(run_dir / "feature_map.json", be.feature_map())
+    write_map_fits(run_dir, fits)
     return {"estimation_s": elapsed, "n_frames": len(frames),
             "per_frame_ms": 1e3 * elapsed / max(1, len(frames))}

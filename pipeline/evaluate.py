@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from estimators.attitude import triad
-from pipeline.estimation import ESTIMATE_COLUMNS
+from pipeline.estimation import ESTIMATE_COLUMNS, MAP_FITS_FILE
 from pipeline.io import RunFileError, read_csv, read_json, read_npz, write_json
 from pipeline.truth import Truth
 from scenes.config import Scenario, load_scenario
@@ -1613,6 +1613,118 @@ def _map_rotation_err_deg(run: RunData, s: Series) -> float | None:
                             .magnitude()))
 
 
+MAP_TURN_MIN_POINTS = 5      # a frame's map frame turn needs this many true points in its fit
+MAP_TURN_MIN_SPREAD = 0.2    # … spread across their longest axis by this share of along it
+MAP_TURN_OUTLIER_M = 0.03    # a fit point this far off the others' turn is not its track's
+                             # point (a wrong re-identification): left out, once [m]
+MAP_TURN_SMOOTH_S = 3.0      # the turn's slow part: its running median over this window [s]
+
+
+def map_frame_turn(run: RunData, s: Series) -> np.ndarray | None:
+    """(N, 3) [rad] per frame, the rotation vector of the map frame the back end's rigid fit
+    measured in, against Σf,0: the weighted rotation, by scipy's ``align_vectors``, that
+    takes the true Σf,0 coordinates of the fit's points (their tracks' body points,
+    :func:`track_points`, through :func:`frame_as_built`) onto their map coordinates as the
+    fit read them (map_fits.npz).  NaN on a frame without a fit, with fewer than
+    ``MAP_TURN_MIN_POINTS`` points of the target in it or with points near a line
+    (``MAP_TURN_MIN_SPREAD``: 512², seed 2014, 300 s: 42 of 2914 frames turned by 2–13°,
+    most of them with 4–6 points spread 0.05–0.15 across; the filters, whose stated noise
+    holds the geometry, did not follow them); None without the file (an attitude method
+    but "rigid", a run written before it existed) or without Σf,0's truth.
+
+    The rigid fit measures the attitude of this frame, so a filter that follows its
+    measurements makes the same error: where the filter's error is this turn, it is the
+    map's drift, which no later measurement reveals; what is left is the filter's own
+    (notes §55–56)."""
+    path = Path(run.run_dir) / MAP_FITS_FILE
+    R_fb, o = s.truth.R_feat0_from_body, s.truth.p_origin_body
+    if not _has_tracks(run) or not path.exists() or not np.all(np.isfinite(R_fb)):
+        return None
+    f = read_npz(path)
+    tp = track_points(run)
+    ok = tp.on_surface & np.all(np.isfinite(tp.mean_body), axis=1)
+    index = {int(i): k for k, i in enumerate(tp.track_ids) if ok[k]}
+    Y = (tp.mean_body - o) @ R_fb.T                         # true Σf,0 coordinates [m]
+    out = np.full((len(s.t), 3), np.nan)
+    frame = np.asarray(f["frame"], int)
+    order = np.argsort(frame, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(frame[order]) != 0])
+    for rows in np.split(order, starts[1:]) if len(order) else []:
+        k = int(frame[rows[0]])
+        rows = [r for r in rows if int(f["id"][r]) in index]
+        for attempt in range(2):
+            if len(rows) < MAP_TURN_MIN_POINTS or k >= len(out):
+                if k < len(out):
+                    out[k] = np.nan
+                break
+            A = Y[[index[int(f["id"][r])] for r in rows]]
+            B = np.asarray(f["X_feat0_m"][rows], float)
+            w = np.asarray(f["w"][rows], float)
+            ca, cb = w @ A / w.sum(), w @ B / w.sum()
+            sv = np.linalg.svd(np.sqrt(w)[:, None] * (A - ca), compute_uv=False)
+            if sv[1] < MAP_TURN_MIN_SPREAD * sv[0]:       # near a line: the turn about it is
+                out[k] = np.nan                           # the coordinates' noise, magnified
+                break
+            R = Rotation.align_vectors(B - cb, A - ca, weights=w)[0]   # B − cb ≈ R (A − ca)
+            out[k] = R.as_rotvec()
+            off = np.linalg.norm(B - cb - R.apply(A - ca), axis=1) > MAP_TURN_OUTLIER_M
+            if attempt == 1 or not off.any():
+                break
+            rows = [r for r, bad in zip(rows, off) if not bad]
+    return out
+
+
+def running_nanmedian(x: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarray:
+    """(N, k) the median of each column of x (N, k) over the samples within ±width_s/2 [s]
+    of each time t (N,) that are finite, NaN where fewer than a third of the window's
+    samples are."""
+    out = np.full(x.shape, np.nan)
+    half = 0.5 * width_s + 1e-9                 # both ends in, whatever the times' rounding
+    lo = np.searchsorted(t, t - half, side="left")
+    hi = np.searchsorted(t, t + half, side="right")
+    good = np.all(np.isfinite(x), axis=1)
+    for j, (a, b) in enumerate(zip(lo, hi)):
+        seg = x[a:b][good[a:b]]
+        if len(seg) and 3 * len(seg) >= b - a:
+            out[j] = np.median(seg, axis=0)
+    return out
+
+
+def _map_turn_metrics(run: RunData, s: Series) -> dict | None:
+    """metrics.json frame.map_frame_turn: over the rotation window, the slow part of the map
+    frame's turn (:func:`map_frame_turn`, its running median over ``MAP_TURN_SMOOTH_S``)
+    max and RMS per axis [deg], each filter's attitude error RMS and the RMS of its error
+    less that turn [deg], on the frames that have both; ``frame_rms_deg``: the per-frame
+    turn's RMS.
+
+    Why the slow part: a frame's turn is that of a handful of points' map coordinates,
+    whose scatter turns it by tenths of a degree from frame to frame at 512²; the filters,
+    whose stated noise holds that scatter, do not follow it.  512², seed 2014, 300 s, over
+    50–300 s: the UKF's error less the per-frame turn had RMS 0.21 / 0.39 / 0.36° against
+    the UKF's own 0.17 / 0.21 / 0.22°; less the turn's 3 s median, 0.12 / 0.17 / 0.17°
+    against 0.18 / 0.22 / 0.23° (correlation 0.80 / 0.75 / 0.71; 1 s: 0.15 / 0.25 /
+    0.23°; 10 s: 0.11 / 0.13 / 0.15°; notes §56)."""
+    raw = map_frame_turn(run, s)
+    if raw is None:
+        return None
+    turn = running_nanmedian(raw, s.t, MAP_TURN_SMOOTH_S)
+    lo, hi = run.scn.evaluation.rotation_window_s
+    win = window_mask(lo, hi, s.t) & np.all(np.isfinite(turn), axis=1)
+    rms = lambda x: np.degrees(np.sqrt(np.mean(x ** 2, axis=0))).tolist()
+    each = window_mask(lo, hi, s.t) & np.all(np.isfinite(raw), axis=1)
+    out = {"window_s": window_in_run(lo, hi, s.t), "n_frames": int(win.sum()),
+           "smooth_s": MAP_TURN_SMOOTH_S,
+           "max_deg": _nanmax_abs(np.degrees(turn[win])),
+           "rms_deg": rms(turn[win]) if win.any() else None,
+           "frame_rms_deg": rms(raw[each]) if each.any() else None}
+    for f in FILTERS:
+        e = s.rot[f]["att_err"]
+        both = win & np.all(np.isfinite(e), axis=1)
+        out[f"{f}_rms_deg"] = rms(e[both]) if both.any() else None
+        out[f"{f}_beyond_turn_rms_deg"] = rms(e[both] - turn[both]) if both.any() else None
+    return out
+
+
 def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
     """The metrics.json dict (DESIGN schema) of a loaded run and its error series.
 
@@ -1638,7 +1750,9 @@ def compute_metrics(run: RunData, s: Series, assoc: dict | None = None) -> dict:
                   "R_feat0_from_body": (s.truth.R_feat0_from_body.tolist() if np.all(
                       np.isfinite(s.truth.R_feat0_from_body)) else None),
                   # rendered: the final map's orientation as a whole against Σf,0
-                  "map_rotation_err_deg": _map_rotation_err_deg(run, s)},
+                  "map_rotation_err_deg": _map_rotation_err_deg(run, s),
+                  # rendered, "rigid": the map frame each rigid fit measured in, per frame
+                  "map_frame_turn": _map_turn_metrics(run, s)},
         # filters the back end stopped (covariance no longer PD): name -> {t, error}
         "filter_failures": dict(run.fmap.get("filter_failures") or {}),
     }

@@ -24,7 +24,9 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
-                               robust_std, run_series, window_cut_short, window_in_run)
+                               MAP_TURN_SMOOTH_S, map_frame_turn, robust_std,
+                               run_series, running_nanmedian, window_cut_short,
+                               window_in_run)
 from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
@@ -43,6 +45,7 @@ FIGURES = ("fig03_triad_attitude_error.png", "fig04_quest_attitude_error.png",
            "fig08_attitude_error_ekf_ukf.png", "fig09_rate_error_ekf_ukf.png",
            "fig10_inertia_ratios_ekf.png", "fig11_inertia_ratios_ukf.png", "nees.png")
 RIGID_FIGURE = "rigid_attitude_error.png"     # where the filters take the rigid fit (rendered mode)
+MAP_TURN_FIGURE = "map_frame_turn.png"        # the map frame the rigid fit measured in (rendered)
 
 
 @contextmanager
@@ -245,11 +248,14 @@ def _bounds(ax, t, centre, sig3, color, k: int = 0, label: str | None = None) ->
 
 
 def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray | None, str]],
-                  unit: str, quantity: str, title: str, window: tuple[float, float]) -> Path:
+                  unit: str, quantity: str, title: str, window: tuple[float, float],
+                  n_scale: int | None = None) -> Path:
     """3 rows (x, y, z) × 2 columns (whole run, window) of errors with their ±3σ bounds.
 
     curves: (label, err (N, 3), sig (N, 3) or None, colour), already in display units; a
     second curve's bounds are dotted over the first's dashed ones (BOUND_STYLES).
+    n_scale: the axes are scaled to the first n_scale curves (None: all, and the whole
+    run's column scales itself); the others are drawn beneath them and may leave the axis.
     window: (start, end) [s], end inf for the run's end; clipped to the run
     (:func:`clip_window`).  An axis whose bound peaks far above its errors is cut
     (:func:`_error_limits`) and says how far the bound goes.
@@ -273,16 +279,18 @@ def _error_figure(path: Path, t: np.ndarray, curves: list[tuple[str, np.ndarray,
                     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center",
                             va="center", color="0.4")
                     continue
+                scaled = curves if n_scale is None else curves[:n_scale]
                 for k, (label, err, sig, color) in enumerate(curves):
-                    ax.plot(t, err[:, i], color=color, label=f"{label} error")
+                    ax.plot(t, err[:, i], color=color, label=f"{label} error",
+                            zorder=2 if k < len(scaled) else 1)
                     if sig is not None:
                         _bounds(ax, t, 0.0, 3 * sig[:, i], color, k, f"{label} ±3σ")
                 ax.set_ylabel(f"{quantity} {a} [{unit}]")
                 if col == 1 and win.span is not None:
                     ax.set_xlim(*win.span)
-                sigs = [c[2][:, i] for c in curves if c[2] is not None]
-                top, clipped = _error_limits([c[1][:, i] for c in curves], sigs, span)
-                if col == 1 or clipped:       # the whole run otherwise scales itself
+                sigs = [c[2][:, i] for c in scaled if c[2] is not None]
+                top, clipped = _error_limits([c[1][:, i] for c in scaled], sigs, span)
+                if col == 1 or clipped or n_scale is not None:   # else it scales itself
                     ax.set_ylim(-top, top)
                 if clipped:
                     peak = max(np.nanmax(3 * sg[span]) for sg in sigs
@@ -592,6 +600,17 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     if (attitude_and_noise(run.scn, run.mode)[0] == "rigid"      # what the filters took
             and np.isfinite(s.rigid_err).all(axis=1).sum() > 1):
         paths.append(_attitude_determination(out / RIGID_FIGURE, s, "rigid", None))
+    turn = map_frame_turn(run, s)
+    if turn is not None and np.isfinite(turn).all(axis=1).sum() > 1:
+        slow = running_nanmedian(turn, t, MAP_TURN_SMOOTH_S)
+        paths.append(_error_figure(
+            out / MAP_TURN_FIGURE, t, [("UKF attitude", deg(s.rot["ukf"]["att_err"]), None,
+                                        FILTER_COLORS["ukf"]),
+                                       (f"map frame ({MAP_TURN_SMOOTH_S:g} s median)",
+                                        deg(slow), None, "k"),
+                                       ("map frame (each fit)", deg(turn), None, "0.75")],
+            "deg", "δθ", "The map frame the rigid fit measured in against Σf,0, beside the "
+            "UKF's attitude (tgt axes)", rot_win, n_scale=2))
     det = detections_figure(run, out / "detections.png", assoc)
     if det is not None:
         paths.append(det)

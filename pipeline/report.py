@@ -18,7 +18,7 @@ from pipeline.evaluate import (FILTERS, PAPER, RATIO_NAMES, SPLIT_MIN_ROWS, chi2
                                window_mask)
 from pipeline.estimation import attitude_and_noise
 from pipeline.io import RunFileError, read_csv, read_json, write_json, write_text
-from pipeline.plots import FIGURES, RIGID_FIGURE, make_figures
+from pipeline.plots import FIGURES, MAP_TURN_FIGURE, RIGID_FIGURE, make_figures
 from scenes.config import Scenario, load_scenario
 
 CAPTIONS = {
@@ -28,6 +28,9 @@ CAPTIONS = {
                 "with its mean and mean ± 3 sample σ",
     RIGID_FIGURE: "Rigid-fit attitude-determination error: the measurement the filters take "
                   "in this run (single frame, tgt axes)",
+    MAP_TURN_FIGURE: "The rotation of the map frame each rigid fit measured in against Σf,0 "
+                     "(truth, per frame), beside the UKF's attitude error: where they agree, "
+                     "the filter's error is the map's drift",
     FIGURES[2]: "Fig. 5 — KF relative-position error with ±3σ",
     FIGURES[3]: "Fig. 6 — KF relative-velocity error with ±3σ",
     FIGURES[4]: "Fig. 7 — mass-centre offset estimate with ±3σ and truth",
@@ -822,6 +825,23 @@ def _covered(m: Mapping, path: str, window, t: np.ndarray) -> str:
     return ""
 
 
+def _map_turn_sentence(m: Mapping) -> str:
+    """The map frame's turn against Σf,0 beside the UKF's error (frame.map_frame_turn), or
+    "" without it."""
+    mt = _get(m, "frame.map_frame_turn")
+    if not mt or mt.get("max_deg") is None or mt.get("ukf_rms_deg") is None:
+        return ""
+    v = lambda key: " / ".join(f"{x:.2f}" for x in mt[key])
+    a, b = mt["window_s"]
+    return (f" Over {a:g}–{b:g} s the map frame each rigid fit measured in turned against "
+            f"Σf,0 (its {mt['smooth_s']:g} s running median, {mt['n_frames']} frames) by up "
+            f"to {v('max_deg')}°, RMS {v('rms_deg')}° (x / y / z; frame by frame RMS "
+            f"{v('frame_rms_deg')}°). The UKF's attitude error there is RMS "
+            f"{v('ukf_rms_deg')}°, and {v('ukf_beyond_turn_rms_deg')}° once that turn is taken "
+            f"out of it: as far as the second is below the first, the filter's error is the "
+            f"map's drift, which no later measurement reveals.")
+
+
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,
                  consistency: str | Path | None = None) -> Path:
     """Write ``run_dir/report.md`` from its metrics.json (and figures); returns its path.
@@ -892,7 +912,7 @@ def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = No
                      + ("." if turn is None else
                         f"; the map as a whole stands {turn:.2f}° off Σf,0 as its first frame "
                         f"defined it (the frame every attitude error here is measured in).")
-                     + "\n\n")
+                     + _map_turn_sentence(m) + "\n\n")
     tm = dict(m.get("timing") or {})
     reused = tm.get("frames_rendered") == 0
     if reused:              # every image was on disk: no render time to give

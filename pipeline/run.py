@@ -128,6 +128,7 @@ def check_same_scenario(run_dir: Path, scn: Scenario, holds: str, rerun: str,
 # or when this run stops early); the images, labels, glints and camera.json stay (they
 # depend only on the scenario's image part, check_resumable)
 DERIVED = ("measurements.csv", "estimates.csv", "covariances.npz", "feature_map.json",
+           "map_fits.npz",
            "front_end.json", "timing.json", "metrics.json", "report.md", "figures")
 
 

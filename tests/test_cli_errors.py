@@ -498,6 +498,57 @@ def run_256(tmp_path_factory):
 
 
 @pytest.mark.render
+def test_a_rendered_run_records_its_rigid_fits_and_the_evaluation_finds_a_turned_map(
+        run_256, tmp_path):
+    """map_fits.npz holds every frame's rigid fit (the frames with a rigid attitude in
+    estimates.csv) under the measurement rows' own ids.  The evaluation's map frame turn
+    (frame.map_frame_turn) gives back a turn D put into a copy's map coordinates from
+    frame 18 on, exactly (D ∘ the turn before), and nothing before it; with the rotation
+    window over the run, the metrics, the report's sentence and the figure are written;
+    a run with another attitude method leaves no map_fits.npz behind."""
+    import shutil
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+    from pipeline.evaluate import evaluate_run, map_frame_turn, run_series
+    from pipeline.io import read_csv, read_npz
+    f = read_npz(run_256 / "map_fits.npz")
+    meas = read_csv(run_256 / "measurements.csv")
+    rows = set(zip(meas["frame"].astype(int).tolist(), meas["id"].astype(int).tolist()))
+    assert all((int(k), int(i)) in rows for k, i in zip(f["frame"], f["id"]))
+    est = read_csv(run_256 / "estimates.csv")
+    assert set(f["frame"].tolist()) == set(np.flatnonzero(np.isfinite(est["rigid_q_w"])))
+    run, s, _ = run_series(run_256)
+    before = map_frame_turn(run, s)
+    assert np.isfinite(before[18:]).all() and np.nanmax(np.degrees(np.abs(before))) < 5.0
+    turned = tmp_path / "turned"
+    shutil.copytree(run_256, turned, symlinks=True)
+    D = Rotation.from_rotvec(np.radians([0.4, -0.3, 0.5]))
+    X = f["X_feat0_m"].copy()
+    late = f["frame"] >= 18
+    X[late] = D.apply(X[late])
+    np.savez(turned / "map_fits.npz", **{**f, "X_feat0_m": X})
+    run2, s2, _ = run_series(turned)
+    after = map_frame_turn(run2, s2)
+    np.testing.assert_array_equal(after[:18], before[:18])
+    want = (D * Rotation.from_rotvec(before[18:])).as_rotvec()
+    np.testing.assert_allclose(after[18:], want, atol=1e-9)
+    res = invoke("run", *REN256, "--measurements", run_256, "-q", "--out", tmp_path / "w",
+                 "--set", "evaluation.rotation_window_s=[1.0,2.5]")
+    assert res.exit_code == 0, res.output
+    mt = json.loads((tmp_path / "w" / "metrics.json").read_text())["frame"]["map_frame_turn"]
+    assert mt["n_frames"] > 5 and np.all(np.isfinite(mt["ukf_beyond_turn_rms_deg"]))
+    assert "the map frame each rigid fit measured in turned" in (
+        tmp_path / "w" / "report.md").read_text()
+    assert (tmp_path / "w" / "figures" / "map_frame_turn.png").exists()
+    quest = tmp_path / "w"
+    res = invoke("run", *REN256, "--measurements", run_256, "-q", "--no-report", "--out", quest,
+                 "--set", "estimation.attitude_method_rendered=quest")
+    assert res.exit_code == 0, res.output
+    assert not (quest / "map_fits.npz").exists()
+    assert evaluate_run(quest)["frame"]["map_frame_turn"] is None
+
+
+@pytest.mark.render
 def test_a_run_on_another_runs_measurements_runs_no_front_end_and_estimates_the_same(
         run_256, tmp_path, monkeypatch):
     """--measurements: no image is rendered or read by a front end, nothing is written in
@@ -517,7 +568,7 @@ def test_a_run_on_another_runs_measurements_runs_no_front_end_and_estimates_the_
     assert res.exit_code == 0, res.output
     assert _files(run_256) == before
     for name in ("measurements.csv", "estimates.csv", "covariances.npz", "feature_map.json",
-                 "front_end.json", "labels.json", "camera.json", "glints.npz"):
+                 "map_fits.npz", "front_end.json", "labels.json", "camera.json", "glints.npz"):
         assert (out / name).read_bytes() == (run_256 / name).read_bytes(), name
     assert (out / "images").resolve() == (run_256 / "images").resolve()
     assert f"measurements_from = \"{run_256}\"" in (out / "scenario.toml").read_text()

@@ -1053,3 +1053,24 @@ def test_front_end_bookkeeping_and_back_end_aliases_reach_metrics_and_report(tmp
     assert "By kind of model corner" in text
     share = m["front_end"]["by_kind"]["window"]["mean_square_share"]
     assert f"| window | {len(truth)} | 0.2 | 0.2 | {share:.3g} |" in text
+
+
+def test_running_nanmedian_is_scipys_median_filter_and_leaves_sparse_windows_out():
+    """running_nanmedian on evenly spaced samples, all finite, is scipy's median_filter of
+    the same width away from the ends; where fewer than a third of a window's samples are
+    finite it gives NaN, and elsewhere it takes the median of those that are."""
+    from scipy.ndimage import median_filter
+    from pipeline.evaluate import running_nanmedian
+    rng = np.random.default_rng(4)
+    t = np.arange(200) * 0.1
+    x = rng.normal(size=(200, 3))
+    got = running_nanmedian(x, t, 3.0)                      # ±1.5 s: 31 samples
+    want = median_filter(x, size=(31, 1), mode="nearest")
+    np.testing.assert_array_equal(got[15:-15], want[15:-15])
+    y = x.copy()
+    y[50:80] = np.nan                                       # 30 of a window's 31 gone
+    y[120:135:2] = np.nan
+    got = running_nanmedian(y, t, 3.0)
+    assert np.isnan(got[65]).all() and np.isfinite(got[40]).all()
+    seg = y[112:143]
+    np.testing.assert_array_equal(got[127], np.median(seg[np.isfinite(seg[:, 0])], axis=0))
