@@ -568,7 +568,11 @@ class BackEnd:
             obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
             X, _ = self.tracker.coords(used)
             if rigid:
-                raw = dict(zip((int(i) for i in frame.ids), (int(i) for i in raw_ids)))
+                # the id handed in of each canonical id: canonical() keeps the first row
+                # of two that alias to one mapped id, under the alias table it left
+                raw: dict[int, int] = {}
+                for j in (int(i) for i in raw_ids):
+                    raw.setdefault(self.tracker.alias.get(j, j), j)
                 w = self.tracker._weights(used)
                 fit = (np.array([raw[int(i)] for i in used], int), X.copy(),
                        np.ones(len(used)) if w is None else np.asarray(w, float))

@@ -342,7 +342,7 @@ def run_estimation(scn: Scenario, truth: Truth | None, frames: list[StereoFrame]
         with open(tmp, "wb") as fh:
             np.savez(fh, t=np.array([f.t for f in frames]), P_kf=np.array(P_kf),
                      P_ekf=np.array(P_ekf), P_ukf=np.array(P_ukf))
-    write_json(run_dir / "feature_map.json", be.feature_map())
     write_map_fits(run_dir, fits)
+    write_json(run_dir / "feature_map.json", be.feature_map())     # last: a run's "done"
     return {"estimation_s": elapsed, "n_frames": len(frames),
             "per_frame_ms": 1e3 * elapsed / max(1, len(frames))}

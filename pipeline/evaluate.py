@@ -1627,20 +1627,26 @@ def map_frame_turn(run: RunData, s: Series) -> np.ndarray | None:
     :func:`track_points`, through :func:`frame_as_built`) onto their map coordinates as the
     fit read them (map_fits.npz).  NaN on a frame without a fit, with fewer than
     ``MAP_TURN_MIN_POINTS`` points of the target in it or with points near a line
-    (``MAP_TURN_MIN_SPREAD``: 512², seed 2014, 300 s: 42 of 2914 frames turned by 2–13°,
+    (``MAP_TURN_MIN_SPREAD``: 512², seed 2014, 300 s: 42 of 2945 frames turned by 2–13°,
     most of them with 4–6 points spread 0.05–0.15 across; the filters, whose stated noise
     holds the geometry, did not follow them); None without the file (an attitude method
     but "rigid", a run written before it existed) or without Σf,0's truth.
 
     The rigid fit measures the attitude of this frame, so a filter that follows its
     measurements makes the same error: where the filter's error is this turn, it is the
-    map's drift, which no later measurement reveals; what is left is the filter's own
-    (notes §55–56)."""
+    map's drift, which the fits cannot show the filters (only a loop closure pulls it
+    back); what is left is the filter's own (notes §55–56)."""
     path = Path(run.run_dir) / MAP_FITS_FILE
     R_fb, o = s.truth.R_feat0_from_body, s.truth.p_origin_body
     if not _has_tracks(run) or not path.exists() or not np.all(np.isfinite(R_fb)):
         return None
     f = read_npz(path)
+    lacks = [k for k in ("frame", "id", "X_feat0_m", "w") if k not in f]
+    if lacks:
+        run.warnings.append(f"{path}: no {lacks[0]!r} (edited, or not satpose's): the map "
+                            f"frame's turn is left out; `satpose run --measurements "
+                            f"{run.run_dir} --out DIR` writes it again")
+        return None
     tp = track_points(run)
     ok = tp.on_surface & np.all(np.isfinite(tp.mean_body), axis=1)
     index = {int(i): k for k, i in enumerate(tp.track_ids) if ok[k]}
@@ -1700,10 +1706,10 @@ def _map_turn_metrics(run: RunData, s: Series) -> dict | None:
     Why the slow part: a frame's turn is that of a handful of points' map coordinates,
     whose scatter turns it by tenths of a degree from frame to frame at 512²; the filters,
     whose stated noise holds that scatter, do not follow it.  512², seed 2014, 300 s, over
-    50–300 s: the UKF's error less the per-frame turn had RMS 0.21 / 0.39 / 0.36° against
-    the UKF's own 0.17 / 0.21 / 0.22°; less the turn's 3 s median, 0.12 / 0.17 / 0.17°
-    against 0.18 / 0.22 / 0.23° (correlation 0.80 / 0.75 / 0.71; 1 s: 0.15 / 0.25 /
-    0.23°; 10 s: 0.11 / 0.13 / 0.15°; notes §56)."""
+    50–300 s: the UKF's error less the per-frame turn had RMS 0.21 / 0.39 / 0.35° against
+    the UKF's own 0.17 / 0.21 / 0.22°; less the turn's 3 s median, 0.11 / 0.17 / 0.17°
+    against 0.18 / 0.22 / 0.23° (correlation 0.80 / 0.74 / 0.71; 1 s: 0.15 / 0.25 /
+    0.23°; 10 s: 0.12 / 0.13 / 0.15°; notes §56)."""
     raw = map_frame_turn(run, s)
     if raw is None:
         return None

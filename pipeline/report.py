@@ -829,7 +829,8 @@ def _map_turn_sentence(m: Mapping) -> str:
     """The map frame's turn against Σf,0 beside the UKF's error (frame.map_frame_turn), or
     "" without it."""
     mt = _get(m, "frame.map_frame_turn")
-    if not mt or mt.get("max_deg") is None or mt.get("ukf_rms_deg") is None:
+    if not mt or any(mt.get(k) is None for k in ("max_deg", "rms_deg", "frame_rms_deg",
+                                                  "ukf_rms_deg", "ukf_beyond_turn_rms_deg")):
         return ""
     v = lambda key: " / ".join(f"{x:.2f}" for x in mt[key])
     a, b = mt["window_s"]
@@ -839,7 +840,8 @@ def _map_turn_sentence(m: Mapping) -> str:
             f"{v('frame_rms_deg')}°). The UKF's attitude error there is RMS "
             f"{v('ukf_rms_deg')}°, and {v('ukf_beyond_turn_rms_deg')}° once that turn is taken "
             f"out of it: as far as the second is below the first, the filter's error is the "
-            f"map's drift, which no later measurement reveals.")
+            f"map's drift, which the fits cannot show the filters (only a loop closure pulls "
+            f"it back).")
 
 
 def write_report(run_dir: str | Path, compare_to=None, metrics: dict | None = None,

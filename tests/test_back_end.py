@@ -854,3 +854,40 @@ def test_rotation_refilter_key_reaches_the_rendered_back_end_with_map_adjust_onl
     frames = paper_frames(paper, paper_truth, np.random.default_rng(0), t_end=0.3)
     rigid = paper.with_overrides(**{"estimation.attitude_method": "rigid"})
     assert not build_back_end(rigid, paper_truth, frames, "synthetic")._rot_refilter
+
+
+def test_rigid_fit_record_names_each_point_by_the_id_handed_in(paper, paper_truth):
+    """StepEstimate.fit_ids / fit_X_feat0_m (map_fits.npz): each point of the rigid fit
+    under the id of its row as handed in, with the map coordinates the fit read — also on
+    a frame where two new ids alias to one mapped id and canonical() keeps only the first
+    row, so that the rows after it are one place off their canonical ids."""
+    from estimators.back_end import BackEnd, BackEndConfig
+    from estimators.stereo_frame import StereoFrame
+    from pipeline.estimation import mean_motion
+    from pipeline.rig import StereoRig
+    rng = np.random.default_rng(5)
+    rig = StereoRig.from_config(paper.camera)
+    X = rng.uniform(-0.8, 0.8, (20, 3))
+    ids = np.arange(20)
+    be = BackEnd(BackEndConfig(n_rad_s=mean_motion(paper), dt_s=0.1, rig=rig.geometry(),
+                               attitude_method="rigid", noise_mode="propagated",
+                               omega_init_frames=15))
+    poses = chaser_poses(paper_truth)
+    for k in range(30):
+        e = be.step(_cloud_frame(rig, paper_truth, k, X, ids, rng, 0.2), poses[k])
+        assert e.fit_ids is None or np.array_equal(np.sort(e.fit_ids),
+                                                   np.intersect1d(e.fit_ids, ids))
+    f = _cloud_frame(rig, paper_truth, 30, X, ids, rng, 0.2)
+    # point 5's row handed in as new ids 1000 and 1001, both taken for point 5
+    order = [0, 1, 2, 3, 4, 5, 6, 7, 5, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    raw = np.array([1000 if j == 5 else 1001 if j == 8 else i
+                    for j, i in enumerate(order)])
+    frame = StereoFrame(t=f.t, ids=raw, p_cam=np.asarray(f.p_cam)[order],
+                        cov_cam=np.asarray(f.cov_cam)[order])
+    be.tracker.alias.update({1000: 5, 1001: 5})
+    before = {i: p.mean.copy() for i, p in be.tracker.points.items()}
+    e = be.step(frame, poses[30])
+    assert e.fit_ids is not None and 1000 in e.fit_ids and 1001 not in e.fit_ids
+    assert 5 not in e.fit_ids and len(e.fit_ids) >= 15
+    for j, Xj in zip(e.fit_ids, e.fit_X_feat0_m):
+        np.testing.assert_array_equal(Xj, before[be.tracker.alias.get(int(j), int(j))])

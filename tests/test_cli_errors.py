@@ -509,7 +509,7 @@ def test_a_rendered_run_records_its_rigid_fits_and_the_evaluation_finds_a_turned
     import shutil
     import numpy as np
     from scipy.spatial.transform import Rotation
-    from pipeline.evaluate import evaluate_run, map_frame_turn, run_series
+    from pipeline.evaluate import evaluate_run, map_frame_turn, run_series, running_nanmedian
     from pipeline.io import read_csv, read_npz
     f = read_npz(run_256 / "map_fits.npz")
     meas = read_csv(run_256 / "measurements.csv")
@@ -536,7 +536,13 @@ def test_a_rendered_run_records_its_rigid_fits_and_the_evaluation_finds_a_turned
                  "--set", "evaluation.rotation_window_s=[1.0,2.5]")
     assert res.exit_code == 0, res.output
     mt = json.loads((tmp_path / "w" / "metrics.json").read_text())["frame"]["map_frame_turn"]
-    assert mt["n_frames"] > 5 and np.all(np.isfinite(mt["ukf_beyond_turn_rms_deg"]))
+    assert mt["n_frames"] > 5
+    slow = running_nanmedian(before, s.t, mt["smooth_s"])
+    e = s.rot["ukf"]["att_err"]
+    k = (s.t >= 1.0) & np.isfinite(slow).all(axis=1) & np.isfinite(e).all(axis=1)
+    np.testing.assert_allclose(mt["ukf_beyond_turn_rms_deg"],
+                               np.degrees(np.sqrt(np.mean((e[k] - slow[k]) ** 2, axis=0))))
+    assert mt["n_frames"] == ((s.t >= 1.0) & np.isfinite(slow).all(axis=1)).sum() > k.sum()
     assert "the map frame each rigid fit measured in turned" in (
         tmp_path / "w" / "report.md").read_text()
     assert (tmp_path / "w" / "figures" / "map_frame_turn.png").exists()
