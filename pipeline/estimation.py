@@ -11,10 +11,12 @@ Files (all atomic, via pipeline.io):
                     instead (FeatureFrameTracker.map_drift_cov; for the KF its share in b,
                     back_end.kf_map_drift_consider_covariance)
   feature_map.json  frame ids, assumed CoM, averaged feature coordinates in feat0, reframes
-  map_fits.npz      "rigid" attitude only (rendered): every frame's rigid fit, one row per
-                    point: frame (R,) index, id (R,) the measurement's track id, X_feat0_m
-                    (R, 3) [m] its map coordinates as the fit read them, w (R,) the fit's
-                    weight — for the evaluation's map frame turn (notes §56)
+  map_fits.npz      "rigid" attitude only (rendered mode's default; a synthetic run with
+                    it writes the file too, which the evaluation does not read): every
+                    frame's rigid fit, one row per point: frame (R,) index, id (R,) the
+                    measurement's track id, X_feat0_m (R, 3) [m] its map coordinates as the
+                    fit read them, w (R,) the fit's weight — for the evaluation's map frame
+                    turn (notes §56)
 
 NEES (computed by the evaluator against truth; the truth never enters here in rendered mode):
   KF  : e = [ρ_true − ρ̂, ρ̇_true − ρ̂̇, b_true − b̂] in target LVLH / tgt axes, NEES = eᵀ P_kf⁻¹ e

@@ -1615,7 +1615,7 @@ def _map_rotation_err_deg(run: RunData, s: Series) -> float | None:
 
 MAP_TURN_MIN_POINTS = 5      # a frame's map frame turn needs this many true points in its fit
 MAP_TURN_MIN_SPREAD = 0.2    # … spread across their longest axis by this share of along it
-MAP_TURN_OUTLIER_M = 0.03    # a fit point this far off the others' turn is not its track's
+MAP_TURN_OUTLIER_M = 0.03    # a fit point this far off the turn fitted to all is not its track's
                              # point (a wrong re-identification): left out, once [m]
 MAP_TURN_SMOOTH_S = 3.0      # the turn's slow part: its running median over this window [s]
 
@@ -1642,26 +1642,37 @@ def map_frame_turn(run: RunData, s: Series) -> np.ndarray | None:
         return None
     f = read_npz(path)
     lacks = [k for k in ("frame", "id", "X_feat0_m", "w") if k not in f]
+    again = f"`satpose run --measurements {run.run_dir} --out DIR` writes it again"
     if lacks:
-        run.warnings.append(f"{path}: no {lacks[0]!r} (edited, or not satpose's): the map "
-                            f"frame's turn is left out; `satpose run --measurements "
-                            f"{run.run_dir} --out DIR` writes it again")
+        msg = (f"{path}: no {lacks[0]!r} (edited, or not satpose's): the map frame's turn is "
+               f"left out; {again}")
+        if msg not in run.warnings:               # the figure asks again (plots.py)
+            run.warnings.append(msg)
         return None
+    n = {k: len(f[k]) for k in ("frame", "id", "X_feat0_m", "w")}
+    frame = np.asarray(f["frame"])
+    if len(set(n.values())) > 1 or np.shape(f["X_feat0_m"])[1:] != (3,):
+        sizes = ", ".join(f"{k} {v}" for k, v in n.items())
+        raise RunFileError(f"{path}: rows of unequal length ({sizes}; X_feat0_m "
+                           f"{np.shape(f['X_feat0_m'])}), not as satpose writes it; {again}")
+    bad = frame[(frame < 0) | (frame >= len(s.t))]
+    if len(bad):
+        raise RunFileError(f"{path}: frame {int(bad[0])} is outside the run's {len(s.t)} "
+                           f"frames (another run's file?); {again}")
     tp = track_points(run)
     ok = tp.on_surface & np.all(np.isfinite(tp.mean_body), axis=1)
     index = {int(i): k for k, i in enumerate(tp.track_ids) if ok[k]}
     Y = (tp.mean_body - o) @ R_fb.T                         # true Σf,0 coordinates [m]
     out = np.full((len(s.t), 3), np.nan)
-    frame = np.asarray(f["frame"], int)
+    frame = frame.astype(int)
     order = np.argsort(frame, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(frame[order]) != 0])
     for rows in np.split(order, starts[1:]) if len(order) else []:
         k = int(frame[rows[0]])
         rows = [r for r in rows if int(f["id"][r]) in index]
         for attempt in range(2):
-            if len(rows) < MAP_TURN_MIN_POINTS or k >= len(out):
-                if k < len(out):
-                    out[k] = np.nan
+            if len(rows) < MAP_TURN_MIN_POINTS:
+                out[k] = np.nan
                 break
             A = Y[[index[int(f["id"][r])] for r in rows]]
             B = np.asarray(f["X_feat0_m"][rows], float)

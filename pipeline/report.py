@@ -829,7 +829,8 @@ def _map_turn_sentence(m: Mapping) -> str:
     """The map frame's turn against Σf,0 beside the UKF's error (frame.map_frame_turn), or
     "" without it."""
     mt = _get(m, "frame.map_frame_turn")
-    if not mt or any(mt.get(k) is None for k in ("max_deg", "rms_deg", "frame_rms_deg",
+    if not mt or any(mt.get(k) is None for k in ("window_s", "smooth_s", "n_frames",
+                                                  "max_deg", "rms_deg", "frame_rms_deg",
                                                   "ukf_rms_deg", "ukf_beyond_turn_rms_deg")):
         return ""
     v = lambda key: " / ".join(f"{x:.2f}" for x in mt[key])

@@ -1074,3 +1074,60 @@ def test_running_nanmedian_is_scipys_median_filter_and_leaves_sparse_windows_out
     assert np.isnan(got[65]).all() and np.isfinite(got[40]).all()
     seg = y[112:143]
     np.testing.assert_array_equal(got[127], np.median(seg[np.isfinite(seg[:, 0])], axis=0))
+
+
+def _turn_case(tmp_path, fits, n_frames=4):
+    """A stand-in run for map_frame_turn: 8 tracks on the corners of a 2 × 1 × 0.5 m box,
+    Σf,0 turned and moved against the body, and map_fits.npz from ``fits`` (frame → (ids,
+    map coordinates))."""
+    from types import SimpleNamespace
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-.5, .5) for z in (-.25, .25)])
+    tracks = SimpleNamespace(track_ids=np.arange(10, 18), on_surface=np.ones(8, bool),
+                             mean_body=corners)
+    run = SimpleNamespace(mode="rendered", meas={"t": np.zeros(1)}, tracks=tracks,
+                          run_dir=tmp_path, warnings=[])
+    R_fb = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    truth = SimpleNamespace(R_feat0_from_body=R_fb, p_origin_body=np.array([0.1, 0.2, -0.3]))
+    s = SimpleNamespace(t=np.arange(n_frames) * 0.1, truth=truth)
+    Y = (corners - truth.p_origin_body) @ R_fb.T            # the tracks' true Σf,0 points
+    rows = [(k, i, x) for k, (ids, X) in fits.items() for i, x in zip(ids, X)]
+    np.savez(tmp_path / "map_fits.npz", frame=np.array([r[0] for r in rows]),
+             id=np.array([r[1] for r in rows]), X_feat0_m=np.array([r[2] for r in rows]),
+             w=np.ones(len(rows)))
+    return run, s, Y
+
+
+def test_map_frame_turn_finds_the_turn_and_leaves_out_thin_fits_and_a_wrong_point(tmp_path):
+    """The turn of a fit whose map coordinates are Σf,0's turned by a known rotation is that
+    rotation; a fit of 4 points, one of points on a line, and a frame without a fit give
+    NaN; a point 10 cm off (a wrong re-identification) is left out once, so the turn is
+    still the true one; a frame outside the run or rows of unequal length are one error
+    that names the file."""
+    from pipeline.evaluate import map_frame_turn
+    from pipeline.io import RunFileError
+    turn = np.array([0.004, -0.003, 0.002])
+    R = Rotation.from_rotvec(turn)
+    ids = np.arange(10, 18)
+    _, _, Y = _turn_case(tmp_path, {})                      # Σf,0's true points
+    wrong = R.apply(Y) + 0.7                                 # the turn about any centre
+    wrong[3] += [0.1, 0.0, 0.0]
+    fits = {0: (ids, R.apply(Y) + 0.7), 1: (ids[:4], R.apply(Y[:4])),
+            2: (ids, wrong)}
+    run, s, Y = _turn_case(tmp_path, fits)
+    got = map_frame_turn(run, s)
+    np.testing.assert_allclose(got[0], turn, atol=1e-12)
+    assert np.isnan(got[1]).all() and np.isnan(got[3]).all()
+    np.testing.assert_allclose(got[2], turn, atol=1e-12)
+    ids_line = np.array([10, 14, 10, 14, 10])                # 5 rows, two points: a line
+    run, s, Y = _turn_case(tmp_path, {0: (ids_line, R.apply(Y[ids_line - 10]))})
+    assert np.isnan(map_frame_turn(run, s)).all()
+    run, s, Y = _turn_case(tmp_path, {7: (ids, R.apply(Y))})
+    with pytest.raises(RunFileError, match=r"map_fits\.npz: frame 7 is outside"):
+        map_frame_turn(run, s)
+    np.savez(tmp_path / "map_fits.npz", frame=np.zeros(8, int), id=ids,
+             X_feat0_m=np.zeros((7, 3)), w=np.ones(8))
+    with pytest.raises(RunFileError, match=r"map_fits\.npz: rows of unequal length"):
+        map_frame_turn(run, s)
+    np.savez(tmp_path / "map_fits.npz", frame=np.zeros(8, int), id=ids, w=np.ones(8))
+    assert map_frame_turn(run, s) is None and map_frame_turn(run, s) is None
+    assert len(run.warnings) == 1 and "no 'X_feat0_m'" in run.warnings[0]
