@@ -282,15 +282,19 @@ BATCH_FILES = ("cases.csv", "summary.csv", "summary.md")
 
 
 def _finished(case: Case, mode: str, run_dir: Path,
-              measurements: Path | None = None) -> dict | None:
+              measurements: Path | None = None, outputs: str = "metrics") -> dict | None:
     """This case's finished run in run_dir as a done status (with the times of the run that
-    did it), or None: no metrics.json, another scenario, measurements of another run than
+    did it), or None: no metrics.json, no ``report_s`` in timing.json (written last, once
+    the metrics or report step is through: a step cut short leaves the run unfinished), no
+    report.md where ``outputs`` is "report", another scenario, measurements of another run than
     the sweep's ``measurements`` (or a front end's own where the sweep names one, and the
     other way round: [meta] ``measurements_from``), or a run file that does not read
     (metrics.json, timing.json, or one the evaluation reads, labels.json aside:
     :func:`load_run`; cut short or edited: the case runs again)."""
     from pipeline.evaluate import load_run
-    if not (run_dir / "metrics.json").is_file():
+    if not (run_dir / "metrics.json").is_file() or not (run_dir / "timing.json").is_file():
+        return None
+    if outputs == "report" and not (run_dir / "report.md").is_file():
         return None
     try:
         there = load_scenario(run_dir / "scenario.toml")
@@ -302,12 +306,13 @@ def _finished(case: Case, mode: str, run_dir: Path,
     if (made == "") != (measurements is None) or (
             made and Path(made).resolve() != Path(measurements).resolve()):
         return None
-    tpath = run_dir / "timing.json"
     try:
         read_json(run_dir / "metrics.json")
-        timing = read_json(tpath) if tpath.is_file() else {}
+        timing = read_json(run_dir / "timing.json")
         load_run(run_dir, with_labels=False)    # labels.json: ~80 MB at 3001 frames
     except RunFileError:
+        return None
+    if not isinstance(timing, dict) or "report_s" not in timing:
         return None
     wall, report = timing.get("wall_s"), timing.get("report_s")
     return {"status": "done", "wall_s": wall, "error": "",
@@ -364,10 +369,10 @@ def run_case(case: Case, mode: str, outputs: str, run_dir: Path,
         write_json(run_dir / "timing.json", timing)
         return {"status": "done", "wall_s": timing["wall_s"], "error": "",
                 "wall_with_report_s": timing["wall_s"] + timing["report_s"]}
-    except Exception as exc:                       # recorded; the batch goes on
+    except BaseException as exc:                   # recorded; the batch goes on
         (run_dir / "metrics.json").unlink(missing_ok=True)
-        if stopped_by_signal(exc):                 # Ctrl-C inside mi.render: drjit's error
-            raise
+        if not isinstance(exc, Exception) or stopped_by_signal(exc):
+            raise                                  # Ctrl-C (inside mi.render: drjit's error)
         return {"status": "failed", "wall_s": time.perf_counter() - t0,
                 "error": error_text(exc),
                 "wall_with_report_s": None}
@@ -442,7 +447,8 @@ def _markdown(sweep: Sweep, rows: list[dict], varying: list[str], common: dict) 
         if isinstance(v, (list, tuple, bool)):        # as the sweep file writes it
             return str(_toml_value(v))
         return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {len(rows)} cases)", "",
+    n = len(rows)
+    lines = [f"# Batch {sweep.path.name} ({sweep.mode}, {n} case{'s' * (n != 1)})", "",
              "Attitude errors: max over the scenario's rotation window; metrics.json of each "
              "case holds every figure.  wall_s: the run, as its metrics.json and report give "
              "it; wall_with_report_s: the run and its metrics/report.", ""]
@@ -652,7 +658,7 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
     todo, unreadable = [], []
     for case in sweep.cases:
         run_dir = out_dir / case.name
-        done = _finished(case, sweep.mode, run_dir, sweep.measurements)
+        done = _finished(case, sweep.mode, run_dir, sweep.measurements, sweep.outputs)
         if done is not None:
             status[case.name] = done
             on_case(case.name, {**status[case.name], "status": "skipped (done)"})
@@ -680,6 +686,10 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
             f"images go with it) and the same command runs case{'' if one else 's'} "
             f"{', '.join(c.name for c in unreadable)} again")
     rows = write_summary(sweep, out_dir, status)
+    if status:
+        log(f"{len(status)} of {len(sweep.cases)} cases already done in {out_dir} and kept, "
+            f"not run again: {', '.join(list(status)[:5])}"
+            + (f" and {len(status) - 5} more" if len(status) > 5 else ""))
     if not todo:
         return rows
     if dask is not None:

@@ -147,7 +147,7 @@ def _log(msg: str) -> None:
 
 
 def _check_windows(scn: Scenario, log, inertia: bool = True) -> None:
-    """Say so when the run ends before an evaluation window starts (its figures will be
+    """Say so when the run ends before an evaluation window starts (its statistics will be
     empty): the windows are the paper's 20 s / 50-300 s / 200-250 s unless the scenario
     sets them (evaluation.*); ``inertia``: the inertia window counts (not in montecarlo)."""
     ev, T = scn.evaluation, scn.run.duration_s
@@ -160,8 +160,9 @@ def _check_windows(scn: Scenario, log, inertia: bool = True) -> None:
         fix = ", ".join(f"{key}={T / 2:g}" if key.endswith("convergence_s")
                         else f"{key}=[{T / 2:g},{T:g}]" for key, _ in late)
         log(f"run.duration_s = {T:g} s ends before "
-            f"{', '.join(f'{key} from {start:g} s' for key, start in late)}: those figures "
-            f"will be empty; set the windows with --set, e.g. {fix}")
+            f"{', '.join(f'{key} from {start:g} s' for key, start in late)}: the statistics "
+            f"over those windows (the report's tables, metrics.json) will be empty, while "
+            f"the plots still show the whole run; set the windows with --set, e.g. {fix}")
 
 
 class _Path(click.Path):
@@ -234,7 +235,7 @@ def run(config, mode, duration, seed, sets, out, images_from, measurements_from,
     from pipeline.run import check_run_out, run_scenario
     # (again in run_scenario): one error first
     check_run_out(scn, mode, out, images_from, measurements_from)
-    _check_windows(scn, _log)
+    _check_windows(scn, lambda m: _log(f"warning: {m}"))
     if mode == "rendered" and measurements_from is None:    # (nothing renders with it)
         from pipeline.llvm_check import require_llvm
         require_llvm()
@@ -359,6 +360,14 @@ def report(run_dir, compare_to):
                              f"'satpose run' printed)")
         for name in ("scenario.toml", "truth.csv", "estimates.csv"):
             if not (d / name).is_file():
+                started = _started_mode(d)
+                if started in ("synthetic", "rendered") and not (d / "images").is_dir():
+                    # a run began here and did not finish (with images: as a render, below)
+                    raise InputError(
+                        f"{d}: missing {name}: the run there did not finish (interrupted, "
+                        f"or it failed); 'satpose run --mode {started} --config "
+                        f"{d / 'scenario.toml'} --out {d}' runs it again, keeping a rendered "
+                        f"sequence's images")
                 fix = (f"it holds a render: 'satpose run --mode rendered --config "
                        f"{d / 'scenario.toml'} --out {d}' estimates from its images"
                        if (d / "images").is_dir() and (d / "scenario.toml").is_file()
@@ -370,6 +379,15 @@ def report(run_dir, compare_to):
     path = build_report(run_dir, compare_to=compare_to)  # (the sibling is only read)
     _report_warnings(run_dir)
     click.echo(str(path))
+
+
+def _started_mode(run_dir: Path) -> str | None:
+    """The mode [meta] of run_dir/scenario.toml records ("synthetic", "rendered", "render"
+    for a render alone), or None where it is missing or does not read."""
+    try:
+        return getattr(load_scenario(run_dir / "scenario.toml").meta, "mode", None)
+    except (ScenarioError, OSError):
+        return None
 
 
 def _report_warnings(run_dir: Path, windows: bool = True) -> None:
@@ -440,7 +458,7 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     Exit code 1 when a seed failed (the others are still averaged)."""
     from pipeline.montecarlo import check_montecarlo_dir, monte_carlo
     from pipeline.run import frontend_ignored, run_scenario
-    from tqdm import tqdm
+    from pipeline.progress import progress_bar
     # the option, else a --set of the key, else the textbook test ("drawn")
     given = flatten_overrides(_parse_sets(sets))
     if "run.seed" in given:
@@ -456,10 +474,10 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
     scn = _load(config, duration, None, sets + initial_set)
     out = out or Path("outputs") / f"{Path(config).stem}_montecarlo"
     check_montecarlo_dir(out)             # (again in monte_carlo): before the progress bar
-    _check_windows(scn, _log, inertia=False)
+    _check_windows(scn, lambda m: _log(f"warning: {m}"), inertia=False)
     if scn.frontend:                      # once here: its seeds' runs are quiet
         _log(frontend_ignored(scn))
-    bar = tqdm(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
+    bar = progress_bar(total=n_seeds, desc="monte carlo", unit="run", disable=quiet)
     log = (lambda s: None) if quiet else _log
 
     def run_fn(s, run_dir):
@@ -483,8 +501,8 @@ def montecarlo(config, n_seeds, first_seed, initial, duration, sets, out, quiet)
         if ne["average"] is None:
             log(f"{name}: no estimates inside its evaluation window (is --duration too short?)")
             continue
-        log(f"{name}: NEES {ne['average']:.2f} in [{ne['band'][0]:.2f}, {ne['band'][1]:.2f}]"
-             f" -> {'consistent' if ne['inside'] else 'NOT consistent'}")
+        log(f"{name}: average NEES {ne['average']:.2f}, 95 % band [{ne['band'][0]:.2f}, "
+            f"{ne['band'][1]:.2f}]: {'consistent' if ne['inside'] else 'NOT consistent'}")
     click.echo(str(out / "consistency.md"))
     if res["failed_runs"]:
         f = res["failed_runs"]
@@ -518,7 +536,7 @@ def batch(sweep, workers, out, scheduler, quiet):
     if scheduler is not None and workers > 1:
         raise InputError(f"--workers {workers} and --scheduler {scheduler}: the scheduler's "
                          f"workers run the cases; give one of them")
-    from tqdm import tqdm
+    from pipeline.progress import progress_bar
     sw = load_sweep(sweep)
     out = out or Path("outputs") / sweep.stem
     check_batch_dir(sw, out)              # (again in run_batch): before the progress bar
@@ -529,7 +547,7 @@ def batch(sweep, workers, out, scheduler, quiet):
         who = ("every case" if len(names) == len(sw.cases) else
                "case" + "s" * (len(names) > 1) + " " + ", ".join(names[:5])
                + (f" and {len(names) - 5} more" if len(names) > 5 else ""))
-        _log(f"{who}: {msg}")
+        _log(f"warning: {who}: {msg}")
     if sw.mode == "rendered" and sw.measurements is None:    # (nothing renders with it)
         from pipeline.llvm_check import require_llvm
         require_llvm()
@@ -539,7 +557,7 @@ def batch(sweep, workers, out, scheduler, quiet):
                                      sw.measurements)
         if other is not None:
             _log(f"every case: {other}")
-    bar = tqdm(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
+    bar = progress_bar(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
 
     def on_case(name, st):
         bar.update(1)

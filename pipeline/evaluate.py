@@ -1428,12 +1428,21 @@ def _never_started(run: RunData, s: Series) -> list[str]:
                                      float)).sum())
     feats = np.asarray(s.n_features, float)
     n3 = int(np.sum(feats >= 3))
+    w, h = run.scn.render.resolution_px or run.scn.camera.resolution_px   # (None: the camera's)
     fix = ("no frame held 3 features: is the target in the images? (orbit.chaser against "
            "orbit.target, camera.R_cam_from_chs, render.resolution_px)" if n3 == 0 else
            "a longer run, or another seed, lets the start-up fit see the target turn")
+    if n3 == 0 and run.mode == "rendered" and min(w, h) < MIN_MEASURED_RESOLUTION_PX:
+        fix = (f"no frame held 3 features: at render.resolution_px = [{w}, {h}] the target's "
+               f"corners are too few pixels apart to find; {MIN_MEASURED_RESOLUTION_PX}² is "
+               f"the least the front end was measured at, 384² the least for figures (notes "
+               f"§37)")
     return [f"the {' and the '.join(none)} never started: no attitude estimate in {n} "
             f"frames (the rigid-body attitude held in {fit} of them, ≥ 3 features in "
             f"{n3}); their figures are empty — {fix}"]
+
+
+MIN_MEASURED_RESOLUTION_PX = 192     # the smallest image side the front end was measured at
 
 
 def _translation_metrics(s: Series, scn: Scenario) -> dict:

@@ -141,7 +141,7 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     nis = {f: [] for f in names}
     blocks = {f: {b[0]: [] for b in _blocks(f)} for f in names}
     t = None
-    run_dirs, seeds, failed = [], [], []
+    run_dirs, seeds, failed, kept = [], [], [], 0
     for seed in range(seed0, seed0 + n_seeds):
         run_dir = out_dir / f"seed_{seed:06d}"
         done = all((run_dir / n).exists() for n in ("scenario.toml", "truth.csv", "estimates.csv",
@@ -171,6 +171,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
                     on_seed(seed)
                 continue
             loaded = run_series(run_dir)
+        else:
+            kept += 1
         if on_seed is not None:
             on_seed(seed)
         run, s, _ = loaded
@@ -192,6 +194,9 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
                 blocks[f][b].append(per.get(b, np.full(k, np.nan)))
         run_dirs.append(run_dir.name)
         seeds.append(seed)
+    if kept:
+        log(f"{kept} of {n_seeds} seeds' runs were already in {out_dir} and are kept, not run "
+            f"again")
     if not seeds:
         raise RuntimeError(f"monte_carlo: all {n_seeds} runs failed; first: {failed[0]['error']}")
     ev = scn.evaluation
@@ -274,7 +279,8 @@ def consistency_figure(result: dict, path: Path) -> Path:
                 seen.setdefault(lab, h)
         fig.legend(list(seen.values()), list(seen), loc="upper center", ncol=len(seen),
                    bbox_to_anchor=(0.5, 0.96), frameon=False)
-        fig.suptitle(f"Monte Carlo consistency, {result['n_runs']} runs "
+        n = result["n_runs"]
+        fig.suptitle(f"Monte Carlo consistency, {n} run{'s' * (n != 1)} "
                      f"(noise: {result['measurement_noise']}, initial estimates: "
                      f"{result.get('initial_estimate', 'paper')})", y=0.995)
         with atomic_path(path) as tmp:

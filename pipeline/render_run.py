@@ -208,7 +208,7 @@ def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
     frames_skipped counts the frames of this render (shard and start) found on disk,
     frames_on_disk every frame of the sequence that is.
     """
-    from tqdm import tqdm
+    from pipeline.progress import progress_bar
 
     check_shard(shard, scn)
     check_start(start_s, scn)
@@ -219,7 +219,7 @@ def render_sequence(scn: Scenario, truth: Truth, out_dir: str | Path, seed: int,
     rendered = []
     n_shard = sum(wanted(k, truth.t[k], shard, start_s) for k in range(len(truth)))
     on_disk = 0
-    bar = tqdm(total=n_shard, desc="render", unit="pair", disable=not progress)
+    bar = progress_bar(total=n_shard, desc="render", unit="pair", disable=not progress)
     try:
         for f in iter_render(scn, truth, out_dir, seed, renderer=renderer, shard=shard,
                              start_s=start_s):

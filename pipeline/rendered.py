@@ -12,13 +12,13 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from tqdm import tqdm
 
 from pipeline import sensor as snr
 from pipeline.io import atomic_path, read_json, write_json
 from pipeline.frontend import FrontEnd
 from pipeline.frontend.config import front_end_config
 from pipeline.frontend.detect import GLINT_CELL_PX, saturation_cells
+from pipeline.progress import progress_bar
 from pipeline.render_run import iter_render
 from pipeline.synthetic import FrameRecord
 from pipeline.truth import Truth
@@ -77,7 +77,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
     glints: list[tuple[int, list[np.ndarray]]] = []   # (frame, [left, right] packed cells)
     faces: list[list[np.ndarray]] = []                 # [left, right] saturated-face cells
     clipped: list[list[float]] = []                    # [left, right] saturated fraction
-    bar = tqdm(total=len(truth), desc="render+front end", unit="pair", disable=not progress)
+    bar = progress_bar(total=len(truth), desc="render+front end", unit="pair",
+                       disable=not progress)
     frames = iter_render(scn, truth, run_dir, seed=scn.run.seed, render=render)
     try:
         for f in frames:

@@ -994,7 +994,8 @@ def consistency_section(c: Mapping) -> str:
     init = c.get("initial_estimate", "paper")
     init_txt = ("initial estimation errors drawn per run from each filter's P0"
                 if init == "drawn" else "the paper's fixed initial errors in every run")
-    return (f"## Monte Carlo consistency ({c.get('n_runs')} runs, measurement noise "
+    return (f"## Monte Carlo consistency ({c.get('n_runs')} run{'s' * (c.get('n_runs') != 1)}, "
+            f"measurement noise "
             f"'{c.get('measurement_noise')}', initial estimates '{init}')\n\n"
             f"Initial estimates: {init_txt}.\n\n"
             f"ANEES/ANIS: at each time step the mean over N = {c.get('n_runs')} runs, "

@@ -397,10 +397,14 @@ def check_measurements_from(scn: Scenario, src: Path, run_dir: Path | None,
                             f"of a finished `satpose run --mode rendered`")
     diff = scenario_difference(src, scn, ignore=NOT_IN_MEASUREMENTS)
     if diff is not None:
+        short = ("; they are estimated over their whole duration: drop --duration (`run "
+                 "--images` estimates a shorter part from the images)"
+                 if "run.duration_s" in diff else "")
         raise ScenarioError(f"{name}: holds the measurements of another scenario ({diff}); "
                             f"only [estimation] and [evaluation] may differ: start from "
-                            f"the scenario they were made with ({src / 'scenario.toml'}) and "
-                            f"set estimation.… on top")
+                            f"the scenario they were made with ({src / 'scenario.toml'}), "
+                            f"without --duration, --seed or a --set outside those two, and "
+                            f"set estimation.… on top{short}")
     with open(src / "measurements.csv", encoding="utf-8", errors="replace") as fh:
         header = fh.readline().strip().split(",")
     if header != MEASUREMENT_COLUMNS:

@@ -11,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from estimators.stereo_frame import ChaserPose, StereoFrame
 from estimators.rotations import dcm_from_quat
+from pipeline.progress import progress_bar
 from pipeline.rig import StereoRig
 from pipeline.truth import Truth
 from scenes.config import Scenario
@@ -116,6 +116,6 @@ def measure_sequence(scn: Scenario, truth: Truth, rig: StereoRig, rng: np.random
                      progress: bool = False) -> list[FrameRecord]:
     """Synthetic measurements for every frame of the truth."""
     m = SyntheticMeasurer(scn, rig, rng)
-    steps = tqdm(range(len(truth)), desc="measure", unit="frame", disable=not progress,
+    steps = progress_bar(range(len(truth)), desc="measure", unit="frame", disable=not progress,
                  leave=False)
     return [m.measure(truth.t[k], truth.R_cam_from_body[k], truth.p_com_cam[k]) for k in steps]

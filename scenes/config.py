@@ -501,18 +501,29 @@ class Scenario(_Model):
             if head == [FREE_TABLE]:            # its names are checked by the front end
                 data[FREE_TABLE][last] = value
                 continue
-            for part in head:
+            for depth, part in enumerate(head):
                 if not isinstance(node, dict) or part not in node:
-                    raise ScenarioError(f"override {key!r}: no such key")
+                    raise ScenarioError(f"override {key!r}: no such key"
+                                        + _near(node, part, head[:depth]))
                 node = node[part]
             if not isinstance(node, dict) or last not in node:
-                raise ScenarioError(f"override {key!r}: no such key")
+                raise ScenarioError(f"override {key!r}: no such key" + _near(node, last, head))
             if isinstance(node[last], dict):
                 keys = ", ".join(f"{key}.{k}" for k in list(node[last])[:3]) or f"{key}.<name>"
                 raise ScenarioError(f"override {key!r}: a table of keys ({keys}, ...), not "
                                     f"one value; set one of its keys")
             node[last] = value
         return scenario_from_dict(data, source=source)
+
+
+def _near(node, name: str, head: list[str]) -> str:
+    """"; did you mean 'a.b'?" for the key of the table ``node`` (at dotted ``head``) closest
+    to ``name``, or ""."""
+    import difflib
+    if not isinstance(node, dict):
+        return ""
+    near = difflib.get_close_matches(name, [str(k) for k in node], n=1)
+    return f"; did you mean {'.'.join(head + near[:1])!r}?" if near else ""
 
 
 def flatten_overrides(over: dict) -> dict:

@@ -143,6 +143,50 @@ def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
     ran.clear()
     rows = run_batch(sw2, out, workers=1)
     assert ran == ["case-000"] and all(r["status"] == "done" for r in rows)
+    # so does one whose metrics step never finished: timing.json is written again, with the
+    # step's time, only once it is through
+    tpath = out / "case-001" / "timing.json"
+    timing = json.loads(tpath.read_text())
+    del timing["report_s"]
+    tpath.write_text(json.dumps(timing))
+    ran.clear()
+    rows = run_batch(sw2, out, workers=1)
+    assert ran == ["case-001"] and "report_s" in json.loads(tpath.read_text())
+
+
+def test_a_report_cut_short_leaves_the_case_to_run_again(tmp_path, monkeypatch):
+    """Ctrl-C in a case's report step (outputs = "report", the metrics already written)
+    stops the batch with the case unfinished: no metrics.json is left, and the next batch
+    runs it and writes its report; a finished case whose report.md is gone runs again."""
+    import pipeline.report
+    text = (f'config = "{PAPER_SCENARIO}"\nmode = "synthetic"\noutputs = "report"\n'
+            '[set]\n"run.duration_s" = 2.0\n[[case]]\nname = "one"\n')
+    sw = load_sweep(_write(tmp_path, text))
+    out = tmp_path / "out"
+
+    def cut(run_dir, *a, **kw):                 # the metrics written, then Ctrl-C
+        from pipeline.evaluate import compute_metrics, json_safe, run_series
+        from pipeline.io import write_json
+        write_json(run_dir / "metrics.json", json_safe(compute_metrics(*run_series(run_dir))))
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as mp:
+        mp.setattr(pipeline.report, "build_report", cut)
+        with pytest.raises(KeyboardInterrupt):
+            run_batch(sw, out, workers=1)
+    assert not (out / "one" / "metrics.json").exists()
+    rows = run_batch(sw, out, workers=1)
+    assert rows[0]["status"] == "done" and (out / "one" / "report.md").is_file()
+    (out / "one" / "report.md").unlink()
+    ran = []
+    real = batch.run_case
+    monkeypatch.setattr(batch, "run_case",
+                        lambda case, *a: ran.append(case.name) or real(case, *a))
+    rows = run_batch(sw, out, workers=1)
+    assert ran == ["one"] and (out / "one" / "report.md").is_file()
+    ran.clear()
+    run_batch(sw, out, workers=1)
+    assert ran == []                             # and now it is done
 
 
 def test_the_example_sweep_is_valid():

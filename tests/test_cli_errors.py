@@ -286,6 +286,21 @@ def test_a_cut_short_run_file_is_named_by_report(synthetic_run, tmp_path, name, 
     bad(invoke("report", d), *words)
 
 
+def test_report_on_a_run_that_did_not_finish_says_how_to_run_it_again(synthetic_run, tmp_path):
+    """A run cut off before its estimates (scenario.toml written, estimates.csv not) is
+    named as such, with the command that runs it again, not taken for a stranger's
+    directory; the command given does finish it."""
+    d = copy_run(synthetic_run, tmp_path / "cut")
+    (d / "estimates.csv").unlink()
+    res = invoke("report", d)
+    bad(res, "missing estimates.csv", "did not finish",
+        f"'satpose run --mode synthetic --config {d / 'scenario.toml'} --out {d}'")
+    assert "is this a satpose run directory" not in res.output
+    assert invoke("run", "--mode", "synthetic", "--config", d / "scenario.toml", "-q",
+                  "--out", d).exit_code == 0
+    assert invoke("report", d).exit_code == 0
+
+
 @pytest.fixture(scope="module")
 def rendered_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli") / "ren"
@@ -612,9 +627,10 @@ def test_a_run_on_another_runs_measurements_is_refused_where_they_are_not_its_ow
                       (["--seed", "3"], "run.seed"), (["--duration", "0.1"], "run.duration_s"),
                       (["--set", "render.spp=4"], "render.spp")):
         args = ["--duration", "0.2"] + more if more[0] != "--duration" else more
-        bad(invoke("run", *REN, *args, "--measurements", src, "--out", out),
-            "holds the measurements of another scenario", key,
+        res = invoke("run", *REN, *args, "--measurements", src, "--out", out)
+        bad(res, "holds the measurements of another scenario", key,
             "only [estimation] and [evaluation] may differ")
+        assert ("drop --duration" in res.output) == (key == "run.duration_s"), res.output
     bad(invoke("run", *REN, "--duration", "0.2", "--measurements", synthetic_run, "--out",
                out), "not a rendered run's directory", "a synthetic run")
     render_only = tmp_path / "render_only"
@@ -1229,3 +1245,28 @@ def test_a_target_too_far_to_resolve_is_warned_of_even_under_quiet(tmp_path):
     assert "the target's features span 0.16 px at t = 0" in res.output
     res = invoke("run", *SHORT, "-q", "--no-report", "--out", tmp_path / "near")
     assert res.exit_code == 0 and "span" not in res.output, res.output
+
+
+def test_progress_bars_redraw_rarely_into_a_file():
+    """Into a file or a pipe a bar is redrawn at most once a LOG_INTERVAL_S (a day-long
+    render's log gets a line a minute), on a terminal as often as tqdm does."""
+    import io
+
+    from tqdm import tqdm
+
+    from pipeline.progress import LOG_INTERVAL_S, progress_bar
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    log = io.StringIO()
+    bar = progress_bar(total=500, file=log)
+    for _ in range(500):
+        bar.update(1)
+    bar.close()
+    assert bar.mininterval == LOG_INTERVAL_S >= 30
+    assert log.getvalue().count("\r") <= 3            # the first draw, the last, the close
+    tty = progress_bar(total=5, file=Terminal())
+    assert tty.mininterval == tqdm(total=5, file=io.StringIO()).mininterval < 1
+    assert progress_bar(total=5, file=log, mininterval=2).mininterval == 2
