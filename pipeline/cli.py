@@ -557,6 +557,10 @@ def batch(sweep, workers, out, scheduler, quiet):
                                      sw.measurements)
         if other is not None:
             _log(f"every case: {other}")
+    if scheduler is not None and not quiet:
+        from pipeline.batch import SCHEDULER_TIMEOUT_S
+        _log(f"connecting to the dask scheduler at {scheduler} (waiting up to "
+             f"{SCHEDULER_TIMEOUT_S:g} s)")
     bar = progress_bar(total=len(sw.cases), desc="batch", unit="case", disable=quiet)
 
     def on_case(name, st):
