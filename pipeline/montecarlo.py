@@ -197,6 +197,12 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
     if kept:
         log(f"{kept} of {n_seeds} seeds' runs were already in {out_dir} and are kept, not run "
             f"again")
+    mine = {f"seed_{seed:06d}" for seed in range(seed0, seed0 + n_seeds)}
+    others = sorted(p.name for p in out_dir.glob("seed_*") if p.is_dir() and p.name not in mine)
+    if others:
+        log(f"{out_dir} also holds {', '.join(others[:3])}"
+            f"{f' and {len(others) - 3} more' if len(others) > 3 else ''}, not among this "
+            f"call's seeds {seed0}–{seed0 + n_seeds - 1}: left out of its average")
     if not seeds:
         raise RuntimeError(f"monte_carlo: all {n_seeds} runs failed; first: {failed[0]['error']}")
     ev = scn.evaluation

@@ -121,8 +121,15 @@ def test_monte_carlo_refuses_a_foreign_out_and_runs_a_damaged_seed_again(tmp_pat
     est = out / "seed_000001" / "estimates.csv"
     est.write_bytes(est.read_bytes()[:-40])                       # cut short mid-row
     ran.clear()
-    c = monte_carlo(scn, 2, out, run_fn, first_seed=0)
+    said = []
+    c = monte_carlo(scn, 2, out, run_fn, first_seed=0, log=said.append)
     assert ran == [1] and c["seeds"] == [0, 1] and not c["failed_runs"]
+    assert any(x.startswith("1 of 2 seeds' runs were already in") for x in said), said
+    # a call over fewer seeds says which runs of the directory it leaves out
+    said.clear()
+    c = monte_carlo(scn, 1, out, run_fn, first_seed=0, log=said.append)
+    assert c["seeds"] == [0] and ran == [1]
+    assert any("also holds seed_000001, not among this call's seeds 0–0" in x for x in said), said
 
 
 def test_monte_carlo_band_counts_only_the_runs_with_a_value():
