@@ -99,8 +99,8 @@ def rendered_measurements(scn: Scenario, truth: Truth, run_dir: Path, rng: np.ra
             faces.append([np.packbits(a, axis=1) for _, a, _ in cells])
             clipped.append([x for _, _, x in cells])
             records.append(FrameRecord(frame, obs.uv_left, obs.uv_right))
+            bar.set_postfix(points=len(frame.ids), refresh=False)   # drawn with the update
             bar.update(1)
-            bar.set_postfix(points=len(frame.ids))
     finally:
         frames.close()
         bar.close()
