@@ -687,7 +687,8 @@ def _batch(sweep: Sweep, out_dir: Path, workers: int, on_case, dask,
             f"{', '.join(c.name for c in unreadable)} again")
     rows = write_summary(sweep, out_dir, status)
     if status:
-        log(f"{len(status)} of {len(sweep.cases)} cases already done in {out_dir} and kept, "
+        log(f"{len(status)} of {len(sweep.cases)} case{'s' * (len(sweep.cases) != 1)} "
+            f"already done in {out_dir} and kept, "
             f"not run again: {', '.join(list(status)[:5])}"
             + (f" and {len(status) - 5} more" if len(status) > 5 else ""))
     if not todo:

@@ -360,14 +360,15 @@ def report(run_dir, compare_to):
                              f"'satpose run' printed)")
         for name in ("scenario.toml", "truth.csv", "estimates.csv"):
             if not (d / name).is_file():
-                started = _started_mode(d)
-                if started in ("synthetic", "rendered") and not (d / "images").is_dir():
-                    # a run began here and did not finish (with images: as a render, below)
+                started, src = _started(d)
+                if started in ("synthetic", "rendered") and (src or not (d / "images").is_dir()):
+                    # a run began here and did not finish (with images of its own: as a
+                    # render, below; a run on another's measurements links that run's)
+                    more = f" --measurements {src}" if src else ""
                     raise InputError(
                         f"{d}: missing {name}: the run there did not finish (interrupted, "
                         f"or it failed); 'satpose run --mode {started} --config "
-                        f"{d / 'scenario.toml'} --out {d}' runs it again, keeping a rendered "
-                        f"sequence's images")
+                        f"{d / 'scenario.toml'}{more} --out {d}' runs it again")
                 fix = (f"it holds a render: 'satpose run --mode rendered --config "
                        f"{d / 'scenario.toml'} --out {d}' estimates from its images"
                        if (d / "images").is_dir() and (d / "scenario.toml").is_file()
@@ -381,13 +382,15 @@ def report(run_dir, compare_to):
     click.echo(str(path))
 
 
-def _started_mode(run_dir: Path) -> str | None:
+def _started(run_dir: Path) -> tuple[str | None, str]:
     """The mode [meta] of run_dir/scenario.toml records ("synthetic", "rendered", "render"
-    for a render alone), or None where it is missing or does not read."""
+    for a render alone; None where it is missing or does not read) and the run whose
+    measurements it took (``measurements_from``, "" for none)."""
     try:
-        return getattr(load_scenario(run_dir / "scenario.toml").meta, "mode", None)
+        meta = load_scenario(run_dir / "scenario.toml").meta
     except (ScenarioError, OSError):
-        return None
+        return None, ""
+    return getattr(meta, "mode", None), getattr(meta, "measurements_from", "") or ""
 
 
 def _report_warnings(run_dir: Path, windows: bool = True) -> None:

@@ -1658,9 +1658,9 @@ def map_frame_turn(run: RunData, s: Series) -> np.ndarray | None:
         if msg not in run.warnings:               # the figure asks again (plots.py)
             run.warnings.append(msg)
         return None
-    n = {k: len(f[k]) for k in ("frame", "id", "X_feat0_m", "w")}
+    n = {k: len(f[k]) if np.ndim(f[k]) else 0 for k in ("frame", "id", "X_feat0_m", "w")}
     frame = np.asarray(f["frame"])
-    if len(set(n.values())) > 1 or np.shape(f["X_feat0_m"])[1:] != (3,):
+    if len(set(n.values())) > 1 or np.shape(f["X_feat0_m"])[1:] != (3,) or np.ndim(f["frame"]) != 1:
         sizes = ", ".join(f"{k} {v}" for k, v in n.items())
         raise RunFileError(f"{path}: rows of unequal length ({sizes}; X_feat0_m "
                            f"{np.shape(f['X_feat0_m'])}), not as satpose writes it; {again}")

@@ -195,8 +195,8 @@ def monte_carlo(scn: Scenario, n_seeds: int, out_dir: str | Path, run_fn: RunFn,
         run_dirs.append(run_dir.name)
         seeds.append(seed)
     if kept:
-        log(f"{kept} of {n_seeds} seeds' runs were already in {out_dir} and are kept, not run "
-            f"again")
+        log(f"{kept} of {n_seeds} seed{'s' * (n_seeds != 1)}' runs were already in {out_dir} "
+            f"and are kept, not run again")
     mine = {f"seed_{seed:06d}" for seed in range(seed0, seed0 + n_seeds)}
     others = sorted(p.name for p in out_dir.glob("seed_*") if p.is_dir() and p.name not in mine)
     if others:

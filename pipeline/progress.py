@@ -12,9 +12,10 @@ LOG_INTERVAL_S = 60.0     # [s] between redraws into a file or pipe
 
 
 def progress_bar(*args, **kw) -> tqdm:
-    """``tqdm(*args, **kw)``, with ``mininterval`` ``LOG_INTERVAL_S`` (unless given) where
-    stderr is not a terminal."""
+    """``tqdm(*args, **kw)``, with ``mininterval`` and ``maxinterval`` ``LOG_INTERVAL_S``
+    (unless given) where its stream (``file``, default stderr) is not a terminal."""
     stream = kw.get("file") or sys.stderr
     if not getattr(stream, "isatty", lambda: False)():
         kw.setdefault("mininterval", LOG_INTERVAL_S)
+        kw.setdefault("maxinterval", LOG_INTERVAL_S)    # tqdm's monitor forces one each 10 s
     return tqdm(*args, **kw)

@@ -503,11 +503,11 @@ class Scenario(_Model):
                 continue
             for depth, part in enumerate(head):
                 if not isinstance(node, dict) or part not in node:
-                    raise ScenarioError(f"override {key!r}: no such key"
-                                        + _near(node, part, head[:depth]))
+                    raise ScenarioError(f"override {key!r}: no such key" + _near(
+                        node, part, head[:depth], head[depth + 1:] + [last]))
                 node = node[part]
             if not isinstance(node, dict) or last not in node:
-                raise ScenarioError(f"override {key!r}: no such key" + _near(node, last, head))
+                raise ScenarioError(f"override {key!r}: no such key" + _near(node, last, head, []))
             if isinstance(node[last], dict):
                 keys = ", ".join(f"{key}.{k}" for k in list(node[last])[:3]) or f"{key}.<name>"
                 raise ScenarioError(f"override {key!r}: a table of keys ({keys}, ...), not "
@@ -516,14 +516,14 @@ class Scenario(_Model):
         return scenario_from_dict(data, source=source)
 
 
-def _near(node, name: str, head: list[str]) -> str:
-    """"; did you mean 'a.b'?" for the key of the table ``node`` (at dotted ``head``) closest
-    to ``name``, or ""."""
+def _near(node, name: str, head: list[str], rest: list[str]) -> str:
+    """"; did you mean 'a.b.c'?" with ``name`` replaced by the key of the table ``node`` (at
+    dotted ``head``, ``rest`` after it) closest to it, or ""."""
     import difflib
     if not isinstance(node, dict):
         return ""
     near = difflib.get_close_matches(name, [str(k) for k in node], n=1)
-    return f"; did you mean {'.'.join(head + near[:1])!r}?" if near else ""
+    return f"; did you mean {'.'.join(head + near[:1] + rest)!r}?" if near else ""
 
 
 def flatten_overrides(over: dict) -> dict:

@@ -125,8 +125,11 @@ def test_batch_runs_resumes_and_records_failures(tmp_path, monkeypatch):
     real = batch.run_case
     monkeypatch.setattr(batch, "run_case",
                         lambda case, *a: ran.append(case.name) or real(case, *a))
-    rows = run_batch(sw, out, workers=1)
+    said = []
+    rows = run_batch(sw, out, workers=1, log=said.append)
     assert ran == ["noisy"]
+    assert f"2 of 3 cases already done in {out} and kept, not run again: case-000, " \
+        "case-001" in said
     assert (out / "case-000" / "metrics.json").stat().st_mtime_ns == stamp
     assert all(r["status"] == "done" for r in rows)
     # a skipped case keeps the wall time of the run that did it

@@ -607,6 +607,15 @@ def test_a_run_on_another_runs_measurements_runs_no_front_end_and_estimates_the_
     assert (paper / "measurements.csv").read_bytes() == (run_256 / "measurements.csv"
                                                          ).read_bytes()
     assert (paper / "estimates.csv").read_text() != "\n".join(est) + "\n"
+    # cut off before its estimates: report gives the command that runs it again, on the
+    # same measurements, and that command does
+    (paper / "estimates.csv").unlink()
+    again = (f"'satpose run --mode rendered --config {paper / 'scenario.toml'} "
+             f"--measurements {out} --out {paper}'")
+    bad(invoke("report", paper), "did not finish", again)
+    assert invoke("run", "--mode", "rendered", "--config", paper / "scenario.toml",
+                  "--measurements", out, "-q", "--no-report", "--out", paper).exit_code == 0
+    assert (paper / "estimates.csv").is_file()
 
 
 @pytest.mark.render
@@ -1249,7 +1258,9 @@ def test_a_target_too_far_to_resolve_is_warned_of_even_under_quiet(tmp_path):
 
 def test_progress_bars_redraw_rarely_into_a_file():
     """Into a file or a pipe a bar is redrawn at most once a LOG_INTERVAL_S (a day-long
-    render's log gets a line a minute), on a terminal as often as tqdm does."""
+    render's log gets a line a minute): neither its updates (mininterval) nor tqdm's
+    monitor thread (maxinterval, 10 s by default) draw it sooner; on a terminal it is
+    tqdm's own bar."""
     import io
 
     from tqdm import tqdm
@@ -1260,13 +1271,25 @@ def test_progress_bars_redraw_rarely_into_a_file():
         def isatty(self):
             return True
 
-    log = io.StringIO()
-    bar = progress_bar(total=500, file=log)
-    for _ in range(500):
-        bar.update(1)
+    plain = tqdm(total=5, file=io.StringIO())
+    for stream, want in ((io.StringIO(), (LOG_INTERVAL_S, LOG_INTERVAL_S)),
+                         (Terminal(), (plain.mininterval, plain.maxinterval))):
+        bar = progress_bar(total=5, file=stream)
+        assert (bar.mininterval, bar.maxinterval) == want
+        bar.close()
+    plain.close()
+    assert LOG_INTERVAL_S >= 30 and plain.maxinterval < LOG_INTERVAL_S
+    bar = progress_bar(total=5, file=io.StringIO(), mininterval=2)
+    assert bar.mininterval == 2                          # a caller's own value stands
     bar.close()
-    assert bar.mininterval == LOG_INTERVAL_S >= 30
-    assert log.getvalue().count("\r") <= 3            # the first draw, the last, the close
-    tty = progress_bar(total=5, file=Terminal())
-    assert tty.mininterval == tqdm(total=5, file=io.StringIO()).mininterval < 1
-    assert progress_bar(total=5, file=log, mininterval=2).mininterval == 2
+
+
+def test_a_mistyped_set_key_gets_the_nearest_whole_key(tmp_path):
+    """--set with a key one typo off names the key it was likely meant to be, in full."""
+    for typo, meant in (("run.sed=3", "run.seed"), ("rendr.spp=4", "render.spp"),
+                        ("render.sensor.exposur_s=1e-4", "render.sensor.exposure_s")):
+        res = invoke("run", "--set", typo, "--out", tmp_path / "o")
+        bad(res, f"override {typo.split('=')[0]!r}: no such key", f"did you mean {meant!r}?")
+    res = invoke("run", "--set", "zzzz.qq=1", "--out", tmp_path / "o")
+    assert res.exit_code == 2 and "did you mean" not in res.output
+    assert not (tmp_path / "o").exists()
