@@ -527,9 +527,8 @@ class BackEnd:
         cfg = self.cfg
         t = float(frame.t)
         rigid = cfg.attitude_method == "rigid"
-        raw_ids = np.asarray(frame.ids)
         frame = self.tracker.canonical(frame)       # re-identified ids (reidentify), in order
-        fit = None                                  # (ids as handed in, X, w) of the rigid fit
+        fit = (None, None, None)                    # (ids as handed in, X, w) of the rigid fit
         m = self.tracker.process(frame, defer_mapping=rigid)
         if m is not None and self.assumed_com is None:
             self.assumed_com = self.tracker.centroid0_feat0.copy()
@@ -567,14 +566,10 @@ class BackEnd:
             used = [i for i in m.used_ids]
             obs = {int(i): p for i, p in zip(frame.ids, frame.p_cam)}
             X, _ = self.tracker.coords(used)
-            if rigid:
-                # the id handed in of each canonical id: canonical() keeps the first row
-                # of two that alias to one mapped id, under the alias table it left
-                raw: dict[int, int] = {}
-                for j in (int(i) for i in raw_ids):
-                    raw.setdefault(self.tracker.alias.get(j, j), j)
+            if rigid:                               # under the ids handed in
+                back = self.tracker.handed_in
                 w = self.tracker._weights(used)
-                fit = (np.array([raw[int(i)] for i in used], int), X.copy(),
+                fit = (np.array([back.get(int(i), int(i)) for i in used], int), X.copy(),
                        np.ones(len(used)) if w is None else np.asarray(w, float))
             r = X - self.assumed_com                                      # r_i in Σr
             rho_i = self._rho_points(np.array([obs[i] for i in used]), chaser)  # eq. (16)
@@ -654,8 +649,7 @@ class BackEnd:
                             q_triad=q_triad, q_quest=q_quest, q_rigid=q_rigid,
                             kf=self.kf, kf_nis=kf_nis,
                             ekf=self.ekf, ekf_nis=ekf_nis, ukf=self.ukf, ukf_nis=ukf_nis,
-                            **({} if fit is None else dict(zip(
-                                ("fit_ids", "fit_X_feat0_m", "fit_w"), fit))))
+                            fit_ids=fit[0], fit_X_feat0_m=fit[1], fit_w=fit[2])
 
     def _with_map_drift(self, R_rot: np.ndarray | None) -> np.ndarray | None:
         """The rotational filters' measurement noise R_rot [rad²] with ``map_drift_noise``:

@@ -422,6 +422,7 @@ class FeatureFrameTracker:
         self.bridges: list[dict] = []       # one entry per gap: t, ids
         self.reidentify = reidentify        # a new id on a lost mapped point takes its id
         self.alias: dict[int, int] = {}     # new id -> the mapped id it was found to be
+        self.handed_in: dict[int, int] = {}  # last canonical(): its id -> the id handed in
         # TRIAD/QUEST: a reframe restarts the averages in the new chain's frame
         # (:meth:`_restart_map`); False averages across reframes (eq. 5 over all frames)
         self.remap_after_reframe = remap_after_reframe
@@ -490,7 +491,9 @@ class FeatureFrameTracker:
     def canonical(self, frame: StereoFrame) -> StereoFrame:
         """The frame with every aliased id replaced by the mapped id it stands for
         (:meth:`_reidentify_new`).  An alias whose mapped id is observed in the same frame
-        was wrong (two points at once): it is dropped and the new id starts afresh."""
+        was wrong (two points at once): it is dropped and the new id starts afresh.
+        :attr:`handed_in` then maps each id of the returned frame to the one it had."""
+        self.handed_in = {}
         if not self.alias:
             return frame
         raw = [int(i) for i in frame.ids]
@@ -503,6 +506,8 @@ class FeatureFrameTracker:
         for k, i in enumerate(ids):          # two aliases of one id in a frame: first kept
             keep[k] = i not in seen
             seen.add(i)
+            if keep[k] and i != raw[k]:
+                self.handed_in[i] = raw[k]
         return StereoFrame(t=frame.t, ids=np.array(ids, dtype=int)[keep],
                            p_cam=np.asarray(frame.p_cam)[keep],
                            cov_cam=np.asarray(frame.cov_cam)[keep])

@@ -187,6 +187,7 @@ class RunData:
     timing: dict | None
     warnings: list[str] = field(default_factory=list)
     tracks: "TrackPoints | None" = None          # cache of :func:`track_points`
+    map_turn: tuple | None = None                # cache of :func:`map_turn` (() for none)
 
 
 @dataclass(frozen=True)
@@ -1716,6 +1717,17 @@ def running_nanmedian(x: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarra
     return out
 
 
+def map_turn(run: RunData, s: Series) -> tuple[np.ndarray, np.ndarray] | None:
+    """(per frame, its ``MAP_TURN_SMOOTH_S`` running median), both (N, 3) [rad], of
+    :func:`map_frame_turn`, or None; computed once per run for the metrics and the figure
+    (cached on ``run``)."""
+    if run.map_turn is None:
+        raw = map_frame_turn(run, s)
+        run.map_turn = (() if raw is None else
+                        (raw, running_nanmedian(raw, s.t, MAP_TURN_SMOOTH_S)))
+    return run.map_turn or None
+
+
 def _map_turn_metrics(run: RunData, s: Series) -> dict | None:
     """metrics.json frame.map_frame_turn: over the rotation window, the slow part of the map
     frame's turn (:func:`map_frame_turn`, its running median over ``MAP_TURN_SMOOTH_S``)
@@ -1730,10 +1742,10 @@ def _map_turn_metrics(run: RunData, s: Series) -> dict | None:
     the UKF's own 0.17 / 0.21 / 0.22°; less the turn's 3 s median, 0.11 / 0.17 / 0.17°
     against 0.18 / 0.22 / 0.23° (correlation 0.80 / 0.74 / 0.71; 1 s: 0.15 / 0.25 /
     0.23°; 10 s: 0.12 / 0.13 / 0.15°; notes §56)."""
-    raw = map_frame_turn(run, s)
-    if raw is None:
+    both = map_turn(run, s)
+    if both is None:
         return None
-    turn = running_nanmedian(raw, s.t, MAP_TURN_SMOOTH_S)
+    raw, turn = both
     lo, hi = run.scn.evaluation.rotation_window_s
     win = window_mask(lo, hi, s.t) & np.all(np.isfinite(turn), axis=1)
     rms = lambda x: np.degrees(np.sqrt(np.mean(x ** 2, axis=0))).tolist()

@@ -24,9 +24,8 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from pipeline.evaluate import (FILTERS, RATIO_NAMES, RunData, Series, chi2_band,  # noqa: E402
-                               MAP_TURN_SMOOTH_S, map_frame_turn, robust_std,
-                               run_series, running_nanmedian, window_cut_short,
-                               window_in_run)
+                               MAP_TURN_SMOOTH_S, map_turn, robust_std, run_series,
+                               window_cut_short, window_in_run)
 from pipeline.estimation import attitude_and_noise  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 
@@ -600,9 +599,8 @@ def make_figures(run_dir: str | Path, run: RunData | None = None, s: Series | No
     if (attitude_and_noise(run.scn, run.mode)[0] == "rigid"      # what the filters took
             and np.isfinite(s.rigid_err).all(axis=1).sum() > 1):
         paths.append(_attitude_determination(out / RIGID_FIGURE, s, "rigid", None))
-    turn = map_frame_turn(run, s)
+    turn, slow = map_turn(run, s) or (None, None)
     if turn is not None and np.isfinite(turn).all(axis=1).sum() > 1:
-        slow = running_nanmedian(turn, t, MAP_TURN_SMOOTH_S)
         paths.append(_error_figure(
             out / MAP_TURN_FIGURE, t, [("UKF attitude", deg(s.rot["ukf"]["att_err"]), None,
                                         FILTER_COLORS["ukf"]),
